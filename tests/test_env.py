@@ -1,0 +1,115 @@
+"""The batched closed-loop environment: rates, determinism, batching, NaN flags, gradients, brax."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from uasc_jax.config import MANEUVERS, env_config
+from uasc_jax.control.stance import StanceController, stance_params
+from uasc_jax.envs.guidance_env import GuidanceEnv
+from uasc_jax.envs.sensors import OBS_DIM
+from uasc_jax.rollout import make_batch_rollout, rollout
+
+B = len(MANEUVERS)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    env = GuidanceEnv(env_config(episode_s=2.0, with_obstacles=False))
+    m_b, axes, _ = env.batch_model(["asphalt"] * B, seed=0)
+    ctrl = StanceController(env.ids)
+    run = make_batch_rollout(env, ctrl, axes, env.cfg.n_map_ticks)
+    return env, m_b, axes, ctrl, run
+
+
+def _run(setup, seed):
+    env, m_b, axes, ctrl, run = setup
+    keys = jax.random.split(jax.random.PRNGKey(seed), B)
+    return run(stance_params(), m_b, keys, jnp.arange(B), jnp.zeros(B, jnp.int32))
+
+
+def test_rollout_shapes_rates_and_finite(setup):
+    es, _, (rec, _) = _run(setup, 0)
+    T = 2.0 * 50
+    assert rec.obs.shape == (B, T, OBS_DIM)
+    assert np.all(np.isfinite(np.asarray(rec.obs)))
+    np.testing.assert_allclose(np.asarray(es.t), 2.0, atol=1e-3)  # 1000 physics steps of 2 ms
+    assert not np.any(np.asarray(rec.fallen)) and not np.any(np.asarray(rec.diverged))
+    assert (np.asarray(rec.label.maneuver)[:, 0] == np.arange(B)).all()
+
+
+def test_closed_loop_force_points_along_the_maneuver(setup):
+    _, _, (rec, _) = _run(setup, 0)
+    f = np.asarray(rec.ft)[:, 50:, :2].mean(1)  # sensor frame = base frame, after 1 s
+    fwd, bwd, left, right = (MANEUVERS.index(n) for n in ("forward", "backward", "leftward", "rightward"))
+    assert f[fwd, 0] > 3 and f[bwd, 0] < -3 and f[left, 1] > 3 and f[right, 1] < -3
+    # the standing robot lags, so the person waits: the route phase falls behind the clock
+    _ = rec
+
+
+def test_same_seed_same_rollout_different_seed_differs(setup):
+    a = _run(setup, 7)[2][0].obs
+    b = _run(setup, 7)[2][0].obs
+    c = _run(setup, 8)[2][0].obs
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.abs(np.asarray(a) - np.asarray(c)).max() > 1e-3
+
+
+def test_batched_and_unbatched_steps_agree_and_nan_is_flagged_per_env(setup):
+    env, m_b, axes, ctrl, _ = setup
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    m2 = jax.tree_util.tree_map(lambda x, a: x[:2] if a == 0 else x, m_b, axes)
+    reset_b = jax.jit(jax.vmap(env.reset, in_axes=(axes, 0)))
+    step_b = jax.jit(jax.vmap(env.physics_step, in_axes=(axes, 0, 0)))
+    step_1 = jax.jit(env.physics_step)
+    es = reset_b(m2, keys)
+    tau = jnp.stack([jnp.full(12, 1.0), jnp.full(12, -1.0)])
+    out_b = step_b(m2, es, tau)
+    for i in range(2):
+        mi = jax.tree_util.tree_map(lambda x, a: x[i] if a == 0 else x, m2, axes)
+        esi = jax.tree_util.tree_map(lambda x: x[i], es)
+        out_1 = step_1(mi, esi, tau[i])
+        np.testing.assert_allclose(np.asarray(out_b.data.qpos[i]), np.asarray(out_1.data.qpos), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(out_b.wrench[i]), np.asarray(out_1.wrench), atol=1e-5)
+    bad = tau.at[1, 3].set(jnp.nan)
+    out = step_b(m2, es, bad)
+    assert np.asarray(out.diverged).tolist() == [False, True]
+    assert np.all(np.isfinite(np.asarray(out.data.qpos)))  # the bad env is frozen, not propagated
+    np.testing.assert_array_equal(np.asarray(out.data.qpos[1]), np.asarray(es.data.qpos[1]))
+
+
+def test_rollout_gradient_wrt_controller_params_is_finite(setup):
+    env, m_b, axes, ctrl, _ = setup
+    m0 = jax.tree_util.tree_map(lambda x, a: x[0] if a == 0 else x, m_b, axes)
+    es = env.reset(m0, jax.random.PRNGKey(0), 0, 0)
+
+    @jax.jit
+    def loss(p):
+        es2, _, (rec, _) = rollout(env, ctrl, p, m0, es, 1)
+        return jnp.mean((rec.base_pos[:, 2] - 0.27) ** 2) + jnp.mean(rec.vel ** 2)
+
+    g = jax.grad(loss)(stance_params())
+    assert np.isfinite(float(g.kp)) and np.isfinite(float(g.kd))
+    assert abs(float(g.kp)) + abs(float(g.kd)) > 0
+
+
+def test_brax_wrappers_apply(setup):
+    from brax.envs.wrappers import training
+
+    from uasc_jax.envs.brax_env import BraxGuidanceEnv, terrain_randomization
+    from uasc_jax.envs.terrain import make_terrain_batch
+
+    env, _, _, ctrl, _ = setup
+    benv = BraxGuidanceEnv(env, ctrl, stance_params())
+    tb = make_terrain_batch(["asphalt", "grass"], env.cfg.terrain, seed=1, with_obstacles=False)
+    wrapped = training.wrap(benv, episode_length=10, randomization_fn=terrain_randomization(env, tb))
+    reset = jax.jit(wrapped.reset)
+    step = jax.jit(wrapped.step)
+    st = reset(jax.random.split(jax.random.PRNGKey(0), 2))
+    st = step(st, jnp.zeros((2, 3)))
+    assert st.obs.shape == (2, OBS_DIM) and st.reward.shape == (2,)
+    assert np.all(np.isfinite(np.asarray(st.obs)))
+    mu = np.asarray(wrapped._sys_v.geom_friction[:, env.ids.terrain_geom, 0])
+    assert mu[0] != mu[1]
+    assert benv.observation_size == OBS_DIM and benv.action_size == 3

@@ -1,0 +1,120 @@
+"""Terrain queries against MuJoCo's ray casts; the F/T low-pass filter; config errors."""
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from uasc_jax.config import TERRAINS, ConfigError, EnvConfig, RatesConfig, TerrainConfig, env_config, override
+from uasc_jax.constants import ids_from_model
+from uasc_jax.envs import sensors, terrain
+from uasc_jax.envs.scene import compile_scene
+
+TOL_RAY_M = 1e-5
+
+
+@pytest.fixture(scope="module")
+def scene():
+    tc = TerrainConfig()
+    m = compile_scene(tc)
+    return tc, m, ids_from_model(m)
+
+
+@pytest.mark.parametrize("name", TERRAINS)
+def test_height_agrees_with_mj_ray(scene, name):
+    tc, m, ids = scene
+    tb = terrain.make_terrain_batch([name], tc, seed=3, with_obstacles=False)
+    m.hfield_data[:] = terrain.heights_to_data(tb.heights[0], tc)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    tg = terrain.TerrainGeometry.from_config(tc, ids)
+    xy = np.random.default_rng(0).uniform(-4.4, 4.4, (300, 2))
+    z = np.asarray(terrain.height(mjx.put_model(m), tg, jnp.asarray(xy)))
+    geomid = np.zeros(1, np.int32)
+    ray = np.array([2.0 - mujoco.mj_ray(m, d, np.array([x, y, 2.0]), np.array([0, 0, -1.0]), None, 1, -1, geomid)
+                    for x, y in xy])
+    assert np.abs(z - ray).max() < TOL_RAY_M
+    assert (geomid[0] == ids.terrain_geom)
+
+
+def test_terrain_statistics_are_distinct_and_friction_per_env(scene):
+    tc, m, ids = scene
+    tb = terrain.make_terrain_batch(list(TERRAINS), tc, seed=1)
+    stds = {n: float(h.std()) for n, h in zip(TERRAINS, tb.heights)}
+    assert stds["asphalt"] < 0.002 < stds["grass"] and stds["rough"] > stds["grass"]
+    assert tb.heights[TERRAINS.index("blocks")].max() <= 0.04 + 0.01
+    mx = mjx.put_model(m)
+    m_b, axes, = terrain.batch_model(mx, ids, tb, tc)[:2]
+    mu = np.asarray(m_b.geom_friction[:, ids.terrain_geom, 0])
+    np.testing.assert_allclose(mu, terrain.TERRAIN_FRICTION, rtol=1e-6)
+    assert axes.hfield_data == 0 and axes.geom_friction == 0 and axes.body_mass is None
+
+
+def test_slope_rho_obstacles_queries(scene):
+    tc, m, ids = scene
+    tg = terrain.TerrainGeometry.from_config(tc, ids)
+    n = tc.n_grid
+    xs = np.linspace(-tc.half_extent_m, tc.half_extent_m, n)
+    X, _ = np.meshgrid(xs, xs)
+    ramp = 0.1 * (X + tc.half_extent_m) / (2 * tc.half_extent_m) - 0.05  # slope 0.1/9 m
+    m.hfield_data[:] = terrain.heights_to_data(ramp, tc)
+    mx = mjx.put_model(m)
+    s = float(terrain.slope(mx, tg, jnp.array([1.0, 0.3])))
+    assert abs(s - 0.1 / 9.0) < 1e-3
+    pos = np.array(mx.geom_pos)
+    pos[ids.obstacle_geoms[0]] = (2.0, 1.0, 0.25)
+    mx = mx.replace(geom_pos=jnp.asarray(pos))
+    clear = terrain.obstacle_clearance(mx, tg, jnp.array([[2.0, 1.0], [2.5, 1.0], [0.0, 0.0]]))
+    np.testing.assert_allclose(np.asarray(clear)[:2], [-0.15, 0.35], atol=1e-6)
+    assert float(terrain.occupancy(mx, tg, jnp.array([2.0, 1.0]))) == 1.0
+    assert float(terrain.traversability(mx, tg, jnp.array([2.0, 1.0]))) == 0.0
+    assert float(terrain.traversability(mx, tg, jnp.array([-2.0, -1.0]))) > 0.9
+
+
+def test_lowpass_minus_3db_at_8hz_and_unit_dc():
+    fs = 100.0
+    t = np.arange(0, 20.0, 1 / fs)
+    gains = {}
+    for f in (0.0, 2.0, 8.0, 20.0):
+        x = np.cos(2 * np.pi * f * t)[:, None]
+        y = np.asarray(sensors.lowpass_signal(jnp.asarray(x, jnp.float32), 8.0, fs))[:, 0]
+        tail = slice(len(t) // 2, None)
+        gains[f] = np.sqrt(2 * np.mean(y[tail] ** 2)) if f > 0 else y[-1]
+    assert abs(gains[0.0] - 1.0) < 1e-3
+    assert abs(20 * np.log10(gains[8.0]) + 3.01) < 0.3
+    assert gains[2.0] > 0.97 and gains[20.0] < 0.2
+
+
+def test_config_errors_name_field_value_and_allowed():
+    with pytest.raises(ConfigError, match=r"env.terrains='lava'.*one of"):
+        env_config(terrains=("lava",))
+    with pytest.raises(ConfigError, match=r"env.maneuvers='zigzag'"):
+        env_config(maneuvers=("zigzag",))
+    with pytest.raises(ConfigError, match=r"env.operators"):
+        env_config(operators=(12,))
+    with pytest.raises(ConfigError, match=r"env.n_envs=0"):
+        env_config(n_envs=0)
+    with pytest.raises(ConfigError, match=r"rates.physics_hz=-5"):
+        RatesConfig(physics_hz=-5)
+    with pytest.raises(ConfigError, match=r"rates.sensor_hz=300"):
+        RatesConfig(sensor_hz=300)
+    with pytest.raises(ConfigError, match=r"env.ramp_s"):
+        EnvConfig(episode_s=1.0, ramp_s=2.0)
+    with pytest.raises(ConfigError, match=r"unknown field"):
+        override(env_config(), ["env.bogus=1"])
+    with pytest.raises(ConfigError, match=r"malformed"):
+        override(env_config(), ["n_envs"])
+    cfg = override(env_config(), ["env.n_envs=64", "rates.map_hz=5", "terrains=rough,blocks"])
+    assert cfg.n_envs == 64 and cfg.rates.map_hz == 5 and cfg.terrains == ("rough", "blocks")
+    with pytest.raises(ValueError, match="exceed the hfield range"):
+        terrain.heights_to_data(np.full((3, 3), 1.0), TerrainConfig())
+
+
+def test_norm_stats_reject_nan():
+    x = jnp.ones((4, sensors.OBS_DIM)).at[1, 3].set(jnp.nan)
+    with pytest.raises(ValueError, match="NaN"):
+        sensors.compute_norm_stats(x)
+    st = sensors.compute_norm_stats(jnp.arange(8.0 * sensors.OBS_DIM).reshape(8, -1))
+    z = sensors.normalize(st, jnp.arange(8.0 * sensors.OBS_DIM).reshape(8, -1))
+    np.testing.assert_allclose(np.asarray(z.mean(0)), 0.0, atol=1e-5)

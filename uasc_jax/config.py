@@ -1,0 +1,209 @@
+"""Configuration: frozen dataclasses built by factories, validated at construction.
+
+Defaults carry the paper's values (Table I, eq. 21 risk weights) with the equation number.
+Override from the command line with `override(cfg, ["env.n_envs=64", ...])`; configs are never
+mutated in place (`dataclasses.replace` returns a new one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+TERRAINS = ("asphalt", "leaf_soil", "rocky_mossy", "grass", "rough", "blocks")
+MANEUVERS = ("forward", "backward", "leftward", "rightward", "s_bend")  # class order of Table II
+N_OPERATORS = 10
+
+
+class ConfigError(ValueError):
+    """A configuration value is not allowed. The message names field, value and what is allowed."""
+
+
+def _require(cond: bool, field: str, value: Any, allowed: str) -> None:
+    if not cond:
+        raise ConfigError(f"{field}={value!r} is not allowed: expected {allowed}")
+
+
+def check_names(field: str, names, allowed) -> tuple:
+    """Checks that every name is in `allowed`; returns them as a tuple."""
+    names = (names,) if isinstance(names, str) else tuple(names)
+    _require(len(names) > 0, field, names, f"a non-empty selection of {list(allowed)}")
+    for n in names:
+        _require(n in allowed, field, n, f"one of {list(allowed)}")
+    return names
+
+
+@dataclasses.dataclass(frozen=True)
+class RatesConfig:
+    """Multi-rate schedule of Table I (Hz)."""
+
+    physics_hz: int = 500  # joint loop / WBC, Table I
+    sensor_hz: int = 100  # F/T, waist IMU, foothold/gait update, Table I
+    control_hz: int = 50  # shared control, Table I
+    map_hz: int = 10  # RGB-D local height map, Table I
+
+    def __post_init__(self):
+        for f in ("physics_hz", "sensor_hz", "control_hz", "map_hz"):
+            v = getattr(self, f)
+            _require(isinstance(v, int) and v > 0, f"rates.{f}", v, "a positive integer")
+        _require(self.physics_hz % self.sensor_hz == 0, "rates.sensor_hz", self.sensor_hz,
+                 f"a divisor of physics_hz={self.physics_hz}")
+        _require(self.sensor_hz % self.control_hz == 0, "rates.control_hz", self.control_hz,
+                 f"a divisor of sensor_hz={self.sensor_hz}")
+        _require(self.control_hz % self.map_hz == 0, "rates.map_hz", self.map_hz,
+                 f"a divisor of control_hz={self.control_hz}")
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.physics_hz
+
+    @property
+    def physics_per_sensor(self) -> int:
+        return self.physics_hz // self.sensor_hz
+
+    @property
+    def sensor_per_control(self) -> int:
+        return self.sensor_hz // self.control_hz
+
+    @property
+    def control_per_map(self) -> int:
+        return self.control_hz // self.map_hz
+
+
+@dataclasses.dataclass(frozen=True)
+class TerrainConfig:
+    """Heightfield grid shared by all environments (per-env heights/friction are model fields)."""
+
+    half_extent_m: float = 4.5  # square terrain of 9 m side centred on the start
+    n_grid: int = 121  # vertices per side -> 0.075 m spacing
+    z_scale_m: float = 0.4  # hfield elevation scale (size[2])
+    base_m: float = 0.1  # depth below the lowest point (size[3]); ground level z=0 sits base_m up
+    n_obstacles: int = 3  # 2 boxes + 1 cylinder per env, parked out of the way when unused
+    map_cells: int = 11  # local map M_k (eq. 33) is map_cells x map_cells
+    map_res_m: float = 0.1
+    map_ahead_m: float = 0.25  # map centre ahead of the base (forward-facing RGB-D camera)
+    map_noise_m: float = 0.005  # height-map noise std
+
+    def __post_init__(self):
+        _require(self.half_extent_m > 1.0, "terrain.half_extent_m", self.half_extent_m, "> 1.0 m")
+        _require(isinstance(self.n_grid, int) and self.n_grid >= 8, "terrain.n_grid", self.n_grid,
+                 "an integer >= 8")
+        _require(self.z_scale_m > 0, "terrain.z_scale_m", self.z_scale_m, "> 0")
+        _require(self.base_m > 0, "terrain.base_m", self.base_m, "> 0")
+        _require(0 < self.base_m < self.z_scale_m, "terrain.base_m", self.base_m,
+                 f"in (0, z_scale_m={self.z_scale_m})")
+        _require(isinstance(self.n_obstacles, int) and self.n_obstacles >= 0,
+                 "terrain.n_obstacles", self.n_obstacles, "a non-negative integer")
+        _require(isinstance(self.map_cells, int) and self.map_cells >= 3 and self.map_cells % 2 == 1,
+                 "terrain.map_cells", self.map_cells, "an odd integer >= 3")
+        _require(self.map_res_m > 0, "terrain.map_res_m", self.map_res_m, "> 0")
+        _require(self.map_noise_m >= 0, "terrain.map_noise_m", self.map_noise_m, ">= 0")
+
+    @property
+    def spacing_m(self) -> float:
+        return 2 * self.half_extent_m / (self.n_grid - 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorConfig:
+    """Sensing of Table I."""
+
+    ft_cutoff_hz: float = 8.0  # Table I: 8 Hz low-pass on the F/T signal
+    ft_force_noise_n: float = 0.3
+    ft_torque_noise_nm: float = 0.02
+    imu_vel_noise: float = 0.03  # m/s
+    imu_acc_noise: float = 0.15  # m/s^2
+    imu_bias_walk: float = 0.002  # m/s per sqrt(s): random-walk bias of the velocity estimate
+
+    def __post_init__(self):
+        _require(self.ft_cutoff_hz > 0, "sensors.ft_cutoff_hz", self.ft_cutoff_hz, "> 0")
+        for f in ("ft_force_noise_n", "ft_torque_noise_nm", "imu_vel_noise", "imu_acc_noise",
+                  "imu_bias_walk"):
+            v = getattr(self, f)
+            _require(v >= 0, f"sensors.{f}", v, ">= 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The batched guidance environment."""
+
+    terrains: tuple = TERRAINS
+    maneuvers: tuple = MANEUVERS
+    operators: tuple = tuple(range(N_OPERATORS))
+    n_envs: int = 16
+    episode_s: float = 10.0
+    ramp_s: float = 1.0  # maneuver onset ramp; ramp samples are the 'transition' samples
+    with_obstacles: bool = True
+    with_operator: bool = True  # False: nobody holds the handle (zero wrench)
+    rates: RatesConfig = dataclasses.field(default_factory=RatesConfig)
+    terrain: TerrainConfig = dataclasses.field(default_factory=TerrainConfig)
+    sensors: SensorConfig = dataclasses.field(default_factory=SensorConfig)
+
+    def __post_init__(self):
+        object.__setattr__(self, "terrains", check_names("env.terrains", self.terrains, TERRAINS))
+        object.__setattr__(self, "maneuvers", check_names("env.maneuvers", self.maneuvers, MANEUVERS))
+        ops = tuple(self.operators)
+        _require(len(ops) > 0 and all(isinstance(o, int) and 0 <= o < N_OPERATORS for o in ops),
+                 "env.operators", self.operators, f"a non-empty list of ids in [0, {N_OPERATORS})")
+        object.__setattr__(self, "operators", ops)
+        _require(isinstance(self.n_envs, int) and self.n_envs > 0, "env.n_envs", self.n_envs,
+                 "a positive integer")
+        _require(self.episode_s > 0, "env.episode_s", self.episode_s, "> 0 s")
+        _require(0 <= self.ramp_s < self.episode_s, "env.ramp_s", self.ramp_s,
+                 f"in [0, episode_s={self.episode_s})")
+
+    @property
+    def n_map_ticks(self) -> int:
+        """Number of 10 Hz blocks in one episode."""
+        return max(1, int(round(self.episode_s * self.rates.map_hz)))
+
+
+def env_config(**overrides) -> EnvConfig:
+    """Factory for the default environment configuration."""
+    return EnvConfig(**overrides)
+
+
+def _coerce(old: Any, text: str) -> Any:
+    if isinstance(old, bool):
+        if text.lower() in ("1", "true", "yes"):
+            return True
+        if text.lower() in ("0", "false", "no"):
+            return False
+        raise ConfigError(f"expected a boolean, got {text!r}")
+    if isinstance(old, int):
+        return int(text)
+    if isinstance(old, float):
+        return float(text)
+    if isinstance(old, tuple):
+        vals = json.loads(text) if text.startswith("[") else text.split(",")
+        return tuple(vals)
+    return text
+
+
+def override(cfg, assignments: list[str]):
+    """Returns a copy of a (nested) frozen config with `a.b=value` assignments applied."""
+    for a in assignments:
+        if "=" not in a:
+            raise ConfigError(f"override {a!r} is malformed: expected field=value")
+        path, text = a.split("=", 1)
+        keys = path.split(".")
+        if keys and keys[0] in ("env", "cfg"):
+            keys = keys[1:]
+        cfg = _replace_path(cfg, keys, text, path)
+    return cfg
+
+
+def _replace_path(cfg, keys, text, full):
+    names = {f.name for f in dataclasses.fields(cfg)}
+    if not keys or keys[0] not in names:
+        raise ConfigError(f"override {full!r}: unknown field; allowed: {sorted(names)}")
+    old = getattr(cfg, keys[0])
+    if len(keys) == 1:
+        try:
+            new = _coerce(old, text)
+        except (ValueError, json.JSONDecodeError) as e:
+            raise ConfigError(f"override {full}={text!r}: {e}") from None
+    else:
+        new = _replace_path(old, keys[1:], text, full)
+    return dataclasses.replace(cfg, **{keys[0]: new})

@@ -1,0 +1,268 @@
+"""The human-guided Go2 environment: single-instance pure functions over one typed state.
+
+Rates (Table I) are realised by *which function is called how often*, never by conditionals at
+the fast rate:  `physics_step` 500 Hz (operator coupling + MJX step), `sense` 100 Hz (F/T, waist
+IMU), `observe` 50 Hz (o_k of eq. 5 and labels), `perceive` 10 Hz (local map M_k of eq. 33).
+`uasc_jax.rollout` nests `lax.scan`s in that order. Every function takes the (possibly batched)
+`mjx.Model` explicitly; batching is `jax.vmap` outside.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from uasc_jax.config import MANEUVERS, EnvConfig, check_names
+from uasc_jax.constants import Go2Ids, ids_from_model
+from uasc_jax.envs import operator as opm
+from uasc_jax.envs import robot, sensors, terrain
+from uasc_jax.envs.go2_model import HANDLE_GRIP
+from uasc_jax.envs.scene import compile_scene
+
+FALL_HEIGHT_M = 0.14  # base below this height above the terrain = fall
+FALL_UP_Z = 0.5  # base tilted more than 60 deg = fall
+DIVERGED_QVEL = 200.0  # |qvel| beyond this = numerical divergence
+
+
+@struct.dataclass
+class EnvState:
+    """State of one environment."""
+
+    data: mjx.Data
+    op: opm.OperatorState
+    sens: sensors.SensorState
+    tmap: terrain.TerrainMap
+    obs: jax.Array  # [OBS_DIM] latest o_k (50 Hz)
+    label: opm.Labels
+    wrench: jax.Array  # [6] true handle wrench (world, at the grip) of the last physics step
+    t: jax.Array  # time (s)
+    fallen: jax.Array  # bool, latched
+    collided: jax.Array  # bool, latched: trunk/head touched an obstacle
+    diverged: jax.Array  # bool, latched: NaN or blow-up detected; physics frozen since
+    rng: jax.Array
+
+
+@struct.dataclass
+class StepRecord:
+    """What a rollout records at 50 Hz for metrics and training."""
+
+    obs: jax.Array
+    label: opm.Labels
+    base_pos: jax.Array  # [3]
+    yaw: jax.Array
+    vel: jax.Array  # [3] vx, vy, wz in the heading frame
+    wrench: jax.Array  # [6]
+    ft: jax.Array  # [6] filtered sensor wrench
+    ref: jax.Array  # [3] operator's reference pose
+    waist: jax.Array  # [2]
+    fallen: jax.Array
+    collided: jax.Array
+    diverged: jax.Array
+
+
+class GuidanceEnv:
+    """Builds the scene once; its methods are pure in (m, state)."""
+
+    def __init__(self, cfg: EnvConfig):
+        if not isinstance(cfg, EnvConfig):
+            raise TypeError(f"GuidanceEnv needs an EnvConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        self.mj_model: mujoco.MjModel = compile_scene(cfg.terrain, cfg.rates.dt)
+        self.ids: Go2Ids = ids_from_model(self.mj_model)
+        self.mx: mjx.Model = mjx.put_model(self.mj_model)
+        self.tg = terrain.TerrainGeometry.from_config(cfg.terrain, self.ids)
+        self.pool = opm.operator_pool()
+        self.grip_body = jnp.asarray(HANDLE_GRIP, dtype=jnp.float32)
+        self.grip_home_z = float(self.ids.home_qpos[2] + HANDLE_GRIP[2])
+        self._maneuver_ids = jnp.asarray([MANEUVERS.index(n) for n in cfg.maneuvers])
+        self._operator_ids = jnp.asarray(cfg.operators)
+
+    # ---- batching helpers ------------------------------------------------------------------
+
+    def batch_model(self, terrains, seed: int = 0):
+        """(batched model, in_axes, TerrainBatch) with one env per entry of `terrains`."""
+        tb = terrain.make_terrain_batch(terrains, self.cfg.terrain, seed, self.cfg.with_obstacles)
+        m_b, axes = terrain.batch_model(self.mx, self.ids, tb, self.cfg.terrain)
+        return m_b, axes, tb
+
+    # ---- reset -------------------------------------------------------------------------------
+
+    def reset(self, m: mjx.Model, rng: jax.Array, maneuver=None, operator=None) -> EnvState:
+        """Robot in the home pose at the origin; maneuver/operator sampled from the config's
+        allowed sets unless given (class id / operator id, traced ints are fine)."""
+        k_man, k_op, k_yaw, k_op0, k_map, k_next = jax.random.split(rng, 6)
+        if maneuver is None:
+            maneuver = jax.random.choice(k_man, self._maneuver_ids)
+        if operator is None:
+            operator = jax.random.choice(k_op, self._operator_ids)
+        yaw0 = jax.random.uniform(k_yaw, (), minval=-0.2, maxval=0.2)
+        qpos = jnp.asarray(self.ids.home_qpos, dtype=jnp.float32)
+        z0 = terrain.height(m, self.tg, jnp.zeros(2))
+        qpos = qpos.at[2].add(z0)
+        qpos = qpos.at[3:7].set(jnp.array([jnp.cos(yaw0 / 2), 0.0, 0.0, jnp.sin(yaw0 / 2)]))
+        d = mjx.make_data(m)
+        d = d.replace(qpos=qpos, ctrl=jnp.zeros(m.nu))
+        d = mjx.forward(m, d)
+        grip = robot.point_world(d, self.grip_body)
+        params = opm.select_operator(self.pool, operator)
+        op = opm.init_operator(params, maneuver, jnp.array([0.0, 0.0, yaw0]), grip, k_op0)
+        s = EnvState(
+            data=d,
+            op=op,
+            sens=sensors.init_sensors(),
+            tmap=terrain.local_map(m, self.tg, self.cfg.terrain, qpos[:2], yaw0, k_map),
+            obs=jnp.zeros(sensors.OBS_DIM),
+            label=opm.labels(op, self.cfg.ramp_s),
+            wrench=jnp.zeros(6),
+            t=jnp.zeros(()),
+            fallen=jnp.zeros((), bool),
+            collided=jnp.zeros((), bool),
+            diverged=jnp.zeros((), bool),
+            rng=k_next,
+        )
+        return self.observe(m, s)
+
+    # ---- 500 Hz --------------------------------------------------------------------------------
+
+    def physics_step(self, m: mjx.Model, s: EnvState, tau: jax.Array) -> EnvState:
+        """Operator coupling and one MJX step under joint torques tau [12] (clipped to limits)."""
+        rng, k_op = jax.random.split(s.rng)
+        d = s.data
+        grip = robot.point_world(d, self.grip_body)
+        grip_vel = robot.point_velocity(d, self.grip_body)
+        op, wrench = opm.operator_step(
+            s.op, grip, grip_vel, self.grip_home_z, self.grip_body[:2], robot.yaw(d),
+            robot.ang_vel_world(d)[2], k_op, self.cfg.rates.dt, self.cfg.ramp_s,
+        )
+        wrench = wrench * float(self.cfg.with_operator)
+        # wrench at the grip -> force/torque at the base COM (xfrc_applied convention)
+        com = d.xipos[self.ids.base_body]
+        torque = wrench[3:] + jnp.cross(grip - com, wrench[:3])
+        xfrc = jnp.zeros((m.nbody, 6)).at[self.ids.base_body].set(jnp.concatenate([wrench[:3], torque]))
+        lim = jnp.asarray(self.ids.torque_limits, dtype=jnp.float32)
+        d_in = d.replace(ctrl=jnp.clip(tau, -lim, lim), xfrc_applied=xfrc)
+        d_new = mjx.step(m, d_in)
+        bad = ~(jnp.all(jnp.isfinite(d_new.qpos)) & jnp.all(jnp.isfinite(d_new.qvel)))
+        bad = bad | (jnp.max(jnp.abs(d_new.qvel)) > DIVERGED_QVEL) | s.diverged
+        d_new = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), d, d_new)
+        base = robot.base_pos(d_new)
+        h = base[2] - terrain.height(m, self.tg, base[:2])
+        fallen = s.fallen | (h < FALL_HEIGHT_M) | (robot.up_z(d_new) < FALL_UP_Z)
+        return s.replace(
+            data=d_new,
+            op=op,
+            wrench=wrench,
+            t=s.t + self.cfg.rates.dt,
+            fallen=fallen,
+            collided=s.collided | self.obstacle_contact(d_new),
+            diverged=bad,
+            rng=rng,
+        )
+
+    def obstacle_contact(self, d) -> jax.Array:
+        """True if the trunk or head penetrates an obstacle."""
+        if len(self.ids.obstacle_geoms) == 0 or d._impl.contact.geom.shape[0] == 0:
+            return jnp.zeros((), bool)
+        g = d._impl.contact.geom
+        obst = jnp.asarray(self.ids.obstacle_geoms)
+        body = jnp.asarray([self.ids.trunk_geom, self.ids.head_geom])
+        pair = (jnp.isin(g[:, 0], obst) & jnp.isin(g[:, 1], body)) | (
+            jnp.isin(g[:, 1], obst) & jnp.isin(g[:, 0], body)
+        )
+        return jnp.any(pair & (d._impl.contact.dist < 0.0))
+
+    # ---- 100 Hz --------------------------------------------------------------------------------
+
+    def sense(self, m: mjx.Model, s: EnvState) -> EnvState:
+        """F/T and waist-IMU sample."""
+        rng, k = jax.random.split(s.rng)
+        d = s.data
+        ss = sensors.sense(
+            s.sens, self.cfg.sensors, float(self.cfg.rates.sensor_hz), s.wrench, robot.base_rot(d),
+            s.op.waist_vel, s.op.heading_rate, robot.yaw(d), s.t, s.op.params.step_hz, k,
+        )
+        return s.replace(sens=ss, rng=rng)
+
+    # ---- 50 Hz ---------------------------------------------------------------------------------
+
+    def context(self, m: mjx.Model, s: EnvState) -> jax.Array:
+        """Task-context and terrain features xi [9] (eq. 5)."""
+        d = s.data
+        mp = s.tmap
+        base_xy = robot.base_pos(d)[:2]
+        dh = jnp.clip((mp.h.max() - mp.h.min()) / terrain.DH_MAX_M, 0.0, 2.0)
+        s_bar = jnp.clip(jnp.mean(mp.s) / terrain.SLOPE_MAX, 0.0, 2.0)
+        rho_bar = jnp.mean(mp.rho)
+        clear = terrain.obstacle_clearance(m, self.tg, base_xy)
+        d_obs = jnp.clip(clear / terrain.OBS_CLEAR_MAX_M, 0.0, 1.0)
+        # bearing of the nearest obstacle in the robot frame (zero when none is near)
+        bearing = self._nearest_obstacle_bearing(m, base_xy, robot.yaw(d))
+        return jnp.concatenate([jnp.array([dh, s_bar, rho_bar, d_obs]), bearing * (1 - d_obs),
+                                robot.yaw_frame_velocity(d)])
+
+    def _nearest_obstacle_bearing(self, m, base_xy, yaw):
+        if not self.tg.obstacle_geoms:
+            return jnp.zeros(2)
+        c = m.geom_pos[jnp.asarray(self.tg.obstacle_geoms), :2]
+        parked = m.geom_pos[jnp.asarray(self.tg.obstacle_geoms), 2] < -1.0
+        dist = jnp.where(parked, 1e3, jnp.linalg.norm(c - base_xy, axis=-1))
+        v = c[jnp.argmin(dist)] - base_xy
+        ang = jnp.arctan2(v[1], v[0]) - yaw
+        return jnp.array([jnp.cos(ang), jnp.sin(ang)])
+
+    def observe(self, m: mjx.Model, s: EnvState) -> EnvState:
+        """Assembles o_k (eq. 5) and the labels."""
+        d = s.data
+        vel_w = robot.lin_vel_world(d)
+        x_r = sensors.relative_state(
+            s.op.waist, s.op.waist_vel, s.op.heading, robot.base_pos(d)[:2], vel_w[:2], robot.yaw(d)
+        )
+        obs = sensors.observation(s.sens, x_r, self.context(m, s))
+        return s.replace(obs=obs, label=opm.labels(s.op, self.cfg.ramp_s))
+
+    # ---- 10 Hz ---------------------------------------------------------------------------------
+
+    def perceive(self, m: mjx.Model, s: EnvState) -> EnvState:
+        """Local terrain map M_k (eq. 33) from the (noisy) height-map sensor."""
+        rng, k = jax.random.split(s.rng)
+        d = s.data
+        tmap = terrain.local_map(m, self.tg, self.cfg.terrain, robot.base_pos(d)[:2], robot.yaw(d), k)
+        return s.replace(tmap=tmap, rng=rng)
+
+    # ---- records -------------------------------------------------------------------------------
+
+    def record(self, s: EnvState) -> StepRecord:
+        d = s.data
+        return StepRecord(
+            obs=s.obs,
+            label=s.label,
+            base_pos=robot.base_pos(d),
+            yaw=robot.yaw(d),
+            vel=robot.yaw_frame_velocity(d),
+            wrench=s.wrench,
+            ft=s.sens.ft,
+            ref=s.op.ref,
+            waist=s.op.waist,
+            fallen=s.fallen,
+            collided=s.collided,
+            diverged=s.diverged,
+        )
+
+
+def make_env(cfg: EnvConfig) -> GuidanceEnv:
+    return GuidanceEnv(cfg)
+
+
+def maneuver_id(name: str) -> int:
+    (name,) = check_names("maneuver", name, MANEUVERS)
+    return MANEUVERS.index(name)
+
+
+def operator_id(i) -> int:
+    if not (isinstance(i, (int, np.integer)) and 0 <= int(i) < opm.N_OPERATORS):
+        raise ValueError(f"operator={i!r} is not allowed: expected an id in [0, {opm.N_OPERATORS})")
+    return int(i)

@@ -1,0 +1,82 @@
+"""Robot-state readouts from MJX data (pure functions of d and static ids)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from uasc_jax.constants import Go2Ids
+
+
+def base_pos(d) -> jnp.ndarray:
+    return d.qpos[0:3]
+
+
+def base_quat(d) -> jnp.ndarray:
+    return d.qpos[3:7]
+
+
+def quat_to_mat(q) -> jnp.ndarray:
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def base_rot(d) -> jnp.ndarray:
+    """Rotation matrix of the base from qpos (current, not lagged by one step)."""
+    q = base_quat(d)
+    return quat_to_mat(q / (jnp.linalg.norm(q) + 1e-9))
+
+
+def yaw(d) -> jnp.ndarray:
+    R = base_rot(d)
+    return jnp.arctan2(R[1, 0], R[0, 0])
+
+
+def lin_vel_world(d) -> jnp.ndarray:
+    """Base linear velocity (free joint: world frame)."""
+    return d.qvel[0:3]
+
+
+def ang_vel_world(d) -> jnp.ndarray:
+    """Base angular velocity in the world frame (free joint stores it in the body frame)."""
+    return base_rot(d) @ d.qvel[3:6]
+
+
+def yaw_frame_velocity(d) -> jnp.ndarray:
+    """[vx, vy, wz] of the base in its heading frame."""
+    v = lin_vel_world(d)
+    c, s = jnp.cos(yaw(d)), jnp.sin(yaw(d))
+    return jnp.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], ang_vel_world(d)[2]])
+
+
+def point_world(d, body_offset) -> jnp.ndarray:
+    """World position of a point fixed in the base frame."""
+    return base_pos(d) + base_rot(d) @ body_offset
+
+
+def point_velocity(d, body_offset) -> jnp.ndarray:
+    """World velocity of a point fixed in the base frame."""
+    return lin_vel_world(d) + jnp.cross(ang_vel_world(d), base_rot(d) @ body_offset)
+
+
+def up_z(d) -> jnp.ndarray:
+    """z component of the base's up axis (1 upright, < 0 upside down)."""
+    return base_rot(d)[2, 2]
+
+
+def foot_pos(d, ids: Go2Ids) -> jnp.ndarray:
+    """[4, 3] foot centres (from the last kinematics pass)."""
+    return d.site_xpos[ids.foot_sites]
+
+
+def joint_pos(d, ids: Go2Ids) -> jnp.ndarray:
+    return d.qpos[ids.qpos_joints]
+
+
+def joint_vel(d, ids: Go2Ids) -> jnp.ndarray:
+    return d.qvel[ids.qvel_joints]

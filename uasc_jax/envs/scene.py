@@ -1,0 +1,70 @@
+"""The guidance scene: the Go2 over a heightfield with route obstacles, compiled once.
+
+One MJCF scene is shared by every environment of a batch; per-environment terrain heights,
+ground friction and obstacle placement are fields of a batched `mjx.Model`
+(`hfield_data`, `geom_friction`, `geom_pos`), see `uasc_jax.envs.terrain.batch_model`.
+"""
+
+from __future__ import annotations
+
+import mujoco
+
+from uasc_jax.config import TerrainConfig
+from uasc_jax.envs.go2_model import CONTACT_BITS, GO2_XML_PATH
+
+# Obstacle slots: (type, size). Boxes collide through box-box; the "cylinder" is a capsule
+# whose rounded caps lie below the ground and above the robot (MJX has no box-cylinder test),
+# so within the robot's height band it is a cylinder of radius OBSTACLE_CYL_RADIUS.
+OBSTACLE_BOX_HALF = (0.15, 0.15, 0.25)
+OBSTACLE_CYL_RADIUS = 0.12
+OBSTACLE_CYL_HALF_LENGTH = 0.6
+PARKED_Z = -3.0  # an unused obstacle sits here, under the terrain, touching nothing
+
+
+def obstacle_slots(n: int) -> list[str]:
+    """Kinds of the n obstacle slots: boxes first, every third slot a cylinder."""
+    return ["cylinder" if (i % 3) == 2 else "box" for i in range(n)]
+
+
+def scene_xml(tc: TerrainConfig, dt: float = 0.002) -> str:
+    """The scene MJCF (robot included as go2.xml)."""
+    L = tc.half_extent_m
+    obst = []
+    for i, kind in enumerate(obstacle_slots(tc.n_obstacles)):
+        if kind == "box":
+            s = " ".join(str(v) for v in OBSTACLE_BOX_HALF)
+            obst.append(
+                f'<geom name="obstacle{i}" type="box" size="{s}" pos="0 0 {PARKED_Z}" '
+                f'contype="{CONTACT_BITS["obstacle"]}" conaffinity="0" rgba="0.6 0.3 0.2 1"/>'
+            )
+        else:
+            obst.append(
+                f'<geom name="obstacle{i}" type="capsule" size="{OBSTACLE_CYL_RADIUS} '
+                f'{OBSTACLE_CYL_HALF_LENGTH}" pos="0 0 {PARKED_Z}" '
+                f'contype="{CONTACT_BITS["obstacle"]}" conaffinity="0" rgba="0.3 0.5 0.2 1"/>'
+            )
+    obst_s = "\n    ".join(obst)
+    return f"""<mujoco model="go2_guidance_scene">
+  <include file="go2.xml"/>
+  <option timestep="{dt}" iterations="1" ls_iterations="5" cone="pyramidal"/>
+  <asset>
+    <hfield name="terrain" nrow="{tc.n_grid}" ncol="{tc.n_grid}" size="{L} {L} {tc.z_scale_m} {tc.base_m}"/>
+  </asset>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1"/>
+    <geom name="terrain" type="hfield" hfield="terrain" pos="0 0 {-tc.base_m}" priority="1"
+          friction="0.8 0.02 0.01" contype="{CONTACT_BITS["terrain"]}" conaffinity="0" margin="0" gap="0"
+          condim="3" rgba="0.45 0.45 0.4 1"/>
+    {obst_s}
+  </worldbody>
+</mujoco>
+"""
+
+
+def compile_scene(tc: TerrainConfig, dt: float = 0.002) -> mujoco.MjModel:
+    """Compiles the scene with flat terrain; heights are written per environment later."""
+    assets = {"go2.xml": GO2_XML_PATH.read_bytes()}
+    m = mujoco.MjModel.from_xml_string(scene_xml(tc, dt), assets=assets)
+    # ground level z = 0 corresponds to data = base_m / z_scale (see terrain.heights_to_data)
+    m.hfield_data[:] = tc.base_m / tc.z_scale_m
+    return m

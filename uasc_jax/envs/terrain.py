@@ -1,0 +1,325 @@
+"""Procedural terrains, their batched model fields, and JAX terrain queries.
+
+Generation (numpy, at construction) writes per-environment heights, ground friction and obstacle
+placement; they become batched fields of one `mjx.Model` (`batch_model`). The JAX queries read
+the *same* model fields, so what the controller perceives is what the physics collides with:
+
+* `height` follows MuJoCo's own heightfield triangulation (each cell split along the diagonal
+  from (c, r) to (c+1, r+1)), so it agrees with `mujoco.mj_ray` (tested);
+* `slope`, `roughness`, `traversability` (rho), `obstacle_clearance` / `occupancy`;
+* `local_map` is M_k of eq. (33), sampled around the robot with sensor noise at 10 Hz.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import ndimage
+
+from uasc_jax.config import TERRAINS, TerrainConfig, check_names
+from uasc_jax.constants import Go2Ids
+from uasc_jax.envs.scene import OBSTACLE_BOX_HALF, OBSTACLE_CYL_RADIUS, PARKED_Z, obstacle_slots
+
+
+@dataclasses.dataclass(frozen=True)
+class TerrainSpec:
+    """Roughness statistics and ground friction of one terrain type."""
+
+    sigma_m: float  # std of the smooth height noise
+    corr_m: float  # correlation length of the noise
+    friction: float  # ground sliding friction (unique per class: decodes the class, see terrain_class)
+    rocks_per_m2: float = 0.0  # rocky bumps (Gaussian, 2-4 cm)
+    block_m: float = 0.0  # block edge (0: no blocks)
+    block_max_m: float = 0.0  # block heights uniform in [0, block_max_m]
+
+
+# Terrain types of Table I. Heights in metres; friction from typical foot-ground values.
+TERRAIN_SPECS = {
+    "asphalt": TerrainSpec(sigma_m=0.001, corr_m=0.3, friction=0.90),
+    "leaf_soil": TerrainSpec(sigma_m=0.008, corr_m=0.25, friction=0.50),
+    "rocky_mossy": TerrainSpec(sigma_m=0.008, corr_m=0.3, friction=0.45, rocks_per_m2=1.5),
+    "grass": TerrainSpec(sigma_m=0.006, corr_m=0.2, friction=0.60),
+    "rough": TerrainSpec(sigma_m=0.015, corr_m=0.15, friction=0.75),
+    "blocks": TerrainSpec(sigma_m=0.002, corr_m=0.3, friction=0.80, block_m=0.3, block_max_m=0.04),
+}
+assert tuple(TERRAIN_SPECS) == TERRAINS
+TERRAIN_FRICTION = np.array([TERRAIN_SPECS[t].friction for t in TERRAINS])
+SPAWN_FLAT_RADIUS_M = (0.45, 0.8)  # terrain is blended to flat inside the spawn area
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, spacing: float, sigma: float, corr: float):
+    z = rng.standard_normal((n, n))
+    z = ndimage.gaussian_filter(z, corr / spacing, mode="wrap")
+    return z / (z.std() + 1e-12) * sigma
+
+
+def generate_heights(name: str, tc: TerrainConfig, rng: np.random.Generator) -> np.ndarray:
+    """Heights [n_grid (rows, y), n_grid (cols, x)] in metres relative to ground level 0."""
+    (name,) = check_names("terrain", name, TERRAINS)
+    spec = TERRAIN_SPECS[name]
+    n, d = tc.n_grid, tc.spacing_m
+    h = _smooth_noise(rng, n, d, spec.sigma_m, spec.corr_m)
+    xs = np.linspace(-tc.half_extent_m, tc.half_extent_m, n)
+    X, Y = np.meshgrid(xs, xs)  # X varies along columns, Y along rows
+    if spec.rocks_per_m2 > 0:
+        k = rng.poisson(spec.rocks_per_m2 * (2 * tc.half_extent_m) ** 2)
+        for cx, cy, amp, rad in zip(
+            rng.uniform(-tc.half_extent_m, tc.half_extent_m, k),
+            rng.uniform(-tc.half_extent_m, tc.half_extent_m, k),
+            rng.uniform(0.02, 0.04, k),
+            rng.uniform(0.06, 0.12, k),
+        ):
+            h += amp * np.exp(-((X - cx) ** 2 + (Y - cy) ** 2) / (2 * rad**2))
+    if spec.block_m > 0:
+        nb = int(np.ceil(2 * tc.half_extent_m / spec.block_m)) + 1
+        blocks = rng.uniform(0.0, spec.block_max_m, (nb, nb))
+        bi = np.clip(((Y + tc.half_extent_m) / spec.block_m).astype(int), 0, nb - 1)
+        bj = np.clip(((X + tc.half_extent_m) / spec.block_m).astype(int), 0, nb - 1)
+        h += blocks[bi, bj]
+    r = np.hypot(X, Y)
+    r0, r1 = SPAWN_FLAT_RADIUS_M
+    w = np.clip((r - r0) / (r1 - r0), 0.0, 1.0)
+    w = w * w * (3 - 2 * w)
+    return h * w
+
+
+def heights_to_data(h: np.ndarray, tc: TerrainConfig) -> np.ndarray:
+    """MuJoCo hfield data (row-major, [0, 1]) for heights h; ground z=0 at data=base_m/z_scale."""
+    data = (h + tc.base_m) / tc.z_scale_m
+    if data.min() < 0 or data.max() > 1:
+        raise ValueError(
+            f"terrain heights [{h.min():.3f}, {h.max():.3f}] m exceed the hfield range "
+            f"[{-tc.base_m}, {tc.z_scale_m - tc.base_m}] m (terrain.z_scale_m / terrain.base_m)"
+        )
+    return data.reshape(-1).astype(np.float32)
+
+
+def place_obstacles(tc: TerrainConfig, rng: np.random.Generator, active: bool) -> np.ndarray:
+    """World positions [n_obstacles, 3] of the obstacle geoms.
+
+    Obstacles stand in a ring 1.0-3.5 m from the start, off the straight maneuver axes by at
+    least 0.45 m (so a route passes beside, not through, them), or are parked below ground.
+    """
+    pos = np.zeros((tc.n_obstacles, 3))
+    for i, kind in enumerate(obstacle_slots(tc.n_obstacles)):
+        if not active:
+            pos[i] = (0.0, 0.0, PARKED_Z)
+            continue
+        while True:
+            x, y = rng.uniform(-3.5, 3.5, 2)
+            if 1.0 < np.hypot(x, y) < 3.5 and min(abs(x), abs(y)) > 0.45:
+                break
+        z = OBSTACLE_BOX_HALF[2] if kind == "box" else 0.0
+        pos[i] = (x, y, z)
+    return pos
+
+
+@dataclasses.dataclass(frozen=True)
+class TerrainBatch:
+    """Per-environment terrain of a batch (numpy)."""
+
+    names: tuple  # [B] terrain type names
+    class_ids: np.ndarray  # [B]
+    heights: np.ndarray  # [B, n, n] metres
+    obstacle_pos: np.ndarray  # [B, n_obstacles, 3]
+
+
+def make_terrain_batch(
+    names, tc: TerrainConfig, seed: int, with_obstacles: bool = True
+) -> TerrainBatch:
+    """Generates the terrain of each environment; `names` has one terrain name per env."""
+    names = check_names("terrain", names, TERRAINS)
+    rng = np.random.default_rng(seed)
+    heights = np.stack([generate_heights(n, tc, rng) for n in names])
+    obst = np.stack([place_obstacles(tc, rng, with_obstacles) for _ in names])
+    ids = np.array([TERRAINS.index(n) for n in names])
+    return TerrainBatch(names=names, class_ids=ids, heights=heights, obstacle_pos=obst)
+
+
+def batch_model(mx, ids: Go2Ids, tb: TerrainBatch, tc: TerrainConfig):
+    """Returns (batched mjx.Model, in_axes) carrying each env's terrain, friction and obstacles."""
+    B = len(tb.names)
+    data = np.stack([heights_to_data(h, tc) for h in tb.heights])
+    friction = np.repeat(np.asarray(mx.geom_friction)[None], B, axis=0)
+    friction[:, ids.terrain_geom, 0] = TERRAIN_FRICTION[tb.class_ids]
+    gpos = np.repeat(np.asarray(mx.geom_pos)[None], B, axis=0)
+    if len(ids.obstacle_geoms):
+        gpos[:, ids.obstacle_geoms] = tb.obstacle_pos
+    fields = {
+        "hfield_data": jnp.asarray(data),
+        "geom_friction": jnp.asarray(friction, dtype=jnp.float32),
+        "geom_pos": jnp.asarray(gpos, dtype=jnp.float32),
+    }
+    m_b = mx.tree_replace(fields)
+    in_axes = jax.tree_util.tree_map(lambda _: None, mx)
+    in_axes = in_axes.tree_replace({k: 0 for k in fields})
+    return m_b, in_axes
+
+
+# ----------------------------------------------------------------------------------------------
+# JAX queries over one (unbatched) mjx.Model. All take world xy [..., 2].
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class TerrainGeometry:
+    """Static geometry of the heightfield and obstacles (Python values)."""
+
+    n: int
+    half: float
+    spacing: float
+    z_scale: float
+    terrain_geom: int
+    obstacle_geoms: tuple
+    obstacle_kinds: tuple
+
+    @staticmethod
+    def from_config(tc: TerrainConfig, ids: Go2Ids) -> "TerrainGeometry":
+        return TerrainGeometry(
+            n=tc.n_grid,
+            half=tc.half_extent_m,
+            spacing=tc.spacing_m,
+            z_scale=tc.z_scale_m,
+            terrain_geom=int(ids.terrain_geom),
+            obstacle_geoms=tuple(int(g) for g in ids.obstacle_geoms),
+            obstacle_kinds=tuple(obstacle_slots(len(ids.obstacle_geoms))),
+        )
+
+
+def height(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
+    """Terrain surface height z at world xy [..., 2] (MuJoCo's hfield triangulation)."""
+    data = m.hfield_data.reshape(tg.n, tg.n)  # [row (y), col (x)]
+    gpos = m.geom_pos[tg.terrain_geom]
+    u = (xy[..., 0] - gpos[0] + tg.half) / tg.spacing
+    v = (xy[..., 1] - gpos[1] + tg.half) / tg.spacing
+    u = jnp.clip(u, 0.0, tg.n - 1 - 1e-6)
+    v = jnp.clip(v, 0.0, tg.n - 1 - 1e-6)
+    c = jnp.floor(u).astype(jnp.int32)
+    r = jnp.floor(v).astype(jnp.int32)
+    fu, fv = u - c, v - r
+    z00 = data[r, c]
+    z10 = data[r, c + 1]  # +x
+    z01 = data[r + 1, c]  # +y
+    z11 = data[r + 1, c + 1]
+    lower = z00 + fu * (z10 - z00) + fv * (z11 - z10)  # triangle (00, 10, 11), fu >= fv
+    upper = z00 + fv * (z01 - z00) + fu * (z11 - z01)  # triangle (00, 11, 01), fv > fu
+    z = jnp.where(fu >= fv, lower, upper)
+    return z * tg.z_scale + gpos[2]
+
+
+def height_gradient(m, tg: TerrainGeometry, xy: jax.Array, step: float | None = None) -> jax.Array:
+    """Central-difference gradient dz/dxy [..., 2]."""
+    h = tg.spacing if step is None else step
+    ex = jnp.array([h, 0.0])
+    ey = jnp.array([0.0, h])
+    gx = (height(m, tg, xy + ex) - height(m, tg, xy - ex)) / (2 * h)
+    gy = (height(m, tg, xy + ey) - height(m, tg, xy - ey)) / (2 * h)
+    return jnp.stack([gx, gy], axis=-1)
+
+
+def slope(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
+    """Local slope as rise over run, ||grad z||, [...]."""
+    g = height_gradient(m, tg, xy)
+    return jnp.sqrt(jnp.sum(g * g, axis=-1) + 1e-12)
+
+
+_RING = np.array([[np.cos(a), np.sin(a)] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
+
+
+def roughness(m, tg: TerrainGeometry, xy: jax.Array, radius: float = 0.1) -> jax.Array:
+    """Height variation Delta h: max minus min of the surface over a ring of `radius`, [...]."""
+    pts = xy[..., None, :] + radius * jnp.asarray(_RING)
+    z = jnp.concatenate([height(m, tg, pts), height(m, tg, xy)[..., None]], axis=-1)
+    return z.max(-1) - z.min(-1)
+
+
+# Normalisers of the risk cues (eq. 20/21): the values that count as fully risky.
+DH_MAX_M = 0.06
+SLOPE_MAX = 0.5
+OBS_CLEAR_MAX_M = 1.0
+
+
+def traversability(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
+    """rho in [0, 1] (eq. 20): 1 on flat smooth ground, 0 on steep, broken or occupied ground."""
+    s = jnp.clip(slope(m, tg, xy) / SLOPE_MAX, 0.0, 1.0)
+    dh = jnp.clip(roughness(m, tg, xy) / DH_MAX_M, 0.0, 1.0)
+    free = (obstacle_clearance(m, tg, xy) > 0.0).astype(xy.dtype)
+    return (1.0 - s) * (1.0 - dh) * free
+
+
+def obstacle_clearance(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
+    """Signed planar distance (m) from xy to the nearest obstacle footprint; < 0 inside."""
+    if not tg.obstacle_geoms:
+        return jnp.full(xy.shape[:-1], 10.0)
+    out = []
+    for g, kind in zip(tg.obstacle_geoms, tg.obstacle_kinds):
+        c = m.geom_pos[g, :2]
+        parked = m.geom_pos[g, 2] < PARKED_Z / 2
+        d = xy - c
+        if kind == "box":
+            half = jnp.asarray(OBSTACLE_BOX_HALF[:2])
+            q = jnp.abs(d) - half
+            sd = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, -1), 0.0)
+        else:
+            sd = jnp.linalg.norm(d, axis=-1) - OBSTACLE_CYL_RADIUS
+        out.append(jnp.where(parked, 10.0, sd))
+    return jnp.min(jnp.stack(out, -1), -1)
+
+
+def occupancy(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
+    """o(x, y) of eq. (33): 1 inside an obstacle footprint, else 0."""
+    return (obstacle_clearance(m, tg, xy) < 0.0).astype(jnp.float32)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class TerrainMap:
+    """Local terrain map M_k = {h, s, rho, o} of eq. (33), each [C, C] in the robot yaw frame.
+
+    `h` is relative to the terrain height under the base; `xy` are the cell centres (world).
+    """
+
+    h: jax.Array
+    s: jax.Array
+    rho: jax.Array
+    o: jax.Array
+    xy: jax.Array  # [C, C, 2]
+
+
+def map_grid(tc: TerrainConfig, base_xy: jax.Array, yaw: jax.Array) -> jax.Array:
+    """World xy [C, C, 2] of the map cells, centred map_ahead_m ahead of the base."""
+    k = (tc.map_cells - 1) // 2
+    offs = (jnp.arange(tc.map_cells) - k) * tc.map_res_m
+    gx, gy = jnp.meshgrid(offs + tc.map_ahead_m, offs, indexing="ij")
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    wx = base_xy[0] + c * gx - s * gy
+    wy = base_xy[1] + s * gx + c * gy
+    return jnp.stack([wx, wy], axis=-1)
+
+
+def local_map(m, tg: TerrainGeometry, tc: TerrainConfig, base_xy, yaw, rng) -> TerrainMap:  # eq. (33)
+    """Local terrain map M_k (eq. 33) with RGB-D-like height noise."""
+    xy = map_grid(tc, base_xy, yaw)
+    z0 = height(m, tg, base_xy)
+    h = height(m, tg, xy) - z0 + tc.map_noise_m * jax.random.normal(rng, xy.shape[:-1])
+    return TerrainMap(
+        h=h,
+        s=slope(m, tg, xy),
+        rho=traversability(m, tg, xy),
+        o=occupancy(m, tg, xy),
+        xy=xy,
+    )
+
+
+def terrain_class(m, tg: TerrainGeometry) -> jax.Array:
+    """Terrain class id, decoded from the ground friction (each class has its own)."""
+    mu = m.geom_friction[tg.terrain_geom, 0]
+    return jnp.argmin(jnp.abs(jnp.asarray(TERRAIN_FRICTION) - mu))
+
+
+def ground_friction(m, tg: TerrainGeometry) -> jax.Array:
+    """Ground friction coefficient of the env's terrain class (used by the WBC friction cone)."""
+    return m.geom_friction[tg.terrain_geom, 0]

@@ -1,0 +1,85 @@
+"""`rollout`: environment and controller composed by nested `lax.scan`s at the rates of Table I.
+
+    10 Hz  perceive (local map M_k)
+     50 Hz  observe (o_k) -> controller.plan
+      100 Hz  sense (F/T, IMU) -> controller.update
+       500 Hz  controller.act -> physics_step
+
+No rate is realised by a conditional, so no work is wasted at the slow rates and the whole
+rollout is one differentiable function of the controller's parameter pytree. It is written for one
+environment; `batch_rollout` vmaps it over environments (model fields with in_axes).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+
+from uasc_jax.envs.guidance_env import GuidanceEnv
+
+
+def control_tick(env: GuidanceEnv, ctrl, params, m, es, cs, plan: bool = True):
+    """One 50 Hz tick: observe -> plan (optional) -> sensor_per_control x (sense -> update ->
+    physics_per_sensor x (act -> physics_step))."""
+    r = env.cfg.rates
+
+    def t500(carry, _):
+        es, cs = carry
+        tau, cs = ctrl.act(params, m, cs, es)
+        return (env.physics_step(m, es, tau), cs), None
+
+    def t100(carry, _):
+        es, cs = carry
+        es = env.sense(m, es)
+        cs = ctrl.update(params, m, cs, es)
+        carry, _ = jax.lax.scan(t500, (es, cs), None, r.physics_per_sensor)
+        return carry, None
+
+    es = env.observe(m, es)
+    if plan:
+        cs = ctrl.plan(params, m, cs, es)
+    (es, cs), _ = jax.lax.scan(t100, (es, cs), None, r.sensor_per_control)
+    return es, cs
+
+
+def rollout(env: GuidanceEnv, ctrl, params, m, es, n_map_ticks: int, cs=None):
+    """Runs n_map_ticks x (1 / map_hz) seconds for one environment.
+
+    Returns (final env state, final controller state, records) where records stacks, at 50 Hz,
+    `(env.record(es), ctrl.record(cs))` with leading axis [n_map_ticks * control_per_map].
+    """
+    r = env.cfg.rates
+    if cs is None:
+        cs = ctrl.init(params, m, es)
+
+    def t50(carry, _):
+        es, cs = control_tick(env, ctrl, params, m, *carry)
+        return (es, cs), (env.record(es), ctrl.record(cs))
+
+    def t10(carry, _):
+        es, cs = carry
+        es = env.perceive(m, es)
+        return jax.lax.scan(t50, (es, cs), None, r.control_per_map)
+
+    (es, cs), recs = jax.lax.scan(t10, (es, cs), None, n_map_ticks)
+    recs = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), recs)
+    return es, cs, recs
+
+
+def make_batch_rollout(env: GuidanceEnv, ctrl, m_axes, n_map_ticks: int):
+    """A jitted `(params, m_batched, rngs [B, 2]) -> (es, cs, records [B, T, ...])`.
+
+    Each env is reset from its own key (maneuver/operator sampled from the config's sets); pass
+    `maneuvers`/`operators` [B] int arrays to fix them.
+    """
+
+    def one(params, m, rng, maneuver, operator):
+        es = env.reset(m, rng, maneuver, operator)
+        return rollout(env, ctrl, params, m, es, n_map_ticks)
+
+    @functools.partial(jax.jit)
+    def run(params, m_b, rngs, maneuvers, operators):
+        return jax.vmap(one, in_axes=(None, m_axes, 0, 0, 0))(params, m_b, rngs, maneuvers, operators)
+
+    return run
