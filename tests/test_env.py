@@ -79,9 +79,14 @@ def test_batched_and_unbatched_steps_agree_and_nan_is_flagged_per_env(setup):
     np.testing.assert_array_equal(np.asarray(out.data.qpos[1]), np.asarray(es.data.qpos[1]))
 
 
-def test_rollout_gradient_wrt_controller_params_is_finite(setup):
-    env, m_b, axes, ctrl, _ = setup
-    m0 = jax.tree_util.tree_map(lambda x, a: x[0] if a == 0 else x, m_b, axes)
+def test_rollout_gradient_wrt_controller_params_is_finite():
+    from uasc_jax.config import TerrainConfig
+
+    # reverse mode through MJX needs a single solver iteration (see TerrainConfig)
+    env = GuidanceEnv(env_config(episode_s=2.0, with_obstacles=False,
+                                 terrain=TerrainConfig(solver_iterations=1)))
+    ctrl = StanceController(env.ids)
+    m0 = env.mx
     es = env.reset(m0, jax.random.PRNGKey(0), 0, 0)
 
     @jax.jit

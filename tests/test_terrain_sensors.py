@@ -100,7 +100,7 @@ def test_config_errors_name_field_value_and_allowed():
     with pytest.raises(ConfigError, match=r"rates.sensor_hz=300"):
         RatesConfig(sensor_hz=300)
     with pytest.raises(ConfigError, match=r"env.ramp_s"):
-        EnvConfig(episode_s=1.0, ramp_s=2.0)
+        EnvConfig(episode_s=1.0, ramp_s=-2.0)
     with pytest.raises(ConfigError, match=r"unknown field"):
         override(env_config(), ["env.bogus=1"])
     with pytest.raises(ConfigError, match=r"malformed"):

@@ -84,6 +84,9 @@ class TerrainConfig:
     map_res_m: float = 0.1
     map_ahead_m: float = 0.25  # map centre ahead of the base (forward-facing RGB-D camera)
     map_noise_m: float = 0.005  # height-map noise std
+    # Newton solver iterations. 4 keeps stance contacts firm under force control; MJX reverse-mode
+    # gradients need exactly 1 (MJX runs more than one iteration in a while_loop).
+    solver_iterations: int = 4
 
     def __post_init__(self):
         _require(self.half_extent_m > 1.0, "terrain.half_extent_m", self.half_extent_m, "> 1.0 m")
@@ -99,6 +102,8 @@ class TerrainConfig:
                  "terrain.map_cells", self.map_cells, "an odd integer >= 3")
         _require(self.map_res_m > 0, "terrain.map_res_m", self.map_res_m, "> 0")
         _require(self.map_noise_m >= 0, "terrain.map_noise_m", self.map_noise_m, ">= 0")
+        _require(isinstance(self.solver_iterations, int) and self.solver_iterations >= 1,
+                 "terrain.solver_iterations", self.solver_iterations, "an integer >= 1")
 
     @property
     def spacing_m(self) -> float:
@@ -136,6 +141,11 @@ class EnvConfig:
     ramp_s: float = 1.0  # maneuver onset ramp; ramp samples are the 'transition' samples
     with_obstacles: bool = True
     with_operator: bool = True  # False: nobody holds the handle (zero wrench)
+    # scripted handle pull (used when with_operator=False): pull_n newtons along the base's
+    # +y axis (lateral) from pull_start_s for pull_s seconds
+    pull_n: float = 0.0
+    pull_start_s: float = 2.0
+    pull_s: float = 0.5
     rates: RatesConfig = dataclasses.field(default_factory=RatesConfig)
     terrain: TerrainConfig = dataclasses.field(default_factory=TerrainConfig)
     sensors: SensorConfig = dataclasses.field(default_factory=SensorConfig)
@@ -150,8 +160,7 @@ class EnvConfig:
         _require(isinstance(self.n_envs, int) and self.n_envs > 0, "env.n_envs", self.n_envs,
                  "a positive integer")
         _require(self.episode_s > 0, "env.episode_s", self.episode_s, "> 0 s")
-        _require(0 <= self.ramp_s < self.episode_s, "env.ramp_s", self.ramp_s,
-                 f"in [0, episode_s={self.episode_s})")
+        _require(self.ramp_s >= 0, "env.ramp_s", self.ramp_s, ">= 0 s")
 
     @property
     def n_map_ticks(self) -> int:

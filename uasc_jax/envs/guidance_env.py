@@ -138,7 +138,10 @@ class GuidanceEnv:
             s.op, grip, grip_vel, self.grip_home_z, self.grip_body[:2], robot.yaw(d),
             robot.ang_vel_world(d)[2], k_op, self.cfg.rates.dt, self.cfg.ramp_s,
         )
-        wrench = wrench * float(self.cfg.with_operator)
+        if not self.cfg.with_operator:
+            t_in = (s.t >= self.cfg.pull_start_s) & (s.t < self.cfg.pull_start_s + self.cfg.pull_s)
+            lateral = robot.base_rot(d)[:, 1] * jnp.array([1.0, 1.0, 0.0])
+            wrench = jnp.concatenate([lateral * self.cfg.pull_n * t_in, jnp.zeros(3)])
         # wrench at the grip -> force/torque at the base COM (xfrc_applied convention)
         com = d.xipos[self.ids.base_body]
         torque = wrench[3:] + jnp.cross(grip - com, wrench[:3])

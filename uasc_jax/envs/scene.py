@@ -46,7 +46,7 @@ def scene_xml(tc: TerrainConfig, dt: float = 0.002) -> str:
     obst_s = "\n    ".join(obst)
     return f"""<mujoco model="go2_guidance_scene">
   <include file="go2.xml"/>
-  <option timestep="{dt}" iterations="1" ls_iterations="5" cone="pyramidal"/>
+  <option timestep="{dt}" iterations="{tc.solver_iterations}" ls_iterations="8" cone="pyramidal"/>
   <asset>
     <hfield name="terrain" nrow="{tc.n_grid}" ncol="{tc.n_grid}" size="{L} {L} {tc.z_scale_m} {tc.base_m}"/>
   </asset>

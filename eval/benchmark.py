@@ -1,0 +1,142 @@
+"""Throughput: bare MJX physics vs the closed loop (physics + operator + sensing + gait + footholds +
+WBC) on the same Go2 scene (rough heightfield, foot contacts) and batch, in one run; plus MuJoCo C
+(`mujoco.rollout`, all CPU threads). Writes DIR/benchmark.json and prints a table."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _time(fn, *args, repeats: int = 2):
+    out = fn(*args)
+    jax.block_until_ready(out)  # compile + warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _tree_bytes(tree) -> int:
+    return int(sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "dtype")))
+
+
+def bench(sizes, seconds: float, cpu_steps: int) -> dict:
+    from mujoco import mjx
+
+    from uasc_jax.config import env_config
+    from uasc_jax.control.locomotion import LocomotionController, loco_params
+    from uasc_jax.envs.guidance_env import GuidanceEnv
+    from uasc_jax.rollout import rollout
+
+    cfg = env_config(episode_s=seconds, with_obstacles=False)
+    env = GuidanceEnv(cfg)
+    ctrl = LocomotionController(env)
+    n_phys = cfg.n_map_ticks * cfg.rates.control_per_map * cfg.rates.sensor_per_control * cfg.rates.physics_per_sensor
+    res = {"device": str(jax.devices()[0].device_kind), "bare": {}, "closed_loop": {}, "ratio": {},
+           "physics_steps_per_env": n_phys}
+    params = loco_params()
+    for B in sizes:
+        m_b, axes, _ = env.batch_model(["rough"] * B, seed=0)
+        keys = jax.random.split(jax.random.PRNGKey(0), B)
+        es0 = jax.jit(jax.vmap(lambda m, k: env.reset(m, k, 0, 0), in_axes=(axes, 0)))(m_b, keys)
+        d0 = es0.data
+        tau = jnp.zeros((B, 12))
+
+        def bare_one(m, d, u):
+            def f(d, _):
+                return mjx.step(m, d.replace(ctrl=u)), None
+
+            return jax.lax.scan(f, d, None, n_phys)[0]
+
+        bare = jax.jit(jax.vmap(bare_one, in_axes=(axes, 0, 0)), donate_argnums=())
+
+        def loop_one(m, es):
+            cs = ctrl.command(ctrl.init(params, m, es), jnp.array([0.4, 0.0, 0.0]))
+            es, cs, _ = rollout(env, ctrl, params, m, es, cfg.n_map_ticks, cs)
+            return es.data.qpos, cs.phase
+
+        loop = jax.jit(jax.vmap(loop_one, in_axes=(axes, 0)))
+        tb = _time(bare, m_b, d0, tau)
+        tl = _time(loop, m_b, es0)
+        res["bare"][str(B)] = B * n_phys / tb
+        res["closed_loop"][str(B)] = B * n_phys / tl
+        res["ratio"][str(B)] = tb / tl
+        print(f"  B={B}: bare {B * n_phys / tb:,.0f} steps/s, closed loop {B * n_phys / tl:,.0f} steps/s",
+              file=sys.stderr)
+        Bmax = B
+        state_bytes = _tree_bytes(es0) + sum(_tree_bytes(getattr(m_b, f)) for f in ("hfield_data", "geom_friction", "geom_pos"))
+    stats = jax.devices()[0].memory_stats() or {}
+    peak = stats.get("peak_bytes_in_use")
+    res["mem_per_env_bytes"] = int(peak / Bmax) if peak else int(state_bytes / Bmax)
+    res["mem_per_env_source"] = "device peak_bytes_in_use / envs" if peak else "state + batched model bytes / envs"
+    # MuJoCo C on all CPU threads
+    import mujoco
+    from mujoco import rollout as mj_rollout
+
+    m = env.mj_model
+    from uasc_jax.envs import terrain as terr
+
+    tb_ = terr.make_terrain_batch(["rough"], cfg.terrain, seed=0, with_obstacles=False)
+    m.hfield_data[:] = terr.heights_to_data(tb_.heights[0], cfg.terrain)
+    threads = os.cpu_count() or 1
+    nb = max(threads, 8)
+    d = mujoco.MjData(m)
+    d.qpos[:] = env.ids.home_qpos
+    mujoco.mj_forward(m, d)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    st = np.zeros(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(m, d, st, spec)
+    init = np.tile(st, (nb, 1))
+    ctrl_c = np.zeros((nb, cpu_steps, m.nu))
+    datas = [mujoco.MjData(m) for _ in range(threads)]
+    mj_rollout.rollout(m, datas, init, ctrl_c[:, :10], nstep=10)
+    t0 = time.perf_counter()
+    mj_rollout.rollout(m, datas, init, ctrl_c, nstep=cpu_steps)
+    dt = time.perf_counter() - t0
+    res["cpu_mujoco_steps_per_s"] = nb * cpu_steps / dt
+    res["cpu_threads"] = threads
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", default="out/benchmark", help="output directory (default: %(default)s)")
+    ap.add_argument("--quick", action="store_true", help="small sizes on the CPU (for tests)")
+    ap.add_argument("--sizes", default="1024,4096,16384", help="comma-separated batch sizes")
+    ap.add_argument("--seconds", type=float, default=1.0, help="simulated seconds per timing")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_compilation_cache_dir", os.environ.get("UASC_JAX_CACHE", ".jax_cache"))
+    sizes = [4, 8] if args.quick else [int(s) for s in args.sizes.split(",")]
+    seconds = 0.1 if args.quick else args.seconds
+    if any(s <= 0 for s in sizes):
+        ap.error(f"--sizes must be positive integers, got {args.sizes!r}")
+    res = bench(sizes, seconds, cpu_steps=100 if args.quick else 2000)
+    res["date"] = datetime.date.today().isoformat()
+    res["command"] = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "benchmark.json").write_text(json.dumps(res, indent=2))
+    print(f"device: {res['device']}")
+    print(f"{'envs':>7s} {'bare steps/s':>14s} {'closed-loop steps/s':>20s} {'ratio':>6s}")
+    for k in res["bare"]:
+        print(f"{k:>7s} {res['bare'][k]:14,.0f} {res['closed_loop'][k]:20,.0f} {res['ratio'][k]:6.2f}")
+    print(f"MuJoCo C ({res['cpu_threads']} threads): {res['cpu_mujoco_steps_per_s']:,.0f} steps/s; "
+          f"memory/env {res['mem_per_env_bytes']:,} bytes ({res['mem_per_env_source']})")
+    print(f"wrote {out / 'benchmark.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

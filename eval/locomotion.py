@@ -1,0 +1,53 @@
+"""Benchmark of the locomotion layer alone: velocity tracking per terrain, terrain-aware vs nominal
+footholds on the same seeds and commands. Writes DIR/locomotion.json."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+from uasc_jax.config import TERRAINS
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", default="out/locomotion", help="output directory (default: %(default)s)")
+    ap.add_argument("--envs", type=int, default=8, help="environments per terrain (default: %(default)s)")
+    ap.add_argument("--seconds", type=float, default=5.0, help="simulated seconds (default: %(default)s)")
+    ap.add_argument("--terrain", default="all", help=f"one of {list(TERRAINS)} or 'all'")
+    ap.add_argument("--pull", type=float, default=0.0, help="lateral handle pull (N) for 0.5 s")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    jax.config.update("jax_compilation_cache_dir", os.environ.get("UASC_JAX_CACHE", ".jax_cache"))
+    from uasc_jax.loco_eval import evaluate
+
+    terrains = TERRAINS if args.terrain == "all" else (args.terrain,)
+    if args.terrain != "all" and args.terrain not in TERRAINS:
+        ap.error(f"--terrain {args.terrain!r} is not allowed: expected one of {list(TERRAINS)} or 'all'")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    print(f"locomotion: {len(terrains)} terrain(s) x {args.envs} envs x {args.seconds} s, both foothold modes",
+          file=sys.stderr)
+    res = evaluate(terrains, args.envs, args.seconds, args.seed, args.pull,
+                   progress=lambda m: print(f"  done: {m} ({time.time() - t0:.0f} s)", file=sys.stderr))
+    tmp = out / "locomotion.json.tmp"
+    tmp.write_text(json.dumps(res, indent=2))
+    tmp.replace(out / "locomotion.json")
+    print(f"{'terrain':12s} {'mode':14s} {'falls':>5s} {'v_err':>6s} {'w_err':>6s} {'slip':>6s} {'m_stab':>7s}")
+    for t, modes in res.items():
+        for mode, r in modes.items():
+            print(f"{t:12s} {mode:14s} {r['falls']:>3d}/{r['envs']:<2d}{r['v_err']:6.3f} {r['w_err']:6.3f} "
+                  f"{r['slip_rate']:6.3f} {r['m_stab_cm']:6.2f}cm")
+    print(f"wrote {out / 'locomotion.json'} in {time.time() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

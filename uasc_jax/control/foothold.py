@@ -1,0 +1,110 @@
+"""Terrain-aware foothold selection, eqs. (34)-(37), and swing trajectories."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from uasc_jax.envs.terrain import TerrainMap
+
+
+@struct.dataclass
+class FootholdParams:
+    k_fb: jnp.ndarray  # Raibert velocity feedback (s), part of K_v in eq. (34)
+    k_int: jnp.ndarray  # K_int of eq. (35), m/N
+    k_eta: jnp.ndarray  # K_eta of eq. (35), m per unit risk gradient (1/m)
+    lam_n: jnp.ndarray  # eq. (37) weights
+    lam_t: jnp.ndarray
+    lam_s: jnp.ndarray
+    lam_k: jnp.ndarray
+    reach_m: jnp.ndarray  # horizontal reach from the hip for J_kin
+    supp_margin_m: jnp.ndarray  # desired COM distance from the diagonal support line (J_supp)
+    temperature: jnp.ndarray  # soft-argmin temperature (smooth mode)
+    clearance_m: jnp.ndarray  # nominal swing apex
+    k_clear: jnp.ndarray  # extra apex per metre of local height variation
+
+
+def foothold_params() -> FootholdParams:
+    a = jnp.asarray
+    return FootholdParams(
+        k_fb=a(0.08), k_int=a(0.0008), k_eta=a(0.02), lam_n=a(400.0), lam_t=a(3.0), lam_s=a(30.0),
+        lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.03), temperature=a(0.05),
+        clearance_m=a(0.07), k_clear=a(0.8),
+    )
+
+
+_G = 0.05 * np.linspace(-1, 1, 5)
+CANDIDATE_OFFSETS = np.stack(np.meshgrid(_G, _G, indexing="ij"), -1).reshape(-1, 2)  # [25, 2]
+
+
+def nominal_foothold(hip_xy, yaw, r_ref, u, t_step, k_fb, v_err_xy, hip_body):  # eq. (34)
+    """p_nom = p_hip + R(psi) r_ref + K_v u T_step (per leg; [4, 2]).
+
+    K_v maps the base command to each hip's planar velocity (including the yaw-rate term) and
+    halves it over the stance (the foot lands ahead by half the stance travel); a Raibert velocity
+    feedback k_fb (v - v_cmd) is added.
+    """
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    R = jnp.array([[c, -s], [s, c]])
+    v_hip_body = jnp.stack([u[0] - u[2] * hip_body[:, 1], u[1] + u[2] * hip_body[:, 0]], -1)  # [4, 2]
+    v_hip = v_hip_body @ R.T
+    return hip_xy + r_ref @ R.T + 0.5 * v_hip * t_step + k_fb * v_err_xy
+
+
+def biased_foothold(p_nom, f_int_xy, grad_eta, k_int, k_eta):  # eq. (35)
+    """p_bias = p_nom + K_int f_int + K_eta grad(eta): step with the pull, away from risk."""
+    return p_nom + k_int * f_int_xy - k_eta * grad_eta
+
+
+def map_sample(tmap: TerrainMap, field: jax.Array, xy: jax.Array, yaw, base_xy, res, ahead, n):
+    """Bilinear sample of a map field [C, C] at world xy [..., 2] (clamped to the map)."""
+    d = xy - base_xy
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    lx = c * d[..., 0] + s * d[..., 1] - ahead
+    ly = -s * d[..., 0] + c * d[..., 1]
+    k = (n - 1) / 2
+    i = jnp.clip(lx / res + k, 0.0, n - 1.000001)
+    j = jnp.clip(ly / res + k, 0.0, n - 1.000001)
+    i0, j0 = jnp.floor(i).astype(jnp.int32), jnp.floor(j).astype(jnp.int32)
+    fi, fj = i - i0, j - j0
+    v00, v10 = field[i0, j0], field[i0 + 1, j0]
+    v01, v11 = field[i0, j0 + 1], field[i0 + 1, j0 + 1]
+    return (1 - fi) * (1 - fj) * v00 + fi * (1 - fj) * v10 + (1 - fi) * fj * v01 + fi * fj * v11
+
+
+def foothold_cost(p, p_bias, hip_xy, com_xy, partner_xy, unsafe, fp: FootholdParams):  # eq. (37)
+    """J_f = lam_n ||p - p_bias||^2 + lam_t J_terr + lam_s J_supp + lam_k J_kin for candidates
+    p [K, 2] of one leg; `unsafe` [K] is J_terr (1 - rho + occupancy, from M_k)."""
+    j_n = jnp.sum((p - p_bias) ** 2, -1)
+    # J_supp: the COM should stay supp_margin_m away from the diagonal support line
+    e = p - partner_xy
+    seg = com_xy - partner_xy
+    cross = (e[:, 0] * seg[1] - e[:, 1] * seg[0]) / (jnp.linalg.norm(e, axis=-1) + 1e-6)
+    j_s = jnp.maximum(fp.supp_margin_m - jnp.abs(cross), 0.0) ** 2
+    j_k = jnp.maximum(jnp.linalg.norm(p - hip_xy, axis=-1) - fp.reach_m, 0.0) ** 2
+    return fp.lam_n * j_n + fp.lam_t * unsafe + fp.lam_s * j_s + fp.lam_k * j_k
+
+
+def select_foothold(costs, candidates, smooth: bool, temperature):  # eq. (36)
+    """argmin over candidates [K, 2]; `smooth` gives the differentiable soft-argmin."""
+    if smooth:
+        w = jax.nn.softmax(-costs / temperature)
+        return w @ candidates
+    return candidates[jnp.argmin(costs)]
+
+
+def swing_point(p0, p1, s, apex):
+    """Swing foot position [3] at progress s in [0, 1] from p0 to p1 with a sine apex."""
+    b = s * s * (3 - 2 * s)
+    xy = p0[:2] + b * (p1[:2] - p0[:2])
+    z = p0[2] + b * (p1[2] - p0[2]) + apex * jnp.sin(jnp.pi * s)
+    return jnp.concatenate([xy, z[None]])
+
+
+def swing_velocity(p0, p1, s, apex, t_swing):
+    db = 6 * s * (1 - s) / t_swing
+    vxy = db * (p1[:2] - p0[:2])
+    vz = db * (p1[2] - p0[2]) + apex * jnp.pi * jnp.cos(jnp.pi * s) / t_swing
+    return jnp.concatenate([vxy, vz[None]])

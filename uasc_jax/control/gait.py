@@ -1,0 +1,66 @@
+"""Gait scheduler, eqs. (29)-(32): trot with risk- and load-adaptive frequency and duty factor."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import struct
+
+from uasc_jax.constants import TROT_OFFSETS
+
+
+@struct.dataclass
+class GaitParams:
+    f0_hz: jnp.ndarray  # nominal gait frequency
+    k_fu: jnp.ndarray  # frequency gain per m/s of command
+    k_feta: jnp.ndarray  # frequency reduction per unit risk
+    f_min_hz: jnp.ndarray
+    f_max_hz: jnp.ndarray
+    zeta0: jnp.ndarray  # nominal duty factor
+    k_zeta_eta: jnp.ndarray  # duty-factor gain on risk
+    k_zeta_f: jnp.ndarray  # duty-factor gain on normalised interaction load
+    zeta_min: jnp.ndarray
+    zeta_max: jnp.ndarray
+    f_max_n: jnp.ndarray  # interaction-force normaliser (N)
+
+
+def gait_params() -> GaitParams:
+    a = jnp.asarray
+    return GaitParams(
+        f0_hz=a(2.4), k_fu=a(0.5), k_feta=a(0.6), f_min_hz=a(1.6), f_max_hz=a(3.0),
+        zeta0=a(0.55), k_zeta_eta=a(0.2), k_zeta_f=a(0.1), zeta_min=a(0.5), zeta_max=a(0.75),
+        f_max_n=a(38.0),
+    )
+
+
+def gait_frequency(p: GaitParams, u_norm, eta):  # eq. (30)
+    """f_g = Gamma_f(||u||, eta): faster steps for faster commands, slower under risk."""
+    return jnp.clip(p.f0_hz + p.k_fu * u_norm - p.k_feta * eta, p.f_min_hz, p.f_max_hz)
+
+
+def duty_factor(p: GaitParams, eta, f_int_norm):  # eq. (31)
+    """zeta = Gamma_zeta(eta, ||f_int||): longer stance under risk or interaction load."""
+    return jnp.clip(p.zeta0 + p.k_zeta_eta * eta + p.k_zeta_f * f_int_norm / p.f_max_n,
+                    p.zeta_min, p.zeta_max)
+
+
+def swing_duration(f_g, zeta):  # eq. (32)
+    """T_s = Gamma_T(f_g, zeta) = (1 - zeta) / f_g."""
+    return (1.0 - zeta) / f_g
+
+
+def advance_phase(phase, f_g, dt):
+    """Global gait phase in [0, 1); continuous when f_g changes (only the rate changes)."""
+    return (phase + f_g * dt) % 1.0
+
+
+def leg_phases(phase):
+    """[4] per-leg phases of the trot (diagonal pairs in phase)."""
+    return (phase + jnp.asarray(TROT_OFFSETS)) % 1.0
+
+
+def contact_schedule(phase, zeta):  # eq. (29)
+    """chi [4] (1 = stance) and swing progress s in [0, 1] per leg: stance first, then swing."""
+    lp = leg_phases(phase)
+    chi = lp < zeta
+    s = jnp.clip((lp - zeta) / (1.0 - zeta), 0.0, 1.0)
+    return chi, s

@@ -1,0 +1,228 @@
+"""The locomotion realisation layer (paper Sec. V) as a rollout controller.
+
+100 Hz `update`: gait parameters (eqs. 30-32) and footholds (eqs. 34-37) for every leg.
+500 Hz `act`: phase and contact schedule (eq. 29), swing tracking, QP-free WBC (eqs. 38-39) with
+admittance (eq. 40), slip and stability bookkeeping. The base command u (eq. 2) and the shared
+control's gamma/eta come in through `command` / `set_authority_inputs` (or a wrapping
+controller's `plan`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from uasc_jax.constants import Go2Ids
+from uasc_jax.control import foothold as fh
+from uasc_jax.control import gait, wbc
+from uasc_jax.envs import robot, terrain
+
+SLIP_SPEED_MS = 0.12  # a stance foot moving faster than this is slipping
+SLIP_DIST_M = 0.02  # a support phase with more slip travel than this counts as slipped
+FALLBACK_S = 1.0  # conservative-trot duration after an infeasible distribution
+FALLBACK_SCALE = 0.5  # reduced velocity limits of the conservative trot
+INFEASIBLE_FRACTION = 0.5  # residual above this fraction of m g = infeasible
+
+
+@struct.dataclass
+class LocoParams:
+    gait: gait.GaitParams
+    foothold: fh.FootholdParams
+    wbc: wbc.WbcParams
+    k_a: jnp.ndarray  # eq. (40) admittance gain, m/s per N
+    d_a: jnp.ndarray  # eq. (40) force-rate gain, m/s per N/s
+
+
+def loco_params() -> LocoParams:
+    return LocoParams(gait=gait.gait_params(), foothold=fh.foothold_params(), wbc=wbc.wbc_params(),
+                      k_a=jnp.asarray(0.004), d_a=jnp.asarray(0.0002))
+
+
+@struct.dataclass
+class LocoState:
+    command: jax.Array  # [3] u_k (eq. 2), heading frame
+    gamma: jax.Array  # intent confidence in [0, 1]
+    eta: jax.Array  # locomotion risk in [0, 1]
+    phase: jax.Array
+    f_g: jax.Array
+    zeta: jax.Array
+    swing_start: jax.Array  # [4, 3]
+    target: jax.Array  # [4, 3] footholds
+    apex: jax.Array
+    chi_prev: jax.Array  # [4] bool
+    fallback_left: jax.Array
+    n_infeasible: jax.Array
+    slip_acc: jax.Array  # [4]
+    support_phases: jax.Array  # [4]
+    slip_phases: jax.Array  # [4]
+    d_stab: jax.Array  # latest margin (m)
+    max_tau: jax.Array  # largest |tau| / limit so far
+
+
+class LocomotionController:
+    """Gait + footholds + QP-free WBC + admittance. `terrain_aware=False` is nominal foothold
+    tracking (eq. 34 only: the UASC-w/o-TFA baseline); `smooth=True` the soft-argmin selection."""
+
+    def __init__(self, env, terrain_aware: bool = True, smooth: bool = False):
+        self.env = env
+        self.ids: Go2Ids = env.ids
+        self.tg = env.tg
+        self.tc = env.cfg.terrain
+        self.dt = env.cfg.rates.dt
+        self.terrain_aware = terrain_aware
+        self.smooth = smooth
+        ids = self.ids
+        self.limits = jnp.asarray(ids.torque_limits, dtype=jnp.float32)
+        self.mass = float(ids.total_mass)
+        hip = env.mj_model.body_pos[ids.hip_bodies]  # [4, 3] in the base frame
+        thigh = env.mj_model.body_pos[ids.thigh_bodies]
+        self.hip_body = jnp.asarray(hip[:, :2], dtype=jnp.float32)
+        self.r_ref = jnp.asarray(thigh[:, :2] * jnp.array([0.0, 1.0]), dtype=jnp.float32)
+        self.dofs = jnp.asarray(ids.qvel_joints.reshape(4, 3))
+        self.partner = jnp.array([3, 2, 1, 0])  # diagonal partner of each leg
+
+    # ---- controller interface --------------------------------------------------------------
+
+    def init(self, params: LocoParams, m, es) -> LocoState:
+        feet = robot.foot_pos(es.data, self.ids)
+        z = jnp.zeros(())
+        return LocoState(
+            command=jnp.zeros(3), gamma=jnp.ones(()), eta=z, phase=z,
+            f_g=params.gait.f0_hz, zeta=params.gait.zeta0, swing_start=feet, target=feet,
+            apex=params.foothold.clearance_m, chi_prev=jnp.ones(4, bool), fallback_left=z,
+            n_infeasible=jnp.zeros((), jnp.int32), slip_acc=jnp.zeros(4),
+            support_phases=jnp.zeros(4, jnp.int32), slip_phases=jnp.zeros(4, jnp.int32),
+            d_stab=z, max_tau=z,
+        )
+
+    def command(self, cs: LocoState, u) -> LocoState:
+        return cs.replace(command=jnp.asarray(u, dtype=jnp.float32))
+
+    def set_authority_inputs(self, cs: LocoState, gamma, eta) -> LocoState:
+        return cs.replace(gamma=gamma, eta=eta)
+
+    def plan(self, params, m, cs, es):
+        return cs
+
+    def effective_command(self, cs: LocoState):
+        scale = jnp.where(cs.fallback_left > 0, FALLBACK_SCALE, 1.0)
+        return cs.command * scale
+
+    def update(self, params: LocoParams, m, cs: LocoState, es) -> LocoState:
+        """100 Hz: gait parameters and footholds."""
+        d = es.data
+        u = self.effective_command(cs)
+        f_w = robot.base_rot(d) @ es.sens.ft[:3]
+        fg = gait.gait_frequency(params.gait, jnp.linalg.norm(u), cs.eta)
+        zeta = gait.duty_factor(params.gait, cs.eta, jnp.linalg.norm(f_w))
+        t_stance = zeta / fg
+        yaw = robot.yaw(d)
+        base_xy = robot.base_pos(d)[:2]
+        hip_xy = d.xpos[self.ids.hip_bodies][:, :2]
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        v_cmd_w = jnp.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
+        v_err = robot.lin_vel_world(d)[:2] - v_cmd_w
+        p_nom = fh.nominal_foothold(hip_xy, yaw, self.r_ref, u, t_stance, params.foothold.k_fb, v_err,
+                                    self.hip_body)
+        mp = es.tmap
+        samp = lambda field, xy: fh.map_sample(mp, field, xy, yaw, base_xy, self.tc.map_res_m,  # noqa: E731
+                                               self.tc.map_ahead_m, self.tc.map_cells)
+        unsafe_field = (1.0 - mp.rho) + mp.o
+        if self.terrain_aware:
+            eps = 0.05
+            ex, ey = jnp.array([eps, 0.0]), jnp.array([0.0, eps])
+            grad = jnp.stack([samp(unsafe_field, p_nom + ex) - samp(unsafe_field, p_nom - ex),
+                              samp(unsafe_field, p_nom + ey) - samp(unsafe_field, p_nom - ey)], -1) / (2 * eps)
+            p_bias = fh.biased_foothold(p_nom, f_w[:2], grad, params.foothold.k_int, params.foothold.k_eta)
+            cands = p_bias[:, None, :] + jnp.asarray(fh.CANDIDATE_OFFSETS)[None]  # [4, K, 2]
+            com_xy = d.subtree_com[self.ids.base_body][:2]
+            partner = p_nom[self.partner]
+
+            def pick(c_i, pb_i, hip_i, partner_i):
+                cost = fh.foothold_cost(c_i, pb_i, hip_i, com_xy, partner_i, samp(unsafe_field, c_i),
+                                        params.foothold)
+                return fh.select_foothold(cost, c_i, self.smooth, params.foothold.temperature)
+
+            p_xy = jax.vmap(pick)(cands, p_bias, hip_xy, partner)
+        else:
+            p_xy = p_nom
+        z0 = terrain.height(m, self.tg, base_xy)
+        p_z = samp(mp.h, p_xy) + z0 + self.ids.foot_radius
+        target = jnp.concatenate([p_xy, p_z[:, None]], -1)
+        rough = jnp.clip(mp.h.max() - mp.h.min(), 0.0, 0.08)
+        apex = params.foothold.clearance_m + params.foothold.k_clear * rough * (1.0 - 0.5 * cs.eta)
+        # stability margin: stance feet where they are, swing feet where they will land
+        chi, _ = gait.contact_schedule(cs.phase, cs.zeta)
+        feet = robot.foot_pos(d, self.ids)
+        poly = jnp.where(chi[:, None], feet[:, :2], target[:, :2])
+        com = d.subtree_com[self.ids.base_body]
+        v = robot.lin_vel_world(d)
+        d_stab = wbc.stability_margin(poly, com[:2], v[:2], jnp.maximum(com[2] - z0, 0.05))
+        return cs.replace(f_g=fg, zeta=zeta, target=target, apex=apex, d_stab=d_stab,
+                          fallback_left=jnp.maximum(cs.fallback_left - 0.01, 0.0))
+
+    def act(self, params: LocoParams, m, cs: LocoState, es):
+        """500 Hz: contact schedule, swing and stance torques."""
+        d = es.data
+        p = params.wbc
+        phase = gait.advance_phase(cs.phase, cs.f_g, self.dt)
+        chi, s = gait.contact_schedule(phase, cs.zeta)
+        feet = robot.foot_pos(d, self.ids)
+        J = wbc.leg_jacobians(m, d, jnp.asarray(self.ids.foot_bodies), feet)  # [4, nv, 3]
+        foot_vel = jnp.einsum("inj,n->ij", J, d.qvel)
+        lift = (~chi) & cs.chi_prev
+        swing_start = jnp.where(lift[:, None], feet, cs.swing_start)
+        t_swing = gait.swing_duration(cs.f_g, cs.zeta)
+        p_des = jax.vmap(fh.swing_point, in_axes=(0, 0, 0, None))(swing_start, cs.target, s, cs.apex)
+        v_des = jax.vmap(fh.swing_velocity, in_axes=(0, 0, 0, None, None))(swing_start, cs.target, s, cs.apex, t_swing)
+        F_swing = p.kp_swing * (p_des - feet) + p.kd_swing * (v_des - foot_vel)
+
+        R = robot.base_rot(d)
+        v_w = robot.lin_vel_world(d)
+        omega = robot.ang_vel_world(d)
+        u = self.effective_command(cs)
+        yaw = robot.yaw(d)
+        c, sn = jnp.cos(yaw), jnp.sin(yaw)
+        f_w = R @ es.sens.ft[:3]
+        fdot_w = R @ es.sens.ft_dot[:3]
+        dv = wbc.admittance(f_w[:2], fdot_w[:2], cs.gamma, cs.eta, params.k_a, params.d_a)  # eq. (40)
+        v_des_w = jnp.array([c * u[0] - sn * u[1] + dv[0], sn * u[0] + c * u[1] + dv[1], 0.0])
+        chi_f = chi.astype(jnp.float32)
+        n_st = jnp.maximum(jnp.sum(chi_f), 1.0)
+        ground = jnp.sum(chi_f * (feet[:, 2] - self.ids.foot_radius)) / n_st
+        z_err = ground + p.height_m - robot.base_pos(d)[2]
+        W = wbc.desired_wrench(p, self.mass, R, omega, v_w, z_err, v_des_w, u[2])
+        W = W - p.k_ff_int * jnp.concatenate([f_w, jnp.zeros(3)])
+        com = d.subtree_com[self.ids.base_body]
+        mu = terrain.ground_friction(m, self.tg)
+        f_c, resid = wbc.distribute_forces(W, feet - com, chi, mu * 0.9, p)
+        infeasible = resid > INFEASIBLE_FRACTION * self.mass * wbc.GRAVITY
+        F = jnp.where(chi[:, None], -f_c, F_swing)  # force each leg applies at its foot
+        J_leg = jax.vmap(lambda Ji, di: Ji[di])(J, self.dofs)  # [4, 3 dofs, 3]
+        tau = jnp.einsum("idj,ij->id", J_leg, F).reshape(-1)
+        tau = tau + d.qfrc_bias[self.ids.qvel_joints]
+        ratio = jnp.max(jnp.abs(tau) / self.limits)
+        tau = wbc.clip_torque(tau, self.limits)
+
+        # slip bookkeeping per support phase
+        spd = jnp.linalg.norm(foot_vel[:, :2], axis=-1)
+        ground_z = terrain.height(m, self.tg, feet[:, :2])
+        touching = feet[:, 2] - ground_z < self.ids.foot_radius + 0.005
+        slip_acc = cs.slip_acc + jnp.where(chi & touching & (spd > SLIP_SPEED_MS), spd * self.dt, 0.0)
+        ended = cs.chi_prev & (~chi)
+        slipped = ended & (slip_acc > SLIP_DIST_M)
+        cs = cs.replace(
+            phase=phase, swing_start=swing_start, chi_prev=chi,
+            fallback_left=jnp.where(infeasible, FALLBACK_S, cs.fallback_left),
+            n_infeasible=cs.n_infeasible + infeasible.astype(jnp.int32),
+            slip_acc=jnp.where(ended, 0.0, slip_acc),
+            support_phases=cs.support_phases + ended.astype(jnp.int32),
+            slip_phases=cs.slip_phases + slipped.astype(jnp.int32),
+            max_tau=jnp.maximum(cs.max_tau, ratio),
+        )
+        return tau, cs
+
+    def record(self, cs: LocoState):
+        return {"command": self.effective_command(cs), "d_stab": cs.d_stab, "zeta": cs.zeta,
+                "f_g": cs.f_g}

@@ -1,0 +1,130 @@
+"""QP-free whole-body control approximation (eqs. 38-39), admittance (eq. 40), stability margin.
+
+Desired base wrench from a PD on the base motion; contact forces by weighted least squares over
+the stance feet, projected onto the friction cone (coefficient from the terrain class);
+joint torques tau = -J_c^T lambda + h_legs (eq. 38 with the model's bias forces), swing legs by
+Cartesian PD through the foot Jacobian; all clipped to the torque limits.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+GRAVITY = 9.81
+
+
+@struct.dataclass
+class WbcParams:
+    kp_z: jnp.ndarray  # 1/s^2
+    kd_z: jnp.ndarray  # 1/s
+    kv_xy: jnp.ndarray  # 1/s (planar velocity tracking)
+    kp_rot: jnp.ndarray  # 1/s^2
+    kd_rot: jnp.ndarray  # 1/s
+    kv_yaw: jnp.ndarray  # 1/s
+    inertia: jnp.ndarray  # [3] approximate whole-body inertia about the COM (base frame)
+    reg: jnp.ndarray  # least-squares regularisation
+    fz_min: jnp.ndarray  # N, minimum normal force of a stance foot
+    fz_max: jnp.ndarray  # N
+    kp_swing: jnp.ndarray  # N/m
+    kd_swing: jnp.ndarray  # N s/m
+    height_m: jnp.ndarray  # base height above the terrain
+    k_ff_int: jnp.ndarray  # feed-forward of the measured interaction force into the wrench
+
+
+def wbc_params() -> WbcParams:
+    a = jnp.asarray
+    return WbcParams(
+        kp_z=a(60.0), kd_z=a(12.0), kv_xy=a(8.0), kp_rot=a(90.0), kd_rot=a(12.0), kv_yaw=a(12.0),
+        inertia=a([0.07, 0.16, 0.18]), reg=a(1e-3), fz_min=a(5.0), fz_max=a(180.0),
+        kp_swing=a(500.0), kd_swing=a(12.0), height_m=a(0.28), k_ff_int=a(1.0),
+    )
+
+
+def skew(v):
+    return jnp.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def desired_wrench(p: WbcParams, mass, R, omega_w, v_w, z_err, v_des_w, wz_des):
+    """Base wrench [6] (world, about the COM) from the desired base motion (eq. 39, J_b)."""
+    a_xy = p.kv_xy * (v_des_w[:2] - v_w[:2])
+    a_z = p.kp_z * z_err - p.kd_z * v_w[2]
+    f = mass * jnp.array([a_xy[0], a_xy[1], a_z + GRAVITY])
+    # keep the trunk level: rotation error from R's z axis to world z, plus yaw-rate tracking
+    z_b = R[:, 2]
+    rot_err = jnp.cross(z_b, jnp.array([0.0, 0.0, 1.0]))
+    w_des = jnp.array([0.0, 0.0, wz_des])
+    alpha = p.kp_rot * rot_err - p.kd_rot * (omega_w - w_des) * jnp.array([1.0, 1.0, 0.0])
+    alpha = alpha + jnp.array([0.0, 0.0, p.kv_yaw * (wz_des - omega_w[2])])
+    I_w = R @ jnp.diag(p.inertia) @ R.T
+    return jnp.concatenate([f, I_w @ alpha])
+
+
+def distribute_forces(W, r_feet, stance, mu, p: WbcParams):  # eqs. (38)-(39), QP-free
+    """Contact forces [4, 3] reproducing wrench W [6] over stance feet, friction-cone projected.
+
+    Weighted least squares lambda = G^T (G G^T + reg I)^-1 W over the stance columns of the grasp
+    map G = [I ...; [r_i]x ...]; then each stance force is projected onto its cone
+    (fz in [fz_min, fz_max], |f_t| <= mu fz). Returns (forces, residual norm of the wrench).
+    """
+    stance_f = stance.astype(W.dtype)
+    cols = []
+    for i in range(4):
+        Gi = jnp.concatenate([jnp.eye(3), skew(r_feet[i])], 0) * stance_f[i]
+        cols.append(Gi)
+    G = jnp.concatenate(cols, 1)  # [6, 12]
+    scale = jnp.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])  # weight of moment rows vs force rows
+    Gs = G * scale[:, None]
+    Ws = W * scale
+    A = Gs @ Gs.T + p.reg * jnp.eye(6)
+    lam = Gs.T @ jnp.linalg.solve(A, Ws)
+    f = lam.reshape(4, 3)
+    f = project_friction_cone(f, mu, p.fz_min, p.fz_max) * stance_f[:, None]
+    resid = jnp.linalg.norm((G @ f.reshape(-1) - W)[:3])
+    return f, resid
+
+
+def project_friction_cone(f, mu, fz_min, fz_max):
+    """Projects forces [..., 3] onto {fz in [fz_min, fz_max], ||f_t|| <= mu fz}."""
+    fz = jnp.clip(f[..., 2], fz_min, fz_max)
+    ft = f[..., :2]
+    n = jnp.linalg.norm(ft, axis=-1, keepdims=True)
+    ft = ft * jnp.minimum(1.0, (mu * fz)[..., None] / (n + 1e-9))
+    return jnp.concatenate([ft, fz[..., None]], -1)
+
+
+def admittance(f_int_xy, f_dot_xy, gamma, eta, k_a, d_a):  # eq. (40)
+    """Delta x_dot_b = K_a f_int + D_a f_dot_int with K_a = k_a gamma (1 - eta) I."""
+    K_a = k_a * gamma * (1.0 - eta)
+    return K_a * f_int_xy + d_a * f_dot_xy
+
+
+def polygon_margin(poly_xy, point_xy):
+    """Signed distance (m) of a point to the boundary of a convex CCW polygon [N, 2] (> 0 inside)."""
+    a = poly_xy
+    b = jnp.roll(poly_xy, -1, axis=0)
+    e = b - a
+    n = jnp.stack([-e[:, 1], e[:, 0]], -1) / (jnp.linalg.norm(e, axis=-1, keepdims=True) + 1e-9)
+    return jnp.min(jnp.sum((point_xy - a) * n, -1))
+
+
+# feet order FL, FR, RL, RR -> CCW polygon FL, RL, RR, FR
+CCW = jnp.array([0, 2, 3, 1])
+
+
+def stability_margin(feet_xy, com_xy, com_vel_xy, com_height):
+    """d_stab (m): margin of the instantaneous capture point inside the support polygon."""
+    icp = com_xy + com_vel_xy * jnp.sqrt(com_height / GRAVITY)
+    return polygon_margin(feet_xy[CCW], icp)
+
+
+def clip_torque(tau, limits):
+    return jnp.clip(tau, -limits, limits)
+
+
+def leg_jacobians(m, d, foot_bodies, foot_pos):
+    """Translational Jacobians [4, nv, 3] of the foot points (mjx.jac over the 4 feet)."""
+    from mujoco import mjx
+
+    return jax.vmap(lambda p, b: mjx.jac(m, d, p, b)[0])(foot_pos, foot_bodies)

@@ -1,0 +1,108 @@
+"""Batch evaluation of the locomotion layer alone: velocity tracking on every terrain type."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from uasc_jax.config import TERRAINS, check_names, env_config
+from uasc_jax.control.locomotion import LocomotionController, loco_params
+from uasc_jax.envs.guidance_env import GuidanceEnv
+from uasc_jax.rollout import rollout
+
+# Command ranges of the issue: flat asphalt, and |v| <= 0.5 m/s on the rough types.
+FLAT_RANGE = np.array([[-0.5, 0.8], [-0.3, 0.3], [-0.8, 0.8]])
+ROUGH_SPEED = 0.5
+SETTLE_S = 1.0
+AVG_S = 0.5  # errors use the gait-cycle (0.5 s) moving average of the base velocity
+
+
+def sample_commands(terrain: str, n: int, rng: np.random.Generator) -> np.ndarray:
+    """[n, 3] commands; on rough terrain the planar speed is limited to ROUGH_SPEED."""
+    u = rng.uniform(FLAT_RANGE[:, 0], FLAT_RANGE[:, 1], (n, 3))
+    if terrain != "asphalt":
+        sp = np.linalg.norm(u[:, :2], axis=1, keepdims=True)
+        u[:, :2] *= np.minimum(1.0, ROUGH_SPEED / np.maximum(sp, 1e-9))
+    return u.astype(np.float32)
+
+
+@dataclasses.dataclass
+class LocoRun:
+    """Compiled batched runner for one (terrain_aware, seconds, pull) setting."""
+
+    env: GuidanceEnv
+    fn: object
+    axes: object
+    n_ticks: int
+
+
+def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0) -> LocoRun:
+    cfg = env_config(episode_s=seconds, with_operator=False, with_obstacles=False, pull_n=pull_n,
+                     pull_start_s=min(2.0, seconds / 2))
+    env = GuidanceEnv(cfg)
+    ctrl = LocomotionController(env, terrain_aware=terrain_aware)
+    _, axes, _ = env.batch_model(["asphalt"], seed=0)
+
+    def one(m, rng, u, p):
+        es = env.reset(m, rng, 0, 0)
+        cs = ctrl.command(ctrl.init(p, m, es), u)
+        es, cs, (rec, crec) = rollout(env, ctrl, p, m, es, cfg.n_map_ticks, cs)
+        return {"vel": rec.vel, "fallen": rec.fallen[-1] | rec.diverged[-1], "d_stab": crec["d_stab"],
+                "slip": cs.slip_phases.sum(), "support": cs.support_phases.sum()}
+
+    fn = jax.jit(jax.vmap(one, in_axes=(axes, 0, 0, None)))
+    return LocoRun(env=env, fn=fn, axes=axes, n_ticks=cfg.n_map_ticks)
+
+
+def metrics(out: dict, cmds: np.ndarray, control_hz: int) -> dict:
+    """The JSON metrics of one terrain/mode from the batched outputs."""
+    vel = np.asarray(out["vel"])  # [B, T, 3]
+    k = max(1, int(AVG_S * control_hz))
+    kern = np.ones(k) / k
+    avg = np.apply_along_axis(lambda x: np.convolve(x, kern, "valid"), 1, vel)
+    s0 = max(0, int(SETTLE_S * control_hz) - k + 1)
+    avg = avg[:, s0:]
+    ok = ~np.asarray(out["fallen"])
+    c = cmds[:, None, :]
+    v_err = np.linalg.norm(avg[..., :2] - c[..., :2], axis=-1)
+    w_err = np.abs(avg[..., 2] - c[..., 2])
+    sel = ok if ok.any() else np.ones_like(ok)
+    slip = np.asarray(out["slip"]).astype(float)
+    sup = np.asarray(out["support"]).astype(float)
+    return {
+        "envs": int(len(cmds)),
+        "falls": int((~ok).sum()),
+        "v_err": float(v_err[sel].mean()),
+        "w_err": float(w_err[sel].mean()),
+        "slip_rate": float(slip.sum() / max(sup.sum(), 1.0)),
+        "m_stab_cm": float(100 * np.asarray(out["d_stab"])[sel][:, int(SETTLE_S * control_hz):].mean()),
+    }
+
+
+def evaluate(terrains, envs: int, seconds: float, seed: int = 0, pull_n: float = 0.0, progress=None) -> dict:
+    """{terrain: {"terrain_aware": metrics, "nominal": metrics}} on identical seeds/commands."""
+    terrains = check_names("terrain", terrains, TERRAINS)
+    if not (isinstance(envs, int) and envs > 0):
+        raise ValueError(f"envs={envs!r} is not allowed: expected a positive integer")
+    if not seconds > SETTLE_S + AVG_S:
+        raise ValueError(f"seconds={seconds!r} is not allowed: expected > {SETTLE_S + AVG_S}")
+    rng = np.random.default_rng(seed)
+    names = [t for t in terrains for _ in range(envs)]
+    cmds = np.concatenate([sample_commands(t, envs, rng) for t in terrains])
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(names))
+    result = {t: {} for t in terrains}
+    for mode, aware in (("terrain_aware", True), ("nominal", False)):
+        run = make_runner(seconds, aware, pull_n)
+        m_b, _, _ = run.env.batch_model(names, seed=seed)
+        out = run.fn(m_b, keys, jnp.asarray(cmds), loco_params())
+        out = jax.tree_util.tree_map(np.asarray, out)
+        for i, t in enumerate(terrains):
+            sl = slice(i * envs, (i + 1) * envs)
+            result[t][mode] = metrics(jax.tree_util.tree_map(lambda x: x[sl], out), cmds[sl],
+                                      run.env.cfg.rates.control_hz)
+        if progress is not None:
+            progress(mode)
+    return result
