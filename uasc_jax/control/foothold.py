@@ -29,13 +29,13 @@ class FootholdParams:
 def foothold_params() -> FootholdParams:
     a = jnp.asarray
     return FootholdParams(
-        k_fb=a(0.08), k_int=a(0.0008), k_eta=a(0.02), lam_n=a(400.0), lam_t=a(3.0), lam_s=a(30.0),
+        k_fb=a(0.08), k_int=a(0.0008), k_eta=a(0.02), lam_n=a(400.0), lam_t=a(10.0), lam_s=a(30.0),
         lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.03), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8),
     )
 
 
-_G = 0.05 * np.linspace(-1, 1, 5)
+_G = 0.08 * np.linspace(-1, 1, 5)
 CANDIDATE_OFFSETS = np.stack(np.meshgrid(_G, _G, indexing="ij"), -1).reshape(-1, 2)  # [25, 2]
 
 

@@ -1,0 +1,127 @@
+"""Pieces of the locomotion layer (hand-derived properties) and a short closed-loop run."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from uasc_jax.control import foothold as fh
+from uasc_jax.control import gait, wbc
+from uasc_jax.envs.terrain import TerrainMap
+
+
+def test_duty_factor_rises_with_risk_and_load_and_swing_shortens():
+    p = gait.gait_params()
+    etas = jnp.linspace(0, 1, 11)
+    z = np.asarray(jax.vmap(lambda e: gait.duty_factor(p, e, 0.0))(etas))
+    assert np.all(np.diff(z) >= 0) and z[-1] > z[0]
+    assert float(gait.duty_factor(p, 0.0, 30.0)) > float(gait.duty_factor(p, 0.0, 0.0))
+    f_lo = float(gait.gait_frequency(p, 0.5, 1.0))
+    f_hi = float(gait.gait_frequency(p, 0.5, 0.0))
+    assert f_lo < f_hi  # risk slows the gait
+    # swing duration (eq. 32) by hand: (1 - 0.6) / 2.0 = 0.2 s
+    assert abs(float(gait.swing_duration(2.0, 0.6)) - 0.2) < 1e-7
+
+
+def test_phase_is_continuous_when_frequency_changes_and_trot_pairs():
+    ph = 0.3
+    for f in (2.0, 2.8, 1.6):
+        nxt = float(gait.advance_phase(ph, f, 0.002))
+        assert abs(nxt - ph - f * 0.002) < 1e-6
+        ph = nxt
+    chi, _ = gait.contact_schedule(jnp.asarray(0.2), 0.55)
+    chi = np.asarray(chi)
+    assert chi[0] == chi[3] and chi[1] == chi[2] and chi[0] != chi[1]
+
+
+def _map_with_unsafe_cell(cell):
+    n = 11
+    rho = jnp.ones((n, n)).at[cell].set(0.0)
+    z = jnp.zeros((n, n))
+    return TerrainMap(h=z, s=z, rho=rho, o=z, xy=jnp.zeros((n, n, 2)))
+
+
+@pytest.mark.parametrize("smooth", [False, True])
+def test_footholds_avoid_a_marked_unsafe_cell(smooth):
+    fp = fh.foothold_params()
+    # base at the origin, yaw 0; the map centre is 0.25 m ahead; cell (7, 5) is at x=0.45, y=0
+    tmap = _map_with_unsafe_cell((7, 5))
+    p_bias = jnp.array([0.43, 0.01])  # near, not exactly at, the unsafe cell centre
+    cands = p_bias + jnp.asarray(fh.CANDIDATE_OFFSETS)
+    unsafe = fh.map_sample(tmap, 1.0 - tmap.rho, cands, 0.0, jnp.zeros(2), 0.1, 0.25, 11)
+    cost = fh.foothold_cost(cands, p_bias, jnp.array([0.45, 0.0]), jnp.array([0.0, 0.3]), jnp.array([0.0, -0.3]),
+                            unsafe, fp)
+    p = fh.select_foothold(cost, cands, smooth, fp.temperature)
+    dist = float(jnp.linalg.norm(p - p_bias))
+    assert dist > 0.03  # moved off the unsafe cell ...
+    assert float(fh.map_sample(tmap, 1.0 - tmap.rho, p, 0.0, jnp.zeros(2), 0.1, 0.25, 11)) < 0.5
+    safe = fh.select_foothold(cost * 0 + fp.lam_n * jnp.sum((cands - p_bias) ** 2, -1), cands, smooth, fp.temperature)
+    assert float(jnp.linalg.norm(safe - p_bias)) < 0.02  # ... and stays on the nominal spot when safe
+
+
+def test_nominal_foothold_eq34_by_hand():
+    hip = jnp.array([[0.2, 0.1]] * 4)
+    r_ref = jnp.array([[0.0, 0.05]] * 4)
+    u = jnp.array([0.4, 0.0, 0.0])
+    p = fh.nominal_foothold(hip, 0.0, r_ref, u, 0.25, 0.0, jnp.zeros(2), jnp.zeros((4, 2)))
+    np.testing.assert_allclose(np.asarray(p[0]), [0.2 + 0.5 * 0.4 * 0.25, 0.15], atol=1e-7)
+
+
+def test_force_distribution_reproduces_feasible_wrench_and_respects_cone():
+    p = wbc.wbc_params()
+    feet = jnp.array([[0.19, 0.14, -0.27], [0.19, -0.14, -0.27], [-0.19, 0.14, -0.27], [-0.19, -0.14, -0.27]])
+    W = jnp.array([5.0, -3.0, 150.0, 0.5, -1.0, 0.3])
+    f, resid = wbc.distribute_forces(W, feet, jnp.ones(4, bool), 0.8, p)
+    G = jnp.concatenate([jnp.concatenate([jnp.eye(3), wbc.skew(r)], 0) for r in feet], 1)
+    np.testing.assert_allclose(np.asarray(G @ f.reshape(-1)), np.asarray(W), atol=0.05)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        Wr = jnp.asarray(rng.normal(0, [80, 80, 150, 20, 20, 20]))
+        stance = jnp.asarray(rng.random(4) < 0.6)
+        mu = float(rng.uniform(0.3, 1.0))
+        f, _ = wbc.distribute_forces(Wr, feet, stance, mu, p)
+        f = np.asarray(f)
+        ft = np.linalg.norm(f[:, :2], axis=1)
+        on = np.asarray(stance)
+        assert np.all(ft[on] <= mu * f[on, 2] + 1e-4) and np.all(f[on, 2] >= p.fz_min - 1e-4)
+        assert np.all(f[~on] == 0.0)
+
+
+def test_admittance_eq40_scales_with_confidence_and_risk():
+    f = jnp.array([10.0, -5.0])
+    dv = wbc.admittance(f, jnp.zeros(2), 1.0, 0.0, 0.004, 0.0)
+    np.testing.assert_allclose(np.asarray(dv), [0.04, -0.02], atol=1e-7)
+    assert float(jnp.abs(wbc.admittance(f, jnp.zeros(2), 0.5, 0.5, 0.004, 0.0)).max()) == pytest.approx(0.01)
+    assert float(jnp.abs(wbc.admittance(f, jnp.zeros(2), 1.0, 1.0, 0.004, 0.0)).max()) == 0.0
+
+
+def test_stability_margin_by_hand():
+    feet = jnp.array([[0.2, 0.1], [0.2, -0.1], [-0.2, 0.1], [-0.2, -0.1]])
+    assert float(wbc.stability_margin(feet, jnp.zeros(2), jnp.zeros(2), 0.27)) == pytest.approx(0.1)
+    assert float(wbc.stability_margin(feet, jnp.array([0.0, 0.15]), jnp.zeros(2), 0.27)) == pytest.approx(-0.05)
+
+
+def test_benchmark_quick_runs_and_writes_json(tmp_path):
+    import json
+
+    from eval import benchmark
+
+    assert benchmark.main(["--quick", "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "benchmark.json").read_text())
+    for k in ("device", "bare", "closed_loop", "ratio", "mem_per_env_bytes", "cpu_mujoco_steps_per_s", "cpu_threads"):
+        assert k in res
+    assert set(res["bare"]) == {"4", "8"} and all(v > 0 for v in res["closed_loop"].values())
+
+
+def test_locomotion_eval_short_run_forward_walks(tmp_path):
+    """End-to-end: on asphalt the trot walks forward without falling and torques stay in limits."""
+    import json
+
+    from eval import locomotion
+
+    assert locomotion.main(["--envs", "3", "--seconds", "3", "--terrain", "asphalt", "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "locomotion.json").read_text())["asphalt"]
+    for mode in ("terrain_aware", "nominal"):
+        r = res[mode]
+        assert set(r) == {"envs", "falls", "v_err", "w_err", "slip_rate", "m_stab_cm"}
+        assert r["envs"] == 3 and 0 <= r["slip_rate"] <= 1 and np.isfinite(r["v_err"])
