@@ -44,8 +44,6 @@ def test_closed_loop_force_points_along_the_maneuver(setup):
     f = np.asarray(rec.ft)[:, 50:, :2].mean(1)  # sensor frame = base frame, after 1 s
     fwd, bwd, left, right = (MANEUVERS.index(n) for n in ("forward", "backward", "leftward", "rightward"))
     assert f[fwd, 0] > 3 and f[bwd, 0] < -3 and f[left, 1] > 3 and f[right, 1] < -3
-    # the standing robot lags, so the person waits: the route phase falls behind the clock
-    _ = rec
 
 
 def test_same_seed_same_rollout_different_seed_differs(setup):

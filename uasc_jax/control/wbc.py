@@ -11,6 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from flax import struct
+from mujoco import mjx
 
 GRAVITY = 9.81
 
@@ -125,6 +126,4 @@ def clip_torque(tau, limits):
 
 def leg_jacobians(m, d, foot_bodies, foot_pos):
     """Translational Jacobians [4, nv, 3] of the foot points (mjx.jac over the 4 feet)."""
-    from mujoco import mjx
-
     return jax.vmap(lambda p, b: mjx.jac(m, d, p, b)[0])(foot_pos, foot_bodies)

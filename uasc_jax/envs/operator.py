@@ -184,10 +184,6 @@ def wrap_angle(a):
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
-def grip_offset_xy(grip_body: jax.Array) -> jax.Array:
-    return grip_body[:2]
-
-
 def init_operator(
     params: OperatorParams, maneuver, base_pose: jax.Array, grip_world: jax.Array, rng
 ) -> OperatorState:
@@ -285,7 +281,6 @@ def operator_step(
     # hand aim: reference grip + lead (reversed in conflict) + balance excursion + tremor
     steer = _rot2(psi_ref) @ jnp.array([0.0, STEER_ARM_M * v_body[2]])
     lead = p.lead_s * (v_world_xy + steer) * jnp.where(conflict, -1.5, 1.0)
-    t = phase
     tp = op.tremor_phase + 2 * jnp.pi * p.tremor_hz * dt
     tremor = p.tremor_m * jnp.array([jnp.sin(tp[0]), jnp.sin(tp[1]), 0.5 * jnp.sin(tp[0] + tp[1])])
     aim = jnp.concatenate([ref_grip + lead, jnp.array([grip_home_z])])
@@ -313,7 +308,6 @@ def operator_step(
     a = dt / (LABEL_TAU_S + dt)
     v_label = op.v_label + a * (jnp.linalg.norm(v_body[:2]) - op.v_label)
     w_label = op.w_label + a * (v_body[2] - op.w_label)
-    del t
     op = op.replace(
         phase=phase,
         rate=rate,
