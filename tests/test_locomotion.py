@@ -63,8 +63,8 @@ def test_nominal_foothold_eq34_by_hand():
     hip = jnp.array([[0.2, 0.1]] * 4)
     r_ref = jnp.array([[0.0, 0.05]] * 4)
     u = jnp.array([0.4, 0.0, 0.0])
-    p = fh.nominal_foothold(hip, 0.0, r_ref, u, 0.25, 0.0, jnp.zeros(2), jnp.zeros((4, 2)))
-    np.testing.assert_allclose(np.asarray(p[0]), [0.2 + 0.5 * 0.4 * 0.25, 0.15], atol=1e-7)
+    p = fh.nominal_foothold(hip, 0.0, r_ref, u, 0.125, 0.0, jnp.zeros(2), jnp.zeros((4, 2)))
+    np.testing.assert_allclose(np.asarray(p[0]), [0.2 + 0.4 * 0.125, 0.15], atol=1e-7)
 
 
 def test_force_distribution_reproduces_feasible_wrench_and_respects_cone():

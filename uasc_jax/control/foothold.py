@@ -29,7 +29,7 @@ class FootholdParams:
 def foothold_params() -> FootholdParams:
     a = jnp.asarray
     return FootholdParams(
-        k_fb=a(0.08), k_int=a(0.0008), k_eta=a(0.02), lam_n=a(400.0), lam_t=a(10.0), lam_s=a(30.0),
+        k_fb=a(0.08), k_int=a(0.0008), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(30.0),
         lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.03), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8),
     )
@@ -42,15 +42,17 @@ CANDIDATE_OFFSETS = np.stack(np.meshgrid(_G, _G, indexing="ij"), -1).reshape(-1,
 def nominal_foothold(hip_xy, yaw, r_ref, u, t_step, k_fb, v_err_xy, hip_body):  # eq. (34)
     """p_nom = p_hip + R(psi) r_ref + K_v u T_step (per leg; [4, 2]).
 
-    K_v maps the base command to each hip's planar velocity (including the yaw-rate term) and
-    halves it over the stance (the foot lands ahead by half the stance travel); a Raibert velocity
-    feedback k_fb (v - v_cmd) is added.
+    K_v maps the base command to each hip's planar velocity (including the yaw-rate term);
+    T_step [4] (or scalar) is how far ahead in time the foot should land relative to the hip's
+    current position: the remaining swing time plus half the stance (the hip then passes over the
+    foot at mid-stance). A Raibert velocity feedback k_fb (v - v_cmd) is added.
     """
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     R = jnp.array([[c, -s], [s, c]])
     v_hip_body = jnp.stack([u[0] - u[2] * hip_body[:, 1], u[1] + u[2] * hip_body[:, 0]], -1)  # [4, 2]
     v_hip = v_hip_body @ R.T
-    return hip_xy + r_ref @ R.T + 0.5 * v_hip * t_step + k_fb * v_err_xy
+    t_step = jnp.broadcast_to(jnp.asarray(t_step), (hip_xy.shape[0],))
+    return hip_xy + r_ref @ R.T + v_hip * t_step[:, None] + k_fb * v_err_xy
 
 
 def biased_foothold(p_nom, f_int_xy, grad_eta, k_int, k_eta):  # eq. (35)

@@ -58,6 +58,7 @@ class LocoState:
     slip_phases: jax.Array  # [4]
     d_stab: jax.Array  # latest margin (m)
     max_tau: jax.Array  # largest |tau| / limit so far
+    wbc_residual: jax.Array  # force residual (N) of the last contact-force distribution
 
 
 class LocomotionController:
@@ -93,7 +94,7 @@ class LocomotionController:
             apex=params.foothold.clearance_m, chi_prev=jnp.ones(4, bool), fallback_left=z,
             n_infeasible=jnp.zeros((), jnp.int32), slip_acc=jnp.zeros(4),
             support_phases=jnp.zeros(4, jnp.int32), slip_phases=jnp.zeros(4, jnp.int32),
-            d_stab=z, max_tau=z,
+            d_stab=z, max_tau=z, wbc_residual=z,
         )
 
     def command(self, cs: LocoState, u) -> LocoState:
@@ -117,13 +118,15 @@ class LocomotionController:
         fg = gait.gait_frequency(params.gait, jnp.linalg.norm(u), cs.eta)
         zeta = gait.duty_factor(params.gait, cs.eta, jnp.linalg.norm(f_w))
         t_stance = zeta / fg
+        _, s_sw = gait.contact_schedule(cs.phase, zeta)
+        t_step = (1.0 - s_sw) * gait.swing_duration(fg, zeta) + 0.5 * t_stance
         yaw = robot.yaw(d)
         base_xy = robot.base_pos(d)[:2]
         hip_xy = d.xpos[self.ids.hip_bodies][:, :2]
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         v_cmd_w = jnp.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
         v_err = robot.lin_vel_world(d)[:2] - v_cmd_w
-        p_nom = fh.nominal_foothold(hip_xy, yaw, self.r_ref, u, t_stance, params.foothold.k_fb, v_err,
+        p_nom = fh.nominal_foothold(hip_xy, yaw, self.r_ref, u, t_step, params.foothold.k_fb, v_err,
                                     self.hip_body)
         mp = es.tmap
         samp = lambda field, xy: fh.map_sample(mp, field, xy, yaw, base_xy, self.tc.map_res_m,  # noqa: E731
@@ -220,9 +223,10 @@ class LocomotionController:
             support_phases=cs.support_phases + ended.astype(jnp.int32),
             slip_phases=cs.slip_phases + slipped.astype(jnp.int32),
             max_tau=jnp.maximum(cs.max_tau, ratio),
+            wbc_residual=resid,
         )
         return tau, cs
 
     def record(self, cs: LocoState):
         return {"command": self.effective_command(cs), "d_stab": cs.d_stab, "zeta": cs.zeta,
-                "f_g": cs.f_g}
+                "f_g": cs.f_g, "wbc_residual": cs.wbc_residual}

@@ -37,7 +37,7 @@ class WbcParams:
 def wbc_params() -> WbcParams:
     a = jnp.asarray
     return WbcParams(
-        kp_z=a(60.0), kd_z=a(12.0), kv_xy=a(8.0), kp_rot=a(90.0), kd_rot=a(12.0), kv_yaw=a(12.0),
+        kp_z=a(60.0), kd_z=a(12.0), kv_xy=a(15.0), kp_rot=a(150.0), kd_rot=a(15.0), kv_yaw=a(25.0),
         inertia=a([0.07, 0.16, 0.18]), reg=a(1e-3), fz_min=a(5.0), fz_max=a(180.0),
         kp_swing=a(500.0), kd_swing=a(12.0), height_m=a(0.28), k_ff_int=a(1.0),
     )
