@@ -32,20 +32,21 @@ def _tree_bytes(tree) -> int:
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "dtype")))
 
 
-def bench(sizes, seconds: float, cpu_steps: int) -> dict:
+def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = 4) -> dict:
     from mujoco import mjx
 
-    from uasc_jax.config import env_config
+    from uasc_jax.config import TerrainConfig, env_config
     from uasc_jax.control.locomotion import LocomotionController, loco_params
     from uasc_jax.envs.guidance_env import GuidanceEnv
     from uasc_jax.rollout import rollout
 
-    cfg = env_config(episode_s=seconds, with_obstacles=False)
+    cfg = env_config(episode_s=seconds, with_obstacles=False,
+                     terrain=TerrainConfig(solver_iterations=solver_iterations))
     env = GuidanceEnv(cfg)
     ctrl = LocomotionController(env)
     n_phys = cfg.n_map_ticks * cfg.rates.control_per_map * cfg.rates.sensor_per_control * cfg.rates.physics_per_sensor
     res = {"device": str(jax.devices()[0].device_kind), "bare": {}, "closed_loop": {}, "ratio": {},
-           "physics_steps_per_env": n_phys}
+           "physics_steps_per_env": n_phys, "solver_iterations": solver_iterations}
     params = loco_params()
     for B in sizes:
         m_b, axes, _ = env.batch_model(["rough"] * B, seed=0)
@@ -116,13 +117,17 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes on the CPU (for tests)")
     ap.add_argument("--sizes", default="1024,4096,16384", help="comma-separated batch sizes")
     ap.add_argument("--seconds", type=float, default=1.0, help="simulated seconds per timing")
+    ap.add_argument("--solver-iterations", type=int, default=4,
+                    help="Newton iterations of the scene (default 4; 1 is what gradients need)")
     args = ap.parse_args(argv)
     jax.config.update("jax_compilation_cache_dir", os.environ.get("UASC_JAX_CACHE", ".jax_cache"))
     sizes = [4, 8] if args.quick else [int(s) for s in args.sizes.split(",")]
     seconds = 0.1 if args.quick else args.seconds
     if any(s <= 0 for s in sizes):
         ap.error(f"--sizes must be positive integers, got {args.sizes!r}")
-    res = bench(sizes, seconds, cpu_steps=100 if args.quick else 2000)
+    if args.solver_iterations < 1:
+        ap.error(f"--solver-iterations must be >= 1, got {args.solver_iterations}")
+    res = bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, solver_iterations=args.solver_iterations)
     res["date"] = datetime.date.today().isoformat()
     res["command"] = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
     out = Path(args.out)
