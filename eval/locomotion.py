@@ -5,13 +5,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-import jax
-
+from uasc_jax.cache import enable_compilation_cache
 from uasc_jax.config import TERRAINS
 
 
@@ -24,7 +22,7 @@ def main(argv=None) -> int:
     ap.add_argument("--pull", type=float, default=0.0, help="lateral handle pull (N) for 0.5 s")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    jax.config.update("jax_compilation_cache_dir", os.environ.get("UASC_JAX_CACHE", ".jax_cache"))
+    enable_compilation_cache()
     from uasc_jax.loco_eval import evaluate
 
     terrains = TERRAINS if args.terrain == "all" else (args.terrain,)

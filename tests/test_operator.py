@@ -67,6 +67,7 @@ def test_s_bend_force_direction_rotates_through_the_route():
     # direction of the (smoothed) planar force in the robot frame
     k = np.ones(100) / 100
     ang = np.arctan2(np.convolve(fy, k, "same"), np.convolve(fx, k, "same"))[1000:-100]
+    ang = ang - np.median(ang)  # about the operator's habitual (posture) direction
     assert ang.max() > 0.15 and ang.min() < -0.15  # turns left and right of straight ahead
     assert np.mean(fx[1000:]) > 2.0  # while pulling forward
     ws = np.asarray(w)[:, 2]
@@ -97,7 +98,7 @@ def test_force_alone_is_ambiguous_under_balance_corrections():
     p = opm.select_operator(opm.operator_pool(), 6)
     op = opm.init_operator(p, 0, jnp.zeros(3), jnp.array([-0.15, 0.0, GRIP_Z]), jax.random.PRNGKey(0))
     op = op.replace(balance_left=jnp.asarray(0.5), balance_offset=jnp.array([0.0, 0.05, 0.0]),
-                    phase=jnp.asarray(3.0), hesit_left=jnp.asarray(1.0))
+                    phase=jnp.asarray(3.0), hesit_left=jnp.asarray(1.0), posture=jnp.zeros(2))
     grip = jnp.array([-0.15, 0.0, GRIP_Z])
 
     def step(op, k):

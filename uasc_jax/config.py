@@ -119,12 +119,13 @@ class SensorConfig:
     ft_torque_noise_nm: float = 0.02
     imu_vel_noise: float = 0.03  # m/s
     imu_acc_noise: float = 0.15  # m/s^2
-    imu_bias_walk: float = 0.002  # m/s per sqrt(s): random-walk bias of the velocity estimate
+    imu_bias_walk: float = 0.01  # m/s per sqrt(s): random-walk bias of the velocity estimate
+    imu_sway_ms: float = 0.08  # lateral waist sway of walking (m/s amplitude at half the cadence)
 
     def __post_init__(self):
         _require(self.ft_cutoff_hz > 0, "sensors.ft_cutoff_hz", self.ft_cutoff_hz, "> 0")
         for f in ("ft_force_noise_n", "ft_torque_noise_nm", "imu_vel_noise", "imu_acc_noise",
-                  "imu_bias_walk"):
+                  "imu_bias_walk", "imu_sway_ms"):
             v = getattr(self, f)
             _require(v >= 0, f"sensors.{f}", v, ">= 0")
 

@@ -82,6 +82,7 @@ class LocomotionController:
         self.r_ref = jnp.asarray(thigh[:, :2] * jnp.array([0.0, 1.0]), dtype=jnp.float32)
         self.dofs = jnp.asarray(ids.qvel_joints.reshape(4, 3))
         self.partner = jnp.array([3, 2, 1, 0])  # diagonal partner of each leg
+        self.grip_body = env.grip_body
 
     # ---- controller interface --------------------------------------------------------------
 

@@ -7,7 +7,9 @@ Model (one operator, planar world frame, 500 Hz):
   operator advances the route phase at rate r in [0, 1]: r drops when the robot lags behind the
   reference grip point (the person waits for the robot) and is 0 while hesitating.
 * Hand. The hand aims at the reference grip point plus a lead of `lead_s` seconds of route
-  motion (a turn is led sideways by STEER_ARM_M x yaw rate), then adds tremor (band 6-10 Hz), balance corrections (hand excursions that do *not*
+  motion (a turn is led sideways by STEER_ARM_M x yaw rate) plus a habitual posture offset
+  (drawn per episode, mostly sideways: people walk a little off to one side) that wanders
+  slowly (a 1.2 s Ornstein-Uhlenbeck drift, the grip shifting while walking), then adds tremor (band 6-10 Hz), balance corrections (hand excursions that do *not*
   move the body) and, in conflict episodes, pulls against the route. The hand follows its aim
   through a first-order reaction lag `delay_s`.
 * Coupling. The handle wrench is arm stiffness/damping between hand and handle grip, plus
@@ -39,6 +41,7 @@ WAIST_TAU_S = 0.3  # the body follows its walking target with this lag
 ARM_REACH_M = 0.55  # waist stands this far behind the grip
 K_ROT_NM = 3.0  # yaw coupling of the handle torque (N m / rad)
 D_ROT_NMS = 0.3
+DRIFT_TAU_S = 1.2  # time constant of the hand's slow sideways wandering
 STEER_ARM_M = 0.4  # people steer a turn by leading the handle sideways: lateral lead = wz * this
 
 # Velocity limits of the routes, |vx|, |vy|, |wz| (m/s, m/s, rad/s).
@@ -83,6 +86,7 @@ class OperatorParams:
     conflict_s: jax.Array  # conflict duration (s)
     wait_gain: jax.Array  # phase slow-down per metre of robot lag (1/m)
     step_hz: jax.Array  # walking cadence (gait bob in the waist IMU)
+    posture_m: jax.Array  # habitual hand offset from the grip (walking off to one side, arm angle) (m)
 
 
 # The pool. Columns as OperatorParams; operators 8 and 9 are the held-out test operators of the
@@ -90,17 +94,17 @@ class OperatorParams:
 # hesitant/elderly-like (2, 7), tremulous (4, 8), unsteady with frequent balance corrections
 # (6, 9) and conflict-prone (5, 9) guides.
 _POOL = [
-    # v_pref v_lat w_bend T_bend k_arm d_arm lead delay tremor t_hz hes_r hes_s bal_r bal_m dis_r dis_n con_r con_s wait step
-    [0.45, 0.22, 0.55, 5.0, 160, 20, 0.35, 0.12, 0.0015, 7.0, 0.03, 0.8, 0.10, 0.03, 0.05, 10, 0.02, 0.4, 8.0, 1.8],
-    [0.60, 0.28, 0.65, 4.5, 200, 26, 0.30, 0.08, 0.0010, 8.0, 0.02, 0.6, 0.08, 0.02, 0.08, 12, 0.03, 0.3, 7.0, 2.0],
-    [0.35, 0.18, 0.45, 6.0, 130, 18, 0.45, 0.22, 0.0020, 6.5, 0.10, 1.2, 0.15, 0.03, 0.05, 8, 0.02, 0.5, 10.0, 1.6],
-    [0.50, 0.25, 0.50, 5.5, 170, 22, 0.35, 0.10, 0.0012, 7.5, 0.03, 0.7, 0.12, 0.03, 0.10, 10, 0.03, 0.4, 8.0, 1.9],
-    [0.40, 0.20, 0.55, 5.0, 150, 20, 0.40, 0.15, 0.0040, 9.0, 0.05, 0.9, 0.12, 0.03, 0.06, 9, 0.02, 0.4, 9.0, 1.7],
-    [0.55, 0.26, 0.60, 4.8, 190, 24, 0.30, 0.10, 0.0015, 8.5, 0.04, 0.7, 0.10, 0.03, 0.12, 14, 0.08, 0.5, 7.5, 1.9],
-    [0.42, 0.21, 0.50, 5.2, 140, 18, 0.40, 0.18, 0.0020, 7.0, 0.05, 0.9, 0.30, 0.05, 0.15, 12, 0.03, 0.4, 9.0, 1.7],
-    [0.38, 0.19, 0.48, 5.8, 135, 17, 0.45, 0.20, 0.0018, 6.8, 0.09, 1.1, 0.14, 0.03, 0.06, 9, 0.02, 0.5, 9.5, 1.6],
-    [0.48, 0.24, 0.58, 5.0, 165, 21, 0.35, 0.14, 0.0035, 9.5, 0.04, 0.8, 0.12, 0.04, 0.08, 11, 0.03, 0.4, 8.5, 1.8],
-    [0.52, 0.25, 0.62, 4.7, 180, 23, 0.32, 0.12, 0.0020, 8.0, 0.05, 0.8, 0.25, 0.05, 0.12, 14, 0.07, 0.5, 8.0, 1.9],
+    # v_pref v_lat w_bend T_bend k_arm d_arm lead delay tremor t_hz hes_r hes_s bal_r bal_m dis_r dis_n con_r con_s wait step posture
+    [0.45, 0.22, 0.55, 5.0, 160, 20, 0.35, 0.12, 0.0015, 7.0, 0.03, 0.8, 0.10, 0.03, 0.05, 10, 0.02, 0.4, 8.0, 1.8, 0.035],
+    [0.60, 0.28, 0.65, 4.5, 200, 26, 0.30, 0.08, 0.0010, 8.0, 0.02, 0.6, 0.08, 0.02, 0.08, 12, 0.03, 0.3, 7.0, 2.0, 0.03],
+    [0.35, 0.18, 0.45, 6.0, 130, 18, 0.45, 0.22, 0.0020, 6.5, 0.10, 1.2, 0.15, 0.03, 0.05, 8, 0.02, 0.5, 10.0, 1.6, 0.045],
+    [0.50, 0.25, 0.50, 5.5, 170, 22, 0.35, 0.10, 0.0012, 7.5, 0.03, 0.7, 0.12, 0.03, 0.10, 10, 0.03, 0.4, 8.0, 1.9, 0.035],
+    [0.40, 0.20, 0.55, 5.0, 150, 20, 0.40, 0.15, 0.0040, 9.0, 0.05, 0.9, 0.12, 0.03, 0.06, 9, 0.02, 0.4, 9.0, 1.7, 0.04],
+    [0.55, 0.26, 0.60, 4.8, 190, 24, 0.30, 0.10, 0.0015, 8.5, 0.04, 0.7, 0.10, 0.03, 0.12, 14, 0.08, 0.5, 7.5, 1.9, 0.035],
+    [0.42, 0.21, 0.50, 5.2, 140, 18, 0.40, 0.18, 0.0020, 7.0, 0.05, 0.9, 0.30, 0.05, 0.15, 12, 0.03, 0.4, 9.0, 1.7, 0.045],
+    [0.38, 0.19, 0.48, 5.8, 135, 17, 0.45, 0.20, 0.0018, 6.8, 0.09, 1.1, 0.14, 0.03, 0.06, 9, 0.02, 0.5, 9.5, 1.6, 0.04],
+    [0.48, 0.24, 0.58, 5.0, 165, 21, 0.35, 0.14, 0.0035, 9.5, 0.04, 0.8, 0.12, 0.04, 0.08, 11, 0.03, 0.4, 8.5, 1.8, 0.04],
+    [0.52, 0.25, 0.62, 4.7, 180, 23, 0.32, 0.12, 0.0020, 8.0, 0.05, 0.8, 0.25, 0.05, 0.12, 14, 0.07, 0.5, 8.0, 1.9, 0.045],
 ]
 assert len(_POOL) == N_OPERATORS
 
@@ -138,6 +142,8 @@ class OperatorState:
     disturb_force: jax.Array  # [3]
     conflict_left: jax.Array
     tremor_phase: jax.Array  # [2]
+    posture: jax.Array  # [2] habitual hand offset in the route frame (drawn per episode)
+    drift: jax.Array  # [2] slow wandering of the hand about the posture (route frame)
     v_label: jax.Array  # smoothed desired speed label
     w_label: jax.Array  # smoothed desired yaw-rate label
 
@@ -191,6 +197,10 @@ def init_operator(
     psi = base_pose[2]
     back = _rot2(psi) @ jnp.array([-ARM_REACH_M, 0.0])
     z = jnp.zeros(())
+    k_tremor, k_dir, k_mag = jax.random.split(rng, 3)
+    pdir = jax.random.normal(k_dir, (2,)) * jnp.array([0.4, 1.0])
+    posture = params.posture_m * jax.random.uniform(k_mag, (), minval=0.5, maxval=1.0) * pdir / (
+        jnp.linalg.norm(pdir) + 1e-6)
     return OperatorState(
         params=params,
         maneuver=jnp.asarray(maneuver, jnp.int32),
@@ -209,16 +219,21 @@ def init_operator(
         disturb_left=z,
         disturb_force=jnp.zeros(3),
         conflict_left=z,
-        tremor_phase=jax.random.uniform(rng, (2,), maxval=2 * jnp.pi),
+        tremor_phase=jax.random.uniform(k_tremor, (2,), maxval=2 * jnp.pi),
+        posture=posture,
+        drift=jnp.zeros(2),
         v_label=z,
         w_label=z,
     )
 
 
 def _events(op: OperatorState, rng, dt: float):
-    """Starts and counts down the stochastic events (hesitation, balance, disturbance, conflict)."""
+    """Starts and counts down the stochastic events (hesitation, balance, disturbance, conflict)
+    and lets the hand drift slowly (Ornstein-Uhlenbeck, std posture_m, mostly sideways)."""
     p = op.params
-    k = jax.random.split(rng, 6)
+    k = jax.random.split(rng, 7)
+    a = dt / DRIFT_TAU_S
+    drift = (1 - a) * op.drift + jnp.sqrt(2 * a) * p.posture_m * jnp.array([0.4, 1.0]) * jax.random.normal(k[6], (2,))
     u = jax.random.uniform(k[0], (4,))
     start_h = (u[0] < p.hesit_rate * dt) & (op.hesit_left <= 0) & (op.phase > 1.0)
     start_b = (u[1] < p.balance_rate * dt) & (op.balance_left <= 0)
@@ -237,6 +252,7 @@ def _events(op: OperatorState, rng, dt: float):
         disturb_left=jnp.where(start_d, dur_d, jnp.maximum(op.disturb_left - dt, 0.0)),
         disturb_force=jnp.where(start_d, dforce, op.disturb_force),
         conflict_left=jnp.where(start_c, p.conflict_s, jnp.maximum(op.conflict_left - dt, 0.0)),
+        drift=drift,
     )
 
 
@@ -280,7 +296,7 @@ def operator_step(
 
     # hand aim: reference grip + lead (reversed in conflict) + balance excursion + tremor
     steer = _rot2(psi_ref) @ jnp.array([0.0, STEER_ARM_M * v_body[2]])
-    lead = p.lead_s * (v_world_xy + steer) * jnp.where(conflict, -1.5, 1.0)
+    lead = p.lead_s * (v_world_xy + steer) * jnp.where(conflict, -1.5, 1.0) + _rot2(psi_ref) @ (op.posture + op.drift)
     tp = op.tremor_phase + 2 * jnp.pi * p.tremor_hz * dt
     tremor = p.tremor_m * jnp.array([jnp.sin(tp[0]), jnp.sin(tp[1]), 0.5 * jnp.sin(tp[0] + tp[1])])
     aim = jnp.concatenate([ref_grip + lead, jnp.array([grip_home_z])])

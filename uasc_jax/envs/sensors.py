@@ -114,12 +114,16 @@ def sense(
     ft, ft_z = biquad_step(b, a, ss.ft_z, raw)
     ft_dot = (ft - ss.ft) / dt
     # waist IMU: velocity estimate with drifting bias; acceleration by differencing + gait bob
-    v_xy = _yaw_rot_t(robot_yaw) @ waist_vel
+    speed = jnp.linalg.norm(waist_vel)
+    walking = jnp.minimum(speed / 0.3, 1.0)
+    # walking sways the waist sideways once per stride (half the cadence)
+    sway_dir = jnp.array([-waist_vel[1], waist_vel[0]]) / (speed + 1e-6)
+    sway = sc.imu_sway_ms * walking * jnp.sin(jnp.pi * step_hz * t) * sway_dir
+    v_xy = _yaw_rot_t(robot_yaw) @ (waist_vel + sway)
     v_true = jnp.array([v_xy[0], v_xy[1], heading_rate])
     bias = ss.imu_bias + sc.imu_bias_walk * jnp.sqrt(dt) * jax.random.normal(k2, (3,))
     v_h = v_true + bias + sc.imu_vel_noise * jax.random.normal(k3, (3,))
-    speed = jnp.linalg.norm(waist_vel)
-    bob = jnp.minimum(speed / 0.3, 1.0) * 1.5 * jnp.sin(2 * jnp.pi * step_hz * t)
+    bob = walking * 1.5 * jnp.sin(2 * jnp.pi * step_hz * t)
     acc = (v_true - ss.v_true_prev) / dt
     a_h = jnp.array([acc[0], acc[1], bob]) + sc.imu_acc_noise * jax.random.normal(k4, (3,))
     return SensorState(ft_z=ft_z, ft=ft, ft_dot=ft_dot, imu_bias=bias, v_h=v_h, a_h=a_h, v_true_prev=v_true)

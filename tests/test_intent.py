@@ -1,0 +1,196 @@
+"""Intent model, confidence (eqs. 7-16), training, checkpoints and the shipped defaults.
+
+Everything here except `test_generate_small` runs without MJX: the training tests reuse the
+shipped held-out episodes (operator 8 as training data, operator 9 as validation).
+"""
+
+import json
+import math
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from uasc_jax.config import ConfigError
+from uasc_jax.control import confidence as cf
+from uasc_jax.envs.sensors import BRANCHES, OBS_DIM
+from uasc_jax.intent_data import DataConfig, IntentData
+from uasc_jax.models import checkpoint as ck
+from uasc_jax.models.intent import WINDOW, IntentNet, count_params, ensemble_apply, init_ensemble
+from uasc_jax.models.training import TrainConfig, evaluate_model, fit
+
+HELDOUT = os.path.join(ck.DEFAULTS_DIR, "heldout.npz")
+
+
+@pytest.fixture(scope="module")
+def heldout():
+    return IntentData.load(HELDOUT)
+
+
+def test_parameter_shapes_are_the_papers():
+    """Three encoders of two 32-unit layers, a 64-unit GRU over the 96 fused features, heads 1/1/5."""
+    p = init_ensemble(IntentNet(), jax.random.PRNGKey(0), 1)
+    shp = jax.tree_util.tree_map(lambda x: x.shape[1:], p)
+    for enc, branch in (("phi_f", "force"), ("phi_m", "motion"), ("phi_c", "context")):
+        lo, hi = BRANCHES[branch]
+        assert shp[enc]["fc1"]["kernel"] == (hi - lo, 32)
+        assert shp[enc]["fc2"]["kernel"] == (32, 32)
+    gru = shp["GRUCell_0"]
+    for g in ("ir", "iz", "in"):
+        assert gru[g]["kernel"] == (96, 64)
+    for g in ("hr", "hz", "hn"):
+        assert gru[g]["kernel"] == (64, 64)
+    assert shp["head_v"]["kernel"] == (64, 1) and shp["head_w"]["kernel"] == (64, 1)
+    assert shp["head_mu"]["kernel"] == (64, 5)
+    # the ablations drop encoders and shrink only the GRU input
+    pf = init_ensemble(IntentNet(modalities=("force",)), jax.random.PRNGKey(0), 1)
+    assert set(pf) == {"phi_f", "GRUCell_0", "head_v", "head_w", "head_mu"}
+    assert pf["GRUCell_0"]["ir"]["kernel"].shape[1:] == (32, 64)
+    assert count_params(p) == 35_527
+
+
+def test_ensemble_is_one_vmapped_call_equal_to_members():
+    net = IntentNet()
+    p = init_ensemble(net, jax.random.PRNGKey(1), 3)
+    x = jax.random.normal(jax.random.PRNGKey(2), (4, WINDOW, OBS_DIM))
+    v, w, logits = ensemble_apply(net, p, x)
+    assert v.shape == (3, 4) and logits.shape == (3, 4, 5)
+    for i in range(3):
+        vi, wi, li = net.apply({"params": jax.tree_util.tree_map(lambda a: a[i], p)}, x)
+        np.testing.assert_allclose(v[i], vi, atol=1e-5)
+        np.testing.assert_allclose(li[i], li, atol=1e-5)
+    assert not np.allclose(v[0], v[1])  # members differ (independent initialisation)
+    with pytest.raises(ValueError, match="features"):
+        net.apply({"params": jax.tree_util.tree_map(lambda a: a[0], p)}, jnp.zeros((1, WINDOW, 5)))
+
+
+def test_confidence_by_hand():
+    p = cf.confidence_params(lambda_h=0.8, lambda_sigma=10.0)
+    uniform = jnp.full(5, 0.2)
+    onehot = jnp.array([1.0, 0, 0, 0, 0])
+    assert float(cf.maneuver_entropy(uniform)) == pytest.approx(math.log(5), rel=1e-6)  # eq. (14)
+    assert float(cf.maneuver_entropy(onehot)) == 0.0
+    # eq. (15): members predict v = 0.1, 0.3 and w = 0, 0 -> var(v) = 0.01, var(w) = 0 -> 0.005
+    s2 = cf.ensemble_variance(jnp.array([0.1, 0.3]), jnp.array([0.0, 0.0]))
+    assert float(s2) == pytest.approx(0.005, rel=1e-5)
+    # eq. (16)
+    assert float(cf.confidence(p, uniform, jnp.asarray(0.0))) == pytest.approx(0.2, rel=1e-5)
+    assert float(cf.confidence(p, onehot, s2)) == pytest.approx(1 - 10 * 0.005, rel=1e-5)
+    assert float(cf.confidence(p, uniform, jnp.asarray(1.0))) == 0.0  # clipped
+    mu2 = jnp.array([0.5, 0.5, 0, 0, 0])
+    assert float(cf.confidence(p, mu2, jnp.asarray(0.0))) == pytest.approx(1 - 0.8 * math.log(2) / math.log(5), rel=1e-5)
+
+
+def test_shipped_defaults_reproduce_their_recorded_heldout_metrics(heldout):
+    for variant in ("full", "force_motion", "force_only"):
+        model = ck.load_default(variant)
+        m = evaluate_model(model, heldout, "test")
+        rec = model.info["test_metrics"]
+        assert m["n_samples"] == rec["n_samples"]
+        for k in ("acc_mu", "e_v", "e_omega", "gamma_ambiguous_mean", "gamma_steady_mean"):
+            assert m[k] == pytest.approx(rec[k], abs=1e-3), (variant, k)
+
+
+def test_shipped_defaults_meet_the_targets(heldout):
+    full = ck.load_default("full").info["test_metrics"]
+    fm = ck.load_default("force_motion").info["test_metrics"]
+    fo = ck.load_default("force_only").info["test_metrics"]
+    assert full["acc_mu"] >= 95.6 and full["e_v"] <= 0.066 and full["e_omega"] <= 0.081
+    assert fo["acc_mu"] <= full["acc_mu"] - 8.0  # force alone is not enough
+    assert fo["acc_mu"] <= fm["acc_mu"] <= full["acc_mu"]
+    assert full["gamma_ambiguous_mean"] <= 0.8 * full["gamma_steady_mean"]
+    assert full["acc_confident_half"] > full["acc_unconfident_half"]
+    held = set(ck.load_default("full").info["data_config"].items())
+    assert ("seed", 0) in held
+    assert set(np.unique(heldout.operator)) == {8, 9}
+
+
+def test_predict_rejects_bad_windows():
+    model = ck.load_default("full")
+    with pytest.raises(ValueError, match="shape"):
+        model.predict(jnp.zeros((2, 8, OBS_DIM)))
+    x = jnp.zeros((2, WINDOW, OBS_DIM)).at[0, 3, 1].set(jnp.nan)
+    with pytest.raises(ValueError, match="NaN"):
+        model.predict(x)
+    v, w, mu, g = model.predict(jnp.zeros((2, WINDOW, OBS_DIM)))
+    assert mu.shape == (2, 5) and np.allclose(mu.sum(-1), 1, atol=1e-5) and ((g >= 0) & (g <= 1)).all()
+
+
+def test_checkpoint_errors_name_the_problem(tmp_path):
+    with pytest.raises(ck.CheckpointError, match="model.json"):
+        ck.load_model(str(tmp_path / "nope"))
+    d = tmp_path / "m"
+    shutil.copytree(ck.default_model_dir("force_only"), d)
+    (d / "model.json").write_text("{not json")
+    with pytest.raises(ck.CheckpointError, match="malformed"):
+        ck.load_model(str(d))
+    shutil.rmtree(d)
+    shutil.copytree(ck.default_model_dir("force_only"), d)
+    shutil.rmtree(d / "params")
+    with pytest.raises(ck.CheckpointError, match="parameters"):
+        ck.load_model(str(d))
+    with pytest.raises(ConfigError, match="variant"):
+        ck.default_model_dir("telepathy")
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="corrupt"):
+        IntentData.load(str(bad))
+    with pytest.raises(ConfigError, match="reps"):
+        DataConfig(reps=0)
+    with pytest.raises(ConfigError, match="variant"):
+        TrainConfig(variant="telepathy")
+
+
+def _as_train_val(heldout: IntentData) -> IntentData:
+    d = heldout.subset(np.arange(len(heldout.split)))
+    d.split = np.where(d.operator == 8, 0, 1).astype(d.split.dtype)
+    return d
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_training_learns_is_deterministic_and_resumes(heldout, tmp_path):
+    data = _as_train_val(heldout)
+    cfg = TrainConfig(members=2, epochs=3, batch=128, seed=3)
+    ref = fit(data, cfg, stride=4)
+    assert ref.history[-1]["train_ce"] < ref.history[0]["train_ce"]
+    assert ref.history[-1]["val_acc_mu"] > 60.0  # five classes: chance is 20 %
+
+    def stop_after_two(ep, n, rec):
+        if ep == 2:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        fit(data, cfg, stride=4, ckpt_dir=str(tmp_path / "ckpt"), progress=stop_after_two)
+    resumed = fit(data, cfg, stride=4, ckpt_dir=str(tmp_path / "ckpt"))
+    assert [r["epoch"] for r in resumed.history] == [0, 1, 2]
+    for a, b in zip(jax.tree_util.tree_leaves(ref.params), jax.tree_util.tree_leaves(resumed.params)):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    # save / load round trip gives the same predictions
+    model = ck.IntentModel(variant="full", params=ref.params, norm=ref.norm, info={"note": "test"})
+    ck.save_model(str(tmp_path / "model"), model)
+    back = ck.load_model(str(tmp_path / "model"))
+    x = jnp.asarray(heldout.obs[0, 100:116])[None]
+    for a, b in zip(model.predict(x), back.predict(x)):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    assert json.loads((tmp_path / "model" / "model.json").read_text())["note"] == "test"
+
+
+def test_generate_small():
+    """Closed-loop data generation: shapes, labels, the operator split."""
+    from uasc_jax.intent_data import episode_table, generate
+
+    cfg = DataConfig(episode_s=1.2, batch_envs=3)
+    table = episode_table(cfg)
+    rows = np.array([0, 7, len(table) - 1])  # operator 0 forward asphalt, ..., operator 9
+    data = generate(cfg, episodes=rows)
+    assert data.obs.shape == (3, 60, OBS_DIM)
+    assert np.isfinite(data.obs).all() and data.valid.all()
+    assert list(data.operator) == [0, 0, 9] and data.split[-1] == 2
+    assert data.ambiguous[:, :40].all()  # the 1 s onset ramp is a transition
+    assert (np.abs(data.obs[:, -1, :3]).max(-1) > 0.5).all()  # the operator pushes/pulls the handle

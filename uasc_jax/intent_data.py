@@ -1,0 +1,169 @@
+"""Intent-training data: batched closed-loop rollouts of the synthetic operators (paper Sec. III).
+
+Every episode is one (operator, maneuver, terrain) combination: the operator walks the maneuver's
+route holding the handle, the robot walks under the locomotion layer driven by `GuidedWalker`
+(route command mixed with force following, so it lags, leads and disagrees). The 50 Hz records
+give o_k (eq. 5) and the labels; training windows of W = 16 steps are cut on the fly.
+
+The split is by operator: `TRAIN_OPERATORS` (0-7) for training and validation (validation takes
+whole episodes), `TEST_OPERATORS` (8, 9) are never seen in training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from uasc_jax.config import MANEUVERS, TERRAINS, ConfigError, check_names, env_config
+from uasc_jax.control.guidance import GuidedWalker
+from uasc_jax.control.locomotion import loco_params
+from uasc_jax.envs.guidance_env import GuidanceEnv
+from uasc_jax.rollout import rollout
+
+WINDOW = 16  # GRU observation window (paper Sec. III: 16 steps at 50 Hz)
+TRAIN_OPERATORS = tuple(range(8))
+TEST_OPERATORS = (8, 9)
+SPLITS = ("train", "val", "test")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    episode_s: float = 8.0
+    reps: int = 1  # episodes per (operator, maneuver, terrain)
+    batch_envs: int = 60  # environments per compiled batch
+    stride: int = 2  # window stride (50 Hz steps) for training samples
+    val_every: int = 6  # every val_every-th training-operator episode goes to validation
+    terrains: tuple = TERRAINS
+    seed: int = 0
+
+    def __post_init__(self):
+        object.__setattr__(self, "terrains", check_names("data.terrains", self.terrains, TERRAINS))
+        for f, lo in (("reps", 1), ("batch_envs", 1), ("stride", 1), ("val_every", 2)):
+            v = getattr(self, f)
+            if not (isinstance(v, int) and v >= lo):
+                raise ConfigError(f"data.{f}={v!r} is not allowed: expected an integer >= {lo}")
+        if not self.episode_s * 50 > WINDOW + 10:
+            raise ConfigError(f"data.episode_s={self.episode_s!r} is not allowed: expected > 0.52 s")
+
+
+@dataclasses.dataclass
+class IntentData:
+    """Episodes of 50 Hz samples. obs [E, T, OBS_DIM]; per-step labels [E, T]; per-episode ids [E]."""
+
+    obs: np.ndarray
+    v_d: np.ndarray
+    w_d: np.ndarray
+    ambiguous: np.ndarray
+    valid: np.ndarray  # robot up, no divergence
+    maneuver: np.ndarray
+    operator: np.ndarray
+    terrain: np.ndarray
+    split: np.ndarray  # 0 train, 1 val, 2 test
+
+    def save(self, path: str) -> None:
+        tmp = path + ".tmp.npz"
+        np.savez_compressed(tmp, **dataclasses.asdict(self))
+        os.replace(tmp, path)
+
+    @staticmethod
+    def load(path: str) -> IntentData:
+        try:
+            with np.load(path) as z:
+                return IntentData(**{f.name: z[f.name] for f in dataclasses.fields(IntentData)})
+        except (OSError, KeyError, ValueError) as e:
+            raise ValueError(f"intent data file {path!r} is missing or corrupt: {e}") from None
+
+    def subset(self, episodes: np.ndarray) -> IntentData:
+        """The episodes selected by a boolean mask or index array [E]."""
+        return IntentData(**{f.name: getattr(self, f.name)[episodes] for f in dataclasses.fields(IntentData)})
+
+    def heldout(self) -> IntentData:
+        """Only the test-split episodes (the held-out operators)."""
+        return self.subset(self.split == SPLITS.index("test"))
+
+    def windows(self, split: str, stride: int = 1) -> np.ndarray:
+        """[N, 2] (episode, last step) index pairs of the valid windows of a split."""
+        (split,) = check_names("split", split, SPLITS)
+        eps = np.nonzero(self.split == SPLITS.index(split))[0]
+        T = self.obs.shape[1]
+        ts = np.arange(WINDOW - 1, T, stride)
+        e, t = np.meshgrid(eps, ts, indexing="ij")
+        e, t = e.ravel(), t.ravel()
+        # the whole window must come from a standing robot
+        ok = self.valid[e, t] & self.valid[e, t - WINDOW + 1]
+        return np.stack([e[ok], t[ok]], -1).astype(np.int32)
+
+
+def episode_table(cfg: DataConfig) -> np.ndarray:
+    """[E, 4] (operator, maneuver, terrain index, split) of every episode."""
+    rows = []
+    for rep, op, man, ter in itertools.product(range(cfg.reps), range(10), range(len(MANEUVERS)),
+                                               range(len(cfg.terrains))):
+        if op in TEST_OPERATORS:
+            split = 2
+        else:
+            split = 1 if (op + man + ter + rep) % cfg.val_every == 0 else 0
+        rows.append((op, man, ter, split))
+    return np.asarray(rows, dtype=np.int32)
+
+
+def generate(cfg: DataConfig, progress=None, episodes=None) -> IntentData:
+    """Runs every episode of `episode_table(cfg)` (or the rows `episodes` of it) in batches of
+    cfg.batch_envs (one compilation)."""
+    table = episode_table(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), len(table))
+    if episodes is not None:
+        table, keys = table[np.asarray(episodes)], keys[np.asarray(episodes)]
+    ecfg = env_config(episode_s=cfg.episode_s)
+    env = GuidanceEnv(ecfg)
+    ctrl = GuidedWalker(env)
+    _, axes, _ = env.batch_model(["asphalt"], seed=0)
+    params = loco_params()
+
+    def one(m, rng, man, op):
+        es = env.reset(m, rng, man, op)
+        _, _, (rec, _) = rollout(env, ctrl, params, m, es, ecfg.n_map_ticks)
+        return {"obs": rec.obs, "v_d": rec.label.v_d, "w_d": rec.label.w_d,
+                "ambiguous": rec.label.ambiguous, "valid": ~(rec.fallen | rec.diverged)}
+
+    fn = jax.jit(jax.vmap(one, in_axes=(axes, 0, 0, 0)))
+    B = cfg.batch_envs
+    outs = []
+    n_batches = -(-len(table) // B)
+    for b in range(n_batches):
+        idx = np.arange(b * B, (b + 1) * B) % len(table)  # the last batch wraps (same compile)
+        rows = table[idx]
+        names = [cfg.terrains[t] for t in rows[:, 2]]
+        m_b, _, _ = env.batch_model(names, seed=cfg.seed * 1000 + b)
+        out = fn(m_b, keys[idx], jnp.asarray(rows[:, 1]), jnp.asarray(rows[:, 0]))
+        out = jax.tree_util.tree_map(np.asarray, out)
+        n_real = min(B, len(table) - b * B)
+        outs.append({k: v[:n_real] for k, v in out.items()})
+        if progress is not None:
+            progress(b + 1, n_batches)
+    cat = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    if not np.all(np.isfinite(cat["obs"][cat["valid"]])):
+        raise FloatingPointError("intent data: non-finite observations on valid samples")
+    return IntentData(obs=cat["obs"].astype(np.float32), v_d=cat["v_d"].astype(np.float32),
+                      w_d=cat["w_d"].astype(np.float32), ambiguous=cat["ambiguous"],
+                      valid=cat["valid"], maneuver=table[:, 1], operator=table[:, 0],
+                      terrain=table[:, 2], split=table[:, 3])
+
+
+def summary(data: IntentData) -> dict:
+    out = {}
+    for i, s in enumerate(SPLITS):
+        sel = data.split == i
+        out[s] = {"episodes": int(sel.sum()), "fallen_episodes": int((~data.valid[sel, -1]).sum()),
+                  "operators": sorted({int(o) for o in data.operator[sel]})}
+    return out
+
+
+def describe(data: IntentData) -> str:
+    return json.dumps(summary(data))
