@@ -61,7 +61,8 @@ def test_ensemble_is_one_vmapped_call_equal_to_members():
     for i in range(3):
         vi, wi, li = net.apply({"params": jax.tree_util.tree_map(lambda a: a[i], p)}, x)
         np.testing.assert_allclose(v[i], vi, atol=1e-5)
-        np.testing.assert_allclose(li[i], li, atol=1e-5)
+        np.testing.assert_allclose(w[i], wi, atol=1e-5)
+        np.testing.assert_allclose(logits[i], li, atol=1e-5)
     assert not np.allclose(v[0], v[1])  # members differ (independent initialisation)
     with pytest.raises(ValueError, match="features"):
         net.apply({"params": jax.tree_util.tree_map(lambda a: a[0], p)}, jnp.zeros((1, WINDOW, 5)))
@@ -103,8 +104,8 @@ def test_shipped_defaults_meet_the_targets(heldout):
     assert fo["acc_mu"] <= fm["acc_mu"] <= full["acc_mu"]
     assert full["gamma_ambiguous_mean"] <= 0.8 * full["gamma_steady_mean"]
     assert full["acc_confident_half"] > full["acc_unconfident_half"]
-    held = set(ck.load_default("full").info["data_config"].items())
-    assert ("seed", 0) in held
+    info = ck.load_default("full").info
+    assert info["data_config"]["seed"] == 0 and info["timing_s"]["total"] <= 15 * 60
     assert set(np.unique(heldout.operator)) == {8, 9}
 
 

@@ -18,6 +18,7 @@ class GaitParams:
     zeta0: jnp.ndarray  # nominal duty factor
     k_zeta_eta: jnp.ndarray  # duty-factor gain on risk
     k_zeta_f: jnp.ndarray  # duty-factor gain on normalised interaction load
+    k_zeta_lat: jnp.ndarray  # extra duty-factor gain on the normalised sideways load (bracing)
     zeta_min: jnp.ndarray
     zeta_max: jnp.ndarray
     f_max_n: jnp.ndarray  # interaction-force normaliser (N)
@@ -27,7 +28,8 @@ def gait_params() -> GaitParams:
     a = jnp.asarray
     return GaitParams(
         f0_hz=a(2.4), k_fu=a(0.5), k_feta=a(0.6), f_min_hz=a(1.6), f_max_hz=a(3.0),
-        zeta0=a(0.62), k_zeta_eta=a(0.2), k_zeta_f=a(0.1), zeta_min=a(0.5), zeta_max=a(0.75),
+        zeta0=a(0.62), k_zeta_eta=a(0.2), k_zeta_f=a(0.1), k_zeta_lat=a(0.0), zeta_min=a(0.5),
+        zeta_max=a(0.75),
         f_max_n=a(38.0),
     )
 
@@ -37,10 +39,12 @@ def gait_frequency(p: GaitParams, u_norm, eta):  # eq. (30)
     return jnp.clip(p.f0_hz + p.k_fu * u_norm - p.k_feta * eta, p.f_min_hz, p.f_max_hz)
 
 
-def duty_factor(p: GaitParams, eta, f_int_norm):  # eq. (31)
-    """zeta = Gamma_zeta(eta, ||f_int||): longer stance under risk or interaction load."""
-    return jnp.clip(p.zeta0 + p.k_zeta_eta * eta + p.k_zeta_f * f_int_norm / p.f_max_n,
-                    p.zeta_min, p.zeta_max)
+def duty_factor(p: GaitParams, eta, f_int_norm, f_lat=0.0):  # eq. (31)
+    """zeta = Gamma_zeta(eta, ||f_int||): longer stance under risk or interaction load; a sideways
+    load |f_lat| (base frame) adds k_zeta_lat: a diagonal trot pair cannot resist the roll moment
+    of a sideways pull on the handle, four feet can."""
+    load = p.k_zeta_f * f_int_norm / p.f_max_n + p.k_zeta_lat * jnp.abs(f_lat) / p.f_max_n
+    return jnp.clip(p.zeta0 + p.k_zeta_eta * eta + load, p.zeta_min, p.zeta_max)
 
 
 def swing_duration(f_g, zeta):  # eq. (32)

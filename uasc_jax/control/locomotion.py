@@ -117,7 +117,7 @@ class LocomotionController:
         u = self.effective_command(cs)
         f_w = robot.base_rot(d) @ es.sens.ft[:3]
         fg = gait.gait_frequency(params.gait, jnp.linalg.norm(u), cs.eta)
-        zeta = gait.duty_factor(params.gait, cs.eta, jnp.linalg.norm(f_w))
+        zeta = gait.duty_factor(params.gait, cs.eta, jnp.linalg.norm(f_w), es.sens.ft[1])
         t_stance = zeta / fg
         _, s_sw = gait.contact_schedule(cs.phase, zeta)
         t_step = (1.0 - s_sw) * gait.swing_duration(fg, zeta) + 0.5 * t_stance
@@ -197,8 +197,9 @@ class LocomotionController:
         ground = jnp.sum(chi_f * (feet[:, 2] - self.ids.foot_radius)) / n_st
         z_err = ground + p.height_m - robot.base_pos(d)[2]
         W = wbc.desired_wrench(p, self.mass, R, omega, v_w, z_err, v_des_w, u[2])
-        W = W - p.k_ff_int * jnp.concatenate([f_w, jnp.zeros(3)])
         com = d.subtree_com[self.ids.base_body]
+        grip = robot.point_world(d, self.grip_body)
+        W = wbc.interaction_feedforward(W, f_w, R @ es.sens.ft[3:], grip - com, p.k_ff_int)
         mu = terrain.ground_friction(m, self.tg)
         f_c, resid = wbc.distribute_forces(W, feet - com, chi, mu * 0.9, p)
         infeasible = resid > INFEASIBLE_FRACTION * self.mass * wbc.GRAVITY
