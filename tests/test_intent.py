@@ -195,3 +195,33 @@ def test_generate_small():
     assert list(data.operator) == [0, 0, 9] and data.split[-1] == 2
     assert data.ambiguous[:, :40].all()  # the 1 s onset ramp is a transition
     assert (np.abs(data.obs[:, -1, :3]).max(-1) > 0.5).all()  # the operator pushes/pulls the handle
+
+
+def test_train_and_eval_commands(heldout, tmp_path):
+    """train.train_intent on a small data file (no simulation), then eval.intent on its model."""
+    from eval import intent as eval_intent
+    from train import train_intent
+
+    d = heldout.subset(np.arange(len(heldout.split)))
+    op9 = np.nonzero(d.operator == 9)[0]
+    d.split = np.zeros_like(d.split)
+    d.split[op9[::2]] = 1
+    d.split[op9[1::2]] = 2
+    d.save(str(tmp_path / "small.npz"))
+    out = tmp_path / "run"
+    argv = ["--out", str(out), "--data", str(tmp_path / "small.npz"), "--epochs", "1", "--members", "2",
+            "--modalities", "force_motion"]
+    assert train_intent.main(argv) == 0
+    assert (out / "model" / "model.json").is_file() and (out / "curves.png").is_file()
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(out / "tb"))
+    rec = json.loads((out / "intent.json").read_text())
+    assert set(rec) >= {"acc_mu", "e_v", "e_omega", "confusion", "gamma_ambiguous_mean", "gamma_steady_mean",
+                        "acc_confident_half", "acc_unconfident_half", "n_samples"}
+    assert np.asarray(rec["confusion"]).shape == (5, 5)
+    assert eval_intent.main(["--checkpoint", str(out / "model"), "--out", str(tmp_path / "ev"),
+                             "--data", str(tmp_path / "small.npz")]) == 0
+    back = json.loads((tmp_path / "ev" / "intent.json").read_text())
+    assert back["acc_mu"] == pytest.approx(rec["acc_mu"], abs=1e-6)
+    # rerunning the finished command resumes from its checkpoint and trains nothing more
+    assert train_intent.main(argv) == 0
+    assert len(open(out / "history.jsonl").read().splitlines()) == 1
