@@ -59,6 +59,7 @@ class LocoState:
     d_stab: jax.Array  # latest margin (m)
     max_tau: jax.Array  # largest |tau| / limit so far
     wbc_residual: jax.Array  # force residual (N) of the last contact-force distribution
+    v_int: jax.Array  # [3] integral of the (vx, vy, wz) tracking error, heading frame (PI tracking)
 
 
 class LocomotionController:
@@ -95,7 +96,7 @@ class LocomotionController:
             apex=params.foothold.clearance_m, chi_prev=jnp.ones(4, bool), fallback_left=z,
             n_infeasible=jnp.zeros((), jnp.int32), slip_acc=jnp.zeros(4),
             support_phases=jnp.zeros(4, jnp.int32), slip_phases=jnp.zeros(4, jnp.int32),
-            d_stab=z, max_tau=z, wbc_residual=z,
+            d_stab=z, max_tau=z, wbc_residual=z, v_int=jnp.zeros(3),
         )
 
     def command(self, cs: LocoState, u) -> LocoState:
@@ -192,11 +193,19 @@ class LocomotionController:
         fdot_w = R @ es.sens.ft_dot[:3]
         dv = wbc.admittance(f_w[:2], fdot_w[:2], cs.gamma, cs.eta, params.k_a, params.d_a)  # eq. (40)
         v_des_w = jnp.array([c * u[0] - sn * u[1] + dv[0], sn * u[0] + c * u[1] + dv[1], 0.0])
+        # PI tracking: the integral of the heading-frame error removes the steady under-tracking
+        # (leg drag, touchdown losses) that a pure velocity PD leaves
+        e_w = v_des_w[:2] - v_w[:2]
+        e_h = jnp.array([c * e_w[0] + sn * e_w[1], -sn * e_w[0] + c * e_w[1], u[2] - omega[2]])
+        v_int = jnp.clip(cs.v_int + self.dt * e_h, -p.i_max, p.i_max)
+        b = p.ki_v * v_int
+        v_des_w = v_des_w + jnp.array([c * b[0] - sn * b[1], sn * b[0] + c * b[1], 0.0])
+        wz_des = u[2] + p.ki_w * v_int[2]
         chi_f = chi.astype(jnp.float32)
         n_st = jnp.maximum(jnp.sum(chi_f), 1.0)
         ground = jnp.sum(chi_f * (feet[:, 2] - self.ids.foot_radius)) / n_st
         z_err = ground + p.height_m - robot.base_pos(d)[2]
-        W = wbc.desired_wrench(p, self.mass, R, omega, v_w, z_err, v_des_w, u[2])
+        W = wbc.desired_wrench(p, self.mass, R, omega, v_w, z_err, v_des_w, wz_des)
         com = d.subtree_com[self.ids.base_body]
         grip = robot.point_world(d, self.grip_body)
         W = wbc.interaction_feedforward(W, f_w, R @ es.sens.ft[3:], grip - com, p.k_ff_int)
@@ -226,6 +235,7 @@ class LocomotionController:
             slip_phases=cs.slip_phases + slipped.astype(jnp.int32),
             max_tau=jnp.maximum(cs.max_tau, ratio),
             wbc_residual=resid,
+            v_int=v_int,
         )
         return tau, cs
 

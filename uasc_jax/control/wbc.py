@@ -32,14 +32,18 @@ class WbcParams:
     kd_swing: jnp.ndarray  # N s/m
     height_m: jnp.ndarray  # base height above the terrain
     k_ff_int: jnp.ndarray  # feed-forward of the measured interaction force into the wrench
+    ki_v: jnp.ndarray  # 1/s, integral gain of planar velocity tracking
+    ki_w: jnp.ndarray  # 1/s, integral gain of yaw-rate tracking
+    i_max: jnp.ndarray  # [3] anti-windup bound of the error integral (m, m, rad)
 
 
 def wbc_params() -> WbcParams:
     a = jnp.asarray
     return WbcParams(
-        kp_z=a(60.0), kd_z=a(12.0), kv_xy=a(15.0), kp_rot=a(150.0), kd_rot=a(15.0), kv_yaw=a(25.0),
+        kp_z=a(60.0), kd_z=a(12.0), kv_xy=a(15.0), kp_rot=a(250.0), kd_rot=a(15.0), kv_yaw=a(80.0),
         inertia=a([0.07, 0.16, 0.18]), reg=a(1e-3), fz_min=a(5.0), fz_max=a(180.0),
-        kp_swing=a(500.0), kd_swing=a(12.0), height_m=a(0.28), k_ff_int=a(1.0),
+        kp_swing=a(800.0), kd_swing=a(12.0), height_m=a(0.30), k_ff_int=a(1.0),
+        ki_v=a(0.8), ki_w=a(1.5), i_max=a([0.15, 0.15, 0.2]),
     )
 
 
