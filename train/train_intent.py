@@ -46,7 +46,6 @@ def main(argv=None) -> int:
     from uasc_jax.cache import enable_compilation_cache
 
     enable_compilation_cache()
-    import numpy as np
     from tqdm import tqdm
 
     from uasc_jax.intent_data import DataConfig, IntentData, generate, summary
@@ -137,7 +136,6 @@ def main(argv=None) -> int:
                                               "gamma_steady_mean", "n_samples")}))
     print(f"best epoch {res.best_epoch}; data {data_s:.0f} s, training {train_s:.0f} s, "
           f"total {time.time() - t0:.0f} s; model in {model_dir}", file=sys.stderr)
-    _ = np
     return 0
 
 
