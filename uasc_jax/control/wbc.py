@@ -73,16 +73,6 @@ def interaction_feedforward(W, f_int_w, tau_int_w, r_grip, k_ff):
     return W - k_ff * jnp.concatenate([f_int_w, jnp.cross(r_grip, f_int_w) + tau_int_w])
 
 
-def limit_planar_force(W, mu, margin: float = 0.8):
-    """Scales the horizontal force request to what the friction cone can give (margin * mu * fz),
-    keeping its direction: the least-squares distribution then stays feasible instead of
-    saturating every foot in the cone projection."""
-    ft = W[:2]
-    cap = margin * mu * jnp.maximum(W[2], 0.0)
-    n = jnp.linalg.norm(ft)
-    return W.at[:2].set(ft * jnp.minimum(1.0, cap / (n + 1e-9)))
-
-
 def distribute_forces(W, r_feet, stance, mu, p: WbcParams):  # eqs. (38)-(39), QP-free
     """Contact forces [4, 3] reproducing wrench W [6] over stance feet, friction-cone projected.
 

@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import orbax.checkpoint as ocp
 from flax import struct
 
 from uasc_jax.config import ConfigError
@@ -262,9 +264,7 @@ def fit(data: IntentData, cfg: TrainConfig, stride: int = 2, ckpt_dir: str | Non
     treedef_p = jax.tree_util.tree_structure(params)
     mngr = None
     if ckpt_dir is not None:
-        import orbax.checkpoint as ocp
-
-        mngr = ocp.CheckpointManager(_abspath(ckpt_dir), options=ocp.CheckpointManagerOptions(max_to_keep=2))
+        mngr = ocp.CheckpointManager(os.path.abspath(ckpt_dir), options=ocp.CheckpointManagerOptions(max_to_keep=2))
         if mngr.latest_step() is not None:
             target = _ckpt_state(params, opt_state, best, 0.0, 0, [], cfg.epochs)
             try:
@@ -296,8 +296,6 @@ def fit(data: IntentData, cfg: TrainConfig, stride: int = 2, ckpt_dir: str | Non
         if log is not None:
             log(ep, rec)
         if mngr is not None:
-            import orbax.checkpoint as ocp
-
             mngr.save(ep + 1, args=ocp.args.StandardSave(
                 _ckpt_state(params, opt_state, best, best_score, ep + 1, history, cfg.epochs, best_epoch)))
         if progress is not None:
@@ -319,8 +317,3 @@ def _ckpt_state(params, opt_state, best, best_score, epoch, history, n_epochs, b
             "best_score": np.asarray(best_score, np.float64), "epoch": np.asarray(epoch, np.int64),
             "best_epoch": np.asarray(best_epoch, np.int64), "history": hist}
 
-
-def _abspath(p):
-    import os
-
-    return os.path.abspath(p)
