@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from uasc_jax.cache import enable_compilation_cache
+
 
 def _time(fn, *args, repeats: int = 2):
     out = fn(*args)
@@ -32,7 +34,8 @@ def _tree_bytes(tree) -> int:
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "dtype")))
 
 
-def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = 4) -> dict:
+def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = 4, ls_iterations: int = 8,
+          max_contacts: int = -1, bare_only: bool = False) -> dict:
     from mujoco import mjx
 
     from uasc_jax.config import TerrainConfig, env_config
@@ -41,12 +44,15 @@ def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = 4) -> 
     from uasc_jax.rollout import rollout
 
     cfg = env_config(episode_s=seconds, with_obstacles=False,
-                     terrain=TerrainConfig(solver_iterations=solver_iterations))
+                     terrain=TerrainConfig(solver_iterations=solver_iterations, ls_iterations=ls_iterations,
+                                           max_contact_points=max_contacts))
     env = GuidanceEnv(cfg)
     ctrl = LocomotionController(env)
     n_phys = cfg.n_map_ticks * cfg.rates.control_per_map * cfg.rates.sensor_per_control * cfg.rates.physics_per_sensor
     res = {"device": str(jax.devices()[0].device_kind), "bare": {}, "closed_loop": {}, "ratio": {},
-           "physics_steps_per_env": n_phys, "solver_iterations": solver_iterations}
+           "physics_steps_per_env": n_phys, "solver_iterations": solver_iterations,
+           "ls_iterations": ls_iterations, "max_contact_points": max_contacts,
+           "contacts": int(mjx.make_data(env.mx)._impl.ncon)}
     params = loco_params()
     for B in sizes:
         m_b, axes, _ = env.batch_model(["rough"] * B, seed=0)
@@ -70,12 +76,13 @@ def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = 4) -> 
 
         loop = jax.jit(jax.vmap(loop_one, in_axes=(axes, 0)))
         tb = _time(bare, m_b, d0, tau)
-        tl = _time(loop, m_b, es0)
         res["bare"][str(B)] = B * n_phys / tb
-        res["closed_loop"][str(B)] = B * n_phys / tl
-        res["ratio"][str(B)] = tb / tl
-        print(f"  B={B}: bare {B * n_phys / tb:,.0f} steps/s, closed loop {B * n_phys / tl:,.0f} steps/s",
-              file=sys.stderr)
+        if not bare_only:
+            tl = _time(loop, m_b, es0)
+            res["closed_loop"][str(B)] = B * n_phys / tl
+            res["ratio"][str(B)] = tb / tl
+        print(f"  B={B}: bare {B * n_phys / tb:,.0f} steps/s"
+              + ("" if bare_only else f", closed loop {B * n_phys / tl:,.0f} steps/s"), file=sys.stderr)
         Bmax = B
         state_bytes = _tree_bytes(es0) + sum(_tree_bytes(getattr(m_b, f)) for f in ("hfield_data", "geom_friction", "geom_pos"))
     stats = jax.devices()[0].memory_stats() or {}
@@ -119,24 +126,33 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=1.0, help="simulated seconds per timing")
     ap.add_argument("--solver-iterations", type=int, default=4,
                     help="Newton iterations of the scene (default 4; 1 is what gradients need)")
+    ap.add_argument("--ls-iterations", type=int, default=8, help="line-search iterations (default 8)")
+    ap.add_argument("--max-contacts", type=int, default=-1,
+                    help="MJX max_contact_points of the scene (default -1: every contact the colliders emit)")
+    ap.add_argument("--bare-only", action="store_true", help="time bare physics only (attribution runs)")
     args = ap.parse_args(argv)
-    jax.config.update("jax_compilation_cache_dir", os.environ.get("UASC_JAX_CACHE", ".jax_cache"))
+    enable_compilation_cache()
     sizes = [4, 8] if args.quick else [int(s) for s in args.sizes.split(",")]
     seconds = 0.1 if args.quick else args.seconds
     if any(s <= 0 for s in sizes):
         ap.error(f"--sizes must be positive integers, got {args.sizes!r}")
     if args.solver_iterations < 1:
         ap.error(f"--solver-iterations must be >= 1, got {args.solver_iterations}")
-    res = bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, solver_iterations=args.solver_iterations)
+    if args.ls_iterations < 1 or args.max_contacts == 0 or args.max_contacts < -1:
+        ap.error("--ls-iterations must be >= 1 and --max-contacts -1 or >= 1")
+    res = bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, solver_iterations=args.solver_iterations,
+                ls_iterations=args.ls_iterations, max_contacts=args.max_contacts, bare_only=args.bare_only)
     res["date"] = datetime.date.today().isoformat()
     res["command"] = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "benchmark.json").write_text(json.dumps(res, indent=2))
-    print(f"device: {res['device']}")
+    print(f"device: {res['device']}; scene contacts {res['contacts']}, solver iterations "
+          f"{res['solver_iterations']}, line search {res['ls_iterations']}")
     print(f"{'envs':>7s} {'bare steps/s':>14s} {'closed-loop steps/s':>20s} {'ratio':>6s}")
     for k in res["bare"]:
-        print(f"{k:>7s} {res['bare'][k]:14,.0f} {res['closed_loop'][k]:20,.0f} {res['ratio'][k]:6.2f}")
+        cl, ra = res["closed_loop"].get(k, float("nan")), res["ratio"].get(k, float("nan"))
+        print(f"{k:>7s} {res['bare'][k]:14,.0f} {cl:20,.0f} {ra:6.2f}")
     print(f"MuJoCo C ({res['cpu_threads']} threads): {res['cpu_mujoco_steps_per_s']:,.0f} steps/s; "
           f"memory/env {res['mem_per_env_bytes']:,} bytes ({res['mem_per_env_source']})")
     print(f"wrote {out / 'benchmark.json'}")

@@ -7,6 +7,7 @@ import pytest
 
 from uasc_jax.control import foothold as fh
 from uasc_jax.control import gait, wbc
+from uasc_jax.control.geometry import CCW, polygon_margin
 from uasc_jax.envs.terrain import TerrainMap
 
 
@@ -49,14 +50,32 @@ def test_footholds_avoid_a_marked_unsafe_cell(smooth):
     p_bias = jnp.array([0.43, 0.01])  # near, not exactly at, the unsafe cell centre
     cands = p_bias + jnp.asarray(fh.CANDIDATE_OFFSETS)
     unsafe = fh.map_sample(tmap, 1.0 - tmap.rho, cands, 0.0, jnp.zeros(2), 0.1, 0.25, 11)
-    cost = fh.foothold_cost(cands, p_bias, jnp.array([0.45, 0.0]), jnp.array([0.0, 0.3]), jnp.array([0.0, -0.3]),
-                            unsafe, fp)
+    # a wide polygon around the origin: the support term is satisfied for every candidate
+    others = jnp.array([[0.45, 0.3], [0.45, -0.3], [-0.45, 0.3], [-0.45, -0.3]])
+    cost = fh.foothold_cost(cands, p_bias, jnp.array([0.45, 0.0]), jnp.zeros(2), others, 0, unsafe, fp)
     p = fh.select_foothold(cost, cands, smooth, fp.temperature)
     dist = float(jnp.linalg.norm(p - p_bias))
     assert dist > 0.03  # moved off the unsafe cell ...
     assert float(fh.map_sample(tmap, 1.0 - tmap.rho, p, 0.0, jnp.zeros(2), 0.1, 0.25, 11)) < 0.5
     safe = fh.select_foothold(cost * 0 + fp.lam_n * jnp.sum((cands - p_bias) ** 2, -1), cands, smooth, fp.temperature)
     assert float(jnp.linalg.norm(safe - p_bias)) < 0.02  # ... and stays on the nominal spot when safe
+
+
+def test_support_term_widens_a_narrow_polygon():
+    """J_supp of eq. (37): with the capture point near the left edge, the FL foothold moves out."""
+    fp = fh.foothold_params()
+    others = jnp.array([[0.19, 0.12], [0.19, -0.12], [-0.19, 0.12], [-0.19, -0.12]])
+    icp = jnp.array([0.0, 0.08])  # 4 cm inside the left edge
+    cands = others[0] + jnp.asarray(fh.CANDIDATE_OFFSETS)
+    cost = fh.foothold_cost(cands, others[0], jnp.array([0.19, 0.05]), icp, others, 0, jnp.zeros(len(cands)), fp)
+    p = fh.select_foothold(cost, cands, False, fp.temperature)
+    margin = lambda q: float(polygon_margin(others.at[0].set(q)[CCW], icp))  # noqa: E731
+    assert float(p[1]) > 0.12 + 0.015  # stepped out to the left
+    assert margin(p) > margin(others[0]) + 0.005
+    far = fh.foothold_cost(cands, others[0], jnp.array([0.19, 0.05]), jnp.zeros(2), others, 0,
+                           jnp.zeros(len(cands)), fp)
+    np.testing.assert_allclose(np.asarray(fh.select_foothold(far, cands, False, fp.temperature)),
+                               np.asarray(others[0]), atol=1e-6)  # centred capture point: no shift
 
 
 def test_nominal_foothold_eq34_by_hand():
@@ -93,6 +112,22 @@ def test_admittance_eq40_scales_with_confidence_and_risk():
     np.testing.assert_allclose(np.asarray(dv), [0.04, -0.02], atol=1e-7)
     assert float(jnp.abs(wbc.admittance(f, jnp.zeros(2), 0.5, 0.5, 0.004, 0.0)).max()) == pytest.approx(0.01)
     assert float(jnp.abs(wbc.admittance(f, jnp.zeros(2), 1.0, 1.0, 0.004, 0.0)).max()) == 0.0
+
+
+def test_bracing_rises_with_sideways_load_holds_then_releases():
+    p = wbc.wbc_params()
+    assert float(wbc.brace_level(p, 0.0, 0.0, 0.002)) == 0.0
+    full = float(wbc.brace_level(p, -2 * float(p.f_brace_n), 0.0, 0.002))
+    assert full == 1.0 and float(wbc.brace_level(p, 0.5 * float(p.f_brace_n), 0.0, 0.002)) == pytest.approx(0.5)
+    # after the load is gone the level decays linearly over brace_release_s
+    lvl, dt = 1.0, 0.002
+    for _ in range(int(0.5 * float(p.brace_release_s) / dt)):
+        lvl = float(wbc.brace_level(p, 0.0, lvl, dt))
+    assert lvl == pytest.approx(0.5, abs=0.01)
+    q = wbc.brace(p, 1.0)
+    assert float(q.w_moment) == pytest.approx(float(p.w_moment_load))
+    assert float(q.kp_rot) == pytest.approx(float(p.kp_rot_load))
+    assert float(wbc.brace(p, 0.0).kp_rot) == pytest.approx(float(p.kp_rot))
 
 
 def test_stability_margin_by_hand():

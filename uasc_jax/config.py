@@ -87,6 +87,10 @@ class TerrainConfig:
     # Newton solver iterations. 4 keeps stance contacts firm under force control; MJX reverse-mode
     # gradients need exactly 1 (MJX runs more than one iteration in a while_loop).
     solver_iterations: int = 4
+    ls_iterations: int = 8  # line-search iterations of the solver
+    # MJX `max_contact_points`: keep only the N deepest contacts of the scene (-1: all). The
+    # hfield-sphere test emits up to 4 contacts per foot, mostly duplicates; see eval/benchmark.py.
+    max_contact_points: int = -1
 
     def __post_init__(self):
         _require(self.half_extent_m > 1.0, "terrain.half_extent_m", self.half_extent_m, "> 1.0 m")
@@ -104,6 +108,11 @@ class TerrainConfig:
         _require(self.map_noise_m >= 0, "terrain.map_noise_m", self.map_noise_m, ">= 0")
         _require(isinstance(self.solver_iterations, int) and self.solver_iterations >= 1,
                  "terrain.solver_iterations", self.solver_iterations, "an integer >= 1")
+        _require(isinstance(self.ls_iterations, int) and self.ls_iterations >= 1,
+                 "terrain.ls_iterations", self.ls_iterations, "an integer >= 1")
+        _require(isinstance(self.max_contact_points, int) and (self.max_contact_points == -1
+                 or self.max_contact_points >= 1), "terrain.max_contact_points",
+                 self.max_contact_points, "-1 (all) or a positive integer")
 
     @property
     def spacing_m(self) -> float:
@@ -162,6 +171,10 @@ class EnvConfig:
                  "a positive integer")
         _require(self.episode_s > 0, "env.episode_s", self.episode_s, "> 0 s")
         _require(self.ramp_s >= 0, "env.ramp_s", self.ramp_s, ">= 0 s")
+        if not self.with_obstacles and self.terrain.n_obstacles:
+            # no obstacle geoms in the scene at all: parked ones never touch anything, but MJX
+            # still runs their box-box / capsule-box tests and carries their contact rows
+            object.__setattr__(self, "terrain", dataclasses.replace(self.terrain, n_obstacles=0))
 
     @property
     def n_map_ticks(self) -> int:

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from uasc_jax.control.geometry import CCW, polygon_margin
 from uasc_jax.envs.terrain import TerrainMap
 
 
@@ -20,7 +21,7 @@ class FootholdParams:
     lam_s: jnp.ndarray
     lam_k: jnp.ndarray
     reach_m: jnp.ndarray  # horizontal reach from the hip for J_kin
-    supp_margin_m: jnp.ndarray  # desired COM distance from the diagonal support line (J_supp)
+    supp_margin_m: jnp.ndarray  # desired capture-point margin in the support polygon (J_supp)
     temperature: jnp.ndarray  # soft-argmin temperature (smooth mode)
     clearance_m: jnp.ndarray  # nominal swing apex
     k_clear: jnp.ndarray  # extra apex per metre of local height variation
@@ -29,8 +30,8 @@ class FootholdParams:
 def foothold_params() -> FootholdParams:
     a = jnp.asarray
     return FootholdParams(
-        k_fb=a(0.08), k_int=a(0.0008), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(30.0),
-        lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.03), temperature=a(0.05),
+        k_fb=a(0.08), k_int=a(0.0008), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(3000.0),
+        lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.10), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8),
     )
 
@@ -76,15 +77,16 @@ def map_sample(tmap: TerrainMap, field: jax.Array, xy: jax.Array, yaw, base_xy, 
     return (1 - fi) * (1 - fj) * v00 + fi * (1 - fj) * v10 + (1 - fi) * fj * v01 + fi * fj * v11
 
 
-def foothold_cost(p, p_bias, hip_xy, com_xy, partner_xy, unsafe, fp: FootholdParams):  # eq. (37)
+def foothold_cost(p, p_bias, hip_xy, icp_xy, others_xy, leg, unsafe, fp: FootholdParams):  # eq. (37)
     """J_f = lam_n ||p - p_bias||^2 + lam_t J_terr + lam_s J_supp + lam_k J_kin for candidates
-    p [K, 2] of one leg; `unsafe` [K] is J_terr (1 - rho + occupancy, from M_k)."""
+    p [K, 2] of leg `leg`; `unsafe` [K] is J_terr (1 - rho + occupancy, from M_k).
+
+    J_supp = max(supp_margin_m - d, 0)^2 where d is the margin of the instantaneous capture point
+    icp_xy inside the support polygon that the candidate forms with the other legs' footholds
+    others_xy [4, 2] (row `leg` is replaced by the candidate)."""
     j_n = jnp.sum((p - p_bias) ** 2, -1)
-    # J_supp: the COM should stay supp_margin_m away from the diagonal support line
-    e = p - partner_xy
-    seg = com_xy - partner_xy
-    cross = (e[:, 0] * seg[1] - e[:, 1] * seg[0]) / (jnp.linalg.norm(e, axis=-1) + 1e-6)
-    j_s = jnp.maximum(fp.supp_margin_m - jnp.abs(cross), 0.0) ** 2
+    margin = jax.vmap(lambda c: polygon_margin(others_xy.at[leg].set(c)[CCW], icp_xy))(p)
+    j_s = jnp.maximum(fp.supp_margin_m - margin, 0.0) ** 2
     j_k = jnp.maximum(jnp.linalg.norm(p - hip_xy, axis=-1) - fp.reach_m, 0.0) ** 2
     return fp.lam_n * j_n + fp.lam_t * unsafe + fp.lam_s * j_s + fp.lam_k * j_k
 

@@ -60,6 +60,7 @@ class LocoState:
     max_tau: jax.Array  # largest |tau| / limit so far
     wbc_residual: jax.Array  # force residual (N) of the last contact-force distribution
     v_int: jax.Array  # [3] integral of the (vx, vy, wz) tracking error, heading frame (PI tracking)
+    brace: jax.Array  # bracing level in [0, 1] (wbc.brace_level)
 
 
 class LocomotionController:
@@ -82,7 +83,6 @@ class LocomotionController:
         self.hip_body = jnp.asarray(hip[:, :2], dtype=jnp.float32)
         self.r_ref = jnp.asarray(thigh[:, :2] * jnp.array([0.0, 1.0]), dtype=jnp.float32)
         self.dofs = jnp.asarray(ids.qvel_joints.reshape(4, 3))
-        self.partner = jnp.array([3, 2, 1, 0])  # diagonal partner of each leg
         self.grip_body = env.grip_body
 
     # ---- controller interface --------------------------------------------------------------
@@ -96,7 +96,7 @@ class LocomotionController:
             apex=params.foothold.clearance_m, chi_prev=jnp.ones(4, bool), fallback_left=z,
             n_infeasible=jnp.zeros((), jnp.int32), slip_acc=jnp.zeros(4),
             support_phases=jnp.zeros(4, jnp.int32), slip_phases=jnp.zeros(4, jnp.int32),
-            d_stab=z, max_tau=z, wbc_residual=z, v_int=jnp.zeros(3),
+            d_stab=z, max_tau=z, wbc_residual=z, v_int=jnp.zeros(3), brace=z,
         )
 
     def command(self, cs: LocoState, u) -> LocoState:
@@ -134,6 +134,13 @@ class LocomotionController:
         samp = lambda field, xy: fh.map_sample(mp, field, xy, yaw, base_xy, self.tc.map_res_m,  # noqa: E731
                                                self.tc.map_ahead_m, self.tc.map_cells)
         unsafe_field = (1.0 - mp.rho) + mp.o
+        # stance feet where they are, swing feet where they will land (support polygon, d_stab)
+        chi, _ = gait.contact_schedule(cs.phase, cs.zeta)
+        feet = robot.foot_pos(d, self.ids)
+        com = d.subtree_com[self.ids.base_body]
+        v = robot.lin_vel_world(d)
+        z0 = terrain.height(m, self.tg, base_xy)
+        icp = wbc.capture_point(com[:2], v[:2], jnp.maximum(com[2] - z0, 0.05))
         if self.terrain_aware:
             eps = 0.05
             ex, ey = jnp.array([eps, 0.0]), jnp.array([0.0, eps])
@@ -141,28 +148,21 @@ class LocomotionController:
                               samp(unsafe_field, p_nom + ey) - samp(unsafe_field, p_nom - ey)], -1) / (2 * eps)
             p_bias = fh.biased_foothold(p_nom, f_w[:2], grad, params.foothold.k_int, params.foothold.k_eta)
             cands = p_bias[:, None, :] + jnp.asarray(fh.CANDIDATE_OFFSETS)[None]  # [4, K, 2]
-            com_xy = d.subtree_com[self.ids.base_body][:2]
-            partner = p_nom[self.partner]
+            others = jnp.where(chi[:, None], feet[:, :2], p_nom)
 
-            def pick(c_i, pb_i, hip_i, partner_i):
-                cost = fh.foothold_cost(c_i, pb_i, hip_i, com_xy, partner_i, samp(unsafe_field, c_i),
+            def pick(c_i, pb_i, hip_i, leg):
+                cost = fh.foothold_cost(c_i, pb_i, hip_i, icp, others, leg, samp(unsafe_field, c_i),
                                         params.foothold)
                 return fh.select_foothold(cost, c_i, self.smooth, params.foothold.temperature)
 
-            p_xy = jax.vmap(pick)(cands, p_bias, hip_xy, partner)
+            p_xy = jax.vmap(pick)(cands, p_bias, hip_xy, jnp.arange(4))
         else:
             p_xy = p_nom
-        z0 = terrain.height(m, self.tg, base_xy)
         p_z = samp(mp.h, p_xy) + z0 + self.ids.foot_radius
         target = jnp.concatenate([p_xy, p_z[:, None]], -1)
         rough = jnp.clip(mp.h.max() - mp.h.min(), 0.0, 0.08)
         apex = params.foothold.clearance_m + params.foothold.k_clear * rough * (1.0 - 0.5 * cs.eta)
-        # stability margin: stance feet where they are, swing feet where they will land
-        chi, _ = gait.contact_schedule(cs.phase, cs.zeta)
-        feet = robot.foot_pos(d, self.ids)
         poly = jnp.where(chi[:, None], feet[:, :2], target[:, :2])
-        com = d.subtree_com[self.ids.base_body]
-        v = robot.lin_vel_world(d)
         d_stab = wbc.stability_margin(poly, com[:2], v[:2], jnp.maximum(com[2] - z0, 0.05))
         return cs.replace(f_g=fg, zeta=zeta, target=target, apex=apex, d_stab=d_stab,
                           fallback_left=jnp.maximum(cs.fallback_left - 0.01, 0.0))
@@ -191,6 +191,8 @@ class LocomotionController:
         c, sn = jnp.cos(yaw), jnp.sin(yaw)
         f_w = R @ es.sens.ft[:3]
         fdot_w = R @ es.sens.ft_dot[:3]
+        brace = wbc.brace_level(p, es.sens.ft[1], cs.brace, self.dt)
+        p = wbc.brace(p, brace)
         dv = wbc.admittance(f_w[:2], fdot_w[:2], cs.gamma, cs.eta, params.k_a, params.d_a)  # eq. (40)
         v_des_w = jnp.array([c * u[0] - sn * u[1] + dv[0], sn * u[0] + c * u[1] + dv[1], 0.0])
         # PI tracking: the integral of the heading-frame error removes the steady under-tracking
@@ -236,6 +238,7 @@ class LocomotionController:
             max_tau=jnp.maximum(cs.max_tau, ratio),
             wbc_residual=resid,
             v_int=v_int,
+            brace=brace,
         )
         return tau, cs
 

@@ -13,6 +13,8 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
+from uasc_jax.control.geometry import CCW, polygon_margin
+
 GRAVITY = 9.81
 
 
@@ -35,6 +37,14 @@ class WbcParams:
     ki_v: jnp.ndarray  # 1/s, integral gain of planar velocity tracking
     ki_w: jnp.ndarray  # 1/s, integral gain of yaw-rate tracking
     i_max: jnp.ndarray  # [3] anti-windup bound of the error integral (m, m, rad)
+    w_moment: jnp.ndarray  # weight of the moment rows against the force rows in the distribution
+    # under a sideways handle load the trunk attitude takes priority: kp_rot, kd_rot, w_moment blend
+    # towards these values as the lateral force rises to f_brace_n (see `brace_level`, `brace`)
+    kp_rot_load: jnp.ndarray
+    kd_rot_load: jnp.ndarray
+    w_moment_load: jnp.ndarray
+    f_brace_n: jnp.ndarray
+    brace_release_s: jnp.ndarray
 
 
 def wbc_params() -> WbcParams:
@@ -43,8 +53,27 @@ def wbc_params() -> WbcParams:
         kp_z=a(60.0), kd_z=a(12.0), kv_xy=a(15.0), kp_rot=a(250.0), kd_rot=a(15.0), kv_yaw=a(80.0),
         inertia=a([0.07, 0.16, 0.18]), reg=a(1e-3), fz_min=a(5.0), fz_max=a(180.0),
         kp_swing=a(800.0), kd_swing=a(12.0), height_m=a(0.30), k_ff_int=a(1.0),
-        ki_v=a(0.8), ki_w=a(1.5), i_max=a([0.15, 0.15, 0.2]),
+        ki_v=a(0.8), ki_w=a(1.5), i_max=a([0.15, 0.15, 0.2]), w_moment=a(2.0),
+        kp_rot_load=a(500.0), kd_rot_load=a(25.0), w_moment_load=a(20.0), f_brace_n=a(20.0),
+        brace_release_s=a(2.0),
     )
+
+
+def brace_level(p: WbcParams, f_lat, prev, dt):
+    """Bracing level in [0, 1]: rises at once with the sideways handle load |f_lat| (base frame;
+    full at f_brace_n) and decays over brace_release_s after it, so the robot does not brake hard
+    out of the drift that a pull left it with. Fore-aft guiding forces do not brace."""
+    s = jnp.clip(jnp.abs(f_lat) / p.f_brace_n, 0.0, 1.0)
+    return jnp.maximum(s, prev - dt / p.brace_release_s)
+
+
+def brace(p: WbcParams, level) -> WbcParams:
+    """Attitude-first gains under a handle load: a sideways pull at the handle height rolls the
+    trunk about the diagonal support line of the trot, which only the moment rows (and stiffer
+    attitude feedback) resist. Blends linearly to the *_load values as `level` goes to 1."""
+    mix = lambda a, b: a + level * (b - a)  # noqa: E731
+    return p.replace(kp_rot=mix(p.kp_rot, p.kp_rot_load), kd_rot=mix(p.kd_rot, p.kd_rot_load),
+                     w_moment=mix(p.w_moment, p.w_moment_load))
 
 
 def skew(v):
@@ -86,7 +115,7 @@ def distribute_forces(W, r_feet, stance, mu, p: WbcParams):  # eqs. (38)-(39), Q
         Gi = jnp.concatenate([jnp.eye(3), skew(r_feet[i])], 0) * stance_f[i]
         cols.append(Gi)
     G = jnp.concatenate(cols, 1)  # [6, 12]
-    scale = jnp.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])  # weight of moment rows vs force rows
+    scale = jnp.concatenate([jnp.ones(3), jnp.full(3, p.w_moment)])  # moment rows vs force rows
     Gs = G * scale[:, None]
     Ws = W * scale
     A = Gs @ Gs.T + p.reg * jnp.eye(6)
@@ -112,23 +141,14 @@ def admittance(f_int_xy, f_dot_xy, gamma, eta, k_a, d_a):  # eq. (40)
     return K_a * f_int_xy + d_a * f_dot_xy
 
 
-def polygon_margin(poly_xy, point_xy):
-    """Signed distance (m) of a point to the boundary of a convex CCW polygon [N, 2] (> 0 inside)."""
-    a = poly_xy
-    b = jnp.roll(poly_xy, -1, axis=0)
-    e = b - a
-    n = jnp.stack([-e[:, 1], e[:, 0]], -1) / (jnp.linalg.norm(e, axis=-1, keepdims=True) + 1e-9)
-    return jnp.min(jnp.sum((point_xy - a) * n, -1))
-
-
-# feet order FL, FR, RL, RR -> CCW polygon FL, RL, RR, FR
-CCW = jnp.array([0, 2, 3, 1])
+def capture_point(com_xy, com_vel_xy, com_height):
+    """Instantaneous capture point of the linear inverted pendulum."""
+    return com_xy + com_vel_xy * jnp.sqrt(com_height / GRAVITY)
 
 
 def stability_margin(feet_xy, com_xy, com_vel_xy, com_height):
     """d_stab (m): margin of the instantaneous capture point inside the support polygon."""
-    icp = com_xy + com_vel_xy * jnp.sqrt(com_height / GRAVITY)
-    return polygon_margin(feet_xy[CCW], icp)
+    return polygon_margin(feet_xy[CCW], capture_point(com_xy, com_vel_xy, com_height))
 
 
 def clip_torque(tau, limits):

@@ -44,9 +44,13 @@ def scene_xml(tc: TerrainConfig, dt: float = 0.002) -> str:
                 f'contype="{CONTACT_BITS["obstacle"]}" conaffinity="0" rgba="0.3 0.5 0.2 1"/>'
             )
     obst_s = "\n    ".join(obst)
+    custom = ""
+    if tc.max_contact_points > 0:
+        custom = f'<custom><numeric name="max_contact_points" data="{tc.max_contact_points}"/></custom>'
     return f"""<mujoco model="go2_guidance_scene">
   <include file="go2.xml"/>
-  <option timestep="{dt}" iterations="{tc.solver_iterations}" ls_iterations="8" cone="pyramidal"/>
+  <option timestep="{dt}" iterations="{tc.solver_iterations}" ls_iterations="{tc.ls_iterations}" cone="pyramidal"/>
+  {custom}
   <asset>
     <hfield name="terrain" nrow="{tc.n_grid}" ncol="{tc.n_grid}" size="{L} {L} {tc.z_scale_m} {tc.base_m}"/>
   </asset>
