@@ -160,3 +160,28 @@ def test_locomotion_eval_short_run_forward_walks(tmp_path):
         r = res[mode]
         assert set(r) == {"envs", "falls", "v_err", "w_err", "slip_rate", "m_stab_cm"}
         assert r["envs"] == 3 and 0 <= r["slip_rate"] <= 1 and np.isfinite(r["v_err"])
+
+
+def test_rollout_gradient_wrt_locomotion_gains_is_finite():
+    """Reverse mode through 0.1 s of the full layer (gait, smooth footholds, WBC, admittance, MJX)."""
+    from uasc_jax.config import TerrainConfig, env_config
+    from uasc_jax.control.locomotion import LocomotionController, loco_params
+    from uasc_jax.envs.guidance_env import GuidanceEnv
+    from uasc_jax.rollout import rollout
+
+    env = GuidanceEnv(env_config(episode_s=0.1, with_operator=False, with_obstacles=False,
+                                 terrain=TerrainConfig(solver_iterations=1)))
+    ctrl = LocomotionController(env, smooth=True)
+    m0 = env.mx
+    es = env.reset(m0, jax.random.PRNGKey(0), 0, 0)
+
+    @jax.jit
+    def loss(p):
+        cs = ctrl.command(ctrl.init(p, m0, es), jnp.array([0.3, 0.0, 0.2]))
+        _, _, (rec, _) = rollout(env, ctrl, p, m0, es, 1, cs)
+        return jnp.mean((rec.vel - jnp.array([0.3, 0.0, 0.2])) ** 2) + jnp.mean((rec.base_pos[:, 2] - 0.3) ** 2)
+
+    g = jax.grad(loss)(loco_params())
+    leaves = jax.tree_util.tree_leaves(g)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
+    assert abs(float(g.wbc.kv_xy)) + abs(float(g.wbc.kp_z)) + abs(float(g.wbc.kp_rot)) > 0

@@ -9,6 +9,7 @@ from flax import struct
 
 from uasc_jax.control.geometry import CCW, polygon_margin
 from uasc_jax.envs.terrain import TerrainMap
+from uasc_jax.numerics import safe_norm
 
 
 @struct.dataclass
@@ -87,7 +88,7 @@ def foothold_cost(p, p_bias, hip_xy, icp_xy, others_xy, leg, unsafe, fp: Foothol
     j_n = jnp.sum((p - p_bias) ** 2, -1)
     margin = jax.vmap(lambda c: polygon_margin(others_xy.at[leg].set(c)[CCW], icp_xy))(p)
     j_s = jnp.maximum(fp.supp_margin_m - margin, 0.0) ** 2
-    j_k = jnp.maximum(jnp.linalg.norm(p - hip_xy, axis=-1) - fp.reach_m, 0.0) ** 2
+    j_k = jnp.maximum(safe_norm(p - hip_xy, axis=-1) - fp.reach_m, 0.0) ** 2
     return fp.lam_n * j_n + fp.lam_t * unsafe + fp.lam_s * j_s + fp.lam_k * j_k
 
 

@@ -17,6 +17,7 @@ from flax import struct
 from uasc_jax.control.locomotion import LocomotionController, LocoState
 from uasc_jax.envs import operator as opm
 from uasc_jax.envs import robot
+from uasc_jax.numerics import safe_norm
 
 COMMAND_LIMITS = jnp.asarray(opm.VELOCITY_LIMITS, dtype=jnp.float32)  # |vx|, |vy|, |wz|
 
@@ -37,7 +38,7 @@ def force_follow_params() -> ForceFollowParams:
 def force_following(p: ForceFollowParams, ft: jax.Array) -> jax.Array:
     """Base command [vx, vy, wz] from the sensor-frame wrench ft [6] (force-only mapping)."""
     f = ft[:2]
-    n = jnp.linalg.norm(f)
+    n = safe_norm(f)
     f = f * jnp.clip((n - p.deadband_n) / (n + 1e-6), 0.0, 1.0)
     u = jnp.array([p.k_f[0] * f[0], p.k_f[1] * f[1], p.k_tau * ft[5] + p.k_fy_w * f[1]])
     return jnp.clip(u, -COMMAND_LIMITS, COMMAND_LIMITS)

@@ -17,6 +17,7 @@ from uasc_jax.constants import Go2Ids
 from uasc_jax.control import foothold as fh
 from uasc_jax.control import gait, wbc
 from uasc_jax.envs import robot, terrain
+from uasc_jax.numerics import safe_norm
 
 SLIP_SPEED_MS = 0.12  # a stance foot moving faster than this is slipping
 SLIP_DIST_M = 0.02  # a support phase with more slip travel than this counts as slipped
@@ -117,8 +118,8 @@ class LocomotionController:
         d = es.data
         u = self.effective_command(cs)
         f_w = robot.base_rot(d) @ es.sens.ft[:3]
-        fg = gait.gait_frequency(params.gait, jnp.linalg.norm(u), cs.eta)
-        zeta = gait.duty_factor(params.gait, cs.eta, jnp.linalg.norm(f_w), es.sens.ft[1])
+        fg = gait.gait_frequency(params.gait, safe_norm(u), cs.eta)
+        zeta = gait.duty_factor(params.gait, cs.eta, safe_norm(f_w), es.sens.ft[1])
         t_stance = zeta / fg
         _, s_sw = gait.contact_schedule(cs.phase, zeta)
         t_step = (1.0 - s_sw) * gait.swing_duration(fg, zeta) + 0.5 * t_stance
@@ -222,7 +223,7 @@ class LocomotionController:
         tau = wbc.clip_torque(tau, self.limits)
 
         # slip bookkeeping per support phase
-        spd = jnp.linalg.norm(foot_vel[:, :2], axis=-1)
+        spd = safe_norm(foot_vel[:, :2], axis=-1)
         ground_z = terrain.height(m, self.tg, feet[:, :2])
         touching = feet[:, 2] - ground_z < self.ids.foot_radius + 0.005
         slip_acc = cs.slip_acc + jnp.where(chi & touching & (spd > SLIP_SPEED_MS), spd * self.dt, 0.0)

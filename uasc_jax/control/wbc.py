@@ -14,6 +14,7 @@ from flax import struct
 from mujoco import mjx
 
 from uasc_jax.control.geometry import CCW, polygon_margin
+from uasc_jax.numerics import safe_norm
 
 GRAVITY = 9.81
 
@@ -122,7 +123,7 @@ def distribute_forces(W, r_feet, stance, mu, p: WbcParams):  # eqs. (38)-(39), Q
     lam = Gs.T @ jnp.linalg.solve(A, Ws)
     f = lam.reshape(4, 3)
     f = project_friction_cone(f, mu, p.fz_min, p.fz_max) * stance_f[:, None]
-    resid = jnp.linalg.norm((G @ f.reshape(-1) - W)[:3])
+    resid = safe_norm((G @ f.reshape(-1) - W)[:3])
     return f, resid
 
 
@@ -130,7 +131,7 @@ def project_friction_cone(f, mu, fz_min, fz_max):
     """Projects forces [..., 3] onto {fz in [fz_min, fz_max], ||f_t|| <= mu fz}."""
     fz = jnp.clip(f[..., 2], fz_min, fz_max)
     ft = f[..., :2]
-    n = jnp.linalg.norm(ft, axis=-1, keepdims=True)
+    n = safe_norm(ft, axis=-1, keepdims=True)
     ft = ft * jnp.minimum(1.0, (mu * fz)[..., None] / (n + 1e-9))
     return jnp.concatenate([ft, fz[..., None]], -1)
 

@@ -34,6 +34,7 @@ import numpy as np
 from flax import struct
 
 from uasc_jax.config import MANEUVERS, N_OPERATORS
+from uasc_jax.numerics import safe_norm
 
 F_MAX_N = 80.0  # hand-force saturation of a person (N)
 LABEL_TAU_S = 0.1  # smoothing of desired-speed/yaw-rate labels
@@ -286,7 +287,7 @@ def operator_step(
     # reference grip point on the route and the robot's lag behind it
     psi_ref = op.ref[2]
     ref_grip = op.ref[:2] + _rot2(psi_ref) @ grip_body_xy
-    lag = jnp.linalg.norm(ref_grip - grip_pos[:2])
+    lag = safe_norm(ref_grip - grip_pos[:2])
     rate = jnp.clip(1.0 - p.wait_gain * jnp.maximum(lag - 0.05, 0.0), 0.0, 1.0)
     rate = jnp.where(hes, 0.0, rate)
     v_body = route_velocity(p, op.maneuver, op.phase, ramp_s) * rate
@@ -308,7 +309,7 @@ def operator_step(
     f = p.k_arm * (hand - grip_pos) + p.d_arm * (hand_vel - grip_vel)
     f = f * jnp.array([1.0, 1.0, 0.3])  # the arm is soft vertically
     f = f + jnp.where(disturb, op.disturb_force, 0.0)
-    fn = jnp.linalg.norm(f)
+    fn = safe_norm(f)
     f = f * jnp.minimum(1.0, F_MAX_N / (fn + 1e-9))
 
     # waist: walks the reference path at arm's length behind the reference grip
@@ -322,7 +323,7 @@ def operator_step(
 
     # labels: the person's current command, smoothed (time-aligned with the person's phase)
     a = dt / (LABEL_TAU_S + dt)
-    v_label = op.v_label + a * (jnp.linalg.norm(v_body[:2]) - op.v_label)
+    v_label = op.v_label + a * (safe_norm(v_body[:2]) - op.v_label)
     w_label = op.w_label + a * (v_body[2] - op.w_label)
     op = op.replace(
         phase=phase,

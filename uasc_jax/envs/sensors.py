@@ -11,6 +11,7 @@ import numpy as np
 from flax import struct
 
 from uasc_jax.config import SensorConfig
+from uasc_jax.numerics import safe_norm
 
 # Layout of o_k (eq. 5): force branch (eq. 7), motion branch (eq. 8), context branch (eq. 9).
 OBS_FIELDS = (
@@ -114,7 +115,7 @@ def sense(
     ft, ft_z = biquad_step(b, a, ss.ft_z, raw)
     ft_dot = (ft - ss.ft) / dt
     # waist IMU: velocity estimate with drifting bias; acceleration by differencing + gait bob
-    speed = jnp.linalg.norm(waist_vel)
+    speed = safe_norm(waist_vel)
     walking = jnp.minimum(speed / 0.3, 1.0)
     # walking sways the waist sideways once per stride (half the cadence)
     sway_dir = jnp.array([-waist_vel[1], waist_vel[0]]) / (speed + 1e-6)
