@@ -18,16 +18,17 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="out/locomotion", help="output directory (default: %(default)s)")
     ap.add_argument("--envs", type=int, default=8, help="environments per terrain (default: %(default)s)")
     ap.add_argument("--seconds", type=float, default=5.0, help="simulated seconds (default: %(default)s)")
-    ap.add_argument("--terrain", default="all", help=f"one of {list(TERRAINS)} or 'all'")
+    ap.add_argument("--terrain", default="all", help=f"one of {list(TERRAINS)}, a comma-separated list of them, or 'all'")
     ap.add_argument("--pull", type=float, default=0.0, help="lateral handle pull (N) for 0.5 s")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     enable_compilation_cache()
     from uasc_jax.loco_eval import evaluate
 
-    terrains = TERRAINS if args.terrain == "all" else (args.terrain,)
-    if args.terrain != "all" and args.terrain not in TERRAINS:
-        ap.error(f"--terrain {args.terrain!r} is not allowed: expected one of {list(TERRAINS)} or 'all'")
+    terrains = TERRAINS if args.terrain == "all" else tuple(args.terrain.split(","))
+    bad = [t for t in terrains if t not in TERRAINS]
+    if bad:
+        ap.error(f"--terrain {bad[0]!r} is not allowed: expected one of {list(TERRAINS)}, a comma list, or 'all'")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()

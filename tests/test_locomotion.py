@@ -185,3 +185,23 @@ def test_rollout_gradient_wrt_locomotion_gains_is_finite():
     leaves = jax.tree_util.tree_leaves(g)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
     assert abs(float(g.wbc.kv_xy)) + abs(float(g.wbc.kp_z)) + abs(float(g.wbc.kp_rot)) > 0
+
+
+def test_locomotion_cli_rejects_unknown_terrain(capsys):
+    from eval import locomotion
+
+    with pytest.raises(SystemExit):
+        locomotion.main(["--terrain", "asphalt,moon", "--out", "/nonexistent/never_written"])
+    assert "'moon' is not allowed" in capsys.readouterr().err
+
+
+def test_eval_terrain_holds_the_fastest_command():
+    from uasc_jax.config import TerrainConfig
+    from uasc_jax.loco_eval import FLAT_RANGE, terrain_for
+
+    base = TerrainConfig()
+    assert terrain_for(3.0) == base  # short runs keep the default 9 m square
+    tc = terrain_for(20.0)
+    v_max = float(np.hypot(FLAT_RANGE[0, 1], FLAT_RANGE[1, 1]))
+    assert tc.half_extent_m >= v_max * 20.0 + 0.9
+    assert tc.spacing_m == pytest.approx(base.spacing_m)

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from uasc_jax.config import TERRAINS, check_names, env_config
+from uasc_jax.config import TERRAINS, TerrainConfig, check_names, env_config
 from uasc_jax.control.locomotion import LocomotionController, loco_params
 from uasc_jax.envs.guidance_env import GuidanceEnv
 from uasc_jax.rollout import rollout
@@ -39,9 +39,19 @@ class LocoRun:
     n_ticks: int
 
 
+def terrain_for(seconds: float) -> TerrainConfig:
+    """A heightfield large enough that the fastest command of FLAT_RANGE stays on it for `seconds`
+    (the default 9 m square is left after ~5 s at 0.8 m/s), at the default grid spacing."""
+    tc = TerrainConfig()
+    v_max = float(np.linalg.norm(np.abs(FLAT_RANGE[:2]).max(axis=1)))
+    half = max(tc.half_extent_m, v_max * seconds + 1.0)
+    n = int(np.ceil(2 * half / tc.spacing_m)) + 1
+    return dataclasses.replace(tc, half_extent_m=(n - 1) * tc.spacing_m / 2, n_grid=n)
+
+
 def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0) -> LocoRun:
     cfg = env_config(episode_s=seconds, with_operator=False, with_obstacles=False, pull_n=pull_n,
-                     pull_start_s=min(2.0, seconds / 2))
+                     pull_start_s=min(2.0, seconds / 2), terrain=terrain_for(seconds))
     env = GuidanceEnv(cfg)
     ctrl = LocomotionController(env, terrain_aware=terrain_aware)
     _, axes, _ = env.batch_model(["asphalt"], seed=0)
