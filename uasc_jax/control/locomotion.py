@@ -141,7 +141,8 @@ class LocomotionController:
         com = d.subtree_com[self.ids.base_body]
         v = robot.lin_vel_world(d)
         z0 = terrain.height(m, self.tg, base_xy)
-        icp = wbc.capture_point(com[:2], v[:2], jnp.maximum(com[2] - z0, 0.05))
+        com_h = jnp.maximum(com[2] - z0, 0.05)
+        icp = wbc.capture_point(com[:2], v[:2], com_h)
         if self.terrain_aware:
             eps = 0.05
             ex, ey = jnp.array([eps, 0.0]), jnp.array([0.0, eps])
@@ -164,7 +165,7 @@ class LocomotionController:
         rough = jnp.clip(mp.h.max() - mp.h.min(), 0.0, 0.08)
         apex = params.foothold.clearance_m + params.foothold.k_clear * rough * (1.0 - 0.5 * cs.eta)
         poly = jnp.where(chi[:, None], feet[:, :2], target[:, :2])
-        d_stab = wbc.stability_margin(poly, com[:2], v[:2], jnp.maximum(com[2] - z0, 0.05))
+        d_stab = wbc.polygon_margin(poly[wbc.CCW], icp)  # = wbc.stability_margin at this COM state
         return cs.replace(f_g=fg, zeta=zeta, target=target, apex=apex, d_stab=d_stab,
                           fallback_left=jnp.maximum(cs.fallback_left - 0.01, 0.0))
 
