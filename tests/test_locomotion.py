@@ -130,6 +130,22 @@ def test_bracing_rises_with_sideways_load_holds_then_releases():
     assert float(wbc.brace(p, 0.0).kp_rot) == pytest.approx(float(p.kp_rot))
 
 
+def test_joint_torques_eq38_by_hand():
+    """tau = J^T F + bias - k_passive * passive on stance legs only."""
+    rng = np.random.default_rng(3)
+    J = jnp.asarray(rng.normal(size=(4, 3, 3)), jnp.float32)
+    F = jnp.asarray(rng.normal(size=(4, 3)), jnp.float32)
+    bias = jnp.asarray(rng.normal(size=12), jnp.float32)
+    passive = jnp.asarray(rng.normal(size=12), jnp.float32)
+    stance = jnp.array([True, False, False, True])
+    tau = np.asarray(wbc.joint_torques(J, F, bias, passive, stance, 0.5))
+    for i in range(4):
+        want = np.asarray(J[i]) @ np.asarray(F[i]) + np.asarray(bias[3 * i:3 * i + 3])
+        if stance[i]:
+            want = want - 0.5 * np.asarray(passive[3 * i:3 * i + 3])
+        np.testing.assert_allclose(tau[3 * i:3 * i + 3], want, rtol=1e-5, atol=1e-5)
+
+
 def test_stability_margin_by_hand():
     feet = jnp.array([[0.2, 0.1], [0.2, -0.1], [-0.2, 0.1], [-0.2, -0.1]])
     assert float(wbc.stability_margin(feet, jnp.zeros(2), jnp.zeros(2), 0.27)) == pytest.approx(0.1)

@@ -201,7 +201,14 @@ class LocomotionController:
         # (leg drag, touchdown losses) that a pure velocity PD leaves
         e_w = v_des_w[:2] - v_w[:2]
         e_h = jnp.array([c * e_w[0] + sn * e_w[1], -sn * e_w[0] + c * e_w[1], u[2] - omega[2]])
-        v_int = jnp.clip(cs.v_int + self.dt * e_h, -p.i_max, p.i_max)
+        # slip-aware anti-windup: while a stance foot slips the deficit is lost traction, and pushing
+        # harder (a growing integral) only makes the feet slide further, so the integral holds
+        spd = safe_norm(foot_vel[:, :2], axis=-1)
+        ground_z = terrain.height(m, self.tg, feet[:, :2])
+        touching = feet[:, 2] - ground_z < self.ids.foot_radius + 0.005
+        slipping = chi & touching & (spd > SLIP_SPEED_MS)
+        hold = jnp.where(jnp.any(slipping), 0.0, 1.0)
+        v_int = jnp.clip(cs.v_int + hold * self.dt * e_h, -p.i_max, p.i_max)
         b = p.ki_v * v_int
         v_des_w = v_des_w + jnp.array([c * b[0] - sn * b[1], sn * b[0] + c * b[1], 0.0])
         wz_des = u[2] + p.ki_w * v_int[2]
@@ -218,16 +225,13 @@ class LocomotionController:
         infeasible = resid > INFEASIBLE_FRACTION * self.mass * wbc.GRAVITY
         F = jnp.where(chi[:, None], -f_c, F_swing)  # force each leg applies at its foot
         J_leg = jax.vmap(lambda Ji, di: Ji[di])(J, self.dofs)  # [4, 3 dofs, 3]
-        tau = jnp.einsum("idj,ij->id", J_leg, F).reshape(-1)
-        tau = tau + d.qfrc_bias[self.ids.qvel_joints]
+        j = self.ids.qvel_joints
+        tau = wbc.joint_torques(J_leg, F, d.qfrc_bias[j], d.qfrc_passive[j], chi, p.k_passive)
         ratio = jnp.max(jnp.abs(tau) / self.limits)
         tau = wbc.clip_torque(tau, self.limits)
 
         # slip bookkeeping per support phase
-        spd = safe_norm(foot_vel[:, :2], axis=-1)
-        ground_z = terrain.height(m, self.tg, feet[:, :2])
-        touching = feet[:, 2] - ground_z < self.ids.foot_radius + 0.005
-        slip_acc = cs.slip_acc + jnp.where(chi & touching & (spd > SLIP_SPEED_MS), spd * self.dt, 0.0)
+        slip_acc = cs.slip_acc + jnp.where(slipping, spd * self.dt, 0.0)
         ended = cs.chi_prev & (~chi)
         slipped = ended & (slip_acc > SLIP_DIST_M)
         cs = cs.replace(

@@ -46,6 +46,7 @@ class WbcParams:
     w_moment_load: jnp.ndarray
     f_brace_n: jnp.ndarray
     brace_release_s: jnp.ndarray
+    k_passive: jnp.ndarray  # fraction of the model's passive joint forces (damping) fed forward on stance legs
 
 
 def wbc_params() -> WbcParams:
@@ -56,7 +57,7 @@ def wbc_params() -> WbcParams:
         kp_swing=a(800.0), kd_swing=a(12.0), height_m=a(0.30), k_ff_int=a(1.0),
         ki_v=a(0.8), ki_w=a(1.5), i_max=a([0.15, 0.15, 0.2]), w_moment=a(2.0),
         kp_rot_load=a(500.0), kd_rot_load=a(25.0), w_moment_load=a(20.0), f_brace_n=a(20.0),
-        brace_release_s=a(2.0),
+        brace_release_s=a(2.0), k_passive=a(0.5),
     )
 
 
@@ -150,6 +151,18 @@ def capture_point(com_xy, com_vel_xy, com_height):
 def stability_margin(feet_xy, com_xy, com_vel_xy, com_height):
     """d_stab (m): margin of the instantaneous capture point inside the support polygon."""
     return polygon_margin(feet_xy[CCW], capture_point(com_xy, com_vel_xy, com_height))
+
+
+def joint_torques(J_leg, F, bias, passive, stance, k_passive):  # eq. (38)
+    """tau [12] = J_leg^T F + h: each leg's foot force F [4, 3] (stance: minus its contact force;
+    swing: the Cartesian PD) through its foot Jacobian rows J_leg [4, 3 dofs, 3], plus the bias
+    forces and, on stance legs, minus k_passive times the passive joint forces (the model's joint
+    damping). Uncompensated, that damping was a drag the velocity loop under-tracked: with no
+    integral the robot made 0.63 m/s of a 0.78 m/s command on asphalt (m kv_xy 0.15 m/s ~ 34 N).
+    Swing legs keep their damping (their PD relies on it); k_passive 1 made stance feet slip
+    (slip rate 0.19 against 0.01 at 0.5 in that sweep)."""
+    tau = jnp.einsum("idj,ij->id", J_leg, F).reshape(-1)
+    return tau + bias - jnp.repeat(stance.astype(tau.dtype), 3) * k_passive * passive
 
 
 def clip_torque(tau, limits):
