@@ -197,8 +197,8 @@ class LocomotionController:
         p = wbc.brace(p, brace)
         dv = wbc.admittance(f_w[:2], fdot_w[:2], cs.gamma, cs.eta, params.k_a, params.d_a)  # eq. (40)
         v_des_w = jnp.array([c * u[0] - sn * u[1] + dv[0], sn * u[0] + c * u[1] + dv[1], 0.0])
-        # PI tracking: the integral of the heading-frame error removes the steady under-tracking
-        # (leg drag, touchdown losses) that a pure velocity PD leaves
+        # PI tracking: the integral of the heading-frame error removes the steady under-tracking that
+        # a pure velocity PD leaves after the damping feed-forward (wbc.joint_torques): touchdown losses
         e_w = v_des_w[:2] - v_w[:2]
         e_h = jnp.array([c * e_w[0] + sn * e_w[1], -sn * e_w[0] + c * e_w[1], u[2] - omega[2]])
         # slip-aware anti-windup: while a stance foot slips the deficit is lost traction, and pushing

@@ -2,7 +2,8 @@
 
 Desired base wrench from a PD on the base motion; contact forces by weighted least squares over
 the stance feet, projected onto the friction cone (coefficient from the terrain class);
-joint torques tau = -J_c^T lambda + h_legs (eq. 38 with the model's bias forces), swing legs by
+joint torques tau = -J_c^T lambda + h_legs (eq. 38: the model's bias forces, and on stance legs
+k_passive of its joint damping, `joint_torques`), swing legs by
 Cartesian PD through the foot Jacobian; all clipped to the torque limits.
 """
 
