@@ -8,6 +8,7 @@ import argparse
 import datetime
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -30,12 +31,63 @@ def _time(fn, *args, repeats: int = 2):
     return best
 
 
+def profile_summary(trace_dir: str, n_steps: int, top: int = 12) -> dict:
+    """Device-time breakdown of one traced call from the jax.profiler XPlane files in trace_dir.
+
+    Uses the device planes (`/device:GPU:*`): their stream lines (kernels as executed), else the "XLA Ops"
+    line.
+    Returns the device time and kernel count per physics step (mean kernel duration tells launch-bound
+    from throughput-bound work) and the `top` ops by share of device time. No device plane (a CPU run):
+    the host thread-pool events instead, marked by "plane"."""
+    import glob
+    from collections import defaultdict
+
+    files = sorted(glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True))
+    if not files:
+        return {"error": f"no .xplane.pb under {trace_dir}"}
+    pd = jax.profiler.ProfileData.from_file(files[-1])
+    planes = [pl for pl in pd.planes if pl.name.startswith("/device:")]
+    if not planes:
+        planes = [pl for pl in pd.planes if pl.name.startswith("/host:CPU")]
+    tot, cnt = defaultdict(float), defaultdict(int)
+    for pl in planes:
+        lines = list(pl.lines)
+        streams = [ln for ln in lines if ln.name.startswith("Stream") or ln.name.startswith("tf_")]
+        use = streams or [ln for ln in lines if ln.name == "XLA Ops"]
+        for ln in use:
+            for ev in ln.events:
+                name = re.sub(r"[.:]\d+$", "", ev.name)  # fusion.123 -> fusion (group instances)
+                tot[name] += ev.duration_ns
+                cnt[name] += 1
+    t_all, n_all = sum(tot.values()), sum(cnt.values())
+    if n_all == 0:
+        return {"error": "no device events in the trace", "planes": [pl.name for pl in pd.planes]}
+    ranked = sorted(tot, key=tot.get, reverse=True)[:top]
+    return {
+        "plane": planes[0].name,
+        "device_us_per_step": t_all / 1e3 / n_steps,
+        "kernels_per_step": n_all / n_steps,
+        "mean_kernel_us": t_all / 1e3 / n_all,
+        "top": [{"op": k, "share": tot[k] / t_all, "count_per_step": cnt[k] / n_steps} for k in ranked],
+    }
+
+
+def _traced(fn, args, trace_dir: str, n_steps: int) -> dict:
+    """One traced call; a profiler failure is recorded in the result instead of losing the timings."""
+    try:
+        with jax.profiler.trace(trace_dir):
+            jax.block_until_ready(fn(*args))
+        return profile_summary(trace_dir, n_steps)
+    except Exception as e:  # noqa: BLE001 - the profile is diagnostics, the timings are the result
+        return {"error": f"profiling failed: {e!r}"}
+
+
 def _tree_bytes(tree) -> int:
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "dtype")))
 
 
 def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = 4, ls_iterations: int = 8,
-          max_contacts: int = -1, bare_only: bool = False) -> dict:
+          max_contacts: int = -1, bare_only: bool = False, profile_dir: str | None = None) -> dict:
     from mujoco import mjx
 
     from uasc_jax.config import TerrainConfig, env_config
@@ -84,6 +136,10 @@ def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = 4, ls_
         print(f"  B={B}: bare {B * n_phys / tb:,.0f} steps/s"
               + ("" if bare_only else f", closed loop {B * n_phys / tl:,.0f} steps/s"), file=sys.stderr)
         Bmax = B
+        if profile_dir is not None and B == max(sizes):  # one traced call of each at the largest batch
+            res["profile"] = {"envs": B, "bare": _traced(bare, (m_b, d0, tau), f"{profile_dir}/bare", n_phys)}
+            if not bare_only:
+                res["profile"]["closed_loop"] = _traced(loop, (m_b, es0), f"{profile_dir}/closed_loop", n_phys)
         state_bytes = _tree_bytes(es0) + sum(_tree_bytes(getattr(m_b, f)) for f in ("hfield_data", "geom_friction", "geom_pos"))
     stats = jax.devices()[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
@@ -130,6 +186,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-contacts", type=int, default=-1,
                     help="MJX max_contact_points of the scene (default -1: every contact the colliders emit)")
     ap.add_argument("--bare-only", action="store_true", help="time bare physics only (attribution runs)")
+    ap.add_argument("--profile", action="store_true",
+                    help="trace one call of each at the largest size (jax.profiler, DIR/trace) and summarise "
+                         "device time per physics step and the top ops into benchmark.json")
     args = ap.parse_args(argv)
     enable_compilation_cache()
     sizes = [4, 8] if args.quick else [int(s) for s in args.sizes.split(",")]
@@ -141,7 +200,8 @@ def main(argv=None) -> int:
     if args.ls_iterations < 1 or args.max_contacts == 0 or args.max_contacts < -1:
         ap.error("--ls-iterations must be >= 1 and --max-contacts -1 or >= 1")
     res = bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, solver_iterations=args.solver_iterations,
-                ls_iterations=args.ls_iterations, max_contacts=args.max_contacts, bare_only=args.bare_only)
+                ls_iterations=args.ls_iterations, max_contacts=args.max_contacts, bare_only=args.bare_only,
+                profile_dir=str(Path(args.out) / "trace") if args.profile else None)
     res["date"] = datetime.date.today().isoformat()
     res["command"] = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
     out = Path(args.out)
@@ -155,6 +215,14 @@ def main(argv=None) -> int:
         print(f"{k:>7s} {res['bare'][k]:14,.0f} {cl:20,.0f} {ra:6.2f}")
     print(f"MuJoCo C ({res['cpu_threads']} threads): {res['cpu_mujoco_steps_per_s']:,.0f} steps/s; "
           f"memory/env {res['mem_per_env_bytes']:,} bytes ({res['mem_per_env_source']})")
+    for part, pr in res.get("profile", {}).items():
+        if isinstance(pr, dict) and "top" in pr:
+            print(f"profile {part} ({res['profile']['envs']} envs, {pr['plane']}): {pr['device_us_per_step']:.1f} us "
+                  f"device time and {pr['kernels_per_step']:.0f} kernels per physics step "
+                  f"(mean {pr['mean_kernel_us']:.1f} us); top: "
+                  + ", ".join(f"{t['op']} {100 * t['share']:.0f}%" for t in pr["top"][:5]))
+        elif isinstance(pr, dict):
+            print(f"profile {part}: {pr.get('error')}")
     print(f"wrote {out / 'benchmark.json'}")
     return 0
 

@@ -13,7 +13,7 @@ mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 case "$part" in
   bench)
-    python -m eval.benchmark --out "$out/bench" --sizes 1024,4096,16384 --seconds 1.0 2>&1 | grep -v Deprec
+    python -m eval.benchmark --out "$out/bench" --sizes 1024,4096,16384 --seconds 1.0 --profile 2>&1 | grep -v Deprec
     for v in "--solver-iterations 1" "--ls-iterations 4" "--max-contacts 8" "--max-contacts 8 --ls-iterations 4"; do
       n=$(echo "$v" | tr -d ' -')
       python -m eval.benchmark --out "$out/$n" --sizes 16384 --seconds 1.0 --bare-only $v 2>&1 | grep -v Deprec | tail -3

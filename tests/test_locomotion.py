@@ -146,6 +146,27 @@ def test_joint_torques_eq38_by_hand():
         np.testing.assert_allclose(tau[3 * i:3 * i + 3], want, rtol=1e-5, atol=1e-5)
 
 
+def test_slip_is_contact_point_sliding_not_rolling():
+    """A sphere foot rolling without sliding (MuJoCo C's cvel of a rolling ball) has a stationary
+    contact point; one spinning in place slides at omega r; a pure translation slides at its speed."""
+    import mujoco
+
+    from uasc_jax.control.locomotion import contact_point_velocity
+
+    m = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body pos="0 0 .1"><freejoint/><geom type="sphere" size=".1"/></body>'
+        "</worldbody></mujoco>")
+    d = mujoco.MjData(m)
+    d.qvel[:] = [0.3, -0.2, 0.0, 2.0, 3.0, 0.5]  # rolls: v = omega x (r z), any spin about z
+    mujoco.mj_forward(m, d)
+    v = np.asarray(contact_point_velocity(jnp.asarray(d.cvel[1, 3:]), jnp.asarray(d.cvel[1, :3]), 0.1))
+    assert np.allclose(v, 0.0, atol=1e-6)
+    spin = contact_point_velocity(jnp.zeros(3), jnp.array([0.0, 4.0, 0.0]), 0.02)
+    assert np.allclose(np.asarray(spin), [-0.08, 0.0], atol=1e-7)
+    slide = contact_point_velocity(jnp.array([0.1, -0.05, 0.3]), jnp.zeros(3), 0.02)
+    assert np.allclose(np.asarray(slide), [0.1, -0.05])
+
+
 def test_stability_margin_by_hand():
     feet = jnp.array([[0.2, 0.1], [0.2, -0.1], [-0.2, 0.1], [-0.2, -0.1]])
     assert float(wbc.stability_margin(feet, jnp.zeros(2), jnp.zeros(2), 0.27)) == pytest.approx(0.1)
@@ -157,11 +178,18 @@ def test_benchmark_quick_runs_and_writes_json(tmp_path):
 
     from eval import benchmark
 
-    assert benchmark.main(["--quick", "--out", str(tmp_path)]) == 0
+    assert benchmark.main(["--quick", "--profile", "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "benchmark.json").read_text())
     for k in ("device", "bare", "closed_loop", "ratio", "mem_per_env_bytes", "cpu_mujoco_steps_per_s", "cpu_threads"):
         assert k in res
     assert set(res["bare"]) == {"4", "8"} and all(v > 0 for v in res["closed_loop"].values())
+    # the profile summary of the traced calls (host thread-pool events on the CPU)
+    pr = res["profile"]
+    assert pr["envs"] == 8 and set(pr) == {"envs", "bare", "closed_loop"}
+    for part in ("bare", "closed_loop"):
+        assert pr[part]["device_us_per_step"] > 0 and pr[part]["kernels_per_step"] > 0
+        shares = [t["share"] for t in pr[part]["top"]]
+        assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 1.0 + 1e-9
 
 
 def test_locomotion_eval_short_run_forward_walks(tmp_path):

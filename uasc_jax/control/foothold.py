@@ -31,7 +31,7 @@ class FootholdParams:
 def foothold_params() -> FootholdParams:
     a = jnp.asarray
     return FootholdParams(
-        k_fb=a(0.08), k_int=a(0.0008), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(3000.0),
+        k_fb=a(0.08), k_int=a(0.003), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(3000.0),
         lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.10), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8),
     )

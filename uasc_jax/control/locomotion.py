@@ -26,6 +26,14 @@ FALLBACK_SCALE = 0.5  # reduced velocity limits of the conservative trot
 INFEASIBLE_FRACTION = 0.5  # residual above this fraction of m g = infeasible
 
 
+def contact_point_velocity(v_centre, omega, radius):
+    """Horizontal velocity [..., 2] of the ground-contact point of a sphere foot: the centre's
+    velocity v_centre [..., 3] plus omega x (-radius z) for the foot's angular velocity omega [..., 3].
+    A foot that rolls (the calf turning over a stationary contact) moves its centre at omega r but
+    does not slide; slip is the contact point moving."""
+    return v_centre[..., :2] - radius * jnp.stack([omega[..., 1], -omega[..., 0]], -1)
+
+
 @struct.dataclass
 class LocoParams:
     gait: gait.GaitParams
@@ -36,8 +44,11 @@ class LocoParams:
 
 
 def loco_params() -> LocoParams:
+    # d_a 0: the F/T derivative of a handle pull's onset/release (a 25 N step is ~2500 N/s through
+    # the 8 Hz filter) made 0.0002 m/s per N/s a 0.5 m/s velocity jump (4 -> 7 falls of 64 in the
+    # 25 N pull run); eq. (40)'s D_a term stays, as a tunable gain
     return LocoParams(gait=gait.gait_params(), foothold=fh.foothold_params(), wbc=wbc.wbc_params(),
-                      k_a=jnp.asarray(0.004), d_a=jnp.asarray(0.0002))
+                      k_a=jnp.asarray(0.004), d_a=jnp.asarray(0.0))
 
 
 @struct.dataclass
@@ -203,7 +214,8 @@ class LocomotionController:
         e_h = jnp.array([c * e_w[0] + sn * e_w[1], -sn * e_w[0] + c * e_w[1], u[2] - omega[2]])
         # slip-aware anti-windup: while a stance foot slips the deficit is lost traction, and pushing
         # harder (a growing integral) only makes the feet slide further, so the integral holds
-        spd = safe_norm(foot_vel[:, :2], axis=-1)
+        spd = safe_norm(contact_point_velocity(foot_vel, d.cvel[self.ids.foot_bodies, :3], self.ids.foot_radius),
+                        axis=-1)
         ground_z = terrain.height(m, self.tg, feet[:, :2])
         touching = feet[:, 2] - ground_z < self.ids.foot_radius + 0.005
         slipping = chi & touching & (spd > SLIP_SPEED_MS)
