@@ -78,6 +78,16 @@ def test_support_term_widens_a_narrow_polygon():
                                np.asarray(others[0]), atol=1e-6)  # centred capture point: no shift
 
 
+def test_late_swing_holds_its_foothold():
+    new = jnp.arange(12.0).reshape(4, 3)
+    prev = -jnp.ones((4, 3))
+    stance = jnp.array([True, False, False, False])
+    s = jnp.array([0.9, 0.2, 0.5, 0.8])  # leg 0 is in stance: its s does not matter
+    out = np.asarray(fh.hold_late_swing(new, prev, stance, s, 0.5))
+    np.testing.assert_array_equal(out[:3], np.asarray(new[:3]))  # stance, early swing, at the latch
+    np.testing.assert_array_equal(out[3], -np.ones(3))  # past the latch: held
+
+
 def test_nominal_foothold_eq34_by_hand():
     hip = jnp.array([[0.2, 0.1]] * 4)
     r_ref = jnp.array([[0.0, 0.05]] * 4)

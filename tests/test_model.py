@@ -67,7 +67,7 @@ def test_total_mass_joint_ranges_and_torque_limits(params, robot_model):
 def test_contact_filter_feet_terrain_body_obstacles():
     m = compile_scene(TerrainConfig())
     ids = ids_from_model(m)
-    can = lambda a, b: bool((m.geom_contype[a] & m.geom_conaffinity[b]) | (m.geom_contype[b] & m.geom_conaffinity[a]))
+    can = lambda a, b: bool((m.geom_contype[a] & m.geom_conaffinity[b]) | (m.geom_contype[b] & m.geom_conaffinity[a]))  # noqa: E731
     for f in ids.foot_geoms:
         assert can(f, ids.terrain_geom)
         assert m.geom_margin[f] == 0 and m.geom_gap[f] == 0

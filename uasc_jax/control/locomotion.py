@@ -147,7 +147,7 @@ class LocomotionController:
                                                self.tc.map_ahead_m, self.tc.map_cells)
         unsafe_field = (1.0 - mp.rho) + mp.o
         # stance feet where they are, swing feet where they will land (support polygon, d_stab)
-        chi, _ = gait.contact_schedule(cs.phase, cs.zeta)
+        chi, s_now = gait.contact_schedule(cs.phase, cs.zeta)
         feet = robot.foot_pos(d, self.ids)
         com = d.subtree_com[self.ids.base_body]
         v = robot.lin_vel_world(d)
@@ -172,7 +172,8 @@ class LocomotionController:
         else:
             p_xy = p_nom
         p_z = samp(mp.h, p_xy) + z0 + self.ids.foot_radius
-        target = jnp.concatenate([p_xy, p_z[:, None]], -1)
+        target = fh.hold_late_swing(jnp.concatenate([p_xy, p_z[:, None]], -1), cs.target, chi, s_now,
+                                    params.foothold.latch_s)
         rough = jnp.clip(mp.h.max() - mp.h.min(), 0.0, 0.08)
         apex = params.foothold.clearance_m + params.foothold.k_clear * rough * (1.0 - 0.5 * cs.eta)
         poly = jnp.where(chi[:, None], feet[:, :2], target[:, :2])
