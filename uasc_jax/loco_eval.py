@@ -49,11 +49,11 @@ def terrain_for(seconds: float) -> TerrainConfig:
     return dataclasses.replace(tc, half_extent_m=(n - 1) * tc.spacing_m / 2, n_grid=n)
 
 
-def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0, smooth: bool = False) -> LocoRun:
+def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0) -> LocoRun:
     cfg = env_config(episode_s=seconds, with_operator=False, with_obstacles=False, pull_n=pull_n,
                      pull_start_s=min(2.0, seconds / 2), terrain=terrain_for(seconds))
     env = GuidanceEnv(cfg)
-    ctrl = LocomotionController(env, terrain_aware=terrain_aware, smooth=smooth)
+    ctrl = LocomotionController(env, terrain_aware=terrain_aware)
     _, axes, _ = env.batch_model(["asphalt"], seed=0)
 
     def one(m, rng, u, p):

@@ -45,8 +45,8 @@ class LocoParams:
 
 def loco_params() -> LocoParams:
     # d_a 0: the F/T derivative of a handle pull's onset/release (a 25 N step is ~2500 N/s through
-    # the 8 Hz filter) made 0.0002 m/s per N/s a 0.5 m/s velocity jump (4 -> 7 falls of 64 in the
-    # 25 N pull run); eq. (40)'s D_a term stays, as a tunable gain
+    # the 8 Hz filter) made 0.0002 m/s per N/s a 0.5 m/s velocity jump (25 N pull, 64 envs: 7 falls
+    # with 0.0002, 4 with 0, before the bracing retune); eq. (40)'s D_a term stays, as a tunable gain
     return LocoParams(gait=gait.gait_params(), foothold=fh.foothold_params(), wbc=wbc.wbc_params(),
                       k_a=jnp.asarray(0.004), d_a=jnp.asarray(0.0))
 
