@@ -13,7 +13,7 @@ from mujoco import mjx
 from uasc_jax.config import TerrainConfig
 from uasc_jax.constants import ids_from_model
 from uasc_jax.control.stance import pd_torque
-from uasc_jax.envs import go2_model
+from uasc_jax.envs import go2_model, robot
 from uasc_jax.envs.scene import compile_scene
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "go2_parameters.json"
@@ -75,6 +75,11 @@ def test_contact_filter_feet_terrain_body_obstacles():
     for g in (ids.trunk_geom, ids.head_geom):
         assert not can(g, ids.terrain_geom)
         assert all(can(g, o) for o in ids.obstacle_geoms)
+    # the terrain's contact parameters win over the feet's (priority): friction and time constant
+    assert m.geom_priority[ids.terrain_geom] > m.geom_priority[ids.foot_geoms].max()
+    assert m.geom_solref[ids.terrain_geom, 0] == TerrainConfig().contact_timeconst_s
+    with pytest.raises(ValueError, match="contact_timeconst_s"):
+        compile_scene(TerrainConfig(contact_timeconst_s=0.003))
 
 
 def test_stands_3s_in_mujoco_c_and_mjx_and_trajectories_agree():
@@ -93,6 +98,9 @@ def test_stands_3s_in_mujoco_c_and_mjx_and_trajectories_agree():
         c_z.append(d.qpos[2])
         c_q.append(d.qpos[ids.qpos_joints].copy())
     c_z, c_q = np.array(c_z), np.array(c_q)
+    # a firm foot contact (terrain.contact_timeconst_s 0.005): the standing feet sink < 0.3 mm
+    # (MuJoCo's default time constant 0.02 lets them sink 0.8 mm here, and ~10 mm under walking loads)
+    assert d.ncon >= 4 and min(d.contact[i].dist for i in range(d.ncon)) > -3e-4
 
     mx = mjx.put_model(m)
     dx = mjx.make_data(mx).replace(qpos=jnp.asarray(ids.home_qpos, dtype=jnp.float32))
@@ -107,9 +115,14 @@ def test_stands_3s_in_mujoco_c_and_mjx_and_trajectories_agree():
             dx = mjx.step(mx, dx.replace(ctrl=tau))
             return dx, (dx.qpos[2], dx.qpos[qa])
 
-        return jax.lax.scan(f, dx, None, n)[1]
+        return jax.lax.scan(f, dx, None, n)
 
-    x_z, x_q = map(np.asarray, run(dx))
+    dx_end, (x_z, x_q) = run(dx)
+    x_z, x_q = np.asarray(x_z), np.asarray(x_q)
+    # robot.foot_contact: all four standing feet touch; lifted 5 cm, none does
+    assert np.asarray(robot.foot_contact(dx_end, ids)).all()
+    lifted = mjx.forward(mx, dx_end.replace(qpos=dx_end.qpos.at[2].add(0.05)))
+    assert not np.asarray(robot.foot_contact(lifted, ids)).any()
     # both stand: final height close to the home height, pose close to home
     for z, q in ((c_z, c_q), (x_z, x_q)):
         assert 0.22 < z[-1] < 0.30

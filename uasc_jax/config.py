@@ -91,6 +91,12 @@ class TerrainConfig:
     # MJX `max_contact_points`: keep only the N deepest contacts of the scene (-1: all). The
     # hfield-sphere test emits up to 4 contacts per foot, mostly duplicates; see eval/benchmark.py.
     max_contact_points: int = -1
+    # Time constant (s) of the foot-ground contact (MuJoCo solref[0] of the terrain geom, which has
+    # priority over the feet). MuJoCo's default 0.02 let a loaded foot sink ~10 mm and creep
+    # sideways inside the friction cone: on asphalt 15 % of stance samples moved > 0.12 m/s at
+    # 11 % of the friction bound (rough, 16 envs x 8 s: slip rate 0.081 at 0.02, 0.022 at 0.005).
+    # MuJoCo needs >= 2 physics steps.
+    contact_timeconst_s: float = 0.005
 
     def __post_init__(self):
         _require(self.half_extent_m > 1.0, "terrain.half_extent_m", self.half_extent_m, "> 1.0 m")
@@ -113,6 +119,7 @@ class TerrainConfig:
         _require(isinstance(self.max_contact_points, int) and (self.max_contact_points == -1
                  or self.max_contact_points >= 1), "terrain.max_contact_points",
                  self.max_contact_points, "-1 (all) or a positive integer")
+        _require(self.contact_timeconst_s > 0, "terrain.contact_timeconst_s", self.contact_timeconst_s, "> 0 s")
 
     @property
     def spacing_m(self) -> float:

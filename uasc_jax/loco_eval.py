@@ -61,7 +61,7 @@ def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0) -> Loc
         cs = ctrl.command(ctrl.init(p, m, es), u)
         es, cs, (rec, crec) = rollout(env, ctrl, p, m, es, cfg.n_map_ticks, cs)
         return {"vel": rec.vel, "fallen": rec.fallen[-1] | rec.diverged[-1], "d_stab": crec["d_stab"],
-                "slip": cs.slip_phases.sum(), "support": cs.support_phases.sum()}
+                "slip": crec["slip_phases"], "support": crec["support_phases"]}
 
     fn = jax.jit(jax.vmap(one, in_axes=(axes, 0, 0, None)))
     return LocoRun(env=env, fn=fn, axes=axes, n_ticks=cfg.n_map_ticks)
@@ -80,8 +80,11 @@ def metrics(out: dict, cmds: np.ndarray, control_hz: int) -> dict:
     v_err = np.linalg.norm(avg[..., :2] - c[..., :2], axis=-1)
     w_err = np.abs(avg[..., 2] - c[..., 2])
     sel = ok if ok.any() else np.ones_like(ok)
+    # support phases that ended after the settling time (the first ones start from the spawn pose)
+    s_idx = int(SETTLE_S * control_hz) - 1
     slip = np.asarray(out["slip"]).astype(float)
     sup = np.asarray(out["support"]).astype(float)
+    slip, sup = slip[:, -1] - slip[:, s_idx], sup[:, -1] - sup[:, s_idx]
     return {
         "envs": int(len(cmds)),
         "falls": int((~ok).sum()),

@@ -217,9 +217,10 @@ class LocomotionController:
         # harder (a growing integral) only makes the feet slide further, so the integral holds
         spd = safe_norm(contact_point_velocity(foot_vel, d.cvel[self.ids.foot_bodies, :3], self.ids.foot_radius),
                         axis=-1)
-        ground_z = terrain.height(m, self.tg, feet[:, :2])
-        touching = feet[:, 2] - ground_z < self.ids.foot_radius + 0.005
-        slipping = chi & touching & (spd > SLIP_SPEED_MS)
+        # in contact, not merely near the ground: a foot within a few mm of the surface that has
+        # not landed yet moves at swing speed (rough, 16 envs x 7 s: 4.9 of 6.5 m of "slip" travel
+        # under a 5 mm height band had no contact force)
+        slipping = chi & robot.foot_contact(d, self.ids) & (spd > SLIP_SPEED_MS)
         hold = jnp.where(jnp.any(slipping), 0.0, 1.0)
         v_int = jnp.clip(cs.v_int + hold * self.dt * e_h, -p.i_max, p.i_max)
         b = p.ki_v * v_int
@@ -263,4 +264,5 @@ class LocomotionController:
 
     def record(self, cs: LocoState):
         return {"command": self.effective_command(cs), "d_stab": cs.d_stab, "zeta": cs.zeta,
-                "f_g": cs.f_g, "wbc_residual": cs.wbc_residual}
+                "f_g": cs.f_g, "wbc_residual": cs.wbc_residual,
+                "slip_phases": cs.slip_phases.sum(), "support_phases": cs.support_phases.sum()}

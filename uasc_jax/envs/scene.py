@@ -28,6 +28,9 @@ def obstacle_slots(n: int) -> list[str]:
 
 def scene_xml(tc: TerrainConfig, dt: float = 0.002) -> str:
     """The scene MJCF (robot included as go2.xml)."""
+    if tc.contact_timeconst_s < 2 * dt:
+        raise ValueError(f"terrain.contact_timeconst_s={tc.contact_timeconst_s!r} is not allowed: MuJoCo "
+                         f"needs at least two physics steps (>= {2 * dt} s at dt={dt})")
     L = tc.half_extent_m
     obst = []
     for i, kind in enumerate(obstacle_slots(tc.n_obstacles)):
@@ -57,6 +60,7 @@ def scene_xml(tc: TerrainConfig, dt: float = 0.002) -> str:
   <worldbody>
     <light pos="0 0 3" dir="0 0 -1"/>
     <geom name="terrain" type="hfield" hfield="terrain" pos="0 0 {-tc.base_m}" priority="1"
+          solref="{tc.contact_timeconst_s} 1"
           friction="0.8 0.02 0.01" contype="{CONTACT_BITS["terrain"]}" conaffinity="0" margin="0" gap="0"
           condim="3" rgba="0.45 0.45 0.4 1"/>
     {obst_s}
