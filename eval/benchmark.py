@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from uasc_jax.cache import enable_compilation_cache
+from uasc_jax.config import TerrainConfig
 
 
 def _time(fn, *args, repeats: int = 2):
@@ -86,11 +87,15 @@ def _tree_bytes(tree) -> int:
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "dtype")))
 
 
-def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = 4, ls_iterations: int = 8,
-          max_contacts: int = -1, bare_only: bool = False, profile_dir: str | None = None) -> dict:
+_TC = TerrainConfig()
+
+
+def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = _TC.solver_iterations,
+          ls_iterations: int = _TC.ls_iterations, max_contacts: int = _TC.max_contact_points,
+          bare_only: bool = False, profile_dir: str | None = None) -> dict:
     from mujoco import mjx
 
-    from uasc_jax.config import TerrainConfig, env_config
+    from uasc_jax.config import env_config
     from uasc_jax.control.locomotion import LocomotionController, loco_params
     from uasc_jax.envs.guidance_env import GuidanceEnv
     from uasc_jax.rollout import rollout
@@ -180,11 +185,14 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes on the CPU (for tests)")
     ap.add_argument("--sizes", default="1024,4096,16384", help="comma-separated batch sizes")
     ap.add_argument("--seconds", type=float, default=1.0, help="simulated seconds per timing")
-    ap.add_argument("--solver-iterations", type=int, default=4,
-                    help="Newton iterations of the scene (default 4; 1 is what gradients need)")
-    ap.add_argument("--ls-iterations", type=int, default=8, help="line-search iterations (default 8)")
-    ap.add_argument("--max-contacts", type=int, default=-1,
-                    help="MJX max_contact_points of the scene (default -1: every contact the colliders emit)")
+    tc = _TC
+    ap.add_argument("--solver-iterations", type=int, default=tc.solver_iterations,
+                    help=f"Newton iterations of the scene (default {tc.solver_iterations}; 1 is what gradients need)")
+    ap.add_argument("--ls-iterations", type=int, default=tc.ls_iterations,
+                    help=f"line-search iterations (default {tc.ls_iterations})")
+    ap.add_argument("--max-contacts", type=int, default=tc.max_contact_points,
+                    help=f"MJX max_contact_points of the scene (default {tc.max_contact_points}; -1: every "
+                         "contact the colliders emit)")
     ap.add_argument("--bare-only", action="store_true", help="time bare physics only (attribution runs)")
     ap.add_argument("--profile", action="store_true",
                     help="trace one call of each at the largest size (jax.profiler, DIR/trace) and summarise "

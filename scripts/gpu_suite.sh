@@ -14,7 +14,7 @@ export PYTHONUNBUFFERED=1
 case "$part" in
   bench)
     python -m eval.benchmark --out "$out/bench" --sizes 1024,4096,16384 --seconds 1.0 --profile 2>&1 | grep -v Deprec
-    for v in "--solver-iterations 1" "--ls-iterations 4" "--max-contacts 8" "--max-contacts 8 --ls-iterations 4"; do
+    for v in "--solver-iterations 1" "--solver-iterations 2" "--max-contacts -1 --ls-iterations 8"; do
       n=$(echo "$v" | tr -d ' -')
       python -m eval.benchmark --out "$out/$n" --sizes 16384 --seconds 1.0 --bare-only $v 2>&1 | grep -v Deprec | tail -3
     done ;;

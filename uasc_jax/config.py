@@ -87,10 +87,13 @@ class TerrainConfig:
     # Newton solver iterations. 4 keeps stance contacts firm under force control; MJX reverse-mode
     # gradients need exactly 1 (MJX runs more than one iteration in a while_loop).
     solver_iterations: int = 4
-    ls_iterations: int = 8  # line-search iterations of the solver
-    # MJX `max_contact_points`: keep only the N deepest contacts of the scene (-1: all). The
-    # hfield-sphere test emits up to 4 contacts per foot, mostly duplicates; see eval/benchmark.py.
-    max_contact_points: int = -1
+    ls_iterations: int = 4  # line-search iterations of the solver
+    # MJX `max_contact_points`: keep only the N deepest of the scene's (condim-3: feet-terrain and
+    # body-obstacle) contacts (-1: all). The hfield-sphere test emits up to 4 contacts per foot,
+    # mostly duplicates. 8 with ls_iterations 4 against all 16 with 8: bare MJX 2.37M vs 1.76M
+    # steps/s at 16384 envs on an H100 (eval/results/benchmark_h100_variants.json); on the CPU, rough
+    # and blocks 32 envs x 20 s, no fall, no slip, mean margin within 0.003 cm in both settings.
+    max_contact_points: int = 8
     # Time constant (s) of the foot-ground contact (MuJoCo solref[0] of the terrain geom, which has
     # priority over the feet). MuJoCo's default 0.02 let a loaded foot sink ~10 mm and creep
     # sideways inside the friction cone: on asphalt 15 % of stance samples moved > 0.12 m/s at

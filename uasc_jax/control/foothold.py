@@ -30,10 +30,14 @@ class FootholdParams:
 
 
 def foothold_params() -> FootholdParams:
+    # lam_s, supp_margin_m: at 3000 / 0.10 the support term never outweighed lam_n's cost of the 4 cm
+    # candidate step, so terrain-aware footholds were the nominal ones plus noise (rough, 32 envs x 20 s,
+    # mean margin 9.64 cm vs nominal 9.65); 1e5 / 0.12: 10.78 cm, no slip, v/w error 0.008 / 0.014
+    # (0.15: 11.66 cm but 0.011 / 0.015)
     a = jnp.asarray
     return FootholdParams(
-        k_fb=a(0.08), k_int=a(0.003), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(3000.0),
-        lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.10), temperature=a(0.05),
+        k_fb=a(0.08), k_int=a(0.003), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(1.0e5),
+        lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.12), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8), latch_s=a(0.5),
     )
 
