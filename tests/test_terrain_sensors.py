@@ -48,7 +48,10 @@ def test_terrain_statistics_are_distinct_and_friction_per_env(scene):
     m_b, axes, = terrain.batch_model(mx, ids, tb, tc)[:2]
     mu = np.asarray(m_b.geom_friction[:, ids.terrain_geom, 0])
     np.testing.assert_allclose(mu, terrain.TERRAIN_FRICTION, rtol=1e-6)
-    assert axes.hfield_data == 0 and axes.geom_friction == 0 and axes.body_mass is None
+    # the contact time constant per class: firm ground 0.005 s, the compliant floors 0.01 s
+    tcs = dict(zip(TERRAINS, np.asarray(m_b.geom_solref[:, ids.terrain_geom, 0]).tolist()))
+    assert tcs["asphalt"] == pytest.approx(0.005) and tcs["leaf_soil"] == pytest.approx(0.01)
+    assert axes.hfield_data == 0 and axes.geom_friction == 0 and axes.geom_solref == 0 and axes.body_mass is None
 
 
 def test_slope_rho_obstacles_queries(scene):

@@ -94,11 +94,12 @@ class TerrainConfig:
     # steps/s at 16384 envs on an H100 (eval/results/benchmark_h100_variants.json); on the CPU, rough
     # and blocks 32 envs x 20 s, no fall, no slip, mean margin within 0.003 cm in both settings.
     max_contact_points: int = 8
-    # Time constant (s) of the foot-ground contact (MuJoCo solref[0] of the terrain geom, which has
-    # priority over the feet). MuJoCo's default 0.02 let a loaded foot sink ~10 mm and creep
-    # sideways inside the friction cone: on asphalt 15 % of stance samples moved > 0.12 m/s at
-    # 11 % of the friction bound (rough, 16 envs x 8 s: slip rate 0.081 at 0.02, 0.022 at 0.005).
-    # MuJoCo needs >= 2 physics steps.
+    # Time constant (s) of the foot-ground contact in the compiled scene (MuJoCo solref[0] of the
+    # terrain geom, which has priority over the feet); `terrain.batch_model` writes each env's from
+    # its terrain class (TerrainSpec.contact_timeconst_s). MuJoCo's default 0.02 let a loaded foot
+    # sink ~10 mm and creep sideways inside the friction cone: on asphalt 15 % of stance samples moved
+    # > 0.12 m/s at 11 % of the friction bound (rough, 16 envs x 8 s: slip rate 0.081 at 0.02, 0.022
+    # at 0.005). MuJoCo needs >= 2 physics steps.
     contact_timeconst_s: float = 0.005
 
     def __post_init__(self):

@@ -2,7 +2,7 @@
 
 One MJCF scene is shared by every environment of a batch; per-environment terrain heights,
 ground friction and obstacle placement are fields of a batched `mjx.Model`
-(`hfield_data`, `geom_friction`, `geom_pos`), see `uasc_jax.envs.terrain.batch_model`.
+(`hfield_data`, `geom_friction`, `geom_solref`, `geom_pos`), see `uasc_jax.envs.terrain.batch_model`.
 """
 
 from __future__ import annotations
