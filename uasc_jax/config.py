@@ -98,7 +98,7 @@ class TerrainConfig:
     # terrain geom, which has priority over the feet); `terrain.batch_model` writes each env's from
     # its terrain class (TerrainSpec.contact_timeconst_s). MuJoCo's default 0.02 let a loaded foot
     # sink ~10 mm and creep sideways inside the friction cone: on asphalt 15 % of stance samples moved
-    # > 0.12 m/s at 11 % of the friction bound (rough, 16 envs x 8 s: slip rate 0.081 at 0.02, 0.022
+    # > 0.12 m/s at a median |f_t|/f_n of 0.11 (friction 0.9) (rough, 16 envs x 8 s: slip rate 0.081 at 0.02, 0.022
     # at 0.005). MuJoCo needs >= 2 physics steps.
     contact_timeconst_s: float = 0.005
 
