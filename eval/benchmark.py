@@ -185,13 +185,12 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes on the CPU (for tests)")
     ap.add_argument("--sizes", default="1024,4096,16384", help="comma-separated batch sizes")
     ap.add_argument("--seconds", type=float, default=1.0, help="simulated seconds per timing")
-    tc = _TC
-    ap.add_argument("--solver-iterations", type=int, default=tc.solver_iterations,
-                    help=f"Newton iterations of the scene (default {tc.solver_iterations}; 1 is what gradients need)")
-    ap.add_argument("--ls-iterations", type=int, default=tc.ls_iterations,
-                    help=f"line-search iterations (default {tc.ls_iterations})")
-    ap.add_argument("--max-contacts", type=int, default=tc.max_contact_points,
-                    help=f"MJX max_contact_points of the scene (default {tc.max_contact_points}; -1: every "
+    ap.add_argument("--solver-iterations", type=int, default=_TC.solver_iterations,
+                    help=f"Newton iterations of the scene (default {_TC.solver_iterations}; 1 is what gradients need)")
+    ap.add_argument("--ls-iterations", type=int, default=_TC.ls_iterations,
+                    help=f"line-search iterations (default {_TC.ls_iterations})")
+    ap.add_argument("--max-contacts", type=int, default=_TC.max_contact_points,
+                    help=f"MJX max_contact_points of the scene (default {_TC.max_contact_points}; -1: every "
                          "contact the colliders emit)")
     ap.add_argument("--bare-only", action="store_true", help="time bare physics only (attribution runs)")
     ap.add_argument("--profile", action="store_true",

@@ -168,15 +168,12 @@ class GuidanceEnv:
 
     def obstacle_contact(self, d) -> jax.Array:
         """True if the trunk or head penetrates an obstacle."""
-        if len(self.ids.obstacle_geoms) == 0 or d._impl.contact.geom.shape[0] == 0:
+        if len(self.ids.obstacle_geoms) == 0:
             return jnp.zeros((), bool)
-        g = d._impl.contact.geom
-        obst = jnp.asarray(self.ids.obstacle_geoms)
-        body = jnp.asarray([self.ids.trunk_geom, self.ids.head_geom])
-        pair = (jnp.isin(g[:, 0], obst) & jnp.isin(g[:, 1], body)) | (
-            jnp.isin(g[:, 1], obst) & jnp.isin(g[:, 0], body)
-        )
-        return jnp.any(pair & (d._impl.contact.dist < 0.0))
+        # obstacle and body geoms are disjoint, so a row with one of each is an obstacle-body pair
+        obst = jnp.any(robot.penetrating_contacts(d, self.ids.obstacle_geoms), axis=1)
+        body = jnp.any(robot.penetrating_contacts(d, [self.ids.trunk_geom, self.ids.head_geom]), axis=1)
+        return jnp.any(obst & body)
 
     # ---- 100 Hz --------------------------------------------------------------------------------
 

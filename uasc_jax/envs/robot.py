@@ -74,15 +74,19 @@ def foot_pos(d, ids: Go2Ids) -> jnp.ndarray:
     return d.site_xpos[ids.foot_sites]
 
 
-def foot_contact(d, ids: Go2Ids) -> jnp.ndarray:
-    """[4] bool: the foot geom has a penetrating contact (dist < 0) in the last collision pass,
-    the simulator's counterpart of a foot-contact sensor."""
+def penetrating_contacts(d, geoms) -> jnp.ndarray:
+    """[ncon, k] bool: contact row i of the last collision pass penetrates (dist < 0) and has
+    geom geoms[k] as one of its two geoms."""
     c = d._impl.contact
-    if c.geom.shape[0] == 0:
-        return jnp.zeros(4, bool)
-    feet = jnp.asarray(ids.foot_geoms)
-    on = (c.geom[:, 0:1] == feet[None]) | (c.geom[:, 1:2] == feet[None])  # [ncon, 4]
-    return jnp.any(on & (c.dist < 0.0)[:, None], axis=0)
+    g = jnp.asarray(geoms)
+    on = (c.geom[:, 0:1] == g[None]) | (c.geom[:, 1:2] == g[None])
+    return on & (c.dist < 0.0)[:, None]
+
+
+def foot_contact(d, ids: Go2Ids) -> jnp.ndarray:
+    """[4] bool: the foot geom has a penetrating contact in the last collision pass, the
+    simulator's counterpart of a foot-contact sensor."""
+    return jnp.any(penetrating_contacts(d, ids.foot_geoms), axis=0)
 
 
 def joint_pos(d, ids: Go2Ids) -> jnp.ndarray:

@@ -26,11 +26,16 @@ def obstacle_slots(n: int) -> list[str]:
     return ["cylinder" if (i % 3) == 2 else "box" for i in range(n)]
 
 
+def check_contact_timeconst(name: str, value: float, dt: float) -> None:
+    """A contact time constant (solref[0]) must span two physics steps, or MuJoCo's contact is unstable."""
+    if value < 2 * dt:
+        raise ValueError(f"{name}={value!r} is not allowed: MuJoCo needs at least two physics steps "
+                         f"(>= {2 * dt} s at dt={dt})")
+
+
 def scene_xml(tc: TerrainConfig, dt: float = 0.002) -> str:
     """The scene MJCF (robot included as go2.xml)."""
-    if tc.contact_timeconst_s < 2 * dt:
-        raise ValueError(f"terrain.contact_timeconst_s={tc.contact_timeconst_s!r} is not allowed: MuJoCo "
-                         f"needs at least two physics steps (>= {2 * dt} s at dt={dt})")
+    check_contact_timeconst("terrain.contact_timeconst_s", tc.contact_timeconst_s, dt)
     L = tc.half_extent_m
     obst = []
     for i, kind in enumerate(obstacle_slots(tc.n_obstacles)):

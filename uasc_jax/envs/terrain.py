@@ -21,7 +21,13 @@ from scipy import ndimage
 
 from uasc_jax.config import TERRAINS, TerrainConfig, check_names
 from uasc_jax.constants import Go2Ids
-from uasc_jax.envs.scene import OBSTACLE_BOX_HALF, OBSTACLE_CYL_RADIUS, PARKED_Z, obstacle_slots
+from uasc_jax.envs.scene import (
+    OBSTACLE_BOX_HALF,
+    OBSTACLE_CYL_RADIUS,
+    PARKED_Z,
+    check_contact_timeconst,
+    obstacle_slots,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -153,10 +159,9 @@ def batch_model(mx, ids: Go2Ids, tb: TerrainBatch, tc: TerrainConfig):
     friction[:, ids.terrain_geom, 0] = TERRAIN_FRICTION[tb.class_ids]
     solref = np.repeat(np.asarray(mx.geom_solref)[None], B, axis=0)
     solref[:, ids.terrain_geom, 0] = TERRAIN_TIMECONST[tb.class_ids]
-    dt = float(mx.opt.timestep)
-    if TERRAIN_TIMECONST.min() < 2 * dt:
-        raise ValueError(f"terrain contact_timeconst_s {TERRAIN_TIMECONST.min()} is below two physics steps "
-                         f"({2 * dt} s): MuJoCo's contact would be unstable")
+    for name, spec in TERRAIN_SPECS.items():
+        check_contact_timeconst(f"TERRAIN_SPECS[{name!r}].contact_timeconst_s", spec.contact_timeconst_s,
+                                float(mx.opt.timestep))
     gpos = np.repeat(np.asarray(mx.geom_pos)[None], B, axis=0)
     if len(ids.obstacle_geoms):
         gpos[:, ids.obstacle_geoms] = tb.obstacle_pos
