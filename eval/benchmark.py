@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from uasc_jax.cache import enable_compilation_cache
-from uasc_jax.config import TerrainConfig
+from uasc_jax.config import ConfigError, TerrainConfig, override
 
 
 def _time(fn, *args, repeats: int = 2):
@@ -92,7 +92,7 @@ _TC = TerrainConfig()
 
 def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = _TC.solver_iterations,
           ls_iterations: int = _TC.ls_iterations, max_contacts: int = _TC.max_contact_points,
-          bare_only: bool = False, profile_dir: str | None = None) -> dict:
+          bare_only: bool = False, profile_dir: str | None = None, terrain_set: tuple[str, ...] = ()) -> dict:
     from mujoco import mjx
 
     from uasc_jax.config import env_config
@@ -100,15 +100,16 @@ def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = _TC.so
     from uasc_jax.envs.guidance_env import GuidanceEnv
     from uasc_jax.rollout import rollout
 
-    cfg = env_config(episode_s=seconds, with_obstacles=False,
-                     terrain=TerrainConfig(solver_iterations=solver_iterations, ls_iterations=ls_iterations,
-                                           max_contact_points=max_contacts))
+    tc = override(TerrainConfig(solver_iterations=solver_iterations, ls_iterations=ls_iterations,
+                                max_contact_points=max_contacts), list(terrain_set))
+    cfg = env_config(episode_s=seconds, with_obstacles=False, terrain=tc)
     env = GuidanceEnv(cfg)
     ctrl = LocomotionController(env)
     n_phys = cfg.n_map_ticks * cfg.rates.control_per_map * cfg.rates.sensor_per_control * cfg.rates.physics_per_sensor
     res = {"device": str(jax.devices()[0].device_kind), "bare": {}, "closed_loop": {}, "ratio": {},
            "physics_steps_per_env": n_phys, "solver_iterations": solver_iterations,
            "ls_iterations": ls_iterations, "max_contact_points": max_contacts,
+           "cone": tc.cone, "implicit_damping": tc.implicit_damping, "terrain_set": list(terrain_set),
            "contacts": int(mjx.make_data(env.mx)._impl.ncon)}
     params = loco_params()
     for B in sizes:
@@ -192,6 +193,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-contacts", type=int, default=_TC.max_contact_points,
                     help=f"MJX max_contact_points of the scene (default {_TC.max_contact_points}; -1: every "
                          "contact the colliders emit)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a TerrainConfig field of the scene, e.g. --set cone=elliptic or "
+                         "--set implicit_damping=false (repeatable)")
     ap.add_argument("--bare-only", action="store_true", help="time bare physics only (attribution runs)")
     ap.add_argument("--profile", action="store_true",
                     help="trace one call of each at the largest size (jax.profiler, DIR/trace) and summarise "
@@ -206,9 +210,13 @@ def main(argv=None) -> int:
         ap.error(f"--solver-iterations must be >= 1, got {args.solver_iterations}")
     if args.ls_iterations < 1 or args.max_contacts == 0 or args.max_contacts < -1:
         ap.error("--ls-iterations must be >= 1 and --max-contacts -1 or >= 1")
+    try:
+        override(TerrainConfig(), args.set)
+    except ConfigError as e:
+        ap.error(f"--set: {e}")
     res = bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, solver_iterations=args.solver_iterations,
                 ls_iterations=args.ls_iterations, max_contacts=args.max_contacts, bare_only=args.bare_only,
-                profile_dir=str(Path(args.out) / "trace") if args.profile else None)
+                profile_dir=str(Path(args.out) / "trace") if args.profile else None, terrain_set=tuple(args.set))
     res["date"] = datetime.date.today().isoformat()
     res["command"] = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
     out = Path(args.out)

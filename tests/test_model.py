@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from uasc_jax.config import TerrainConfig
+from uasc_jax.config import ConfigError, TerrainConfig
 from uasc_jax.constants import ids_from_model
 from uasc_jax.control.stance import pd_torque
 from uasc_jax.envs import go2_model, robot
@@ -80,6 +80,21 @@ def test_contact_filter_feet_terrain_body_obstacles():
     assert m.geom_solref[ids.terrain_geom, 0] == TerrainConfig().contact_timeconst_s
     with pytest.raises(ValueError, match="contact_timeconst_s"):
         compile_scene(TerrainConfig(contact_timeconst_s=0.003))
+
+
+def test_solver_options_reach_the_compiled_scene():
+    m = compile_scene(TerrainConfig())
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    assert (m.opt.iterations, m.opt.ls_iterations) == (TerrainConfig().solver_iterations, TerrainConfig().ls_iterations)
+    m = compile_scene(TerrainConfig(cone="elliptic", implicit_damping=False, ls_iterations=1))
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    assert m.opt.ls_iterations == 1
+    with pytest.raises(ConfigError, match=r"terrain.cone='round'.*pyramidal"):
+        TerrainConfig(cone="round")
+    with pytest.raises(ConfigError, match=r"terrain.implicit_damping"):
+        TerrainConfig(implicit_damping="no")
 
 
 def test_stands_3s_in_mujoco_c_and_mjx_and_trajectories_agree():

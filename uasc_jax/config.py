@@ -101,6 +101,10 @@ class TerrainConfig:
     # > 0.12 m/s at a median |f_t|/f_n of 0.11 (friction 0.9) (rough, 16 envs x 8 s: slip rate 0.081 at 0.02, 0.022
     # at 0.005). MuJoCo needs >= 2 physics steps.
     contact_timeconst_s: float = 0.005
+    cone: str = "pyramidal"  # MuJoCo friction cone of the solver: pyramidal (4 rows/contact) or elliptic (3)
+    # Euler integrator with the joint damping integrated implicitly (MuJoCo's default; one more
+    # factorisation of M per step). False: explicit damping (MuJoCo flag eulerdamp="disable").
+    implicit_damping: bool = True
 
     def __post_init__(self):
         _require(self.half_extent_m > 1.0, "terrain.half_extent_m", self.half_extent_m, "> 1.0 m")
@@ -124,6 +128,9 @@ class TerrainConfig:
                  or self.max_contact_points >= 1), "terrain.max_contact_points",
                  self.max_contact_points, "-1 (all) or a positive integer")
         _require(self.contact_timeconst_s > 0, "terrain.contact_timeconst_s", self.contact_timeconst_s, "> 0 s")
+        _require(self.cone in ("pyramidal", "elliptic"), "terrain.cone", self.cone, "'pyramidal' or 'elliptic'")
+        _require(isinstance(self.implicit_damping, bool), "terrain.implicit_damping", self.implicit_damping,
+                 "a boolean")
 
     @property
     def spacing_m(self) -> float:

@@ -57,7 +57,9 @@ def scene_xml(tc: TerrainConfig, dt: float = 0.002) -> str:
         custom = f'<custom><numeric name="max_contact_points" data="{tc.max_contact_points}"/></custom>'
     return f"""<mujoco model="go2_guidance_scene">
   <include file="go2.xml"/>
-  <option timestep="{dt}" iterations="{tc.solver_iterations}" ls_iterations="{tc.ls_iterations}" cone="pyramidal"/>
+  <option timestep="{dt}" iterations="{tc.solver_iterations}" ls_iterations="{tc.ls_iterations}" cone="{tc.cone}">
+    <flag eulerdamp="{'enable' if tc.implicit_damping else 'disable'}"/>
+  </option>
   {custom}
   <asset>
     <hfield name="terrain" nrow="{tc.n_grid}" ncol="{tc.n_grid}" size="{L} {L} {tc.z_scale_m} {tc.base_m}"/>
