@@ -83,14 +83,15 @@ def test_contact_filter_feet_terrain_body_obstacles():
 
 
 def test_solver_options_reach_the_compiled_scene():
-    m = compile_scene(TerrainConfig())
+    tc = TerrainConfig()
+    m = compile_scene(tc)
     assert m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
-    assert not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
-    assert (m.opt.iterations, m.opt.ls_iterations) == (TerrainConfig().solver_iterations, TerrainConfig().ls_iterations)
-    m = compile_scene(TerrainConfig(cone="elliptic", implicit_damping=False, ls_iterations=1))
+    assert bool(m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP) == (not tc.implicit_damping)
+    assert (m.opt.iterations, m.opt.ls_iterations) == (tc.solver_iterations, tc.ls_iterations)
+    m = compile_scene(TerrainConfig(cone="elliptic", implicit_damping=not tc.implicit_damping, ls_iterations=3))
     assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
-    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
-    assert m.opt.ls_iterations == 1
+    assert bool(m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP) == tc.implicit_damping
+    assert m.opt.ls_iterations == 3
     with pytest.raises(ConfigError, match=r"terrain.cone='round'.*pyramidal"):
         TerrainConfig(cone="round")
     with pytest.raises(ConfigError, match=r"terrain.implicit_damping"):

@@ -87,7 +87,10 @@ class TerrainConfig:
     # Newton solver iterations. 4 keeps stance contacts firm under force control; MJX reverse-mode
     # gradients need exactly 1 (MJX runs more than one iteration in a while_loop).
     solver_iterations: int = 4
-    ls_iterations: int = 4  # line-search iterations of the solver
+    # Line-search iterations of the solver; MJX runs all of them under vmap. H100 bare MJX at 16384
+    # envs, implicit damping: 1: 2.70M, 2: 2.52M, 4: 2.36M steps/s. Rough 64 envs x 20 s, nominal
+    # footholds, explicit damping: 1 iteration fell 1/64 (2/64 with implicit damping), 2 and 4: 0/64.
+    ls_iterations: int = 2
     # MJX `max_contact_points`: keep only the N deepest of the scene's (condim-3: feet-terrain and
     # body-obstacle) contacts (-1: all). The hfield-sphere test emits up to 4 contacts per foot,
     # mostly duplicates. 8 with ls_iterations 4 against all 16 with 8: bare MJX 2.37M vs 1.76M
@@ -103,8 +106,11 @@ class TerrainConfig:
     contact_timeconst_s: float = 0.005
     cone: str = "pyramidal"  # MuJoCo friction cone of the solver: pyramidal (4 rows/contact) or elliptic (3)
     # Euler integrator with the joint damping integrated implicitly (MuJoCo's default; one more
-    # factorisation of M per step). False: explicit damping (MuJoCo flag eulerdamp="disable").
-    implicit_damping: bool = True
+    # factorisation of M per step) or explicitly (False: MuJoCo flag eulerdamp="disable"). The Go2's
+    # 2 Nms/rad with >= 0.01 kg m^2 armature is far inside explicit stability (dt b / I <= 0.4 < 2);
+    # H100 bare MJX at 16384 envs 2.48M vs 2.36M steps/s. The elliptic cone (3 rows a contact, not 4)
+    # was slower there: 2.23M with explicit damping and 1 line-search iteration.
+    implicit_damping: bool = False
 
     def __post_init__(self):
         _require(self.half_extent_m > 1.0, "terrain.half_extent_m", self.half_extent_m, "> 1.0 m")
