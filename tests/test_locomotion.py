@@ -183,10 +183,11 @@ def test_stability_margin_by_hand():
     assert float(wbc.stability_margin(feet, jnp.array([0.0, 0.15]), jnp.zeros(2), 0.27)) == pytest.approx(-0.05)
 
 
-def test_benchmark_quick_runs_and_writes_json(tmp_path):
+def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys):
     import json
 
     from eval import benchmark
+    from uasc_jax.config import TerrainConfig
 
     assert benchmark.main(["--quick", "--profile", "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "benchmark.json").read_text())
@@ -200,6 +201,13 @@ def test_benchmark_quick_runs_and_writes_json(tmp_path):
         assert pr[part]["device_us_per_step"] > 0 and pr[part]["kernels_per_step"] > 0
         shares = [t["share"] for t in pr[part]["top"]]
         assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 1.0 + 1e-9
+    assert res["ls_iterations"] == TerrainConfig().ls_iterations and res["terrain_set"] == []
+    # a bad scene override is named before anything is compiled
+    for bad, msg in ((["--set", "cone=round"], "terrain.cone='round'"), (["--set", "bogus=1"], "unknown field")):
+        with pytest.raises(SystemExit):
+            benchmark.main(["--quick", *bad, "--out", str(tmp_path / "bad")])
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
 
 
 def test_locomotion_eval_short_run_forward_walks(tmp_path):
