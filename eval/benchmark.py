@@ -107,8 +107,8 @@ def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = _TC.so
     ctrl = LocomotionController(env)
     n_phys = cfg.n_map_ticks * cfg.rates.control_per_map * cfg.rates.sensor_per_control * cfg.rates.physics_per_sensor
     res = {"device": str(jax.devices()[0].device_kind), "bare": {}, "closed_loop": {}, "ratio": {},
-           "physics_steps_per_env": n_phys, "solver_iterations": solver_iterations,
-           "ls_iterations": ls_iterations, "max_contact_points": max_contacts,
+           "physics_steps_per_env": n_phys, "solver_iterations": tc.solver_iterations,
+           "ls_iterations": tc.ls_iterations, "max_contact_points": tc.max_contact_points,
            "cone": tc.cone, "implicit_damping": tc.implicit_damping, "terrain_set": list(terrain_set),
            "contacts": int(mjx.make_data(env.mx)._impl.ncon)}
     params = loco_params()
