@@ -90,9 +90,9 @@ def _tree_bytes(tree) -> int:
 _TC = TerrainConfig()
 
 
-def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = _TC.solver_iterations,
-          ls_iterations: int = _TC.ls_iterations, max_contacts: int = _TC.max_contact_points,
-          bare_only: bool = False, profile_dir: str | None = None, terrain_set: tuple[str, ...] = ()) -> dict:
+def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_only: bool = False,
+          profile_dir: str | None = None, terrain_set: tuple[str, ...] = ()) -> dict:
+    """Times bare MJX and the closed loop on the scene of `tc`; `terrain_set` is recorded as given."""
     from mujoco import mjx
 
     from uasc_jax.config import env_config
@@ -100,8 +100,6 @@ def bench(sizes, seconds: float, cpu_steps: int, solver_iterations: int = _TC.so
     from uasc_jax.envs.guidance_env import GuidanceEnv
     from uasc_jax.rollout import rollout
 
-    tc = override(TerrainConfig(solver_iterations=solver_iterations, ls_iterations=ls_iterations,
-                                max_contact_points=max_contacts), list(terrain_set))
     cfg = env_config(episode_s=seconds, with_obstacles=False, terrain=tc)
     env = GuidanceEnv(cfg)
     ctrl = LocomotionController(env)
@@ -211,11 +209,11 @@ def main(argv=None) -> int:
     if args.ls_iterations < 1 or args.max_contacts == 0 or args.max_contacts < -1:
         ap.error("--ls-iterations must be >= 1 and --max-contacts -1 or >= 1")
     try:
-        override(TerrainConfig(), args.set)
+        tc = override(TerrainConfig(solver_iterations=args.solver_iterations, ls_iterations=args.ls_iterations,
+                                    max_contact_points=args.max_contacts), args.set)
     except ConfigError as e:
         ap.error(f"--set: {e}")
-    res = bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, solver_iterations=args.solver_iterations,
-                ls_iterations=args.ls_iterations, max_contacts=args.max_contacts, bare_only=args.bare_only,
+    res = bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, tc=tc, bare_only=args.bare_only,
                 profile_dir=str(Path(args.out) / "trace") if args.profile else None, terrain_set=tuple(args.set))
     res["date"] = datetime.date.today().isoformat()
     res["command"] = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
