@@ -157,7 +157,7 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
     from uasc_jax.envs import terrain as terr
 
     tb_ = terr.make_terrain_batch(["rough"], cfg.terrain, seed=0, with_obstacles=False)
-    m.hfield_data[:] = terr.heights_to_data(tb_.heights[0], cfg.terrain)
+    m.hfield_data[:] = terr.hfield_data(tb_.heights[0], tb_.friction[0], cfg.terrain)
     threads = os.cpu_count() or 1
     nb = max(threads, 8)
     d = mujoco.MjData(m)

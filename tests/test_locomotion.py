@@ -35,28 +35,45 @@ def test_phase_is_continuous_when_frequency_changes_and_trot_pairs():
     assert chi[0] == chi[3] and chi[1] == chi[2] and chi[0] != chi[1]
 
 
-def _map_with_unsafe_cell(cell):
+def _map_with_unsafe_cell(cell, kind):
+    """An 11 x 11 map (class friction 0.8) with one cell steep (rho 0) or slick (mu 0.2)."""
     n = 11
-    rho = jnp.ones((n, n)).at[cell].set(0.0)
-    z = jnp.zeros((n, n))
-    return TerrainMap(h=z, s=z, rho=rho, o=z, xy=jnp.zeros((n, n, 2)))
+    one, z = jnp.ones((n, n)), jnp.zeros((n, n))
+    rho = one.at[cell].set(0.0) if kind == "steep" else one
+    mu = 0.8 * one if kind == "steep" else (0.8 * one).at[cell].set(0.2)
+    return TerrainMap(h=z, s=z, rho=rho, o=z, xy=jnp.zeros((n, n, 2)), mu=mu)
+
+
+def test_unsafe_terrain_by_hand():
+    """J_terr of eq. (37): (1 - rho) + o + k_slick max(1 - mu / mu_class, 0)."""
+    n = 3
+    tmap = TerrainMap(h=jnp.zeros((n, n)), s=jnp.zeros((n, n)), rho=jnp.full((n, n), 0.75),
+                      o=jnp.zeros((n, n)).at[0, 0].set(1.0), xy=jnp.zeros((n, n, 2)),
+                      mu=jnp.full((n, n), 0.8).at[1, 1].set(0.2).at[2, 2].set(1.0))
+    u = np.asarray(fh.unsafe_terrain(tmap, 0.8, 3.0))
+    np.testing.assert_allclose(u[0, 0], 0.25 + 1.0, rtol=1e-6)  # occupied
+    np.testing.assert_allclose(u[1, 1], 0.25 + 3.0 * 0.75, rtol=1e-6)  # slick: mu 0.2 of 0.8
+    np.testing.assert_allclose(u[2, 2], 0.25, rtol=1e-6)  # grippier than the class: no bonus
+    np.testing.assert_allclose(u[0, 1], 0.25, rtol=1e-6)
 
 
 @pytest.mark.parametrize("smooth", [False, True])
-def test_footholds_avoid_a_marked_unsafe_cell(smooth):
+@pytest.mark.parametrize("kind", ["steep", "slick"])
+def test_footholds_avoid_a_marked_unsafe_cell(smooth, kind):
     fp = fh.foothold_params()
     # base at the origin, yaw 0; the map centre is 0.25 m ahead; cell (7, 5) is at x=0.45, y=0
-    tmap = _map_with_unsafe_cell((7, 5))
+    tmap = _map_with_unsafe_cell((7, 5), kind)
+    field = fh.unsafe_terrain(tmap, 0.8, fp.k_slick)
     p_bias = jnp.array([0.43, 0.01])  # near, not exactly at, the unsafe cell centre
     cands = p_bias + jnp.asarray(fh.CANDIDATE_OFFSETS)
-    unsafe = fh.map_sample(tmap, 1.0 - tmap.rho, cands, 0.0, jnp.zeros(2), 0.1, 0.25, 11)
+    unsafe = fh.map_sample(tmap, field, cands, 0.0, jnp.zeros(2), 0.1, 0.25, 11)
     # a wide polygon around the origin: the support term is satisfied for every candidate
     others = jnp.array([[0.45, 0.3], [0.45, -0.3], [-0.45, 0.3], [-0.45, -0.3]])
     cost = fh.foothold_cost(cands, p_bias, jnp.array([0.45, 0.0]), jnp.zeros(2), others, 0, unsafe, fp)
     p = fh.select_foothold(cost, cands, smooth, fp.temperature)
     dist = float(jnp.linalg.norm(p - p_bias))
     assert dist > 0.03  # moved off the unsafe cell ...
-    assert float(fh.map_sample(tmap, 1.0 - tmap.rho, p, 0.0, jnp.zeros(2), 0.1, 0.25, 11)) < 0.5
+    assert float(fh.map_sample(tmap, field, p, 0.0, jnp.zeros(2), 0.1, 0.25, 11)) < 0.5
     safe = fh.select_foothold(cost * 0 + fp.lam_n * jnp.sum((cands - p_bias) ** 2, -1), cands, smooth, fp.temperature)
     assert float(jnp.linalg.norm(safe - p_bias)) < 0.02  # ... and stays on the nominal spot when safe
 

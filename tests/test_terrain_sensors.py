@@ -1,5 +1,6 @@
 """Terrain queries against MuJoCo's ray casts; the F/T low-pass filter; config errors."""
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -25,7 +26,7 @@ def scene():
 def test_height_agrees_with_mj_ray(scene, name):
     tc, m, ids = scene
     tb = terrain.make_terrain_batch([name], tc, seed=3, with_obstacles=False)
-    m.hfield_data[:] = terrain.heights_to_data(tb.heights[0], tc)
+    m.hfield_data[:] = terrain.hfield_data(tb.heights[0], tb.friction[0], tc)
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     tg = terrain.TerrainGeometry.from_config(tc, ids)
@@ -54,6 +55,57 @@ def test_terrain_statistics_are_distinct_and_friction_per_env(scene):
     assert axes.hfield_data == 0 and axes.geom_friction == 0 and axes.geom_solref == 0 and axes.body_mass is None
 
 
+def test_slick_patches_and_seed_stable_heights(scene):
+    tc, m, ids = scene
+    tb = terrain.make_terrain_batch(["rough", "blocks", "asphalt"], tc, seed=5, with_obstacles=False)
+    xs = np.linspace(-tc.half_extent_m, tc.half_extent_m, tc.n_grid)
+    X, Y = np.meshgrid(xs, xs)
+    outside = np.hypot(X, Y) > terrain.SPAWN_FLAT_RADIUS_M[1]
+    for i, name in enumerate(["rough", "blocks"]):
+        spec = terrain.TERRAIN_SPECS[name]
+        slick = tb.friction[i] == spec.slick_friction
+        assert abs(slick[outside].mean() - spec.slick_frac) < 0.01 and not slick[~outside].any()
+        assert np.all(tb.friction[i][~slick] == spec.friction)
+    assert np.all(tb.friction[2] == terrain.TERRAIN_SPECS["asphalt"].friction)
+    # the patches have their own random stream: heights are those of the generator alone
+    rng = np.random.default_rng(5)
+    np.testing.assert_array_equal(tb.heights[0], terrain.generate_heights("rough", tc, rng))
+
+
+def test_friction_map_reaches_the_foot_contacts(scene):
+    """A slick patch under the FL foot: the foot-terrain contacts of MJX (after with_foot_friction)
+    and of MuJoCo C (same foot friction) have the patch's friction there and the ground's elsewhere."""
+    tc, m, ids = scene
+    tb = terrain.make_terrain_batch(["asphalt"], tc, seed=0, with_obstacles=False)
+    d = mujoco.MjData(m)
+    d.qpos[:] = ids.home_qpos
+    d.qpos[2] -= 0.005  # feet 5 mm into the flat spawn area: every foot in contact
+    m.hfield_data[:] = terrain.hfield_data(tb.heights[0], tb.friction[0], tc)
+    mujoco.mj_forward(m, d)
+    fl = d.geom_xpos[ids.foot_geoms[0], :2]
+    mu = tb.friction[0].copy()
+    c = int(round((fl[0] + tc.half_extent_m) / tc.spacing_m))
+    r = int(round((fl[1] + tc.half_extent_m) / tc.spacing_m))
+    mu[r - 1: r + 2, c - 1: c + 2] = 0.2
+    m.hfield_data[:] = terrain.hfield_data(tb.heights[0], mu, tc)
+    tg = terrain.TerrainGeometry.from_config(tc, ids)
+    mx = terrain.with_foot_friction(mjx.put_model(m), tg, ids.foot_geoms,
+                                    jnp.asarray(d.geom_xpos[ids.foot_geoms][:, :2]))
+    expect = np.array([0.2, 0.9, 0.9, 0.9])
+    np.testing.assert_allclose(np.asarray(mx.geom_friction[ids.foot_geoms, 0]), expect, rtol=1e-6)
+    dx = jax.jit(mjx.forward)(mx, mjx.make_data(mx).replace(qpos=jnp.asarray(d.qpos, jnp.float32)))
+    m.geom_friction[ids.foot_geoms, 0] = expect
+    mujoco.mj_forward(m, d)
+    for leg, g in enumerate(ids.foot_geoms):
+        cj = np.asarray(dx._impl.contact.friction[:, 0])[(np.asarray(dx._impl.contact.geom) == g).any(1)
+                                                        & (np.asarray(dx._impl.contact.dist) < 0)]
+        cc = [d.contact[i].friction[0] for i in range(d.ncon) if g in d.contact[i].geom]
+        assert len(cj) and len(cc)
+        np.testing.assert_allclose(cj, expect[leg], rtol=1e-6)
+        np.testing.assert_allclose(cc, expect[leg], rtol=1e-6)
+    m.geom_friction[ids.foot_geoms, 0] = m.geom_friction[ids.terrain_geom, 0]
+
+
 def test_slope_rho_obstacles_queries(scene):
     tc, m, ids = scene
     tg = terrain.TerrainGeometry.from_config(tc, ids)
@@ -61,7 +113,7 @@ def test_slope_rho_obstacles_queries(scene):
     xs = np.linspace(-tc.half_extent_m, tc.half_extent_m, n)
     X, _ = np.meshgrid(xs, xs)
     ramp = 0.1 * (X + tc.half_extent_m) / (2 * tc.half_extent_m) - 0.05  # slope 0.1/9 m
-    m.hfield_data[:] = terrain.heights_to_data(ramp, tc)
+    m.hfield_data[: n * n] = terrain.heights_to_data(ramp, tc)
     mx = mjx.put_model(m)
     s = float(terrain.slope(mx, tg, jnp.array([1.0, 0.3])))
     assert abs(s - 0.1 / 9.0) < 1e-3

@@ -27,6 +27,7 @@ class FootholdParams:
     clearance_m: jnp.ndarray  # nominal swing apex
     k_clear: jnp.ndarray  # extra apex per metre of local height variation
     latch_s: jnp.ndarray  # swing progress after which a swing foot's foothold is held (hold_late_swing)
+    k_slick: jnp.ndarray  # J_terr per unit friction deficit of the map (unsafe_terrain)
 
 
 def foothold_params() -> FootholdParams:
@@ -38,7 +39,7 @@ def foothold_params() -> FootholdParams:
     return FootholdParams(
         k_fb=a(0.08), k_int=a(0.003), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(1.0e5),
         lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.12), temperature=a(0.05),
-        clearance_m=a(0.07), k_clear=a(0.8), latch_s=a(0.5),
+        clearance_m=a(0.07), k_clear=a(0.8), latch_s=a(0.5), k_slick=a(3.0),
     )
 
 
@@ -83,9 +84,16 @@ def map_sample(tmap: TerrainMap, field: jax.Array, xy: jax.Array, yaw, base_xy, 
     return (1 - fi) * (1 - fj) * v00 + fi * (1 - fj) * v10 + (1 - fi) * fj * v01 + fi * fj * v11
 
 
+def unsafe_terrain(tmap: TerrainMap, mu_class, k_slick):  # J_terr of eq. (37), per map cell
+    """1 - rho + o (steep, broken or occupied ground) + k_slick * the friction deficit of the cell,
+    max(1 - mu / mu_class, 0), relative to the class friction that the WBC's cone assumes."""
+    slick = jnp.clip(1.0 - tmap.mu / mu_class, 0.0, 1.0)
+    return (1.0 - tmap.rho) + tmap.o + k_slick * slick
+
+
 def foothold_cost(p, p_bias, hip_xy, icp_xy, others_xy, leg, unsafe, fp: FootholdParams):  # eq. (37)
     """J_f = lam_n ||p - p_bias||^2 + lam_t J_terr + lam_s J_supp + lam_k J_kin for candidates
-    p [K, 2] of leg `leg`; `unsafe` [K] is J_terr (1 - rho + occupancy, from M_k).
+    p [K, 2] of leg `leg`; `unsafe` [K] is J_terr (`unsafe_terrain`, from M_k).
 
     J_supp = max(supp_margin_m - d, 0)^2 where d is the margin of the instantaneous capture point
     icp_xy inside the support polygon that the candidate forms with the other legs' footholds

@@ -145,7 +145,7 @@ class LocomotionController:
         mp = es.tmap
         samp = lambda field, xy: fh.map_sample(mp, field, xy, yaw, base_xy, self.tc.map_res_m,  # noqa: E731
                                                self.tc.map_ahead_m, self.tc.map_cells)
-        unsafe_field = (1.0 - mp.rho) + mp.o
+        unsafe_field = fh.unsafe_terrain(mp, terrain.ground_friction(m, self.tg), params.foothold.k_slick)
         # stance feet where they are, swing feet where they will land (support polygon, d_stab)
         chi, s_now = gait.contact_schedule(cs.phase, cs.zeta)
         feet = robot.foot_pos(d, self.ids)

@@ -148,7 +148,9 @@ class GuidanceEnv:
         xfrc = jnp.zeros((m.nbody, 6)).at[self.ids.base_body].set(jnp.concatenate([wrench[:3], torque]))
         lim = jnp.asarray(self.ids.torque_limits, dtype=jnp.float32)
         d_in = d.replace(ctrl=jnp.clip(tau, -lim, lim), xfrc_applied=xfrc)
-        d_new = mjx.step(m, d_in)
+        # the ground friction under each foot (slick patches), from the foot positions of the last step
+        m_f = terrain.with_foot_friction(m, self.tg, self.ids.foot_geoms, d.geom_xpos[self.ids.foot_geoms][:, :2])
+        d_new = mjx.step(m_f, d_in)
         bad = ~(jnp.all(jnp.isfinite(d_new.qpos)) & jnp.all(jnp.isfinite(d_new.qvel)))
         bad = bad | (jnp.max(jnp.abs(d_new.qvel)) > DIVERGED_QVEL) | s.diverged
         d_new = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), d, d_new)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import mujoco
 
 from uasc_jax.config import TerrainConfig
+from uasc_jax.constants import FOOT_GEOMS
 from uasc_jax.envs.go2_model import CONTACT_BITS, GO2_XML_PATH
 
 # Obstacle slots: (type, size). Boxes collide through box-box; the "cylinder" is a capsule
@@ -63,6 +64,7 @@ def scene_xml(tc: TerrainConfig, dt: float = 0.002) -> str:
   {custom}
   <asset>
     <hfield name="terrain" nrow="{tc.n_grid}" ncol="{tc.n_grid}" size="{L} {L} {tc.z_scale_m} {tc.base_m}"/>
+    <hfield name="friction" nrow="{tc.n_grid}" ncol="{tc.n_grid}" size="{L} {L} 1 1"/>
   </asset>
   <worldbody>
     <light pos="0 0 3" dir="0 0 -1"/>
@@ -76,10 +78,29 @@ def scene_xml(tc: TerrainConfig, dt: float = 0.002) -> str:
 """
 
 
+FRICTION_SCALE = 2.0  # the friction heightfield stores mu / FRICTION_SCALE (MuJoCo hfield data is in [0, 1])
+FOOT_PRIORITY = 2  # above the terrain's 1: the feet's friction (set per step from the friction map) applies
+
+
 def compile_scene(tc: TerrainConfig, dt: float = 0.002) -> mujoco.MjModel:
-    """Compiles the scene with flat terrain; heights are written per environment later."""
+    """Compiles the scene with flat terrain of the default friction; heights and friction maps are
+    written per environment later (`terrain.batch_model`, `terrain.hfield_data`).
+
+    The second heightfield, "friction", has no geom: it is the ground friction map
+    (mu / FRICTION_SCALE) that `terrain.friction_at` reads. The feet get contact priority over the
+    terrain and the terrain geom's contact parameters, so that a foot's friction is the ground's
+    under it."""
     assets = {"go2.xml": GO2_XML_PATH.read_bytes()}
     m = mujoco.MjModel.from_xml_string(scene_xml(tc, dt), assets=assets)
+    n2 = tc.n_grid * tc.n_grid
+    terrain = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "terrain")
     # ground level z = 0 corresponds to data = base_m / z_scale (see terrain.heights_to_data)
-    m.hfield_data[:] = tc.base_m / tc.z_scale_m
+    m.hfield_data[:n2] = tc.base_m / tc.z_scale_m
+    m.hfield_data[n2:] = m.geom_friction[terrain, 0] / FRICTION_SCALE
+    for name in FOOT_GEOMS:
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+        m.geom_priority[g] = FOOT_PRIORITY
+        m.geom_friction[g] = m.geom_friction[terrain]
+        m.geom_solref[g] = m.geom_solref[terrain]
+        m.geom_solimp[g] = m.geom_solimp[terrain]
     return m

@@ -7,6 +7,9 @@ the *same* model fields, so what the controller perceives is what the physics co
 * `height` follows MuJoCo's own heightfield triangulation (each cell split along the diagonal
   from (c, r) to (c+1, r+1)), so it agrees with `mujoco.mj_ray` (tested);
 * `slope`, `roughness`, `traversability` (rho), `obstacle_clearance` / `occupancy`;
+* `friction_at`: the ground friction map (slick patches), stored as the scene's second heightfield
+  ("friction", never collided with) and applied to the feet before each physics step
+  (`with_foot_friction`), so the physics slides where the map says the ground is slick;
 * `local_map` is M_k of eq. (33), sampled around the robot with sensor noise at 10 Hz.
 """
 
@@ -22,6 +25,7 @@ from scipy import ndimage
 from uasc_jax.config import TERRAINS, TerrainConfig, check_names
 from uasc_jax.constants import Go2Ids
 from uasc_jax.envs.scene import (
+    FRICTION_SCALE,
     OBSTACLE_BOX_HALF,
     OBSTACLE_CYL_RADIUS,
     PARKED_Z,
@@ -44,16 +48,28 @@ class TerrainSpec:
     # the compliant floors (leaf litter, moss, grass) 0.01. At 0.005 everywhere, leaf soil (friction
     # 0.5) had 3/64 nominal-foothold falls in 20 s from harsh touchdowns; at 0.01, 0/64 (both modes)
     contact_timeconst_s: float = 0.005
+    # Slick patches (wet leaves, mud, algae on rock): a fraction `slick_frac` of the ground outside the
+    # spawn area, in blobs of scale `slick_corr_m`, has sliding friction `slick_friction` instead of
+    # `friction`. The WBC's friction cone keeps the class value (it knows the class, not the patch);
+    # the local map sees the patches (TerrainMap.mu), which the terrain-aware footholds avoid.
+    slick_frac: float = 0.0
+    slick_friction: float = 0.0
+    slick_corr_m: float = 0.05
 
 
+# Slick patches of the rough and block terrains (see TerrainSpec.slick_frac)
+SLICK_FRAC = 0.2
+SLICK_FRICTION = 0.2
 # Terrain types of Table I. Heights in metres; friction from typical foot-ground values.
 TERRAIN_SPECS = {
     "asphalt": TerrainSpec(sigma_m=0.001, corr_m=0.3, friction=0.90),
     "leaf_soil": TerrainSpec(sigma_m=0.008, corr_m=0.25, friction=0.50, contact_timeconst_s=0.01),
     "rocky_mossy": TerrainSpec(sigma_m=0.008, corr_m=0.3, friction=0.45, rocks_per_m2=1.5, contact_timeconst_s=0.01),
     "grass": TerrainSpec(sigma_m=0.006, corr_m=0.2, friction=0.60, contact_timeconst_s=0.01),
-    "rough": TerrainSpec(sigma_m=0.015, corr_m=0.15, friction=0.75),
-    "blocks": TerrainSpec(sigma_m=0.002, corr_m=0.3, friction=0.80, block_m=0.3, block_max_m=0.04),
+    "rough": TerrainSpec(sigma_m=0.015, corr_m=0.15, friction=0.75, slick_frac=SLICK_FRAC,
+                         slick_friction=SLICK_FRICTION),
+    "blocks": TerrainSpec(sigma_m=0.002, corr_m=0.3, friction=0.80, block_m=0.3, block_max_m=0.04,
+                          slick_frac=SLICK_FRAC, slick_friction=SLICK_FRICTION),
 }
 assert tuple(TERRAIN_SPECS) == TERRAINS
 TERRAIN_FRICTION = np.array([TERRAIN_SPECS[t].friction for t in TERRAINS])
@@ -97,6 +113,30 @@ def generate_heights(name: str, tc: TerrainConfig, rng: np.random.Generator) -> 
     return h * w
 
 
+def generate_friction(name: str, tc: TerrainConfig, rng: np.random.Generator) -> np.ndarray:
+    """Ground friction map [n_grid (rows, y), n_grid (cols, x)]: the class friction, with slick
+    patches (TerrainSpec.slick_*) outside the spawn area."""
+    (name,) = check_names("terrain", name, TERRAINS)
+    spec = TERRAIN_SPECS[name]
+    n = tc.n_grid
+    mu = np.full((n, n), spec.friction)
+    if spec.slick_frac > 0:
+        z = _smooth_noise(rng, n, tc.spacing_m, 1.0, spec.slick_corr_m)
+        xs = np.linspace(-tc.half_extent_m, tc.half_extent_m, n)
+        X, Y = np.meshgrid(xs, xs)
+        outside = np.hypot(X, Y) > SPAWN_FLAT_RADIUS_M[1]
+        slick = outside & (z > np.quantile(z[outside], 1.0 - spec.slick_frac))
+        mu[slick] = spec.slick_friction
+    return mu
+
+
+def hfield_data(h: np.ndarray, mu: np.ndarray, tc: TerrainConfig) -> np.ndarray:
+    """The scene's whole `hfield_data`: terrain heights h, then the friction map mu (both [n, n])."""
+    if mu.min() <= 0 or mu.max() > FRICTION_SCALE:
+        raise ValueError(f"friction map [{mu.min():.3f}, {mu.max():.3f}] outside (0, {FRICTION_SCALE}]")
+    return np.concatenate([heights_to_data(h, tc), (mu / FRICTION_SCALE).reshape(-1).astype(np.float32)])
+
+
 def heights_to_data(h: np.ndarray, tc: TerrainConfig) -> np.ndarray:
     """MuJoCo hfield data (row-major, [0, 1]) for heights h; ground z=0 at data=base_m/z_scale."""
     data = (h + tc.base_m) / tc.z_scale_m
@@ -135,6 +175,7 @@ class TerrainBatch:
     names: tuple  # [B] terrain type names
     class_ids: np.ndarray  # [B]
     heights: np.ndarray  # [B, n, n] metres
+    friction: np.ndarray  # [B, n, n] ground friction map
     obstacle_pos: np.ndarray  # [B, n_obstacles, 3]
 
 
@@ -146,19 +187,28 @@ def make_terrain_batch(
     rng = np.random.default_rng(seed)
     heights = np.stack([generate_heights(n, tc, rng) for n in names])
     obst = np.stack([place_obstacles(tc, rng, with_obstacles) for _ in names])
+    # own stream: the heights and obstacles of a seed are the same with or without slick patches
+    rng_mu = np.random.default_rng([seed, 1])
+    friction = np.stack([generate_friction(n, tc, rng_mu) for n in names])
     ids = np.array([TERRAINS.index(n) for n in names])
-    return TerrainBatch(names=names, class_ids=ids, heights=heights, obstacle_pos=obst)
+    return TerrainBatch(names=names, class_ids=ids, heights=heights, friction=friction, obstacle_pos=obst)
 
 
 def batch_model(mx, ids: Go2Ids, tb: TerrainBatch, tc: TerrainConfig):
-    """Returns (batched mjx.Model, in_axes) carrying each env's terrain, friction, contact time
-    constant and obstacles."""
+    """Returns (batched mjx.Model, in_axes) carrying each env's terrain, friction map, contact time
+    constant and obstacles.
+
+    The feet have contact priority over the terrain (scene.compile_scene), so the feet's friction
+    and solref are what the contacts use: both start as the terrain class's, and the sliding
+    friction of each foot is set from the friction map before each step (`with_foot_friction`)."""
     B = len(tb.names)
-    data = np.stack([heights_to_data(h, tc) for h in tb.heights])
+    data = np.stack([hfield_data(h, mu, tc) for h, mu in zip(tb.heights, tb.friction)])
     friction = np.repeat(np.asarray(mx.geom_friction)[None], B, axis=0)
     friction[:, ids.terrain_geom, 0] = TERRAIN_FRICTION[tb.class_ids]
+    friction[:, ids.foot_geoms, 0] = TERRAIN_FRICTION[tb.class_ids][:, None]
     solref = np.repeat(np.asarray(mx.geom_solref)[None], B, axis=0)
     solref[:, ids.terrain_geom, 0] = TERRAIN_TIMECONST[tb.class_ids]
+    solref[:, ids.foot_geoms, 0] = TERRAIN_TIMECONST[tb.class_ids][:, None]
     for name, spec in TERRAIN_SPECS.items():
         check_contact_timeconst(f"TERRAIN_SPECS[{name!r}].contact_timeconst_s", spec.contact_timeconst_s,
                                 float(mx.opt.timestep))
@@ -209,7 +259,7 @@ class TerrainGeometry:
 
 def height(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
     """Terrain surface height z at world xy [..., 2] (MuJoCo's hfield triangulation)."""
-    data = m.hfield_data.reshape(tg.n, tg.n)  # [row (y), col (x)]
+    data = m.hfield_data[: tg.n * tg.n].reshape(tg.n, tg.n)  # [row (y), col (x)]
     gpos = m.geom_pos[tg.terrain_geom]
     u = (xy[..., 0] - gpos[0] + tg.half) / tg.spacing
     v = (xy[..., 1] - gpos[1] + tg.half) / tg.spacing
@@ -226,6 +276,21 @@ def height(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
     upper = z00 + fv * (z01 - z00) + fu * (z11 - z01)  # triangle (00, 11, 01), fv > fu
     z = jnp.where(fu >= fv, lower, upper)
     return z * tg.z_scale + gpos[2]
+
+
+def friction_at(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
+    """Ground sliding friction at world xy [..., 2]: the friction map at the nearest grid vertex."""
+    mu = m.hfield_data[tg.n * tg.n: 2 * tg.n * tg.n].reshape(tg.n, tg.n) * FRICTION_SCALE
+    gpos = m.geom_pos[tg.terrain_geom]
+    c = jnp.clip(jnp.round((xy[..., 0] - gpos[0] + tg.half) / tg.spacing), 0, tg.n - 1).astype(jnp.int32)
+    r = jnp.clip(jnp.round((xy[..., 1] - gpos[1] + tg.half) / tg.spacing), 0, tg.n - 1).astype(jnp.int32)
+    return mu[r, c]
+
+
+def with_foot_friction(m, tg: TerrainGeometry, foot_geoms, foot_xy: jax.Array):
+    """The model with each foot's sliding friction set from the friction map under it (foot_xy [4, 2])."""
+    mu = friction_at(m, tg, foot_xy)
+    return m.tree_replace({"geom_friction": m.geom_friction.at[jnp.asarray(foot_geoms), 0].set(mu)})
 
 
 def height_gradient(m, tg: TerrainGeometry, xy: jax.Array, step: float | None = None) -> jax.Array:
@@ -295,7 +360,8 @@ def occupancy(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass
 class TerrainMap:
-    """Local terrain map M_k = {h, s, rho, o} of eq. (33), each [C, C] in the robot yaw frame.
+    """Local terrain map M_k = {h, s, rho, o} of eq. (33), each [C, C] in the robot yaw frame, and
+    the ground friction `mu` the camera's terrain segmentation gives (slick patches).
 
     `h` is relative to the terrain height under the base; `xy` are the cell centres (world).
     """
@@ -305,6 +371,7 @@ class TerrainMap:
     rho: jax.Array
     o: jax.Array
     xy: jax.Array  # [C, C, 2]
+    mu: jax.Array
 
 
 def map_grid(tc: TerrainConfig, base_xy: jax.Array, yaw: jax.Array) -> jax.Array:
@@ -329,6 +396,7 @@ def local_map(m, tg: TerrainGeometry, tc: TerrainConfig, base_xy, yaw, rng) -> T
         rho=traversability(m, tg, xy),
         o=occupancy(m, tg, xy),
         xy=xy,
+        mu=friction_at(m, tg, xy),
     )
 
 
