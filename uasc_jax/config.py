@@ -84,9 +84,12 @@ class TerrainConfig:
     map_res_m: float = 0.1
     map_ahead_m: float = 0.25  # map centre ahead of the base (forward-facing RGB-D camera)
     map_noise_m: float = 0.005  # height-map noise std
-    # Newton solver iterations. 4 keeps stance contacts firm under force control; MJX reverse-mode
-    # gradients need exactly 1 (MJX runs more than one iteration in a while_loop).
-    solver_iterations: int = 4
+    # Newton solver iterations (MJX runs the most any env needs under vmap; reverse-mode gradients
+    # need exactly 1, MJX runs more in a while_loop). Rough, nominal footholds, 64 envs x 20 s at
+    # ls_iterations 2 and explicit damping (before the slick patches): 1: 3/64 falls, 2: 1/64,
+    # 3: 0/64; blocks, leaf soil, rocky/mossy and the 25 N pull: 0/64 at 2. H100 bare MJX at 16384
+    # envs: 1 iteration 3.92M against 4 at 2.11M steps/s (ls 8, 16 contacts; 5a7d087).
+    solver_iterations: int = 2
     # Line-search iterations of the solver; MJX runs all of them under vmap. H100 bare MJX at 16384
     # envs, implicit damping: 1: 2.70M, 2: 2.52M, 4: 2.36M steps/s. Rough 64 envs x 20 s, nominal
     # footholds, explicit damping: 1 iteration fell 1/64 (2/64 with implicit damping), 2 and 4: 0/64.
