@@ -75,9 +75,13 @@ def test_contact_filter_feet_terrain_body_obstacles():
     for g in (ids.trunk_geom, ids.head_geom):
         assert not can(g, ids.terrain_geom)
         assert all(can(g, o) for o in ids.obstacle_geoms)
-    # the terrain's contact parameters win over the feet's (priority): friction and time constant
-    assert m.geom_priority[ids.terrain_geom] > m.geom_priority[ids.foot_geoms].max()
+    # the feet's contact parameters win (priority): they start as the terrain's, and the friction of
+    # each foot is then set per step from the friction map under it (terrain.with_foot_friction)
+    assert m.geom_priority[ids.foot_geoms].min() > m.geom_priority[ids.terrain_geom]
     assert m.geom_solref[ids.terrain_geom, 0] == TerrainConfig().contact_timeconst_s
+    for f in ids.foot_geoms:
+        for field in (m.geom_solref, m.geom_solimp, m.geom_friction):
+            np.testing.assert_array_equal(field[f], field[ids.terrain_geom])
     with pytest.raises(ValueError, match="contact_timeconst_s"):
         compile_scene(TerrainConfig(contact_timeconst_s=0.003))
 
