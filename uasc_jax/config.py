@@ -101,7 +101,7 @@ class TerrainConfig:
     # and blocks 32 envs x 20 s, no fall, no slip, mean margin within 0.003 cm in both settings.
     max_contact_points: int = 8
     # Time constant (s) of the foot-ground contact in the compiled scene (MuJoCo solref[0] of the
-    # terrain geom, which has priority over the feet); `terrain.batch_model` writes each env's from
+    # terrain geom, copied to the feet, which have contact priority); `terrain.batch_model` writes each env's from
     # its terrain class (TerrainSpec.contact_timeconst_s). MuJoCo's default 0.02 let a loaded foot
     # sink ~10 mm and creep sideways inside the friction cone: on asphalt 15 % of stance samples moved
     # > 0.12 m/s at a median |f_t|/f_n of 0.11 (friction 0.9) (rough, 16 envs x 8 s: slip rate 0.081 at 0.02, 0.022
