@@ -16,8 +16,8 @@ case "$part" in
   bench)
     python -m eval.benchmark --out "$out/bench" --sizes 1024,4096,16384 --seconds 1.0 --profile 2>&1 | grep -v Deprec ;;
   variants)
-    for v in "--ls-iterations 4 --set implicit_damping=true" "--set implicit_damping=true" "--ls-iterations 1" \
-             "--set cone=elliptic"; do
+    for v in "--solver-iterations 4" "--solver-iterations 1" "--ls-iterations 4 --set implicit_damping=true" \
+             "--set implicit_damping=true" "--ls-iterations 1" "--set cone=elliptic"; do
       n=$(echo "$v" | sed 's/--//g; s/[ =]/_/g')
       python -m eval.benchmark --out "$out/$n" --sizes 16384 --seconds 1.0 --bare-only $v 2>&1 | grep -v Deprec | tail -3
     done ;;
