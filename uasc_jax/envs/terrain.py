@@ -83,14 +83,18 @@ def _smooth_noise(rng: np.random.Generator, n: int, spacing: float, sigma: float
     return z / (z.std() + 1e-12) * sigma
 
 
+def grid_xy(tc: TerrainConfig):
+    """World x, y [n_grid (rows, y), n_grid (cols, x)] of the heightfield vertices."""
+    xs = np.linspace(-tc.half_extent_m, tc.half_extent_m, tc.n_grid)
+    return np.meshgrid(xs, xs)  # X varies along columns, Y along rows
+
+
 def generate_heights(name: str, tc: TerrainConfig, rng: np.random.Generator) -> np.ndarray:
     """Heights [n_grid (rows, y), n_grid (cols, x)] in metres relative to ground level 0."""
     (name,) = check_names("terrain", name, TERRAINS)
     spec = TERRAIN_SPECS[name]
-    n, d = tc.n_grid, tc.spacing_m
-    h = _smooth_noise(rng, n, d, spec.sigma_m, spec.corr_m)
-    xs = np.linspace(-tc.half_extent_m, tc.half_extent_m, n)
-    X, Y = np.meshgrid(xs, xs)  # X varies along columns, Y along rows
+    h = _smooth_noise(rng, tc.n_grid, tc.spacing_m, spec.sigma_m, spec.corr_m)
+    X, Y = grid_xy(tc)
     if spec.rocks_per_m2 > 0:
         k = rng.poisson(spec.rocks_per_m2 * (2 * tc.half_extent_m) ** 2)
         for cx, cy, amp, rad in zip(
@@ -122,8 +126,7 @@ def generate_friction(name: str, tc: TerrainConfig, rng: np.random.Generator) ->
     mu = np.full((n, n), spec.friction)
     if spec.slick_frac > 0:
         z = _smooth_noise(rng, n, tc.spacing_m, 1.0, spec.slick_corr_m)
-        xs = np.linspace(-tc.half_extent_m, tc.half_extent_m, n)
-        X, Y = np.meshgrid(xs, xs)
+        X, Y = grid_xy(tc)
         outside = np.hypot(X, Y) > SPAWN_FLAT_RADIUS_M[1]
         slick = outside & (z > np.quantile(z[outside], 1.0 - spec.slick_frac))
         mu[slick] = spec.slick_friction
@@ -204,11 +207,10 @@ def batch_model(mx, ids: Go2Ids, tb: TerrainBatch, tc: TerrainConfig):
     B = len(tb.names)
     data = np.stack([hfield_data(h, mu, tc) for h, mu in zip(tb.heights, tb.friction)])
     friction = np.repeat(np.asarray(mx.geom_friction)[None], B, axis=0)
-    friction[:, ids.terrain_geom, 0] = TERRAIN_FRICTION[tb.class_ids]
-    friction[:, ids.foot_geoms, 0] = TERRAIN_FRICTION[tb.class_ids][:, None]
+    ground = np.r_[ids.terrain_geom, ids.foot_geoms]  # the feet carry the ground's parameters
+    friction[:, ground, 0] = TERRAIN_FRICTION[tb.class_ids][:, None]
     solref = np.repeat(np.asarray(mx.geom_solref)[None], B, axis=0)
-    solref[:, ids.terrain_geom, 0] = TERRAIN_TIMECONST[tb.class_ids]
-    solref[:, ids.foot_geoms, 0] = TERRAIN_TIMECONST[tb.class_ids][:, None]
+    solref[:, ground, 0] = TERRAIN_TIMECONST[tb.class_ids][:, None]
     for name, spec in TERRAIN_SPECS.items():
         check_contact_timeconst(f"TERRAIN_SPECS[{name!r}].contact_timeconst_s", spec.contact_timeconst_s,
                                 float(mx.opt.timestep))
@@ -257,12 +259,23 @@ class TerrainGeometry:
         )
 
 
+def _hfield_grid(m, tg: TerrainGeometry, k: int) -> jax.Array:
+    """The k-th [n, n] grid of `hfield_data` (0: heights, 1: friction map; see `hfield_data`)."""
+    n2 = tg.n * tg.n
+    return m.hfield_data[k * n2: (k + 1) * n2].reshape(tg.n, tg.n)  # [row (y), col (x)]
+
+
+def _grid_uv(m, tg: TerrainGeometry, xy: jax.Array):
+    """Fractional vertex coordinates (u: column, along x; v: row, along y) of world xy [..., 2]."""
+    gpos = m.geom_pos[tg.terrain_geom]
+    return (xy[..., 0] - gpos[0] + tg.half) / tg.spacing, (xy[..., 1] - gpos[1] + tg.half) / tg.spacing
+
+
 def height(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
     """Terrain surface height z at world xy [..., 2] (MuJoCo's hfield triangulation)."""
-    data = m.hfield_data[: tg.n * tg.n].reshape(tg.n, tg.n)  # [row (y), col (x)]
+    data = _hfield_grid(m, tg, 0)
     gpos = m.geom_pos[tg.terrain_geom]
-    u = (xy[..., 0] - gpos[0] + tg.half) / tg.spacing
-    v = (xy[..., 1] - gpos[1] + tg.half) / tg.spacing
+    u, v = _grid_uv(m, tg, xy)
     u = jnp.clip(u, 0.0, tg.n - 1 - 1e-6)
     v = jnp.clip(v, 0.0, tg.n - 1 - 1e-6)
     c = jnp.floor(u).astype(jnp.int32)
@@ -280,11 +293,10 @@ def height(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
 
 def friction_at(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
     """Ground sliding friction at world xy [..., 2]: the friction map at the nearest grid vertex."""
-    mu = m.hfield_data[tg.n * tg.n: 2 * tg.n * tg.n].reshape(tg.n, tg.n) * FRICTION_SCALE
-    gpos = m.geom_pos[tg.terrain_geom]
-    c = jnp.clip(jnp.round((xy[..., 0] - gpos[0] + tg.half) / tg.spacing), 0, tg.n - 1).astype(jnp.int32)
-    r = jnp.clip(jnp.round((xy[..., 1] - gpos[1] + tg.half) / tg.spacing), 0, tg.n - 1).astype(jnp.int32)
-    return mu[r, c]
+    u, v = _grid_uv(m, tg, xy)
+    c = jnp.clip(jnp.round(u), 0, tg.n - 1).astype(jnp.int32)
+    r = jnp.clip(jnp.round(v), 0, tg.n - 1).astype(jnp.int32)
+    return _hfield_grid(m, tg, 1)[r, c] * FRICTION_SCALE
 
 
 def with_foot_friction(m, tg: TerrainGeometry, foot_geoms, foot_xy: jax.Array):
