@@ -1,4 +1,4 @@
-"""Evaluate an intent model on the held-out operators (8, 9): writes DIR/intent.json.
+"""Evaluate an intent model on the held-out operators (8, 9) and the OOD set: writes DIR/intent.json.
 
     python -m eval.intent --out out/intent                       # shipped default (full)
     python -m eval.intent --variant force_only --out out/intent_fo
@@ -14,6 +14,10 @@ Metrics (all on every 16-step window, stride 1, of the held-out operators' episo
   acc_confident_half     accuracy (%) on the most / least confident half of the steady samples
   acc_unconfident_half
   n_samples              windows evaluated (n_steady + n_ambiguous)
+  baselines              {name: {acc_mu, e_v, e_omega}} of simple baselines on the same windows, tuned on
+                         the model's training split (uasc_jax/models/baselines.py): rule_waist_velocity,
+                         rule_force_direction, waist_speed (no class: acc_mu null), constant
+  ood                    the same metrics (and baselines) on the out-of-distribution operators 10-19
 The data default to the shipped held-out episodes (uasc_jax/models/defaults/heldout.npz);
 --regenerate simulates fresh held-out episodes instead (closed loop, minutes on a CPU).
 """
@@ -47,7 +51,7 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     from uasc_jax.intent_data import IntentData
     from uasc_jax.models.checkpoint import DEFAULTS_DIR, load_default, load_model
-    from uasc_jax.models.training import evaluate_model
+    from uasc_jax.models.training import heldout_report
 
     t0 = time.time()
     model = load_model(args.checkpoint) if args.checkpoint else load_default(args.variant or "full")
@@ -56,7 +60,7 @@ def main(argv=None) -> int:
     else:
         path = args.data or os.path.join(DEFAULTS_DIR, "heldout.npz")
         data = IntentData.load(path)
-    metrics = evaluate_model(model, data, "test")
+    metrics = heldout_report(model, data)
     metrics["variant"] = model.variant
     os.makedirs(args.out, exist_ok=True)
     tmp = os.path.join(args.out, "intent.json.tmp")
@@ -64,14 +68,23 @@ def main(argv=None) -> int:
         json.dump(metrics, f, indent=1)
     os.replace(tmp, os.path.join(args.out, "intent.json"))
     plot(metrics, os.path.join(args.out, "intent.png"))
-    print(f"{'variant':13s} {'acc_mu':>7s} {'e_v':>6s} {'e_omega':>7s} {'g_amb':>6s} {'g_std':>6s} "
-          f"{'acc_conf':>8s} {'acc_unc':>7s} {'n':>6s}")
-    m = metrics
-    print(f"{model.variant:13s} {m['acc_mu']:7.2f} {m['e_v']:6.3f} {m['e_omega']:7.3f} "
-          f"{m['gamma_ambiguous_mean']:6.3f} {m['gamma_steady_mean']:6.3f} {m['acc_confident_half']:8.2f} "
-          f"{m['acc_unconfident_half']:7.2f} {m['n_samples']:6d}")
+    print(format_table(metrics, model.variant))
     print(f"wrote {os.path.join(args.out, 'intent.json')} in {time.time() - t0:.0f} s", file=sys.stderr)
     return 0
+
+
+def format_table(metrics: dict, variant: str) -> str:
+    """The printed summary: the model and each baseline on the held-out and OOD operators."""
+    lines = [f"{'set':8s} {'predictor':22s} {'acc_mu':>7s} {'e_v':>6s} {'e_omega':>7s} {'g_amb':>6s} {'g_std':>6s}"]
+    for set_name, m in (("heldout", metrics), ("ood", metrics.get("ood"))):
+        if m is None:
+            continue
+        lines.append(f"{set_name:8s} {variant:22s} {m['acc_mu']:7.2f} {m['e_v']:6.3f} {m['e_omega']:7.3f} "
+                     f"{m['gamma_ambiguous_mean']:6.3f} {m['gamma_steady_mean']:6.3f}")
+        for name, b in m["baselines"].items():
+            acc = "    n/a" if b["acc_mu"] is None else f"{b['acc_mu']:7.2f}"
+            lines.append(f"{set_name:8s} {name:22s} {acc} {b['e_v']:6.3f} {b['e_omega']:7.3f}")
+    return "\n".join(lines)
 
 
 def regenerate_heldout(seed: int):
@@ -83,7 +96,7 @@ def regenerate_heldout(seed: int):
 
     cfg = idm.DataConfig(seed=seed)
     table = idm.episode_table(cfg)
-    test_rows = np.nonzero(table[:, 3] == 2)[0]
+    test_rows = np.nonzero(table[:, 3] >= idm.SPLITS.index("test"))[0]
     cfg = dataclasses.replace(cfg, batch_envs=min(cfg.batch_envs, len(test_rows)))
     return idm.generate(cfg, episodes=test_rows)
 

@@ -9,7 +9,8 @@ the ensemble with validation-based model selection, checkpoints every epoch with
 the same command resumes), logs TensorBoard scalars to OUT/tb, and writes
   OUT/data.npz     all episodes; OUT/heldout.npz only the held-out operators' episodes
   OUT/model/       the selected model (orbax params + model.json with config and normalisation)
-  OUT/intent.json  its metrics on the held-out operators (same keys as eval/intent.py)
+  OUT/intent.json  its metrics on the held-out operators, the rule/constant baselines (tuned on the
+                   training split) and the out-of-distribution set (same keys as eval/intent.py)
   OUT/curves.png   training curves
 """
 
@@ -49,8 +50,9 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     from uasc_jax.intent_data import DataConfig, IntentData, generate, summary
+    from uasc_jax.models.baselines import fit_baselines
     from uasc_jax.models.checkpoint import IntentModel, save_model
-    from uasc_jax.models.training import TrainConfig, evaluate_model, fit
+    from uasc_jax.models.training import TrainConfig, fit, heldout_report
 
     tcfg = TrainConfig(variant=args.modalities, seed=args.seed)
     dcfg = DataConfig(seed=args.seed)
@@ -118,11 +120,13 @@ def main(argv=None) -> int:
 
     # ---- selected model, held-out evaluation -----------------------------------------------------
     info = {"train_config": dataclasses.asdict(tcfg), "data_config": dataclasses.asdict(dcfg),
-            "data_source": source, "best_epoch": res.best_epoch, "history": res.history,
-            "timing_s": {"data": round(data_s, 1), "train": round(train_s, 1)}}
+            "data_source": source, "data_fingerprint": data.fingerprint, "best_epoch": res.best_epoch,
+            "history": res.history, "timing_s": {"data": round(data_s, 1), "train": round(train_s, 1)},
+            "baselines_params": fit_baselines(data)}
     model = IntentModel(variant=tcfg.variant, params=res.params, norm=res.norm, info=info)
-    metrics = evaluate_model(model, data, "test")
-    info["test_metrics"] = metrics
+    metrics = heldout_report(model, data)
+    info["test_metrics"] = {k: v for k, v in metrics.items() if k not in ("baselines", "ood")}
+    info["report"] = metrics
     info["timing_s"]["total"] = round(time.time() - t0, 1)
     model_dir = os.path.join(args.out, "model")
     save_model(model_dir, model)

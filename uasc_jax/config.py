@@ -13,7 +13,8 @@ from typing import Any
 
 TERRAINS = ("asphalt", "leaf_soil", "rocky_mossy", "grass", "rough", "blocks")
 MANEUVERS = ("forward", "backward", "leftward", "rightward", "s_bend")  # class order of Table II
-N_OPERATORS = 10
+N_OPERATORS = 10  # the fixed pool (0-9); ids 10-19 are the out-of-distribution set
+N_POOL = 20
 
 
 class ConfigError(ValueError):
@@ -148,22 +149,43 @@ class TerrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SensorConfig:
-    """Sensing of Table I."""
+    """Sensing of Table I and the sensor models of `uasc_jax.envs.sensors` (units in comments)."""
 
     ft_cutoff_hz: float = 8.0  # Table I: 8 Hz low-pass on the F/T signal
-    ft_force_noise_n: float = 0.3
-    ft_torque_noise_nm: float = 0.02
-    imu_vel_noise: float = 0.03  # m/s
-    imu_acc_noise: float = 0.15  # m/s^2
-    imu_bias_walk: float = 0.01  # m/s per sqrt(s): random-walk bias of the velocity estimate
-    imu_sway_ms: float = 0.08  # lateral waist sway of walking (m/s amplitude at half the cadence)
+    ft_force_noise_n: float = 0.3  # F/T force noise std (N)
+    ft_torque_noise_nm: float = 0.02  # F/T torque noise std (N m)
+    # waist IMU (MEMS accelerometer + gyro worn at the operator's waist; body vibration included)
+    imu_acc_noise: float = 0.15  # accelerometer white noise std per 100 Hz sample (m/s^2)
+    imu_acc_bias_walk: float = 0.005  # accelerometer bias random walk (m/s^2 per sqrt(s))
+    imu_gyro_noise: float = 0.02  # gyro white noise std (rad/s)
+    imu_gyro_bias_walk: float = 0.002  # gyro bias random walk (rad/s per sqrt(s))
+    imu_tilt_tau_s: float = 5.0  # correlation time of the attitude error (std: per-person imu_tilt_rad)
+    # waist velocity estimator: strapdown integration with step-length speed aiding (Zijlstra & Hof 2003)
+    vel_aid_tau_s: float = 1.5  # time constant of the speed aiding (s)
+    zupt_tau_s: float = 0.3  # decay of the velocity estimate when no steps are detected (s)
+    step_amp_ms2: float = 0.12  # vertical-acceleration amplitude above which steps are detected (m/s^2)
+    # robot-side tracking of the person (rear depth camera): x_r of eq. (4)
+    track_pos_noise_m: float = 0.03  # position noise std (m)
+    track_psi_noise_rad: float = 0.12  # relative heading noise std (rad)
+    track_alpha: float = 0.3  # alpha-beta filter gains of the tracker (100 Hz)
+    track_beta: float = 0.05
+    track_psi_tau_s: float = 0.15  # relative heading smoothing (s)
+    robot_vel_noise: float = 0.03  # the robot's own velocity estimate (legged odometry) noise std (m/s, rad/s)
+    map_seg_error: float = 0.05  # probability that a map cell's terrain segmentation (friction) is wrong
 
     def __post_init__(self):
         _require(self.ft_cutoff_hz > 0, "sensors.ft_cutoff_hz", self.ft_cutoff_hz, "> 0")
-        for f in ("ft_force_noise_n", "ft_torque_noise_nm", "imu_vel_noise", "imu_acc_noise",
-                  "imu_bias_walk", "imu_sway_ms"):
+        for f in ("ft_force_noise_n", "ft_torque_noise_nm", "imu_acc_noise", "imu_acc_bias_walk", "imu_gyro_noise",
+                  "imu_gyro_bias_walk", "step_amp_ms2", "track_pos_noise_m", "track_psi_noise_rad",
+                  "robot_vel_noise"):
             v = getattr(self, f)
             _require(v >= 0, f"sensors.{f}", v, ">= 0")
+        for f in ("imu_tilt_tau_s", "vel_aid_tau_s", "zupt_tau_s", "track_psi_tau_s"):
+            v = getattr(self, f)
+            _require(v > 0, f"sensors.{f}", v, "> 0 s")
+        for f in ("track_alpha", "track_beta", "map_seg_error"):
+            v = getattr(self, f)
+            _require(0 <= v <= 1, f"sensors.{f}", v, "in [0, 1]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,9 +197,11 @@ class EnvConfig:
     operators: tuple = tuple(range(N_OPERATORS))
     n_envs: int = 16
     episode_s: float = 10.0
-    ramp_s: float = 1.0  # maneuver onset ramp; ramp samples are the 'transition' samples
     with_obstacles: bool = True
     with_operator: bool = True  # False: nobody holds the handle (zero wrench)
+    # calibration knobs: ("field*factor", ...) scales the centre and spread of population fields
+    # (uasc_jax.envs.population.POPULATION) before the fixed draw; () is the documented population
+    population_scale: tuple = ()
     # scripted handle pull (used when with_operator=False): pull_n newtons along the base's
     # +y axis (lateral) from pull_start_s for pull_s seconds
     pull_n: float = 0.0
@@ -191,13 +215,22 @@ class EnvConfig:
         object.__setattr__(self, "terrains", check_names("env.terrains", self.terrains, TERRAINS))
         object.__setattr__(self, "maneuvers", check_names("env.maneuvers", self.maneuvers, MANEUVERS))
         ops = tuple(self.operators)
-        _require(len(ops) > 0 and all(isinstance(o, int) and 0 <= o < N_OPERATORS for o in ops),
-                 "env.operators", self.operators, f"a non-empty list of ids in [0, {N_OPERATORS})")
+        _require(len(ops) > 0 and all(isinstance(o, int) and 0 <= o < N_POOL for o in ops),
+                 "env.operators", self.operators, f"a non-empty list of ids in [0, {N_POOL})")
         object.__setattr__(self, "operators", ops)
+        object.__setattr__(self, "population_scale", tuple(self.population_scale))
+        for item in self.population_scale:
+            ok = isinstance(item, str) and item.count("*") == 1
+            if ok:
+                name, fac = item.split("*")
+                try:
+                    ok = float(fac) > 0
+                except ValueError:
+                    ok = False
+            _require(ok, "env.population_scale", item, "entries 'field*factor' with a positive factor")
         _require(isinstance(self.n_envs, int) and self.n_envs > 0, "env.n_envs", self.n_envs,
                  "a positive integer")
         _require(self.episode_s > 0, "env.episode_s", self.episode_s, "> 0 s")
-        _require(self.ramp_s >= 0, "env.ramp_s", self.ramp_s, ">= 0 s")
         if not self.with_obstacles and self.terrain.n_obstacles:
             # no obstacle geoms in the scene at all: parked ones never touch anything, but MJX
             # still runs their box-box / capsule-box tests and carries their contact rows

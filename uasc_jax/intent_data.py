@@ -1,12 +1,15 @@
 """Intent-training data: batched closed-loop rollouts of the synthetic operators (paper Sec. III).
 
-Every episode is one (operator, maneuver, terrain) combination: the operator walks the maneuver's
-route holding the handle, the robot walks under the locomotion layer driven by `GuidedWalker`
-(route command mixed with force following, so it lags, leads and disagrees). The 50 Hz records
-give o_k (eq. 5) and the labels; training windows of W = 16 steps are cut on the fly.
+Every episode is one operator walking a random schedule of segments (standing start, maneuvers,
+stops and restarts: `operator.random_schedule`) on one terrain, holding the handle; the robot
+walks under the locomotion layer driven by `GuidedWalker` (perturbed force following: it lags,
+leads and disagrees, and never sees the route). The 50 Hz records give o_k (eq. 5) and per-sample
+labels; training windows of W = 16 steps are cut on the fly.
 
 The split is by operator: `TRAIN_OPERATORS` (0-7) for training and validation (validation takes
-whole episodes), `TEST_OPERATORS` (8, 9) are never seen in training.
+whole episodes), `TEST_OPERATORS` (8, 9) are never seen in training, `OOD_OPERATORS` (10-19) are
+drawn from widened distributions (`population`) and reported separately. Each episode's terrain
+and random stream come from its own seed, so an episode is the same whichever batch runs it.
 """
 
 from __future__ import annotations
@@ -20,7 +23,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from uasc_jax.config import MANEUVERS, TERRAINS, ConfigError, check_names, env_config
+from uasc_jax.config import (
+    MANEUVERS,
+    N_OPERATORS,
+    N_POOL,
+    TERRAINS,
+    ConfigError,
+    check_names,
+    env_config,
+    override,
+)
 from uasc_jax.control.guidance import GuidedWalker
 from uasc_jax.control.locomotion import loco_params
 from uasc_jax.envs.guidance_env import GuidanceEnv
@@ -29,22 +41,25 @@ from uasc_jax.rollout import rollout
 WINDOW = 16  # GRU observation window (paper Sec. III: 16 steps at 50 Hz)
 TRAIN_OPERATORS = tuple(range(8))
 TEST_OPERATORS = (8, 9)
-SPLITS = ("train", "val", "test")
+OOD_OPERATORS = tuple(range(N_OPERATORS, N_POOL))
+SPLITS = ("train", "val", "test", "ood")
 
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     episode_s: float = 8.0
-    reps: int = 1  # episodes per (operator, maneuver, terrain)
+    reps: int = 4  # episodes per (pool operator, terrain); the first maneuver cycles through the five
+    ood_reps: int = 1  # episodes per (OOD operator, terrain)
     batch_envs: int = 60  # environments per compiled batch
     stride: int = 2  # window stride (50 Hz steps) for training samples
     val_every: int = 6  # every val_every-th training-operator episode goes to validation
     terrains: tuple = TERRAINS
     seed: int = 0
+    env_overrides: tuple = ()  # "field=value" overrides of the environment config (calibration)
 
     def __post_init__(self):
         object.__setattr__(self, "terrains", check_names("data.terrains", self.terrains, TERRAINS))
-        for f, lo in (("reps", 1), ("batch_envs", 1), ("stride", 1), ("val_every", 2)):
+        for f, lo in (("reps", 1), ("ood_reps", 0), ("batch_envs", 1), ("stride", 1), ("val_every", 2)):
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= lo):
                 raise ConfigError(f"data.{f}={v!r} is not allowed: expected an integer >= {lo}")
@@ -54,7 +69,8 @@ class DataConfig:
 
 @dataclasses.dataclass
 class IntentData:
-    """Episodes of 50 Hz samples. obs [E, T, OBS_DIM]; per-step labels [E, T]; per-episode ids [E]."""
+    """Episodes of 50 Hz samples. obs [E, T, OBS_DIM]; per-step labels [E, T] (maneuver: class id per
+    sample); per-episode ids [E] (operator, terrain index, split)."""
 
     obs: np.ndarray
     v_d: np.ndarray
@@ -64,28 +80,37 @@ class IntentData:
     maneuver: np.ndarray
     operator: np.ndarray
     terrain: np.ndarray
-    split: np.ndarray  # 0 train, 1 val, 2 test
+    split: np.ndarray  # 0 train, 1 val, 2 test, 3 ood
+    fingerprint: str = ""  # data_fingerprint() of the code and config that generated it
 
     def save(self, path: str) -> None:
         tmp = path + ".tmp.npz"
-        np.savez_compressed(tmp, **dataclasses.asdict(self))
+        d = dataclasses.asdict(self)
+        d["fingerprint"] = np.asarray(self.fingerprint)
+        np.savez_compressed(tmp, **d)
         os.replace(tmp, path)
 
     @staticmethod
     def load(path: str) -> IntentData:
         try:
             with np.load(path) as z:
-                return IntentData(**{f.name: z[f.name] for f in dataclasses.fields(IntentData)})
-        except (OSError, KeyError, ValueError) as e:
+                kw = {f.name: z[f.name] for f in dataclasses.fields(IntentData) if f.name != "fingerprint"}
+                fp = str(z["fingerprint"]) if "fingerprint" in z.files else ""
+        except (OSError, KeyError, ValueError, EOFError) as e:
             raise ValueError(f"intent data file {path!r} is missing or corrupt: {e}") from None
+        if kw["maneuver"].shape != kw["v_d"].shape:
+            raise ValueError(f"intent data file {path!r}: maneuver {kw['maneuver'].shape} is not per sample like "
+                             f"v_d {kw['v_d'].shape} (data of an older version: regenerate it)")
+        return IntentData(**kw, fingerprint=fp)
 
     def subset(self, episodes: np.ndarray) -> IntentData:
         """The episodes selected by a boolean mask or index array [E]."""
-        return IntentData(**{f.name: getattr(self, f.name)[episodes] for f in dataclasses.fields(IntentData)})
+        return IntentData(**{f.name: getattr(self, f.name)[episodes] for f in dataclasses.fields(IntentData)
+                             if f.name != "fingerprint"}, fingerprint=self.fingerprint)
 
     def heldout(self) -> IntentData:
-        """Only the test-split episodes (the held-out operators)."""
-        return self.subset(self.split == SPLITS.index("test"))
+        """The test-split (held-out operators) and OOD episodes."""
+        return self.subset(self.split >= SPLITS.index("test"))
 
     def windows(self, split: str, stride: int = 1) -> np.ndarray:
         """[N, 2] (episode, last step) index pairs of the valid windows of a split."""
@@ -100,17 +125,48 @@ class IntentData:
         return np.stack([e[ok], t[ok]], -1).astype(np.int32)
 
 
+# the code that generates intent data: a change to any of these makes shipped data and models stale
+_FINGERPRINT_FILES = ("config.py", "intent_data.py", "rollout.py", "envs/operator.py", "envs/population.py",
+                      "envs/sensors.py", "envs/guidance_env.py", "envs/terrain.py", "envs/robot.py", "envs/scene.py",
+                      "envs/go2_model.py", "control/guidance.py", "control/locomotion.py", "control/gait.py",
+                      "control/foothold.py", "control/wbc.py", "control/stance.py", "control/base.py")
+
+
+def data_fingerprint(cfg: DataConfig) -> str:
+    """SHA-256 (first 16 hex digits) of the data-generating source files and the data config."""
+    import hashlib
+
+    root = os.path.dirname(os.path.abspath(__file__))
+    h = hashlib.sha256(json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode())
+    for rel in _FINGERPRINT_FILES:
+        path = os.path.join(root, rel)
+        if os.path.isfile(path):
+            with open(path, "rb") as f:
+                h.update(rel.encode() + b"\0" + f.read())
+    return h.hexdigest()[:16]
+
+
 def episode_table(cfg: DataConfig) -> np.ndarray:
-    """[E, 4] (operator, maneuver, terrain index, split) of every episode."""
+    """[E, 4] (operator, first maneuver, terrain index, split) of every episode."""
     rows = []
-    for rep, op, man, ter in itertools.product(range(cfg.reps), range(10), range(len(MANEUVERS)),
-                                               range(len(cfg.terrains))):
-        if op in TEST_OPERATORS:
-            split = 2
-        else:
-            split = 1 if (op + man + ter + rep) % cfg.val_every == 0 else 0
-        rows.append((op, man, ter, split))
+    n_ter = len(cfg.terrains)
+    for op in range(N_POOL):
+        reps = cfg.reps if op < N_OPERATORS else cfg.ood_reps
+        for rep, ter in itertools.product(range(reps), range(n_ter)):
+            man = (op + ter + rep * n_ter) % len(MANEUVERS)
+            if op in OOD_OPERATORS:
+                split = 3
+            elif op in TEST_OPERATORS:
+                split = 2
+            else:
+                split = 1 if (op + ter + rep) % cfg.val_every == 0 else 0
+            rows.append((op, man, ter, split))
     return np.asarray(rows, dtype=np.int32)
+
+
+def episode_seeds(cfg: DataConfig, n: int) -> np.ndarray:
+    """Per-episode terrain seeds (the episode's row index under the data seed)."""
+    return cfg.seed * 100_000 + np.arange(n)
 
 
 def generate(cfg: DataConfig, progress=None, episodes=None) -> IntentData:
@@ -118,21 +174,23 @@ def generate(cfg: DataConfig, progress=None, episodes=None) -> IntentData:
     cfg.batch_envs (one compilation)."""
     table = episode_table(cfg)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), len(table))
+    tseeds = episode_seeds(cfg, len(table))
     if episodes is not None:
-        table, keys = table[np.asarray(episodes)], keys[np.asarray(episodes)]
-    ecfg = env_config(episode_s=cfg.episode_s)
+        sel = np.asarray(episodes)
+        table, keys, tseeds = table[sel], keys[sel], tseeds[sel]
+    ecfg = override(env_config(episode_s=cfg.episode_s), list(cfg.env_overrides))
     env = GuidanceEnv(ecfg)
     ctrl = GuidedWalker(env)
     _, axes, _ = env.batch_model(["asphalt"], seed=0)
     params = loco_params()
 
-    def one(m, rng, man, op):
-        es = env.reset(m, rng, man, op)
+    def one(m, rng, man, op, pool):
+        es = env.reset(m, rng, man, op, pool=pool)
         _, _, (rec, _) = rollout(env, ctrl, params, m, es, ecfg.n_map_ticks)
-        return {"obs": rec.obs, "v_d": rec.label.v_d, "w_d": rec.label.w_d,
+        return {"obs": rec.obs, "v_d": rec.label.v_d, "w_d": rec.label.w_d, "maneuver": rec.label.maneuver,
                 "ambiguous": rec.label.ambiguous, "valid": ~(rec.fallen | rec.diverged)}
 
-    fn = jax.jit(jax.vmap(one, in_axes=(axes, 0, 0, 0)))
+    fn = jax.jit(jax.vmap(one, in_axes=(axes, 0, 0, 0, None)))
     B = cfg.batch_envs
     outs = []
     n_batches = -(-len(table) // B)
@@ -140,8 +198,8 @@ def generate(cfg: DataConfig, progress=None, episodes=None) -> IntentData:
         idx = np.arange(b * B, (b + 1) * B) % len(table)  # the last batch wraps (same compile)
         rows = table[idx]
         names = [cfg.terrains[t] for t in rows[:, 2]]
-        m_b, _, _ = env.batch_model(names, seed=cfg.seed * 1000 + b)
-        out = fn(m_b, keys[idx], jnp.asarray(rows[:, 1]), jnp.asarray(rows[:, 0]))
+        m_b, _, _ = env.batch_model(names, seed=tseeds[idx])
+        out = fn(m_b, keys[idx], jnp.asarray(rows[:, 1]), jnp.asarray(rows[:, 0]), env.pool)
         out = jax.tree_util.tree_map(np.asarray, out)
         n_real = min(B, len(table) - b * B)
         outs.append({k: v[:n_real] for k, v in out.items()})
@@ -152,8 +210,8 @@ def generate(cfg: DataConfig, progress=None, episodes=None) -> IntentData:
         raise FloatingPointError("intent data: non-finite observations on valid samples")
     return IntentData(obs=cat["obs"].astype(np.float32), v_d=cat["v_d"].astype(np.float32),
                       w_d=cat["w_d"].astype(np.float32), ambiguous=cat["ambiguous"],
-                      valid=cat["valid"], maneuver=table[:, 1], operator=table[:, 0],
-                      terrain=table[:, 2], split=table[:, 3])
+                      valid=cat["valid"], maneuver=cat["maneuver"].astype(np.int32), operator=table[:, 0],
+                      terrain=table[:, 2], split=table[:, 3], fingerprint=data_fingerprint(cfg))
 
 
 def summary(data: IntentData) -> dict:

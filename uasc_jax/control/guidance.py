@@ -2,10 +2,11 @@
 
 * `force_following` maps the filtered handle wrench straight to a base command (the mapping the
   Force-Only Guidance baseline uses).
-* `GuidedWalker` drives the locomotion layer for intent-data collection: its command mixes the
-  force-following mapping with the operator's (time-aligned) route command, with a per-episode
-  mixing weight, speed scale and slowly varying disagreement, so that the robot sometimes lags,
-  leads and disagrees with the person, as a real guided robot does.
+* `GuidedWalker` drives the locomotion layer for intent-data collection from the sensors alone: the
+  force-following command with a per-episode gain, a per-episode response lag and a slowly varying
+  disagreement, so that the robot sometimes lags, leads and disagrees with the person, as a real
+  guided robot does. It never sees the operator's route or labels (the observation's robot
+  velocity therefore carries nothing the force did not cause).
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ from flax import struct
 
 from uasc_jax.control.locomotion import LocomotionController, LocoState
 from uasc_jax.envs import operator as opm
-from uasc_jax.envs import robot
 from uasc_jax.numerics import safe_norm
 
 COMMAND_LIMITS = jnp.asarray(opm.VELOCITY_LIMITS, dtype=jnp.float32)  # |vx|, |vy|, |wz|
@@ -44,39 +44,25 @@ def force_following(p: ForceFollowParams, ft: jax.Array) -> jax.Array:
     return jnp.clip(u, -COMMAND_LIMITS, COMMAND_LIMITS)
 
 
-def route_command(op: opm.OperatorState, d, ramp_s: float, k_pos: float = 1.0, k_psi: float = 1.0):
-    """The operator's current route command expressed in the robot's heading frame, with a
-    correction toward the route's reference pose (what a robot told the route would do)."""
-    v_body = opm.route_velocity(op.params, op.maneuver, op.phase, ramp_s) * op.rate
-    psi_ref = op.ref[2]
-    c, s = jnp.cos(psi_ref), jnp.sin(psi_ref)
-    v_w = jnp.array([c * v_body[0] - s * v_body[1], s * v_body[0] + c * v_body[1]])
-    v_w = v_w + k_pos * jnp.clip(op.ref[:2] - robot.base_pos(d)[:2], -0.3, 0.3)
-    yaw = robot.yaw(d)
-    cy, sy = jnp.cos(yaw), jnp.sin(yaw)
-    v_r = jnp.array([cy * v_w[0] + sy * v_w[1], -sy * v_w[0] + cy * v_w[1]])
-    wz = v_body[2] + k_psi * opm.wrap_angle(psi_ref - yaw)
-    return jnp.concatenate([v_r, wz[None]])
-
-
 @struct.dataclass
 class WalkerState:
     loco: LocoState
-    beta: jax.Array  # weight of the route command (1 - beta: force following)
-    scale: jax.Array  # route-speed scale (< 1 lags, > 1 leads the person)
+    scale: jax.Array  # force-following gain scale (< 1 lags, > 1 leads the person)
+    tau: jax.Array  # response lag of the command (s)
+    u: jax.Array  # [3] lagged command
     offset: jax.Array  # [3] slowly varying disagreement (Ornstein-Uhlenbeck)
     rng: jax.Array
 
 
 class GuidedWalker:
-    """Locomotion layer under a mixed route / force-following command (intent-data collection)."""
+    """Locomotion layer under a perturbed force-following command (intent-data collection)."""
 
-    def __init__(self, env, beta_range=(0.4, 1.0), scale_range=(0.75, 1.2), offset_std=(0.06, 0.04, 0.08),
+    def __init__(self, env, scale_range=(0.7, 1.3), tau_range=(0.05, 0.5), offset_std=(0.05, 0.03, 0.06),
                  offset_tau_s: float = 1.5, terrain_aware: bool = True):
         self.env = env
         self.loco = LocomotionController(env, terrain_aware=terrain_aware)
-        self.beta_range = beta_range
         self.scale_range = scale_range
+        self.tau_range = tau_range
         self.offset_std = jnp.asarray(offset_std, dtype=jnp.float32)
         self.offset_tau_s = offset_tau_s
         self.ff = force_follow_params()
@@ -85,8 +71,9 @@ class GuidedWalker:
         k1, k2, k3 = jax.random.split(jax.random.fold_in(es.rng, 17), 3)
         return WalkerState(
             loco=self.loco.init(params, m, es),
-            beta=jax.random.uniform(k1, (), minval=self.beta_range[0], maxval=self.beta_range[1]),
-            scale=jax.random.uniform(k2, (), minval=self.scale_range[0], maxval=self.scale_range[1]),
+            scale=jax.random.uniform(k1, (), minval=self.scale_range[0], maxval=self.scale_range[1]),
+            tau=jax.random.uniform(k2, (), minval=self.tau_range[0], maxval=self.tau_range[1]),
+            u=jnp.zeros(3),
             offset=jnp.zeros(3),
             rng=k3,
         )
@@ -96,11 +83,10 @@ class GuidedWalker:
         rng, k = jax.random.split(cs.rng)
         a = dt / self.offset_tau_s
         offset = (1 - a) * cs.offset + jnp.sqrt(2 * a) * self.offset_std * jax.random.normal(k, (3,))
-        u_route = route_command(es.op, es.data, self.env.cfg.ramp_s)
-        u_ff = force_following(self.ff, es.sens.ft)
-        u = cs.beta * cs.scale * u_route + (1 - cs.beta) * u_ff + offset
+        u_ff = cs.scale * force_following(self.ff, es.sens.ft) + offset
+        u = cs.u + dt / (cs.tau + dt) * (u_ff - cs.u)
         u = jnp.clip(u, -COMMAND_LIMITS, COMMAND_LIMITS)
-        return cs.replace(loco=self.loco.command(cs.loco, u), offset=offset, rng=rng)
+        return cs.replace(loco=self.loco.command(cs.loco, u), u=u, offset=offset, rng=rng)
 
     def update(self, params, m, cs: WalkerState, es) -> WalkerState:
         return cs.replace(loco=self.loco.update(params, m, cs.loco, es))

@@ -75,7 +75,7 @@ class GuidanceEnv:
         self.ids: Go2Ids = ids_from_model(self.mj_model)
         self.mx: mjx.Model = mjx.put_model(self.mj_model)
         self.tg = terrain.TerrainGeometry.from_config(cfg.terrain, self.ids)
-        self.pool = opm.operator_pool()
+        self.pool = opm.operator_pool(cfg.population_scale)
         self.grip_body = jnp.asarray(HANDLE_GRIP, dtype=jnp.float32)
         self.grip_home_z = float(self.ids.home_qpos[2] + HANDLE_GRIP[2])
         self._maneuver_ids = jnp.asarray([MANEUVERS.index(n) for n in cfg.maneuvers])
@@ -91,10 +91,14 @@ class GuidanceEnv:
 
     # ---- reset -------------------------------------------------------------------------------
 
-    def reset(self, m: mjx.Model, rng: jax.Array, maneuver=None, operator=None) -> EnvState:
-        """Robot in the home pose at the origin; maneuver/operator sampled from the config's
-        allowed sets unless given (class id / operator id, traced ints are fine)."""
-        k_man, k_op, k_yaw, k_op0, k_map, k_next = jax.random.split(rng, 6)
+    def reset(self, m: mjx.Model, rng: jax.Array, maneuver=None, operator=None, schedule=None,
+              pool=None) -> EnvState:
+        """Robot in the home pose at the origin. The operator's trial is `schedule` (an
+        `operator.Schedule`) or, when None, a random schedule (`operator.random_schedule`) whose
+        first maneuver is `maneuver`; maneuver/operator are sampled from the config's allowed sets
+        unless given (class id / operator id, traced ints are fine). `pool` replaces the env's
+        operator pool (an argument rather than a constant: calibration sweeps share one compile)."""
+        k_man, k_op, k_yaw, k_op0, k_map, k_next, k_sch = jax.random.split(rng, 7)
         if maneuver is None:
             maneuver = jax.random.choice(k_man, self._maneuver_ids)
         if operator is None:
@@ -108,15 +112,18 @@ class GuidanceEnv:
         d = d.replace(qpos=qpos, ctrl=jnp.zeros(m.nu))
         d = mjx.forward(m, d)
         grip = robot.point_world(d, self.grip_body)
-        params = opm.select_operator(self.pool, operator)
-        op = opm.init_operator(params, maneuver, jnp.array([0.0, 0.0, yaw0]), grip, k_op0)
+        params = opm.select_operator(self.pool if pool is None else pool, operator)
+        if schedule is None:
+            schedule = opm.random_schedule(k_sch, maneuver)
+        op = opm.init_operator(params, schedule, jnp.array([0.0, 0.0, yaw0]), grip, k_op0)
+        x_r0 = sensors.relative_state(op.waist, jnp.zeros(2), op.heading, qpos[:2], jnp.zeros(2), yaw0)
         s = EnvState(
             data=d,
             op=op,
-            sens=sensors.init_sensors(),
-            tmap=terrain.local_map(m, self.tg, self.cfg.terrain, qpos[:2], yaw0, k_map),
+            sens=sensors.init_sensors(x_r0),
+            tmap=terrain.local_map(m, self.tg, self.cfg.terrain, qpos[:2], yaw0, k_map, self.cfg.sensors.map_seg_error),
             obs=jnp.zeros(sensors.OBS_DIM),
-            label=opm.labels(op, self.cfg.ramp_s),
+            label=opm.labels(op),
             wrench=jnp.zeros(6),
             t=jnp.zeros(()),
             fallen=jnp.zeros((), bool),
@@ -136,7 +143,7 @@ class GuidanceEnv:
         grip_vel = robot.point_velocity(d, self.grip_body)
         op, wrench = opm.operator_step(
             s.op, grip, grip_vel, self.grip_home_z, self.grip_body[:2], robot.yaw(d),
-            robot.ang_vel_world(d)[2], k_op, self.cfg.rates.dt, self.cfg.ramp_s,
+            robot.ang_vel_world(d)[2], k_op, self.cfg.rates.dt,
         )
         if not self.cfg.with_operator:
             t_in = (s.t >= self.cfg.pull_start_s) & (s.t < self.cfg.pull_start_s + self.cfg.pull_s)
@@ -180,19 +187,27 @@ class GuidanceEnv:
     # ---- 100 Hz --------------------------------------------------------------------------------
 
     def sense(self, m: mjx.Model, s: EnvState) -> EnvState:
-        """F/T and waist-IMU sample."""
+        """F/T, waist-IMU and person-tracker sample (`sensors.sense`)."""
         rng, k = jax.random.split(s.rng)
         d = s.data
-        ss = sensors.sense(
-            s.sens, self.cfg.sensors, float(self.cfg.rates.sensor_hz), s.wrench, robot.base_rot(d),
-            s.op.waist_vel, s.op.heading_rate, robot.yaw(d), s.t, s.op.params.step_hz, k,
-        )
+        op = s.op
+        person = sensors.PersonSignals(
+            waist_xy=op.waist, waist_vel=jnp.concatenate([op.waist_vel, op.waist_vz[None]]), heading=op.pelvis_yaw,
+            heading_rate=op.pelvis_yaw_rate, cadence_hz=op.params.cadence_hz, step_len_m=op.step_len,
+            tilt_std=op.params.imu_tilt_rad,
+            pdr_scale=op.params.pdr_scale)
+        x_r_true = sensors.relative_state(op.waist, op.waist_vel, op.pelvis_yaw, robot.base_pos(d)[:2],
+                                          robot.lin_vel_world(d)[:2], robot.yaw(d))
+        ss = sensors.sense(s.sens, self.cfg.sensors, float(self.cfg.rates.sensor_hz), s.wrench, robot.base_rot(d),
+                           person, x_r_true, k)
         return s.replace(sens=ss, rng=rng)
 
     # ---- 50 Hz ---------------------------------------------------------------------------------
 
-    def context(self, m: mjx.Model, s: EnvState) -> jax.Array:
-        """Task-context and terrain features xi [9] (eq. 5)."""
+    def context(self, m: mjx.Model, s: EnvState, rng) -> jax.Array:
+        """Task-context and terrain features xi [9] (eq. 5): from the local map (relief, slope,
+        traversability), the obstacle detector (clearance, bearing) and the robot's own velocity
+        estimate (legged odometry, with noise)."""
         d = s.data
         mp = s.tmap
         base_xy = robot.base_pos(d)[:2]
@@ -203,8 +218,8 @@ class GuidanceEnv:
         d_obs = jnp.clip(clear / terrain.OBS_CLEAR_MAX_M, 0.0, 1.0)
         # bearing of the nearest obstacle in the robot frame (zero when none is near)
         bearing = self._nearest_obstacle_bearing(m, base_xy, robot.yaw(d))
-        return jnp.concatenate([jnp.array([dh, s_bar, rho_bar, d_obs]), bearing * (1 - d_obs),
-                                robot.yaw_frame_velocity(d)])
+        vel = robot.yaw_frame_velocity(d) + self.cfg.sensors.robot_vel_noise * jax.random.normal(rng, (3,))
+        return jnp.concatenate([jnp.array([dh, s_bar, rho_bar, d_obs]), bearing * (1 - d_obs), vel])
 
     def _nearest_obstacle_bearing(self, m, base_xy, yaw):
         if not self.tg.obstacle_geoms:
@@ -217,14 +232,10 @@ class GuidanceEnv:
         return jnp.array([jnp.cos(ang), jnp.sin(ang)])
 
     def observe(self, m: mjx.Model, s: EnvState) -> EnvState:
-        """Assembles o_k (eq. 5) and the labels."""
-        d = s.data
-        vel_w = robot.lin_vel_world(d)
-        x_r = sensors.relative_state(
-            s.op.waist, s.op.waist_vel, s.op.heading, robot.base_pos(d)[:2], vel_w[:2], robot.yaw(d)
-        )
-        obs = sensors.observation(s.sens, x_r, self.context(m, s))
-        return s.replace(obs=obs, label=opm.labels(s.op, self.cfg.ramp_s))
+        """Assembles o_k (eq. 5) from the sensors' readings, and the (ground-truth) labels."""
+        rng, k = jax.random.split(s.rng)
+        obs = sensors.observation(s.sens, self.context(m, s, k))
+        return s.replace(obs=obs, label=opm.labels(s.op), rng=rng)
 
     # ---- 10 Hz ---------------------------------------------------------------------------------
 
@@ -232,7 +243,8 @@ class GuidanceEnv:
         """Local terrain map M_k (eq. 33) from the (noisy) height-map sensor."""
         rng, k = jax.random.split(s.rng)
         d = s.data
-        tmap = terrain.local_map(m, self.tg, self.cfg.terrain, robot.base_pos(d)[:2], robot.yaw(d), k)
+        tmap = terrain.local_map(m, self.tg, self.cfg.terrain, robot.base_pos(d)[:2], robot.yaw(d), k,
+                                 self.cfg.sensors.map_seg_error)
         return s.replace(tmap=tmap, rng=rng)
 
     # ---- records -------------------------------------------------------------------------------
@@ -265,6 +277,6 @@ def maneuver_id(name: str) -> int:
 
 
 def operator_id(i) -> int:
-    if not (isinstance(i, (int, np.integer)) and 0 <= int(i) < opm.N_OPERATORS):
-        raise ValueError(f"operator={i!r} is not allowed: expected an id in [0, {opm.N_OPERATORS})")
+    if not (isinstance(i, (int, np.integer)) and 0 <= int(i) < opm.N_POOL):
+        raise ValueError(f"operator={i!r} is not allowed: expected an id in [0, {opm.N_POOL})")
     return int(i)

@@ -185,8 +185,19 @@ class TerrainBatch:
 def make_terrain_batch(
     names, tc: TerrainConfig, seed: int, with_obstacles: bool = True
 ) -> TerrainBatch:
-    """Generates the terrain of each environment; `names` has one terrain name per env."""
+    """Generates the terrain of each environment; `names` has one terrain name per env. `seed` is
+    one int for the batch, or one int per env (then an env's terrain does not depend on the batch
+    it is generated in)."""
     names = check_names("terrain", names, TERRAINS)
+    if not np.isscalar(seed):
+        seeds = [int(x) for x in seed]
+        if len(seeds) != len(names):
+            raise ValueError(f"make_terrain_batch: {len(seeds)} seeds for {len(names)} terrains")
+        parts = [make_terrain_batch([n], tc, s, with_obstacles) for n, s in zip(names, seeds)]
+        return TerrainBatch(names=names, class_ids=np.concatenate([p.class_ids for p in parts]),
+                            heights=np.concatenate([p.heights for p in parts]),
+                            friction=np.concatenate([p.friction for p in parts]),
+                            obstacle_pos=np.concatenate([p.obstacle_pos for p in parts]))
     rng = np.random.default_rng(seed)
     heights = np.stack([generate_heights(n, tc, rng) for n in names])
     obst = np.stack([place_obstacles(tc, rng, with_obstacles) for _ in names])
@@ -397,18 +408,33 @@ def map_grid(tc: TerrainConfig, base_xy: jax.Array, yaw: jax.Array) -> jax.Array
     return jnp.stack([wx, wy], axis=-1)
 
 
-def local_map(m, tg: TerrainGeometry, tc: TerrainConfig, base_xy, yaw, rng) -> TerrainMap:  # eq. (33)
-    """Local terrain map M_k (eq. 33) with RGB-D-like height noise."""
+def segmented_friction(m, tg: TerrainGeometry, xy, rng, seg_error: float) -> jax.Array:
+    """Ground friction [C, C] as the camera's terrain segmentation reports it: each cell's class
+    (slick patch or the terrain's own) is misread with probability `seg_error` (a slick cell reads as
+    the terrain's friction, a sound one as the slick value)."""
+    mu = friction_at(m, tg, xy)
+    if seg_error <= 0:
+        return mu
+    mu_class = ground_friction(m, tg)
+    slick = mu < 0.5 * mu_class
+    wrong = jax.random.uniform(rng, mu.shape) < seg_error
+    return jnp.where(wrong, jnp.where(slick, mu_class, SLICK_FRICTION), mu)
+
+
+def local_map(m, tg: TerrainGeometry, tc: TerrainConfig, base_xy, yaw, rng, seg_error: float = 0.0) -> TerrainMap:  # eq. (33)
+    """Local terrain map M_k (eq. 33) with RGB-D-like height noise and segmentation errors of the
+    friction (`segmented_friction`)."""
+    k_h, k_mu = jax.random.split(rng)
     xy = map_grid(tc, base_xy, yaw)
     z0 = height(m, tg, base_xy)
-    h = height(m, tg, xy) - z0 + tc.map_noise_m * jax.random.normal(rng, xy.shape[:-1])
+    h = height(m, tg, xy) - z0 + tc.map_noise_m * jax.random.normal(k_h, xy.shape[:-1])
     return TerrainMap(
         h=h,
         s=slope(m, tg, xy),
         rho=traversability(m, tg, xy),
         o=occupancy(m, tg, xy),
         xy=xy,
-        mu=friction_at(m, tg, xy),
+        mu=segmented_friction(m, tg, xy, k_mu, seg_error),
     )
 
 

@@ -69,7 +69,7 @@ class DeviceData:
     v_d: jax.Array
     w_d: jax.Array
     ambiguous: jax.Array
-    maneuver: jax.Array  # [E]
+    maneuver: jax.Array  # [E, T] class id per sample
 
 
 def to_device(data: IntentData, norm: NormStats) -> DeviceData:
@@ -92,7 +92,7 @@ def gather(dd: DeviceData, idx: jax.Array):
         return jax.lax.dynamic_slice(dd.obs[e], (t - WINDOW + 1, 0), (WINDOW, dd.obs.shape[-1]))
 
     e, t = idx[:, 0], idx[:, 1]
-    return (jax.vmap(one)(e, t), dd.v_d[e, t], dd.w_d[e, t], dd.maneuver[e], dd.ambiguous[e, t])
+    return (jax.vmap(one)(e, t), dd.v_d[e, t], dd.w_d[e, t], dd.maneuver[e, t], dd.ambiguous[e, t])
 
 
 def soft_targets(maneuver, ambiguous, smoothing: float):
@@ -187,6 +187,25 @@ def evaluate_model(model, data: IntentData, split: str = "test", conf: Confidenc
     idx = data.windows(split, stride=1)
     dd = to_device(data, model.norm)
     return intent_metrics(predict_windows(model.net, model.params, dd, idx, conf))
+
+
+def heldout_report(model, data: IntentData, conf: ConfidenceParams | None = None) -> dict:
+    """intent.json: the model's metrics on the held-out operators (split "test"), `baselines` (the
+    rules and the constant of `models.baselines`, tuned on the training split: their parameters come
+    from the model's info), and `ood` (the same on the out-of-distribution operators, when present)."""
+    from uasc_jax.intent_data import SPLITS
+    from uasc_jax.models.baselines import evaluate_baselines
+
+    bp = model.info.get("baselines_params")
+    if bp is None:
+        raise ValueError("heldout_report: the model's info has no baselines_params (tuned on its training split)")
+    out = evaluate_model(model, data, "test", conf)
+    out["baselines"] = evaluate_baselines(bp, data, "test")
+    if np.any(data.split == SPLITS.index("ood")):
+        ood = evaluate_model(model, data, "ood", conf)
+        ood["baselines"] = evaluate_baselines(bp, data, "ood")
+        out["ood"] = ood
+    return out
 
 
 def intent_metrics(pred: dict) -> dict:
