@@ -88,17 +88,15 @@ def format_table(metrics: dict, variant: str) -> str:
 
 
 def regenerate_heldout(seed: int):
+    """Simulates the held-out and OOD episodes afresh with today's code (data seed `seed`)."""
     import dataclasses
-
-    import numpy as np
 
     from uasc_jax import intent_data as idm
 
     cfg = idm.DataConfig(seed=seed)
-    table = idm.episode_table(cfg)
-    test_rows = np.nonzero(table[:, 3] >= idm.SPLITS.index("test"))[0]
-    cfg = dataclasses.replace(cfg, batch_envs=min(cfg.batch_envs, len(test_rows)))
-    return idm.generate(cfg, episodes=test_rows)
+    rows = idm.heldout_rows(cfg)
+    cfg = dataclasses.replace(cfg, batch_envs=min(cfg.batch_envs, len(rows)))
+    return idm.generate(cfg, episodes=rows)
 
 
 def plot(metrics: dict, path: str) -> None:

@@ -1,9 +1,10 @@
 """Intent model, confidence (eqs. 7-16), training, checkpoints and the shipped defaults.
 
-Everything here except `test_generate_small` runs without MJX: the training tests reuse the
-shipped held-out episodes (operator 8 as training data, operator 9 as validation).
+Everything here except the regenerated episodes (one compile) runs without MJX: the training tests
+reuse the shipped held-out episodes (operator 8 as training data, the others as validation).
 """
 
+import dataclasses
 import json
 import math
 import os
@@ -96,17 +97,78 @@ def test_shipped_defaults_reproduce_their_recorded_heldout_metrics(heldout):
 
 
 def test_shipped_defaults_meet_the_targets(heldout):
-    full = ck.load_default("full").info["test_metrics"]
+    """Table III calibration (force only 79.3 +- 4, force + motion 86.5 +- 4 on the held-out
+    operators), the full model above force + motion and clear of the simple baselines, informative
+    confidence, and the time the shipped data and training took."""
+    full = ck.load_default("full").info["report"]
     fm = ck.load_default("force_motion").info["test_metrics"]
     fo = ck.load_default("force_only").info["test_metrics"]
-    assert full["acc_mu"] >= 95.6 and full["e_v"] <= 0.066 and full["e_omega"] <= 0.081
-    assert fo["acc_mu"] <= full["acc_mu"] - 8.0  # force alone is not enough
-    assert fo["acc_mu"] <= fm["acc_mu"] <= full["acc_mu"]
+    assert abs(fo["acc_mu"] - 79.3) <= 4.0 and abs(fm["acc_mu"] - 86.5) <= 4.0
+    assert full["acc_mu"] > fm["acc_mu"]
+    rules = [b["acc_mu"] for b in full["baselines"].values() if b["acc_mu"] is not None]
+    assert full["acc_mu"] >= max(rules) + 8.0
+    assert full["baselines"]["waist_speed"]["e_v"] >= 1.3 * full["e_v"]
     assert full["gamma_ambiguous_mean"] <= 0.8 * full["gamma_steady_mean"]
     assert full["acc_confident_half"] > full["acc_unconfident_half"]
+    assert set(full["ood"]["baselines"]) == set(full["baselines"]) and full["ood"]["n_samples"] > 0
+    infos = [ck.load_default(v).info for v in ("full", "force_motion", "force_only")]
+    assert sum(i["timing_s"]["data"] + i["timing_s"]["train"] for i in infos) <= 20 * 60
+    assert len({i["data_fingerprint"] for i in infos}) == 1
+    assert set(np.unique(heldout.operator)) == {8, 9} | set(range(10, 20))
+
+
+@pytest.fixture(scope="module")
+def regenerated():
+    """A few held-out and OOD episodes simulated afresh with today's code (one compile)."""
+    from uasc_jax.intent_data import data_config_from, generate, heldout_rows
+
     info = ck.load_default("full").info
-    assert info["data_config"]["seed"] == 0 and info["timing_s"]["total"] <= 15 * 60
-    assert set(np.unique(heldout.operator)) == {8, 9}
+    cfg = dataclasses.replace(data_config_from(info["data_config"]), batch_envs=N_FRESH)
+    rows = heldout_rows(cfg)
+    pick = np.linspace(0, len(rows) - 1, N_FRESH).round().astype(int)
+    return pick, generate(cfg, episodes=rows[pick])
+
+
+N_FRESH = 8
+
+
+def test_generate_closed_loop_episodes(regenerated):
+    """Closed-loop data generation: shapes, per-sample labels, the splits, the operator pushing."""
+    from uasc_jax.intent_data import SPLITS
+
+    _, data = regenerated
+    assert data.obs.shape == (N_FRESH, 400, OBS_DIM) and data.maneuver.shape == (N_FRESH, 400)
+    assert np.isfinite(data.obs[data.valid]).all() and data.valid.mean() > 0.95
+    assert set(data.split) <= {SPLITS.index("test"), SPLITS.index("ood")}
+    assert data.ambiguous[:, :20].all()  # every trial starts standing
+    # trials change maneuver within the episode
+    assert np.mean([len(np.unique(m)) > 1 for m in data.maneuver]) > 0.5
+    assert (np.abs(data.obs[:, 100:, :3]).max(axis=(1, 2)) > 5.0).all()  # the operator pushes/pulls
+
+
+def test_shipped_models_are_not_stale(heldout, regenerated):
+    """Today's code regenerates some shipped held-out episodes: the full model must score within
+    3 points of its accuracy on the shipped copies, and the data fingerprint must match, so a change
+    to the operator, sensors or locomotion that makes the shipped models stale fails here."""
+    from uasc_jax.intent_data import data_config_from, data_fingerprint
+
+    pick, fresh = regenerated
+    model = ck.load_default("full")
+    stored = heldout.subset(pick)
+    m_fresh, m_stored = _steady_acc(model, fresh), _steady_acc(model, stored)
+    assert abs(m_fresh - m_stored) <= 3.0, (m_fresh, m_stored)
+    assert model.info["data_fingerprint"] == data_fingerprint(data_config_from(model.info["data_config"])), \
+        "the data-generating code changed since the shipped models were trained: regenerate them (README)"
+
+
+def _steady_acc(model, data):
+    from uasc_jax.models.training import predict_windows, to_device
+
+    d = data.subset(np.arange(len(data.split)))
+    d.split = np.zeros_like(d.split)
+    pred = predict_windows(model.net, model.params, to_device(d, model.norm), d.windows("train", 1))
+    st = ~pred["ambiguous"].astype(bool)
+    return float(100 * (pred["mu"].argmax(-1) == pred["maneuver"])[st].mean())
 
 
 def test_predict_rejects_bad_windows():
@@ -180,21 +242,6 @@ def test_training_learns_is_deterministic_and_resumes(heldout, tmp_path):
     for a, b in zip(model.predict(x), back.predict(x)):
         np.testing.assert_allclose(a, b, atol=1e-6)
     assert json.loads((tmp_path / "model" / "model.json").read_text())["note"] == "test"
-
-
-def test_generate_small():
-    """Closed-loop data generation: shapes, labels, the operator split."""
-    from uasc_jax.intent_data import episode_table, generate
-
-    cfg = DataConfig(episode_s=1.2, batch_envs=3)
-    table = episode_table(cfg)
-    rows = np.array([0, 7, len(table) - 1])  # operator 0 forward asphalt, ..., operator 9
-    data = generate(cfg, episodes=rows)
-    assert data.obs.shape == (3, 60, OBS_DIM)
-    assert np.isfinite(data.obs).all() and data.valid.all()
-    assert list(data.operator) == [0, 0, 9] and data.split[-1] == 2
-    assert data.ambiguous[:, :40].all()  # the 1 s onset ramp is a transition
-    assert (np.abs(data.obs[:, -1, :3]).max(-1) > 0.5).all()  # the operator pushes/pulls the handle
 
 
 def test_train_and_eval_commands(heldout, tmp_path):

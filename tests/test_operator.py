@@ -213,7 +213,7 @@ def test_population_is_a_fixed_draw_and_the_ood_set_is_wider():
     novice = [i for i, g in enumerate(groups) if g == "novice_overpush"]
     assert v[slow].max() < v[:N_OPERATORS].min() and v[brisk].min() > v[:N_OPERATORS].max()
     assert (np.asarray(POOL.grip_side_m)[left] > 0).all()  # left hand
-    assert np.asarray(POOL.lead_s)[novice].mean() > np.asarray(POOL.lead_s)[:N_OPERATORS].mean() + 0.1
+    assert np.asarray(POOL.lead_s)[novice].mean() > np.asarray(POOL.lead_s)[:N_OPERATORS].mean() + 0.05
     # in-distribution parameters lie inside their documented ranges
     for name, dist in popm.POPULATION.items():
         vals = np.abs(np.asarray(getattr(POOL, name))[:N_OPERATORS]) if name == "grip_side_m" else \

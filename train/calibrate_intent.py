@@ -6,8 +6,8 @@
         --setting noisy_imu="population_scale=imu_tilt_rad*1.5;sensors.imu_acc_noise=0.2"
 
 Each `--setting NAME=OVERRIDES` (overrides of the environment config separated by ';', e.g.
-`population_scale=field*factor,...` for the population of `uasc_jax/envs/population.py`, or
-`sensors.FIELD=VALUE`) generates the intent data with those physical realism parameters, trains
+`population_scale=field*factor,...` for the population of `uasc_jax/envs/population.py`,
+`sensors.FIELD=VALUE`, or `data.follow_gain=LO,HI` for the data walker's force-following gain) generates the intent data with those physical realism parameters, trains
 the force-only and force + motion variants (and, with --full, the full model) and evaluates them
 on the held-out operators, beside the rule baselines. The paper measured force only 79.3 % and
 force + motion 86.5 % on real people (Table III); a setting is calibrated when both land within
@@ -68,7 +68,14 @@ def main(argv=None) -> int:
     results = {}
     for name, overrides in settings:
         t0 = time.time()
-        dcfg = DataConfig(seed=args.seed, env_overrides=overrides, batch_envs=args.batch_envs)
+        env_ov = tuple(o for o in overrides if not o.startswith("data."))
+        dcfg = DataConfig(seed=args.seed, env_overrides=env_ov, batch_envs=args.batch_envs)
+        for o in overrides:
+            if o.startswith("data."):
+                k, v = o[len("data."):].split("=", 1)
+                if k != "follow_gain":
+                    raise ConfigError(f"--setting override {o!r}: only data.follow_gain=LO,HI is a data override")
+                dcfg = dataclasses.replace(dcfg, follow_gain=tuple(float(x) for x in v.split(",")))
         data = generate(dcfg)
         t_data = time.time() - t0
         bp = fit_baselines(data)

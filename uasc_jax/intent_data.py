@@ -56,6 +56,9 @@ class DataConfig:
     terrains: tuple = TERRAINS
     seed: int = 0
     env_overrides: tuple = ()  # "field=value" overrides of the environment config (calibration)
+    # per-episode scale of the data walker's force-following gain (GuidedWalker): FOG's mean handle
+    # force on the real robot was 11.6 N (Table II), so a guided Go2 follows light pushes
+    follow_gain: tuple = (1.2, 2.2)
 
     def __post_init__(self):
         object.__setattr__(self, "terrains", check_names("data.terrains", self.terrains, TERRAINS))
@@ -137,7 +140,10 @@ def data_fingerprint(cfg: DataConfig) -> str:
     import hashlib
 
     root = os.path.dirname(os.path.abspath(__file__))
-    h = hashlib.sha256(json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode())
+    d = dataclasses.asdict(cfg)
+    d.pop("batch_envs")  # episodes do not depend on how they are batched
+    d = {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+    h = hashlib.sha256(json.dumps(d, sort_keys=True).encode())
     for rel in _FINGERPRINT_FILES:
         path = os.path.join(root, rel)
         if os.path.isfile(path):
@@ -169,6 +175,21 @@ def episode_seeds(cfg: DataConfig, n: int) -> np.ndarray:
     return cfg.seed * 100_000 + np.arange(n)
 
 
+def data_config_from(info: dict) -> DataConfig:
+    """The DataConfig recorded in a model's info (model.json 'data_config')."""
+    d = dict(info)
+    for k in ("terrains", "env_overrides", "follow_gain"):
+        if k in d:
+            d[k] = tuple(d[k])
+    return DataConfig(**d)
+
+
+def heldout_rows(cfg: DataConfig) -> np.ndarray:
+    """Rows of `episode_table(cfg)` of the held-out (test) and OOD episodes, in the order of
+    `IntentData.heldout()` (the shipped heldout.npz)."""
+    return np.nonzero(episode_table(cfg)[:, 3] >= SPLITS.index("test"))[0]
+
+
 def generate(cfg: DataConfig, progress=None, episodes=None) -> IntentData:
     """Runs every episode of `episode_table(cfg)` (or the rows `episodes` of it) in batches of
     cfg.batch_envs (one compilation)."""
@@ -180,7 +201,7 @@ def generate(cfg: DataConfig, progress=None, episodes=None) -> IntentData:
         table, keys, tseeds = table[sel], keys[sel], tseeds[sel]
     ecfg = override(env_config(episode_s=cfg.episode_s), list(cfg.env_overrides))
     env = GuidanceEnv(ecfg)
-    ctrl = GuidedWalker(env)
+    ctrl = GuidedWalker(env, scale_range=tuple(cfg.follow_gain))
     _, axes, _ = env.batch_model(["asphalt"], seed=0)
     params = loco_params()
 
