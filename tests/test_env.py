@@ -41,7 +41,7 @@ def test_rollout_shapes_rates_and_finite(setup):
 
 def test_closed_loop_force_points_along_the_maneuver(setup):
     _, _, (rec, _) = _run(setup, 0)
-    f = np.asarray(rec.ft)[:, 50:, :2].mean(1)  # sensor frame = base frame, after 1 s
+    f = np.asarray(rec.ft)[:, 75:, :2].mean(1)  # sensor frame = base frame, the last 0.5 s (after the standing start)
     fwd, bwd, left, right = (MANEUVERS.index(n) for n in ("forward", "backward", "leftward", "rightward"))
     assert f[fwd, 0] > 3 and f[bwd, 0] < -3 and f[left, 1] > 3 and f[right, 1] < -3
 

@@ -58,7 +58,7 @@ class DataConfig:
     env_overrides: tuple = ()  # "field=value" overrides of the environment config (calibration)
     # per-episode scale of the data walker's force-following gain (GuidedWalker): FOG's mean handle
     # force on the real robot was 11.6 N (Table II), so a guided Go2 follows light pushes
-    follow_gain: tuple = (1.2, 2.2)
+    follow_gain: tuple = (2.0, 3.5)  # calibrated with the population (train.calibrate_intent)
 
     def __post_init__(self):
         object.__setattr__(self, "terrains", check_names("data.terrains", self.terrains, TERRAINS))
