@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -58,6 +57,7 @@ def main(argv=None) -> int:
     from uasc_jax.cache import enable_compilation_cache
 
     enable_compilation_cache()
+    from train.train_intent import write_json
     from uasc_jax.intent_data import DataConfig, generate
     from uasc_jax.models.baselines import evaluate_baselines, fit_baselines
     from uasc_jax.models.checkpoint import IntentModel
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
             row[v]["train_s"] = round(time.time() - t1, 1)
         row["calibrated"] = all(abs(row[v]["test"]["acc_mu"] - TARGETS[v]) <= TOLERANCE for v in TARGETS)
         results[name] = row
-        _write(os.path.join(args.out, "calibration.json"), {"targets": TARGETS, "tolerance": TOLERANCE,
+        write_json(os.path.join(args.out, "calibration.json"), {"targets": TARGETS, "tolerance": TOLERANCE,
                                                              "epochs": args.epochs, "members": args.members,
                                                              "settings": results})
         print(_line(name, row, variants), flush=True)
@@ -106,13 +106,6 @@ def _line(name, row, variants):
     parts.append(f"rule_f={b['rule_force_direction']['acc_mu']:.1f} rule_w={b['rule_waist_velocity']['acc_mu']:.1f}")
     parts.append("CALIBRATED" if row["calibrated"] else "")
     return " ".join(parts)
-
-
-def _write(path, obj):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     info["timing_s"]["total"] = round(time.time() - t0, 1)
     model_dir = os.path.join(args.out, "model")
     save_model(model_dir, model)
-    _write_json(os.path.join(args.out, "intent.json"), metrics)
+    write_json(os.path.join(args.out, "intent.json"), metrics)
     _plot(res.history, os.path.join(args.out, "curves.png"))
     if args.export:
         if os.path.exists(args.export):
@@ -143,7 +143,8 @@ def main(argv=None) -> int:
     return 0
 
 
-def _write_json(path, obj):
+def write_json(path, obj):
+    """Writes obj as JSON atomically (a temporary file, then a rename: never a half-written result)."""
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=1)
