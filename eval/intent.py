@@ -62,6 +62,13 @@ def main(argv=None) -> int:
         data = IntentData.load(path)
     metrics = heldout_report(model, data)
     metrics["variant"] = model.variant
+    from uasc_jax.intent_data import data_config_from, data_fingerprint
+
+    dc = model.info.get("data_config")
+    if dc is not None and model.info.get("data_fingerprint") != data_fingerprint(data_config_from(dc)):
+        print("warning: the data-generating code changed since this model's data was made "
+              "(model.json data_fingerprint); its numbers may be stale: scripts/train_intent_defaults.sh "
+              "regenerates the defaults", file=sys.stderr)
     os.makedirs(args.out, exist_ok=True)
     tmp = os.path.join(args.out, "intent.json.tmp")
     with open(tmp, "w") as f:

@@ -39,11 +39,17 @@ def test_rollout_shapes_rates_and_finite(setup):
     assert (np.asarray(rec.label.maneuver)[:, 0] == np.arange(B)).all()
 
 
-def test_closed_loop_force_points_along_the_maneuver(setup):
+def test_ft_sensor_reads_the_handle_wrench_in_the_base_frame(setup):
+    """The F/T reading is the operator's wrench on the handle, rotated into the base frame and
+    low-passed (the per-trial force direction itself is deliberately ambiguous: see test_operator)."""
     _, _, (rec, _) = _run(setup, 0)
-    f = np.asarray(rec.ft)[:, 75:, :2].mean(1)  # sensor frame = base frame, the last 0.5 s (after the standing start)
-    fwd, bwd, left, right = (MANEUVERS.index(n) for n in ("forward", "backward", "leftward", "rightward"))
-    assert f[fwd, 0] > 3 and f[bwd, 0] < -3 and f[left, 1] > 3 and f[right, 1] < -3
+    ft = np.asarray(rec.ft)[:, 50:, :2].mean(1)
+    w = np.asarray(rec.wrench)[:, 50:, :2]
+    yaw = np.asarray(rec.yaw)[:, 50:]
+    c, s = np.cos(yaw), np.sin(yaw)
+    body = np.stack([c * w[..., 0] + s * w[..., 1], -s * w[..., 0] + c * w[..., 1]], -1).mean(1)
+    assert np.abs(body).max() > 3.0  # the operators do push and pull
+    np.testing.assert_allclose(ft, body, atol=1.5)
 
 
 def test_same_seed_same_rollout_different_seed_differs(setup):

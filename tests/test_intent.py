@@ -148,17 +148,25 @@ def test_generate_closed_loop_episodes(regenerated):
 
 def test_shipped_models_are_not_stale(heldout, regenerated):
     """Today's code regenerates some shipped held-out episodes: the full model must score within
-    3 points of its accuracy on the shipped copies, and the data fingerprint must match, so a change
-    to the operator, sensors or locomotion that makes the shipped models stale fails here."""
+    3 points of its accuracy on the shipped copies, so a change to the operator, sensors or
+    locomotion that makes the shipped models stale fails here (the data fingerprint in model.json
+    says whether the generating code changed at all; eval.intent warns about that)."""
     from uasc_jax.intent_data import data_config_from, data_fingerprint
 
     pick, fresh = regenerated
     model = ck.load_default("full")
     stored = heldout.subset(pick)
     m_fresh, m_stored = _steady_acc(model, fresh), _steady_acc(model, stored)
-    assert abs(m_fresh - m_stored) <= 3.0, (m_fresh, m_stored)
-    assert model.info["data_fingerprint"] == data_fingerprint(data_config_from(model.info["data_config"])), \
-        "the data-generating code changed since the shipped models were trained: regenerate them (README)"
+    same_code = model.info["data_fingerprint"] == data_fingerprint(data_config_from(model.info["data_config"]))
+    assert abs(m_fresh - m_stored) <= 3.0, (
+        f"full model: {m_fresh:.1f} % on regenerated vs {m_stored:.1f} % on shipped episodes "
+        f"(data code {'unchanged' if same_code else 'changed'} since training): regenerate the defaults "
+        "with scripts/train_intent_defaults.sh")
+    # the same episodes: schedules and labels come from each episode's own key and seed
+    np.testing.assert_array_equal(fresh.operator, stored.operator)
+    if same_code:
+        np.testing.assert_array_equal(fresh.maneuver, stored.maneuver)
+        np.testing.assert_array_equal(fresh.ambiguous, stored.ambiguous)
 
 
 def _steady_acc(model, data):

@@ -7,7 +7,16 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from uasc_jax.config import TERRAINS, ConfigError, EnvConfig, RatesConfig, TerrainConfig, env_config, override
+from uasc_jax.config import (
+    TERRAINS,
+    ConfigError,
+    EnvConfig,
+    RatesConfig,
+    SensorConfig,
+    TerrainConfig,
+    env_config,
+    override,
+)
 from uasc_jax.constants import ids_from_model
 from uasc_jax.envs import sensors, terrain
 from uasc_jax.envs.scene import compile_scene
@@ -147,15 +156,21 @@ def test_config_errors_name_field_value_and_allowed():
     with pytest.raises(ConfigError, match=r"env.maneuvers='zigzag'"):
         env_config(maneuvers=("zigzag",))
     with pytest.raises(ConfigError, match=r"env.operators"):
-        env_config(operators=(12,))
+        env_config(operators=(20,))  # 0-9 the pool, 10-19 the OOD set
     with pytest.raises(ConfigError, match=r"env.n_envs=0"):
         env_config(n_envs=0)
     with pytest.raises(ConfigError, match=r"rates.physics_hz=-5"):
         RatesConfig(physics_hz=-5)
     with pytest.raises(ConfigError, match=r"rates.sensor_hz=300"):
         RatesConfig(sensor_hz=300)
-    with pytest.raises(ConfigError, match=r"env.ramp_s"):
-        EnvConfig(episode_s=1.0, ramp_s=-2.0)
+    with pytest.raises(ConfigError, match=r"env.population_scale"):
+        EnvConfig(episode_s=1.0, population_scale=("posture_m*-2",))
+    with pytest.raises(ValueError, match="unknown fields"):
+        from uasc_jax.envs.population import scaled_population
+
+        scaled_population({"telepathy": 2.0})
+    with pytest.raises(ConfigError, match=r"sensors.map_seg_error"):
+        SensorConfig(map_seg_error=1.5)
     with pytest.raises(ConfigError, match=r"unknown field"):
         override(env_config(), ["env.bogus=1"])
     with pytest.raises(ConfigError, match=r"malformed"):
