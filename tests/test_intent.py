@@ -117,6 +117,19 @@ def test_shipped_defaults_meet_the_targets(heldout):
     assert set(np.unique(heldout.operator)) == {8, 9} | set(range(10, 20))
 
 
+def test_heldout_report_has_baselines_and_every_ood_group(heldout):
+    from uasc_jax.envs.population import OOD_GROUPS
+    from uasc_jax.models.training import heldout_report
+
+    rep = heldout_report(ck.load_default("full"), heldout)
+    assert set(rep["baselines"]) == {"rule_waist_velocity", "rule_force_direction", "waist_speed", "constant"}
+    groups = rep["ood"]["groups"]
+    assert set(groups) == {g for g, _ in OOD_GROUPS}
+    assert sorted(o for g in groups.values() for o in g["operators"]) == list(range(10, 20))
+    # the groups partition the OOD windows: their steady accuracies average to the whole set's
+    assert min(g["acc_mu"] for g in groups.values()) <= rep["ood"]["acc_mu"] <= max(g["acc_mu"] for g in groups.values())
+
+
 @pytest.fixture(scope="module")
 def regenerated():
     """A few held-out and OOD episodes simulated afresh with today's code (one compile)."""

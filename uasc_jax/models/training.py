@@ -204,7 +204,25 @@ def heldout_report(model, data: IntentData, conf: ConfidenceParams | None = None
     if np.any(data.split == SPLITS.index("ood")):
         ood = evaluate_model(model, data, "ood", conf)
         ood["baselines"] = evaluate_baselines(bp, data, "ood")
+        ood["groups"] = ood_group_metrics(model, data, conf)
         out["ood"] = ood
+    return out
+
+
+def ood_group_metrics(model, data: IntentData, conf: ConfidenceParams | None = None) -> dict:
+    """{group: {acc_mu, e_v, e_omega, operators}} of the model on each OOD group (population.OOD_GROUPS)."""
+    from uasc_jax.envs.population import ood_group_of
+    from uasc_jax.intent_data import SPLITS
+
+    groups = {}
+    ood = data.split == SPLITS.index("ood")
+    for op in np.unique(data.operator[ood]):
+        groups.setdefault(ood_group_of(int(op)), []).append(int(op))
+    out = {}
+    for g, ops in groups.items():
+        sub = data.subset(ood & np.isin(data.operator, ops))
+        m = evaluate_model(model, sub, "ood", conf)
+        out[g] = {"acc_mu": m["acc_mu"], "e_v": m["e_v"], "e_omega": m["e_omega"], "operators": ops}
     return out
 
 
