@@ -1,0 +1,132 @@
+"""Risk and authority law (eqs. 20-28): hand-derived values, the paper's eq. (22) numbers, and
+properties over random inputs. Pure JAX, no MJX."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from uasc_jax.control import authority as au
+
+P = au.authority_params()
+
+
+def test_risk_by_hand():
+    # eq. (20) -> cues: dh 0.075 of 0.15 -> 0.5; slope 0.25 of 0.5 -> 0.5; clearance 0.3 of 0.6 -> 1 - 0.5;
+    # |f| = 5 * 7.6 = 38 N of 76 -> 0.5 (3-4-5 triangle); margin 0.06 of 0.12 -> 1 - 0.5
+    m = au.risk_descriptor(0.075, 0.25, 0.9, 0.3, 0.06)
+    f = jnp.array([3 * 7.6, 4 * 7.6, 0.0])
+    cues = au.risk_cues(P, m, f)
+    np.testing.assert_allclose(cues, [0.5] * 5, atol=1e-6)
+    assert float(au.locomotion_risk(P, cues)) == pytest.approx(0.5, abs=1e-6)  # eq. (21), weights sum to 1
+    # one cue at a time: the risk is that cue's weight
+    for i, w in enumerate(au.RISK_WEIGHTS):
+        assert float(au.locomotion_risk(P, jnp.eye(5)[i])) == pytest.approx(w, abs=1e-6)
+    # clipped at 1 even with weights that sum to more
+    heavy = au.authority_params(risk_weights=jnp.full(5, 0.4))
+    assert float(au.locomotion_risk(heavy, jnp.ones(5))) == 1.0
+
+
+def test_eq22_sensitivity_numbers_are_the_papers():
+    corners = au.perturbed_weight_corners()
+    assert corners.shape == (32, 5) and np.allclose(corners.sum(1), 1.0)
+    l1 = np.abs(corners - np.asarray(au.RISK_WEIGHTS)).sum(1)
+    assert round(float(l1.max()), 4) == 0.0998
+    assert round(au.risk_change_bound(au.RISK_WEIGHTS, corners[np.argmax(l1)]), 4) == 0.0499
+    # the bound holds for random cues in [0, 1]
+    cues = np.random.default_rng(0).uniform(size=(2000, 5))
+    w = np.asarray(au.RISK_WEIGHTS)
+    for c in corners:
+        assert np.abs(cues @ c - cues @ w).max() <= au.risk_change_bound(w, c) + 1e-12
+
+
+def test_authority_filter_disagreement_blend_by_hand():
+    # eq. (23): 0.2 + 0.7 * 0.8 * (1 - 0.25) = 0.62
+    assert float(au.authority(P, 0.8, 0.25)) == pytest.approx(0.62, abs=1e-6)
+    assert float(au.authority(P, 0.0, 0.0)) == pytest.approx(0.20, abs=1e-6)
+    assert float(au.authority(P, 1.0, 0.0)) == pytest.approx(0.90, abs=1e-6)
+    # eq. (24): 0.9 * 0.5 + 0.1 * 0.62 = 0.512
+    assert float(au.filter_authority(P, 0.5, 0.62)) == pytest.approx(0.512, abs=1e-6)
+    # eq. (25): W_u = diag(1, 1, 0.5): (0.3, 0.4, 0) -> 0.5; (0, 0, 1) -> 0.5
+    assert float(au.disagreement(P, jnp.array([0.3, 0.4, 0.0]), jnp.zeros(3))) == pytest.approx(0.5, abs=1e-5)
+    assert float(au.disagreement(P, jnp.array([0.0, 0.0, 1.0]), jnp.zeros(3))) == pytest.approx(0.5, abs=1e-5)
+    # eq. (26): 0.6 exp(-2 * 0.5) = 0.6 / e
+    assert float(au.effective_authority(P, 0.6, 0.5)) == pytest.approx(0.6 / math.e, rel=1e-5)
+    # eq. (27)
+    u = au.blend(0.25, jnp.array([0.8, 0.0, 0.4]), jnp.array([0.0, 0.2, 0.0]))
+    np.testing.assert_allclose(u, [0.2, 0.15, 0.1], atol=1e-6)
+    # eq. (28): each condition alone, and none
+    ok = dict(f_int=jnp.array([10.0, 0, 0]), eta=0.5, d_stab=0.08)
+    assert not bool(au.critical(P, **ok))
+    assert bool(au.critical(P, **{**ok, "f_int": jnp.array([30.0, 25.0, 0.0])}))  # 39.05 N > 38
+    assert bool(au.critical(P, **{**ok, "eta": 0.83}))
+    assert bool(au.critical(P, **{**ok, "d_stab": 0.02}))
+
+
+def _random_ticks(n=4000, seed=0):
+    k = jax.random.split(jax.random.PRNGKey(seed), 8)
+    return dict(
+        u_h=jax.random.uniform(k[0], (n, 3), minval=-1, maxval=1),
+        u_r=jax.random.uniform(k[1], (n, 3), minval=-1, maxval=1),
+        gamma=jax.random.uniform(k[2], (n,), minval=-0.2, maxval=1.2),
+        eta=jax.random.uniform(k[3], (n,), minval=-0.2, maxval=1.2),
+        alpha_bar_prev=jax.random.uniform(k[4], (n,), minval=0.2, maxval=0.9),
+        f_int=jax.random.normal(k[5], (n, 3)) * 25.0,
+        d_stab=jax.random.uniform(k[6], (n,), minval=-0.02, maxval=0.15),
+    )
+
+
+_tick = jax.jit(jax.vmap(lambda u_h, u_r, g, e, a, f, d: au.shared_command(P, u_h, u_r, jnp.zeros(3), g, e, a, f, d)))
+
+
+def test_properties_over_random_inputs():
+    x = _random_ticks()
+    u, alpha_bar, diag = _tick(x["u_h"], x["u_r"], x["gamma"], x["eta"], x["alpha_bar_prev"], x["f_int"], x["d_stab"])
+    alpha, crit = np.asarray(diag["alpha"]), np.asarray(diag["critical"])
+    assert (alpha >= 0.20 - 1e-6).all() and (alpha <= 0.90 + 1e-6).all()
+    # the filtered authority stays inside the bounds when it starts inside them
+    assert (np.asarray(alpha_bar) >= 0.20 - 1e-6).all() and (np.asarray(alpha_bar) <= 0.90 + 1e-6).all()
+    # every critical state gets the safe command (zero here); the others the blend
+    assert crit.any() and (~crit).any()
+    np.testing.assert_array_equal(np.asarray(u)[crit], 0.0)
+    blend = np.asarray(au.blend(diag["alpha_eff"][:, None], x["u_h"], x["u_r"]))
+    np.testing.assert_allclose(np.asarray(u)[~crit], blend[~crit], atol=1e-6)
+    # effective authority never exceeds the filtered one (disagreement only takes authority away)
+    assert (np.asarray(diag["alpha_eff"]) <= np.asarray(alpha_bar) + 1e-6).all()
+
+
+def test_blend_limits_and_non_finite_inputs_give_the_safe_command():
+    u_h, u_r = jnp.array([0.5, -0.1, 0.3]), jnp.array([0.1, 0.2, -0.2])
+    np.testing.assert_allclose(au.blend(1.0, u_h, u_r), u_h)
+    np.testing.assert_allclose(au.blend(0.0, u_h, u_r), u_r)
+    safe = jnp.array([0.0, 0.0, 0.0])
+    for bad in (dict(eta=jnp.nan), dict(d_stab=jnp.inf), dict(f_int=jnp.array([jnp.nan, 0.0, 0.0])),
+                dict(u_h=jnp.array([jnp.nan, 0.0, 0.0]))):
+        args = dict(u_h=u_h, u_r=u_r, u_safe=safe, gamma=0.9, eta=0.1, alpha_bar_prev=0.5,
+                    f_int=jnp.array([5.0, 0, 0]), d_stab=0.1)
+        args.update(bad)
+        u, alpha_bar, diag = au.shared_command(P, **args)
+        assert bool(diag["critical"]) and np.all(np.asarray(u) == 0.0) and np.isfinite(float(alpha_bar))
+
+
+def test_gradients_wrt_weights_and_gains_are_finite():
+    x = _random_ticks(256, seed=1)
+
+    def objective(p):
+        def one(u_h, u_r, g, f, d):
+            m = au.risk_descriptor(0.05, 0.1, 0.8, 0.4, d)
+            eta = au.locomotion_risk(p, au.risk_cues(p, m, f))
+            u, _, _ = au.shared_command(p, u_h, u_r, jnp.zeros(3), g, eta, 0.5, f, d)
+            return jnp.sum(u**2)
+
+        return jnp.mean(jax.vmap(one)(x["u_h"], x["u_r"], jnp.clip(x["gamma"], 0, 1), x["f_int"],
+                                      jnp.abs(x["d_stab"]) + 0.03))
+
+    g = jax.grad(objective)(P)
+    for name in ("risk_weights", "beta", "lambda_delta", "alpha_min", "alpha_max"):
+        leaf = np.asarray(getattr(g, name))
+        assert np.all(np.isfinite(leaf)) and np.abs(leaf).sum() > 0, name
+    with pytest.raises(ValueError, match="unknown fields"):
+        au.authority_params(lambda_h=1.0)
