@@ -130,3 +130,24 @@ def test_gradients_wrt_weights_and_gains_are_finite():
         assert np.all(np.isfinite(leaf)) and np.abs(leaf).sum() > 0, name
     with pytest.raises(ValueError, match="unknown fields"):
         au.authority_params(lambda_h=1.0)
+
+
+def test_human_command_phi_by_hand():
+    hp = au.human_command_params()
+    at_nom = jnp.array([-0.65, 0.0, 0.0, 0.0, 0.0])
+    onehot = jnp.eye(5)
+    # a certain class moves at v_d along its direction, turning at w_d
+    np.testing.assert_allclose(au.human_command(hp, 0.5, 0.1, onehot[0], at_nom), [0.5, 0.0, 0.1], atol=1e-6)
+    np.testing.assert_allclose(au.human_command(hp, 0.2, 0.0, onehot[2], at_nom), [0.0, 0.2, 0.0], atol=1e-6)
+    np.testing.assert_allclose(au.human_command(hp, 0.2, 0.0, onehot[3], at_nom), [0.0, -0.2, 0.0], atol=1e-6)
+    # a posterior split between forward and backward cancels: no planar motion
+    np.testing.assert_allclose(au.human_command(hp, 0.5, 0.0, jnp.array([0.5, 0.5, 0, 0, 0]), at_nom)[:2], 0.0,
+                               atol=1e-6)
+    # 60/40 forward/leftward: (0.6, 0.4) x 0.5
+    np.testing.assert_allclose(au.human_command(hp, 0.5, 0.0, jnp.array([0.6, 0, 0.4, 0, 0]), at_nom),
+                               [0.3, 0.2, 0.0], atol=1e-6)
+    # a person 0.2 m further behind than nominal slows the robot by k_r * 0.2 = 0.1 m/s
+    behind = at_nom.at[0].set(-0.85)
+    np.testing.assert_allclose(au.human_command(hp, 0.5, 0.0, onehot[0], behind), [0.4, 0.0, 0.0], atol=1e-6)
+    # the feasible box
+    np.testing.assert_allclose(au.human_command(hp, 2.0, -3.0, onehot[2], at_nom), [0.0, 0.3, -0.8], atol=1e-6)

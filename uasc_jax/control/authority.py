@@ -63,6 +63,41 @@ def authority_params(**overrides) -> AuthorityParams:
     return AuthorityParams(**{k: jnp.asarray(v, jnp.float32) for k, v in p.items()})
 
 
+# Planar unit direction of each maneuver class (MANEUVERS order; the S-bend goes forward while it weaves).
+MANEUVER_DIRECTIONS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0), (1.0, 0.0))
+
+
+@struct.dataclass
+class HumanCommandParams:
+    """Parameters of Phi (eq. 17)."""
+
+    limits: jax.Array  # [3] |vx|, |vy|, |wz| of the feasible command box (m/s, m/s, rad/s)
+    r_nom: jax.Array  # [2] nominal waist position relative to the base (robot yaw frame, m)
+    k_r: jax.Array  # [2] relative-position correction (1/s): the robot keeps the person at r_nom
+
+
+def human_command_params() -> HumanCommandParams:
+    """Table I's guidance limits; r_nom -0.65 m behind the base (the mean tracked position in the
+    shipped data); k_r 0.5 1/s along the walking axis, 0 sideways (the person steers sideways)."""
+    return HumanCommandParams(limits=jnp.asarray([0.8, 0.3, 0.8], jnp.float32),
+                              r_nom=jnp.asarray([-0.65, 0.0], jnp.float32),
+                              k_r=jnp.asarray([0.5, 0.0], jnp.float32))
+
+
+def human_command(hp: HumanCommandParams, v_d, w_d, mu: jax.Array, x_r: jax.Array) -> jax.Array:  # eq. (17)
+    """u_h* = Phi(v_d, w_d, mu, x_r) (eq. 17): a base command [vx, vy, wz] inside the feasible box.
+
+    The planar direction is the posterior-weighted mean of the classes' directions
+    (MANEUVER_DIRECTIONS); its length (1 when one class is certain, less when the posterior splits
+    between opposite directions) scales the intended speed v_d, so an ambiguous intent moves the robot
+    more slowly. The yaw rate is the intended w_d. The relative state adds k_r (r - r_nom): a person
+    who falls behind (r_x below r_nom) slows the robot, one who crowds it speeds it up."""
+    d = mu @ jnp.asarray(MANEUVER_DIRECTIONS, jnp.float32)
+    v = jnp.maximum(v_d, 0.0) * d + hp.k_r * (x_r[:2] - hp.r_nom)
+    u = jnp.concatenate([v, jnp.asarray(w_d)[None]])
+    return jnp.clip(u, -hp.limits, hp.limits)
+
+
 def risk_descriptor(dh, slope, rho, d_obs, d_stab) -> jax.Array:  # eq. (20)
     """m_k = [Delta h, s, rho, d_obs, d_stab] (eq. 20), [5] (m, rad, 1, m, m)."""
     return jnp.stack([jnp.asarray(dh), jnp.asarray(slope), jnp.asarray(rho), jnp.asarray(d_obs), jnp.asarray(d_stab)])
