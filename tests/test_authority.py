@@ -151,3 +151,65 @@ def test_human_command_phi_by_hand():
     np.testing.assert_allclose(au.human_command(hp, 0.5, 0.0, onehot[0], behind), [0.4, 0.0, 0.0], atol=1e-6)
     # the feasible box
     np.testing.assert_allclose(au.human_command(hp, 2.0, -3.0, onehot[2], at_nom), [0.0, 0.3, -0.8], atol=1e-6)
+
+
+def _safe_inputs(n_cells=11, **kw):
+    from uasc_jax.control.robot_safe import SafeInputs
+
+    offs = (jnp.arange(n_cells) - n_cells // 2) * 0.1
+    gx, gy = jnp.meshgrid(offs + 0.25, offs, indexing="ij")
+    base = dict(x_r=jnp.array([-0.65, 0.0, 0.0, 0.0, 0.0]), v_robot=jnp.array([0.5, 0.0, 0.0]),
+                cells=jnp.stack([gx, gy], -1), occupancy=jnp.zeros((n_cells, n_cells)),
+                rho=jnp.ones((n_cells, n_cells)), slope=jnp.zeros((n_cells, n_cells)), d_stab=jnp.asarray(0.1),
+                u_prev=jnp.zeros(3))
+    base.update(kw)
+    return SafeInputs(**base)
+
+
+def test_robot_safe_command_by_hand_and_its_terms():
+    from uasc_jax.control import robot_safe as rs
+
+    # J_prog alone: the minimiser is the person's velocity plus the distance correction, 0.5 + 0.5 * (-0.75 + 0.65)
+    only_prog = rs.robot_safe_params(weights=jnp.array([1.0, 0, 0, 0, 0]), iterations=30)
+    inp = _safe_inputs(x_r=jnp.array([-0.75, 0.0, 0.0, 0.0, 0.0]))
+    u, _ = rs.robot_safe_command(only_prog, inp)
+    np.testing.assert_allclose(u, [0.45, 0.0, 0.0], atol=1e-4)
+    # an obstacle where the command leads slows the robot; so does a small support margin
+    p = rs.robot_safe_params(iterations=20)
+    free, _ = rs.robot_safe_command(p, inp)
+    occ = jnp.zeros((11, 11)).at[5, 5].set(1.0)  # cell at (0.25, 0): reached in 0.5 s at 0.5 m/s
+    blocked, _ = rs.robot_safe_command(p, _safe_inputs(x_r=inp.x_r, occupancy=occ))
+    assert float(blocked[0]) < float(free[0]) - 0.05
+    thin, _ = rs.robot_safe_command(p, _safe_inputs(x_r=inp.x_r, d_stab=jnp.asarray(0.01)))
+    assert float(thin[0]) < float(free[0]) - 0.05
+    with pytest.raises(ValueError, match="unknown fields"):
+        rs.robot_safe_params(w_q=1.0)
+
+
+def test_robot_safe_solver_never_worse_than_its_start_and_inside_the_box():
+    from uasc_jax.control import robot_safe as rs
+
+    p = rs.robot_safe_params()
+    k = jax.random.split(jax.random.PRNGKey(3), 6)
+    n = 512
+    x_r = jax.random.normal(k[0], (n, 5)) * jnp.array([0.3, 0.3, 0.5, 0.5, 0.3]) + jnp.array([-0.65, 0, 0, 0, 0])
+    v_robot = jax.random.uniform(k[1], (n, 3), minval=-1.0, maxval=1.0)
+    occ = (jax.random.uniform(k[2], (n, 11, 11)) < 0.1).astype(jnp.float32)
+    rho = jax.random.uniform(k[3], (n, 11, 11))
+    u_prev = jax.random.uniform(k[4], (n, 3), minval=-1.5, maxval=1.5)  # partly outside the box
+    d_stab = jax.random.uniform(k[5], (n,), minval=0.0, maxval=0.12)
+    base = _safe_inputs()
+
+    def one(x, v, o, r, up, d):
+        inp = base.replace(x_r=x, v_robot=v, occupancy=o, rho=r, u_prev=up, d_stab=d)
+        u, j = rs.robot_safe_command(p, inp)
+        j0 = rs.cost(p, inp, jnp.clip(up, -p.limits, p.limits))
+        return u, j, j0
+
+    u, j, j0 = jax.jit(jax.vmap(one))(x_r, v_robot, occ, rho, u_prev, d_stab)
+    assert np.all(np.abs(np.asarray(u)) <= np.asarray(p.limits) + 1e-6)
+    assert np.all(np.asarray(j) <= np.asarray(j0) + 1e-5)
+    assert np.mean(np.asarray(j) < np.asarray(j0) - 1e-4) > 0.9  # and it does improve
+    # differentiable in the weights of eq. (19) (the tuning issue builds on it)
+    g = jax.grad(lambda w: jnp.sum(rs.robot_safe_command(p.replace(weights=w), base)[0]))(p.weights)
+    assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)).sum() > 0

@@ -1,0 +1,123 @@
+"""The robot-safe command u_r* (paper eqs. 18-19): a fixed number of projected-gradient steps on
+
+    J_r(u) = w_p J_prog + w_s J_safe + w_f J_force + w_t J_terrain + w_c J_smooth     (eq. 19)
+
+over the feasible command box, batched and differentiable (no external solver). Inputs are what the
+robot's sensors give: the person tracker's x_r, the robot's own velocity estimate, the local map M_k
+(cells relative to the base, robot yaw frame) and the support margin. Terms (u = [vx, vy, wz]):
+
+  J_prog    keep up with the person: || u_xy - (v_person + k_r (r - r_nom)) ||^2 with the person's
+            velocity v_person = v_robot + r_dot (from x_r): match them and hold the nominal distance
+  J_safe    obstacle clearance and support margin: occupancy of the map cells around the point the
+            command reaches in `horizon_s` (Gaussian kernel of width `kernel_m`), plus
+            max(0, margin_target - d_stab)^2 / margin_target^2 x ||u_xy||^2 (slow down on a small margin)
+  J_force   the handle force the command would cause through the arm's compliance:
+            (k_arm horizon_s || u_xy - v_person || / f_scale)^2
+  J_terrain the risk of the cells the command leads into: (1 - rho) + s / slope_max around the reached point
+  J_smooth  || u - u_prev ||^2 (weighted like eq. 25's W_u)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from uasc_jax.numerics import safe_norm
+
+
+@struct.dataclass
+class RobotSafeParams:
+    weights: jax.Array  # [5] w_p, w_s, w_f, w_t, w_c of eq. (19)
+    limits: jax.Array  # [3] feasible box |vx|, |vy|, |wz|
+    r_nom: jax.Array  # [2] nominal relative position of the person (m)
+    k_r: jax.Array  # [2] relative-position correction (1/s)
+    horizon_s: jax.Array  # look-ahead of the safety and terrain terms (s)
+    kernel_m: jax.Array  # width of the map kernel (m)
+    margin_target: jax.Array  # support margin below which the robot slows (m)
+    k_arm: jax.Array  # arm stiffness assumed for J_force (N/m)
+    f_scale: jax.Array  # force normaliser (N)
+    slope_max: jax.Array  # slope normaliser (rad)
+    w_u: jax.Array  # [3] smoothing weights
+    step: jax.Array  # projected-gradient step size
+    iterations: int = struct.field(pytree_node=False, default=8)
+
+
+def robot_safe_params(**overrides) -> RobotSafeParams:
+    """Defaults: weights [1, 2, 0.5, 1, 0.3]; Table I's limits; look-ahead 0.5 s; kernel 0.15 m;
+    margin target 0.06 m; k_arm 170 N/m (the population median); f_scale 38 N (f_crit); 8 steps of 0.2."""
+    p = dict(weights=jnp.asarray([1.0, 2.0, 0.5, 1.0, 0.3]), limits=jnp.asarray([0.8, 0.3, 0.8]),
+             r_nom=jnp.asarray([-0.65, 0.0]), k_r=jnp.asarray([0.5, 0.0]), horizon_s=0.5, kernel_m=0.15,
+             margin_target=0.06, k_arm=170.0, f_scale=38.0, slope_max=0.5, w_u=jnp.asarray([1.0, 1.0, 0.5]),
+             step=0.2)
+    iters = overrides.pop("iterations", 8)
+    unknown = sorted(set(overrides) - set(p))
+    if unknown:
+        raise ValueError(f"robot_safe_params: unknown fields {unknown}; allowed: {sorted(p) + ['iterations']}")
+    p.update(overrides)
+    return RobotSafeParams(**{k: jnp.asarray(v, jnp.float32) for k, v in p.items()}, iterations=int(iters))
+
+
+@struct.dataclass
+class SafeInputs:
+    """What u_r* depends on (all from sensors)."""
+
+    x_r: jax.Array  # [5] tracker's relative state (eq. 4)
+    v_robot: jax.Array  # [3] the robot's own velocity estimate (yaw frame)
+    cells: jax.Array  # [C, C, 2] map cell centres relative to the base (robot yaw frame, m)
+    occupancy: jax.Array  # [C, C] o of eq. (33)
+    rho: jax.Array  # [C, C] traversability
+    slope: jax.Array  # [C, C] slope (rad)
+    d_stab: jax.Array  # support margin (m)
+    u_prev: jax.Array  # [3] last command
+
+
+def _kernel(p: RobotSafeParams, inp: SafeInputs, u):
+    reach = p.horizon_s * u[:2]
+    d2 = jnp.sum((inp.cells - reach) ** 2, axis=-1)
+    return jnp.exp(-d2 / (p.kernel_m**2))
+
+
+def cost_terms(p: RobotSafeParams, inp: SafeInputs, u: jax.Array) -> jax.Array:
+    """[5] J_prog, J_safe, J_force, J_terrain, J_smooth of eq. (19) at command u."""
+    v_person = inp.v_robot[:2] + inp.x_r[2:4]
+    target = v_person + p.k_r * (inp.x_r[:2] - p.r_nom)
+    j_prog = jnp.sum((u[:2] - target) ** 2)
+    k = _kernel(p, inp, u)
+    short = jnp.maximum(p.margin_target - inp.d_stab, 0.0) / p.margin_target
+    j_safe = jnp.sum(k * inp.occupancy) + short**2 * jnp.sum(u[:2] ** 2)
+    j_force = (p.k_arm * p.horizon_s * safe_norm(u[:2] - v_person) / p.f_scale) ** 2
+    j_terr = jnp.sum(k * ((1.0 - inp.rho) + inp.slope / p.slope_max))
+    j_smooth = jnp.sum((p.w_u * (u - inp.u_prev)) ** 2)
+    return jnp.stack([j_prog, j_safe, j_force, j_terr, j_smooth])
+
+
+def cost(p: RobotSafeParams, inp: SafeInputs, u: jax.Array) -> jax.Array:  # eq. (19)
+    """J_r(u) (eq. 19)."""
+    return jnp.dot(p.weights, cost_terms(p, inp, u))
+
+
+def robot_safe_command(p: RobotSafeParams, inp: SafeInputs, u0: jax.Array | None = None):  # eq. (18)
+    """u_r* = argmin_u J_r over the box (eq. 18): `p.iterations` projected-gradient steps from u0
+    (default: the last command, projected), each step halved until it does not increase J_r (a
+    fixed 4-step backtracking, so the result is never worse than the start). Returns (u, J_r(u))."""
+    lim = p.limits
+    u = jnp.clip(inp.u_prev if u0 is None else u0, -lim, lim)
+    grad = jax.grad(lambda v: cost(p, inp, v))
+
+    def step(u, _):
+        g = grad(u)
+        j0 = cost(p, inp, u)
+
+        def try_step(carry, _):
+            best, jbest, s = carry
+            cand = jnp.clip(u - s * g, -lim, lim)
+            jc = cost(p, inp, cand)
+            better = jc < jbest
+            return (jnp.where(better, cand, best), jnp.where(better, jc, jbest), s * 0.5), None
+
+        (u_new, _, _), _ = jax.lax.scan(try_step, (u, j0, p.step), None, 4)
+        return u_new, None
+
+    u, _ = jax.lax.scan(step, u, None, p.iterations)
+    return u, cost(p, inp, u)
