@@ -25,7 +25,6 @@ The data default to the shipped held-out episodes (uasc_jax/models/defaults/held
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -49,7 +48,8 @@ def main(argv=None) -> int:
     from uasc_jax.cache import enable_compilation_cache
 
     enable_compilation_cache()
-    from uasc_jax.intent_data import IntentData
+    from train.train_intent import write_json
+    from uasc_jax.intent_data import IntentData, data_config_from, data_fingerprint
     from uasc_jax.models.checkpoint import DEFAULTS_DIR, load_default, load_model
     from uasc_jax.models.training import heldout_report
 
@@ -62,18 +62,13 @@ def main(argv=None) -> int:
         data = IntentData.load(path)
     metrics = heldout_report(model, data)
     metrics["variant"] = model.variant
-    from uasc_jax.intent_data import data_config_from, data_fingerprint
-
     dc = model.info.get("data_config")
     if dc is not None and model.info.get("data_fingerprint") != data_fingerprint(data_config_from(dc)):
         print("warning: the data-generating code changed since this model's data was made "
               "(model.json data_fingerprint); its numbers may be stale: scripts/train_intent_defaults.sh "
               "regenerates the defaults", file=sys.stderr)
     os.makedirs(args.out, exist_ok=True)
-    tmp = os.path.join(args.out, "intent.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(metrics, f, indent=1)
-    os.replace(tmp, os.path.join(args.out, "intent.json"))
+    write_json(os.path.join(args.out, "intent.json"), metrics)
     plot(metrics, os.path.join(args.out, "intent.png"))
     print(format_table(metrics, model.variant))
     print(f"wrote {os.path.join(args.out, 'intent.json')} in {time.time() - t0:.0f} s", file=sys.stderr)

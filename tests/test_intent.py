@@ -183,13 +183,10 @@ def test_shipped_models_are_not_stale(heldout, regenerated):
 
 
 def _steady_acc(model, data):
-    from uasc_jax.models.training import predict_windows, to_device
-
+    """acc_mu over every window of `data`, whatever its split."""
     d = data.subset(np.arange(len(data.split)))
     d.split = np.zeros_like(d.split)
-    pred = predict_windows(model.net, model.params, to_device(d, model.norm), d.windows("train", 1))
-    st = ~pred["ambiguous"].astype(bool)
-    return float(100 * (pred["mu"].argmax(-1) == pred["maneuver"])[st].mean())
+    return evaluate_model(model, d, "train")["acc_mu"]
 
 
 def test_predict_rejects_bad_windows():

@@ -85,8 +85,10 @@ def main(argv=None) -> int:
             t1 = time.time()
             res = fit(data, TrainConfig(variant=v, epochs=args.epochs, members=args.members, seed=args.seed))
             model = IntentModel(variant=v, params=res.params, norm=res.norm, info={})
-            row[v] = {s: {k: evaluate_model(model, data, s)[k] for k in ("acc_mu", "e_v", "e_omega")}
-                      for s in ("test", "ood")}
+            row[v] = {}
+            for s in ("test", "ood"):
+                m = evaluate_model(model, data, s)
+                row[v][s] = {k: m[k] for k in ("acc_mu", "e_v", "e_omega")}
             row[v]["train_s"] = round(time.time() - t1, 1)
         row["calibrated"] = all(abs(row[v]["test"]["acc_mu"] - TARGETS[v]) <= TOLERANCE for v in TARGETS)
         results[name] = row

@@ -99,7 +99,7 @@ def evaluate_baselines(params: dict, data, split: str) -> dict:
     """{name: {acc_mu, e_v, e_omega}} of every baseline on every window (stride 1) of `split`.
     acc_mu counts steady samples (as the model's), e_v / e_omega all samples; waist_speed has no class
     (acc_mu None)."""
-    missing = [k for k in ("rule_waist_velocity", "rule_force_direction", "constant") if k not in params]
+    missing = [k for k in BASELINES if k != "waist_speed" and k not in params]  # waist_speed has no parameters
     if missing:
         raise ValueError(f"evaluate_baselines: tuned parameters missing for {missing}")
     idx = data.windows(split, 1)
