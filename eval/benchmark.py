@@ -1,6 +1,9 @@
-"""Throughput: bare MJX physics vs the closed loop (physics + operator + sensing + gait + footholds +
-WBC) on the same Go2 scene (rough heightfield, foot contacts) and batch, in one run; plus MuJoCo C
-(`mujoco.rollout`, all CPU threads). Writes DIR/benchmark.json and prints a table."""
+"""Throughput: bare MJX physics vs the closed loops on the evaluation's own scene (the forward course:
+asphalt, a rough/block section with slick patches, obstacles; foot contacts) and batch, in one run:
+`Locomotion` (operator + sensing + gait + footholds + WBC under a fixed command) and the shared
+controller of `Ours` and of `FOG` (+ the intent ensemble, u_r*, the authority law). Plus MuJoCo C
+(`mujoco.rollout`, all CPU threads). Writes DIR/benchmark.json (`closed_loop` and `ratio` as
+{method: {"<envs>": value}}) and prints a table."""
 
 from __future__ import annotations
 
@@ -95,25 +98,32 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
     """Times bare MJX and the closed loop on the scene of `tc`; `terrain_set` is recorded as given."""
     from mujoco import mjx
 
-    from uasc_jax.config import env_config
+    from uasc_jax.control import shared as sh
     from uasc_jax.control.locomotion import LocomotionController, loco_params
-    from uasc_jax.envs.guidance_env import GuidanceEnv
-    from uasc_jax.rollout import rollout
+    from uasc_jax.evaluation import scenarios as sc
+    from uasc_jax.models.checkpoint import load_default
+    from uasc_jax.rollout import init_controller, rollout
 
-    cfg = env_config(episode_s=seconds, with_obstacles=False, terrain=tc)
-    env = GuidanceEnv(cfg)
+    env = sc.course_env(seconds, terrain=tc)
+    cfg = env.cfg
     ctrl = LocomotionController(env)
+    shared = sh.SharedController(env)
+    model = load_default("full")
+    loops = ("Locomotion", "Ours", "FOG")
     n_phys = cfg.n_map_ticks * cfg.rates.control_per_map * cfg.rates.sensor_per_control * cfg.rates.physics_per_sensor
-    res = {"device": str(jax.devices()[0].device_kind), "bare": {}, "closed_loop": {}, "ratio": {},
+    res = {"device": str(jax.devices()[0].device_kind), "bare": {}, "closed_loop": {k: {} for k in loops},
+           "ratio": {k: {} for k in loops}, "scene": "forward course (asphalt, rough/blocks + slick patches, obstacles)",
            "physics_steps_per_env": n_phys, "solver_iterations": tc.solver_iterations,
            "ls_iterations": tc.ls_iterations, "max_contact_points": tc.max_contact_points,
            "cone": tc.cone, "implicit_damping": tc.implicit_damping, "terrain_set": list(terrain_set),
            "contacts": int(mjx.make_data(env.mx)._impl.ncon)}
     params = loco_params()
     for B in sizes:
-        m_b, axes, _ = env.batch_model(["rough"] * B, seed=0)
-        keys = jax.random.split(jax.random.PRNGKey(0), B)
-        es0 = jax.jit(jax.vmap(lambda m, k: env.reset(m, k, 0, 0), in_axes=(axes, 0)))(m_b, keys)
+        ts = sc.trial_set(["forward"], B, range(8), seed=0)
+        m_b, axes = sc.course_model(env, ts, distinct=64)
+        keys, man, ops, sch = sc.trial_inputs(ts)
+        es0 = jax.jit(jax.vmap(lambda m, k, a, o, s: env.reset(m, k, a, o, schedule=s, yaw0=0.0),
+                               in_axes=(axes, 0, 0, 0, 0)))(m_b, keys, man, ops, sch)
         d0 = es0.data
         tau = jnp.zeros((B, 12))
 
@@ -126,24 +136,35 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
         bare = jax.jit(jax.vmap(bare_one, in_axes=(axes, 0, 0)), donate_argnums=())
 
         def loop_one(m, es):
-            cs = ctrl.command(ctrl.init(params, m, es), jnp.array([0.4, 0.0, 0.0]))
+            cs = ctrl.command(init_controller(env, ctrl, params, m, es), jnp.array([0.4, 0.0, 0.0]))
             es, cs, _ = rollout(env, ctrl, params, m, es, cfg.n_map_ticks, cs)
             return es.data.qpos, cs.phase
 
+        def shared_one(p, m, es):  # the parameters are an argument: Ours and FOG share one compile
+            es, cs, _ = rollout(env, shared, p, m, es, cfg.n_map_ticks)
+            return es.data.qpos, cs.u_prev
+
         loop = jax.jit(jax.vmap(loop_one, in_axes=(axes, 0)))
+        shared_loop = jax.jit(jax.vmap(shared_one, in_axes=(None, axes, 0)))
+        runs = {"Locomotion": (loop, (m_b, es0)),
+                "Ours": (shared_loop, (sh.shared_params("Ours", model), m_b, es0)),
+                "FOG": (shared_loop, (sh.shared_params("FOG", model), m_b, es0))}
         tb = _time(bare, m_b, d0, tau)
         res["bare"][str(B)] = B * n_phys / tb
+        line = f"  B={B}: bare {B * n_phys / tb:,.0f} steps/s"
         if not bare_only:
-            tl = _time(loop, m_b, es0)
-            res["closed_loop"][str(B)] = B * n_phys / tl
-            res["ratio"][str(B)] = tb / tl
-        print(f"  B={B}: bare {B * n_phys / tb:,.0f} steps/s"
-              + ("" if bare_only else f", closed loop {B * n_phys / tl:,.0f} steps/s"), file=sys.stderr)
+            for k in loops:
+                tl = _time(*runs[k][:1], *runs[k][1])
+                res["closed_loop"][k][str(B)] = B * n_phys / tl
+                res["ratio"][k][str(B)] = tb / tl
+                line += f", {k} {B * n_phys / tl:,.0f} ({tb / tl:.2f})"
+        print(line, file=sys.stderr)
         Bmax = B
         if profile_dir is not None and B == max(sizes):  # one traced call of each at the largest batch
             res["profile"] = {"envs": B, "bare": _traced(bare, (m_b, d0, tau), f"{profile_dir}/bare", n_phys)}
             if not bare_only:
-                res["profile"]["closed_loop"] = _traced(loop, (m_b, es0), f"{profile_dir}/closed_loop", n_phys)
+                for k in loops:
+                    res["profile"][k] = _traced(runs[k][0], runs[k][1], f"{profile_dir}/{k}", n_phys)
         state_bytes = _tree_bytes(es0) + sum(_tree_bytes(getattr(m_b, f)) for f in ("hfield_data", "geom_friction", "geom_pos"))
     stats = jax.devices()[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
@@ -156,8 +177,10 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
     m = env.mj_model
     from uasc_jax.envs import terrain as terr
 
-    tb_ = terr.make_terrain_batch(["rough"], cfg.terrain, seed=0, with_obstacles=False)
+    tb_ = terr.make_course_batch(["rough"], [(1.0, 0.0)], [sc.ROBOT_HALF_WIDTH_M], cfg.terrain, [0])
     m.hfield_data[:] = terr.hfield_data(tb_.heights[0], tb_.friction[0], cfg.terrain)
+    if len(env.ids.obstacle_geoms):
+        m.geom_pos[env.ids.obstacle_geoms] = tb_.obstacle_pos[0]
     threads = os.cpu_count() or 1
     nb = max(threads, 8)
     d = mujoco.MjData(m)
@@ -200,7 +223,7 @@ def main(argv=None) -> int:
                          "device time per physics step and the top ops into benchmark.json")
     args = ap.parse_args(argv)
     enable_compilation_cache()
-    sizes = [4, 8] if args.quick else [int(s) for s in args.sizes.split(",")]
+    sizes = [8] if args.quick else [int(s) for s in args.sizes.split(",")]
     seconds = 0.1 if args.quick else args.seconds
     if any(s <= 0 for s in sizes):
         ap.error(f"--sizes must be positive integers, got {args.sizes!r}")
@@ -222,10 +245,13 @@ def main(argv=None) -> int:
     (out / "benchmark.json").write_text(json.dumps(res, indent=2))
     print(f"device: {res['device']}; scene contacts {res['contacts']}, solver iterations "
           f"{res['solver_iterations']}, line search {res['ls_iterations']}")
-    print(f"{'envs':>7s} {'bare steps/s':>14s} {'closed-loop steps/s':>20s} {'ratio':>6s}")
-    for k in res["bare"]:
-        cl, ra = res["closed_loop"].get(k, float("nan")), res["ratio"].get(k, float("nan"))
-        print(f"{k:>7s} {res['bare'][k]:14,.0f} {cl:20,.0f} {ra:6.2f}")
+    loops = list(res["closed_loop"])
+    print(f"{'envs':>7s} {'bare steps/s':>14s}" + "".join(f" {k + ' steps/s':>20s} {'ratio':>6s}" for k in loops))
+    for n in res["bare"]:
+        row = f"{n:>7s} {res['bare'][n]:14,.0f}"
+        for k in loops:
+            row += f" {res['closed_loop'][k].get(n, float('nan')):20,.0f} {res['ratio'][k].get(n, float('nan')):6.2f}"
+        print(row)
     print(f"MuJoCo C ({res['cpu_threads']} threads): {res['cpu_mujoco_steps_per_s']:,.0f} steps/s; "
           f"memory/env {res['mem_per_env_bytes']:,} bytes ({res['mem_per_env_source']})")
     for part, pr in res.get("profile", {}).items():

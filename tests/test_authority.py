@@ -158,7 +158,7 @@ def _safe_inputs(n_cells=11, **kw):
 
     offs = (jnp.arange(n_cells) - n_cells // 2) * 0.1
     gx, gy = jnp.meshgrid(offs + 0.25, offs, indexing="ij")
-    base = dict(x_r=jnp.array([-0.65, 0.0, 0.0, 0.0, 0.0]), v_robot=jnp.array([0.5, 0.0, 0.0]),
+    base = dict(x_r=jnp.array([-0.65, 0.0, 0.0, 0.0, 0.0]), f_int=jnp.zeros(2), v_robot=jnp.array([0.5, 0.0, 0.0]),
                 cells=jnp.stack([gx, gy], -1), occupancy=jnp.zeros((n_cells, n_cells)),
                 rho=jnp.ones((n_cells, n_cells)), slope=jnp.zeros((n_cells, n_cells)), d_stab=jnp.asarray(0.1),
                 u_prev=jnp.zeros(3))
@@ -174,6 +174,11 @@ def test_robot_safe_command_by_hand_and_its_terms():
     inp = _safe_inputs(x_r=jnp.array([-0.75, 0.0, 0.0, 0.0, 0.0]))
     u, _ = rs.robot_safe_command(only_prog, inp)
     np.testing.assert_allclose(u, [0.45, 0.0, 0.0], atol=1e-4)
+    # J_force alone: follow a 17 N push until the predicted force vanishes, v_robot + f / (k_arm h)
+    # = 0.5 + 17 / (170 * 0.5); the same pull sideways is yielded to
+    only_force = rs.robot_safe_params(weights=jnp.array([0, 0, 1.0, 0, 0]), iterations=30)
+    u, _ = rs.robot_safe_command(only_force, _safe_inputs(f_int=jnp.array([17.0, -8.5])))
+    np.testing.assert_allclose(u[:2], [0.7, -0.1], atol=1e-3)
     # an obstacle where the command leads slows the robot; so does a small support margin
     p = rs.robot_safe_params(iterations=20)
     free, _ = rs.robot_safe_command(p, inp)
@@ -198,15 +203,16 @@ def test_robot_safe_solver_never_worse_than_its_start_and_inside_the_box():
     rho = jax.random.uniform(k[3], (n, 11, 11))
     u_prev = jax.random.uniform(k[4], (n, 3), minval=-1.5, maxval=1.5)  # partly outside the box
     d_stab = jax.random.uniform(k[5], (n,), minval=0.0, maxval=0.12)
+    f_int = 20.0 * jax.random.normal(jax.random.PRNGKey(4), (n, 2))
     base = _safe_inputs()
 
-    def one(x, v, o, r, up, d):
-        inp = base.replace(x_r=x, v_robot=v, occupancy=o, rho=r, u_prev=up, d_stab=d)
+    def one(x, v, o, r, up, d, f):
+        inp = base.replace(x_r=x, v_robot=v, occupancy=o, rho=r, u_prev=up, d_stab=d, f_int=f)
         u, j = rs.robot_safe_command(p, inp)
         j0 = rs.cost(p, inp, jnp.clip(up, -p.limits, p.limits))
         return u, j, j0
 
-    u, j, j0 = jax.jit(jax.vmap(one))(x_r, v_robot, occ, rho, u_prev, d_stab)
+    u, j, j0 = jax.jit(jax.vmap(one))(x_r, v_robot, occ, rho, u_prev, d_stab, f_int)
     assert np.all(np.abs(np.asarray(u)) <= np.asarray(p.limits) + 1e-6)
     assert np.all(np.asarray(j) <= np.asarray(j0) + 1e-5)
     assert np.mean(np.asarray(j) < np.asarray(j0) - 1e-4) > 0.9  # and it does improve

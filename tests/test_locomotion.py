@@ -210,11 +210,14 @@ def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys):
     res = json.loads((tmp_path / "benchmark.json").read_text())
     for k in ("device", "bare", "closed_loop", "ratio", "mem_per_env_bytes", "cpu_mujoco_steps_per_s", "cpu_threads"):
         assert k in res
-    assert set(res["bare"]) == {"4", "8"} and all(v > 0 for v in res["closed_loop"].values())
+    assert set(res["bare"]) == {"8"} and set(res["closed_loop"]) == {"Locomotion", "Ours", "FOG"}
+    for k, v in res["closed_loop"].items():
+        assert set(v) == {"8"} and v["8"] > 0, k
+        assert res["ratio"][k]["8"] == pytest.approx(res["bare"]["8"] / v["8"], rel=1e-6)
     # the profile summary of the traced calls (host thread-pool events on the CPU)
     pr = res["profile"]
-    assert pr["envs"] == 8 and set(pr) == {"envs", "bare", "closed_loop"}
-    for part in ("bare", "closed_loop"):
+    assert pr["envs"] == 8 and set(pr) == {"envs", "bare", "Locomotion", "Ours", "FOG"}
+    for part in ("bare", "Locomotion", "Ours", "FOG"):
         assert pr[part]["device_us_per_step"] > 0 and pr[part]["kernels_per_step"] > 0
         shares = [t["share"] for t in pr[part]["top"]]
         assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 1.0 + 1e-9
@@ -241,29 +244,8 @@ def test_locomotion_eval_short_run_forward_walks(tmp_path):
         assert r["envs"] == 3 and 0 <= r["slip_rate"] <= 1 and np.isfinite(r["v_err"])
 
 
-def test_rollout_gradient_wrt_locomotion_gains_is_finite():
-    """Reverse mode through 0.1 s of the full layer (gait, smooth footholds, WBC, admittance, MJX)."""
-    from uasc_jax.config import TerrainConfig, env_config
-    from uasc_jax.control.locomotion import LocomotionController, loco_params
-    from uasc_jax.envs.guidance_env import GuidanceEnv
-    from uasc_jax.rollout import rollout
-
-    env = GuidanceEnv(env_config(episode_s=0.1, with_operator=False, with_obstacles=False,
-                                 terrain=TerrainConfig(solver_iterations=1)))
-    ctrl = LocomotionController(env, smooth=True)
-    m0 = env.mx
-    es = env.reset(m0, jax.random.PRNGKey(0), 0, 0)
-
-    @jax.jit
-    def loss(p):
-        cs = ctrl.command(ctrl.init(p, m0, es), jnp.array([0.3, 0.0, 0.2]))
-        _, _, (rec, _) = rollout(env, ctrl, p, m0, es, 1, cs)
-        return jnp.mean((rec.vel - jnp.array([0.3, 0.0, 0.2])) ** 2) + jnp.mean((rec.base_pos[:, 2] - 0.3) ** 2)
-
-    g = jax.grad(loss)(loco_params())
-    leaves = jax.tree_util.tree_leaves(g)
-    assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
-    assert abs(float(g.wbc.kv_xy)) + abs(float(g.wbc.kp_z)) + abs(float(g.wbc.kp_rot)) > 0
+# The reverse-mode test of the locomotion layer (its gains, smooth footholds, WBC, MJX) is part of
+# tests/test_shared.py::test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains_is_finite.
 
 
 def test_locomotion_cli_rejects_unknown_terrain(capsys):

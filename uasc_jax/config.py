@@ -202,8 +202,8 @@ class EnvConfig:
     # calibration knobs: ("field*factor", ...) scales the centre and spread of population fields
     # (uasc_jax.envs.population.POPULATION) before the fixed draw; () is the documented population
     population_scale: tuple = ()
-    # scripted handle pull (used when with_operator=False): pull_n newtons along the base's
-    # +y axis (lateral) from pull_start_s for pull_s seconds
+    # scripted handle pull: pull_n newtons along the base's +y axis (lateral) from pull_start_s for
+    # pull_s seconds; the only handle force when with_operator=False, added to the operator's otherwise
     pull_n: float = 0.0
     pull_start_s: float = 2.0
     pull_s: float = 0.5

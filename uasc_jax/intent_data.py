@@ -59,10 +59,15 @@ class DataConfig:
     # per-episode scale of the data walker's force-following gain (GuidedWalker): FOG's mean handle
     # force on the real robot was 11.6 N (Table II), so a guided Go2 follows light pushes
     follow_gain: tuple = (2.0, 3.5)  # calibrated with the population (train.calibrate_intent)
+    # episodes per (pool operator, terrain) driven by the shared controller (Ours) instead of the walker
+    # (`generate_closed_loop`); their OOD episodes per (operator, terrain): closed_loop_ood_reps
+    closed_loop_reps: int = 2
+    closed_loop_ood_reps: int = 1
 
     def __post_init__(self):
         object.__setattr__(self, "terrains", check_names("data.terrains", self.terrains, TERRAINS))
-        for f, lo in (("reps", 1), ("ood_reps", 0), ("batch_envs", 1), ("stride", 1), ("val_every", 2)):
+        for f, lo in (("reps", 1), ("ood_reps", 0), ("batch_envs", 1), ("stride", 1), ("val_every", 2),
+                      ("closed_loop_reps", 0), ("closed_loop_ood_reps", 0)):
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= lo):
                 raise ConfigError(f"data.{f}={v!r} is not allowed: expected an integer >= {lo}")
@@ -84,6 +89,7 @@ class IntentData:
     operator: np.ndarray
     terrain: np.ndarray
     split: np.ndarray  # 0 train, 1 val, 2 test, 3 ood
+    driver: np.ndarray | None = None  # [E] 0: the data walker drove the robot, 1: the shared controller (Ours)
     fingerprint: str = ""  # data_fingerprint() of the code and config that generated it
 
     def save(self, path: str) -> None:
@@ -97,19 +103,35 @@ class IntentData:
     def load(path: str) -> IntentData:
         try:
             with np.load(path) as z:
-                kw = {f.name: z[f.name] for f in dataclasses.fields(IntentData) if f.name != "fingerprint"}
+                kw = {f.name: z[f.name] if f.name in z.files else None for f in dataclasses.fields(IntentData)
+                      if f.name != "fingerprint"}
                 fp = str(z["fingerprint"]) if "fingerprint" in z.files else ""
         except (OSError, KeyError, ValueError, EOFError) as e:
             raise ValueError(f"intent data file {path!r} is missing or corrupt: {e}") from None
         if kw["maneuver"].shape != kw["v_d"].shape:
             raise ValueError(f"intent data file {path!r}: maneuver {kw['maneuver'].shape} is not per sample like "
                              f"v_d {kw['v_d'].shape} (data of an older version: regenerate it)")
+        if kw["driver"] is None:
+            kw["driver"] = np.zeros(len(kw["split"]), np.int32)
         return IntentData(**kw, fingerprint=fp)
+
+    def __post_init__(self):
+        if self.driver is None:
+            self.driver = np.zeros(len(self.split), np.int32)
 
     def subset(self, episodes: np.ndarray) -> IntentData:
         """The episodes selected by a boolean mask or index array [E]."""
         return IntentData(**{f.name: getattr(self, f.name)[episodes] for f in dataclasses.fields(IntentData)
                              if f.name != "fingerprint"}, fingerprint=self.fingerprint)
+
+    @staticmethod
+    def concat(a: IntentData, b: IntentData) -> IntentData:
+        """The episodes of a, then those of b (same episode length); the fingerprint is a's + b's."""
+        if a.obs.shape[1:] != b.obs.shape[1:]:
+            raise ValueError(f"IntentData.concat: episodes of {a.obs.shape[1:]} and {b.obs.shape[1:]} samples")
+        return IntentData(**{f.name: np.concatenate([getattr(a, f.name), getattr(b, f.name)])
+                             for f in dataclasses.fields(IntentData) if f.name != "fingerprint"},
+                          fingerprint=f"{a.fingerprint}+{b.fingerprint}" if b.fingerprint != a.fingerprint else a.fingerprint)
 
     def heldout(self) -> IntentData:
         """The test-split (held-out operators) and OOD episodes."""
@@ -132,7 +154,9 @@ class IntentData:
 _FINGERPRINT_FILES = ("config.py", "intent_data.py", "rollout.py", "envs/operator.py", "envs/population.py",
                       "envs/sensors.py", "envs/guidance_env.py", "envs/terrain.py", "envs/robot.py", "envs/scene.py",
                       "envs/go2_model.py", "control/guidance.py", "control/locomotion.py", "control/gait.py",
-                      "control/foothold.py", "control/wbc.py", "control/stance.py", "control/base.py")
+                      "control/foothold.py", "control/wbc.py", "control/stance.py", "control/base.py",
+                      "control/shared.py", "control/authority.py", "control/robot_safe.py", "control/confidence.py",
+                      "models/intent.py")
 
 
 def data_fingerprint(cfg: DataConfig) -> str:
@@ -192,7 +216,7 @@ def heldout_rows(cfg: DataConfig) -> np.ndarray:
 
 def generate(cfg: DataConfig, progress=None, episodes=None) -> IntentData:
     """Runs every episode of `episode_table(cfg)` (or the rows `episodes` of it) in batches of
-    cfg.batch_envs (one compilation)."""
+    cfg.batch_envs (one compilation), the robot driven by the data walker."""
     table = episode_table(cfg)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), len(table))
     tseeds = episode_seeds(cfg, len(table))
@@ -202,8 +226,33 @@ def generate(cfg: DataConfig, progress=None, episodes=None) -> IntentData:
     ecfg = override(env_config(episode_s=cfg.episode_s), list(cfg.env_overrides))
     env = GuidanceEnv(ecfg)
     ctrl = GuidedWalker(env, scale_range=tuple(cfg.follow_gain))
+    return _run_table(cfg, env, ctrl, loco_params(), table, keys, tseeds, 0, progress)
+
+
+def closed_loop_table(cfg: DataConfig) -> np.ndarray:
+    """[E, 4] episode table of the closed-loop episodes (closed_loop_reps per pool operator and terrain)."""
+    return episode_table(dataclasses.replace(cfg, reps=cfg.closed_loop_reps, ood_reps=cfg.closed_loop_ood_reps))
+
+
+def generate_closed_loop(cfg: DataConfig, model, progress=None) -> IntentData:
+    """Episodes of `closed_loop_table(cfg)` with the robot driven by the shared controller of Ours
+    (`control.shared`, intent model `model`): the observations a deployed model meets, where the
+    robot's motion follows the shared command rather than the walker's force following. Their keys
+    and terrain seeds are disjoint from the walker episodes'."""
+    from uasc_jax.control.shared import SharedController, shared_params
+
+    table = closed_loop_table(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 7919), len(table))
+    tseeds = episode_seeds(cfg, len(table)) + 50_000
+    ecfg = override(env_config(episode_s=cfg.episode_s), list(cfg.env_overrides))
+    env = GuidanceEnv(ecfg)
+    ctrl = SharedController(env, model.variant)
+    return _run_table(cfg, env, ctrl, shared_params("Ours", model), table, keys, tseeds, 1, progress)
+
+
+def _run_table(cfg, env, ctrl, params, table, keys, tseeds, driver: int, progress) -> IntentData:
+    ecfg = env.cfg
     _, axes, _ = env.batch_model(["asphalt"], seed=0)
-    params = loco_params()
 
     def one(m, rng, man, op, pool):
         es = env.reset(m, rng, man, op, pool=pool)
@@ -232,7 +281,8 @@ def generate(cfg: DataConfig, progress=None, episodes=None) -> IntentData:
     return IntentData(obs=cat["obs"].astype(np.float32), v_d=cat["v_d"].astype(np.float32),
                       w_d=cat["w_d"].astype(np.float32), ambiguous=cat["ambiguous"],
                       valid=cat["valid"], maneuver=cat["maneuver"].astype(np.int32), operator=table[:, 0],
-                      terrain=table[:, 2], split=table[:, 3], fingerprint=data_fingerprint(cfg))
+                      terrain=table[:, 2], split=table[:, 3], driver=np.full(len(table), driver, np.int32),
+                      fingerprint=data_fingerprint(cfg))
 
 
 def summary(data: IntentData) -> dict:

@@ -11,7 +11,7 @@ import numpy as np
 from uasc_jax.config import TERRAINS, TerrainConfig, check_names, env_config
 from uasc_jax.control.locomotion import LocomotionController, loco_params
 from uasc_jax.envs.guidance_env import GuidanceEnv
-from uasc_jax.rollout import rollout
+from uasc_jax.rollout import init_controller, rollout
 
 # Command ranges of the issue: flat asphalt, and |v| <= 0.5 m/s on the rough types.
 FLAT_RANGE = np.array([[-0.5, 0.8], [-0.3, 0.3], [-0.8, 0.8]])
@@ -58,7 +58,7 @@ def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0) -> Loc
 
     def one(m, rng, u, p):
         es = env.reset(m, rng, 0, 0)
-        cs = ctrl.command(ctrl.init(p, m, es), u)
+        cs = ctrl.command(init_controller(env, ctrl, p, m, es), u)
         es, cs, (rec, crec) = rollout(env, ctrl, p, m, es, cfg.n_map_ticks, cs)
         return {"vel": rec.vel, "fallen": rec.fallen[-1] | rec.diverged[-1], "d_stab": crec["d_stab"],
                 "slip": crec["slip_phases"], "support": crec["support_phases"]}

@@ -5,6 +5,7 @@
       100 Hz  sense (F/T, IMU) -> controller.update
        500 Hz  controller.act -> physics_step
 
+A controller sees `env.sensor_view(es)` (sensor readings only), never the environment state.
 No rate is realised by a conditional, so no work is wasted at the slow rates and the whole
 rollout is one differentiable function of the controller's parameter pytree. It is written for one
 environment; `batch_rollout` vmaps it over environments (model fields with in_axes).
@@ -19,6 +20,12 @@ import jax
 from uasc_jax.envs.guidance_env import GuidanceEnv
 
 
+def init_controller(env: GuidanceEnv, ctrl, params, m, es):
+    """The controller's initial state from the first sensor view and its own key (folded from the
+    env's, so a seed fixes both)."""
+    return ctrl.init(params, m, env.sensor_view(es), jax.random.fold_in(es.rng, 17))
+
+
 def control_tick(env: GuidanceEnv, ctrl, params, m, es, cs, plan: bool = True):
     """One 50 Hz tick: observe -> plan (optional) -> sensor_per_control x (sense -> update ->
     physics_per_sensor x (act -> physics_step))."""
@@ -26,19 +33,19 @@ def control_tick(env: GuidanceEnv, ctrl, params, m, es, cs, plan: bool = True):
 
     def t500(carry, _):
         es, cs = carry
-        tau, cs = ctrl.act(params, m, cs, es)
+        tau, cs = ctrl.act(params, m, cs, env.sensor_view(es))
         return (env.physics_step(m, es, tau), cs), None
 
     def t100(carry, _):
         es, cs = carry
         es = env.sense(m, es)
-        cs = ctrl.update(params, m, cs, es)
+        cs = ctrl.update(params, m, cs, env.sensor_view(es))
         carry, _ = jax.lax.scan(t500, (es, cs), None, r.physics_per_sensor)
         return carry, None
 
     es = env.observe(m, es)
     if plan:
-        cs = ctrl.plan(params, m, cs, es)
+        cs = ctrl.plan(params, m, cs, env.sensor_view(es))
     (es, cs), _ = jax.lax.scan(t100, (es, cs), None, r.sensor_per_control)
     return es, cs
 
@@ -51,7 +58,7 @@ def rollout(env: GuidanceEnv, ctrl, params, m, es, n_map_ticks: int, cs=None):
     """
     r = env.cfg.rates
     if cs is None:
-        cs = ctrl.init(params, m, es)
+        cs = init_controller(env, ctrl, params, m, es)
 
     def t50(carry, _):
         es, cs = control_tick(env, ctrl, params, m, *carry)

@@ -67,10 +67,10 @@ class GuidedWalker:
         self.offset_tau_s = offset_tau_s
         self.ff = force_follow_params()
 
-    def init(self, params, m, es) -> WalkerState:
-        k1, k2, k3 = jax.random.split(jax.random.fold_in(es.rng, 17), 3)
+    def init(self, params, m, view, rng) -> WalkerState:
+        k1, k2, k3 = jax.random.split(rng, 3)
         return WalkerState(
-            loco=self.loco.init(params, m, es),
+            loco=self.loco.init(params, m, view),
             scale=jax.random.uniform(k1, (), minval=self.scale_range[0], maxval=self.scale_range[1]),
             tau=jax.random.uniform(k2, (), minval=self.tau_range[0], maxval=self.tau_range[1]),
             u=jnp.zeros(3),
@@ -78,21 +78,21 @@ class GuidedWalker:
             rng=k3,
         )
 
-    def plan(self, params, m, cs: WalkerState, es) -> WalkerState:
+    def plan(self, params, m, cs: WalkerState, view) -> WalkerState:
         dt = 1.0 / self.env.cfg.rates.control_hz
         rng, k = jax.random.split(cs.rng)
         a = dt / self.offset_tau_s
         offset = (1 - a) * cs.offset + jnp.sqrt(2 * a) * self.offset_std * jax.random.normal(k, (3,))
-        u_ff = cs.scale * force_following(self.ff, es.sens.ft) + offset
+        u_ff = cs.scale * force_following(self.ff, view.ft) + offset
         u = cs.u + dt / (cs.tau + dt) * (u_ff - cs.u)
         u = jnp.clip(u, -COMMAND_LIMITS, COMMAND_LIMITS)
         return cs.replace(loco=self.loco.command(cs.loco, u), u=u, offset=offset, rng=rng)
 
-    def update(self, params, m, cs: WalkerState, es) -> WalkerState:
-        return cs.replace(loco=self.loco.update(params, m, cs.loco, es))
+    def update(self, params, m, cs: WalkerState, view) -> WalkerState:
+        return cs.replace(loco=self.loco.update(params, m, cs.loco, view))
 
-    def act(self, params, m, cs: WalkerState, es):
-        tau, loco = self.loco.act(params, m, cs.loco, es)
+    def act(self, params, m, cs: WalkerState, view):
+        tau, loco = self.loco.act(params, m, cs.loco, view)
         return tau, cs.replace(loco=loco)
 
     def record(self, cs: WalkerState):

@@ -41,6 +41,9 @@ class LocoParams:
     wbc: wbc.WbcParams
     k_a: jnp.ndarray  # eq. (40) admittance gain, m/s per N
     d_a: jnp.ndarray  # eq. (40) force-rate gain, m/s per N/s
+    # 1: terrain-aware footholds (eqs. 35-37); 0: nominal tracking (eq. 34 only, UASC-w/o-TFA). A
+    # value, not a flag, so the methods of one batch differ in parameters and share one compile
+    terrain_aware: jnp.ndarray
 
 
 def loco_params() -> LocoParams:
@@ -48,7 +51,7 @@ def loco_params() -> LocoParams:
     # the 8 Hz filter) made 0.0002 m/s per N/s a 0.5 m/s velocity jump (25 N pull, 64 envs: 7 falls
     # with 0.0002, 4 with 0, before the bracing retune); eq. (40)'s D_a term stays, as a tunable gain
     return LocoParams(gait=gait.gait_params(), foothold=fh.foothold_params(), wbc=wbc.wbc_params(),
-                      k_a=jnp.asarray(0.004), d_a=jnp.asarray(0.0))
+                      k_a=jnp.asarray(0.004), d_a=jnp.asarray(0.0), terrain_aware=jnp.asarray(1.0))
 
 
 @struct.dataclass
@@ -68,7 +71,11 @@ class LocoState:
     slip_acc: jax.Array  # [4]
     support_phases: jax.Array  # [4]
     slip_phases: jax.Array  # [4]
-    d_stab: jax.Array  # latest margin (m)
+    slip_run: jax.Array  # [4] consecutive slipped support phases of each leg (now)
+    max_slip_run: jax.Array  # the longest such run of any leg so far
+    d_stab: jax.Array  # latest margin (m) on the planned polygon (stance feet + swing targets)
+    d_stab_contact: jax.Array  # latest margin (m) on the polygon of the feet's actual contacts
+    last_contact: jax.Array  # [4, 3] where each foot last touched the ground (foot-contact switch)
     max_tau: jax.Array  # largest |tau| / limit so far
     wbc_residual: jax.Array  # force residual (N) of the last contact-force distribution
     v_int: jax.Array  # [3] integral of the (vx, vy, wz) tracking error, heading frame (PI tracking)
@@ -99,16 +106,19 @@ class LocomotionController:
 
     # ---- controller interface --------------------------------------------------------------
 
-    def init(self, params: LocoParams, m, es) -> LocoState:
-        feet = robot.foot_pos(es.data, self.ids)
+    def init(self, params: LocoParams, m, view, rng=None) -> LocoState:
+        d = view.robot
+        feet = robot.foot_pos(d, self.ids)
         z = jnp.zeros(())
+        margin = wbc.polygon_margin(feet[wbc.CCW, :2], d.subtree_com[self.ids.base_body, :2])
         return LocoState(
             command=jnp.zeros(3), gamma=jnp.ones(()), eta=z, phase=z,
             f_g=params.gait.f0_hz, zeta=params.gait.zeta0, swing_start=feet, target=feet,
             apex=params.foothold.clearance_m, chi_prev=jnp.ones(4, bool), fallback_left=z,
             n_infeasible=jnp.zeros((), jnp.int32), slip_acc=jnp.zeros(4),
             support_phases=jnp.zeros(4, jnp.int32), slip_phases=jnp.zeros(4, jnp.int32),
-            d_stab=z, max_tau=z, wbc_residual=z, v_int=jnp.zeros(3), brace=z,
+            slip_run=jnp.zeros(4, jnp.int32), max_slip_run=jnp.zeros((), jnp.int32),
+            d_stab=margin, d_stab_contact=margin, last_contact=feet, max_tau=z, wbc_residual=z, v_int=jnp.zeros(3), brace=z,
         )
 
     def command(self, cs: LocoState, u) -> LocoState:
@@ -117,20 +127,20 @@ class LocomotionController:
     def set_authority_inputs(self, cs: LocoState, gamma, eta) -> LocoState:
         return cs.replace(gamma=gamma, eta=eta)
 
-    def plan(self, params, m, cs, es):
+    def plan(self, params, m, cs, view):
         return cs
 
     def effective_command(self, cs: LocoState):
         scale = jnp.where(cs.fallback_left > 0, FALLBACK_SCALE, 1.0)
         return cs.command * scale
 
-    def update(self, params: LocoParams, m, cs: LocoState, es) -> LocoState:
+    def update(self, params: LocoParams, m, cs: LocoState, view) -> LocoState:
         """100 Hz: gait parameters and footholds."""
-        d = es.data
+        d = view.robot
         u = self.effective_command(cs)
-        f_w = robot.base_rot(d) @ es.sens.ft[:3]
+        f_w = robot.base_rot(d) @ view.ft[:3]
         fg = gait.gait_frequency(params.gait, safe_norm(u), cs.eta)
-        zeta = gait.duty_factor(params.gait, cs.eta, safe_norm(f_w), es.sens.ft[1])
+        zeta = gait.duty_factor(params.gait, cs.eta, safe_norm(f_w), view.ft[1])
         t_stance = zeta / fg
         _, s_sw = gait.contact_schedule(cs.phase, zeta)
         t_step = (1.0 - s_sw) * gait.swing_duration(fg, zeta) + 0.5 * t_stance
@@ -142,7 +152,7 @@ class LocomotionController:
         v_err = robot.lin_vel_world(d)[:2] - v_cmd_w
         p_nom = fh.nominal_foothold(hip_xy, yaw, self.r_ref, u, t_step, params.foothold.k_fb, v_err,
                                     self.hip_body)
-        mp = es.tmap
+        mp = view.tmap
         samp = lambda field, xy: fh.map_sample(mp, field, xy, yaw, base_xy, self.tc.map_res_m,  # noqa: E731
                                                self.tc.map_ahead_m, self.tc.map_cells)
         unsafe_field = fh.unsafe_terrain(mp, terrain.ground_friction(m, self.tg), params.foothold.k_slick)
@@ -168,7 +178,8 @@ class LocomotionController:
                                         params.foothold)
                 return fh.select_foothold(cost, c_i, self.smooth, params.foothold.temperature)
 
-            p_xy = jax.vmap(pick)(cands, p_bias, hip_xy, jnp.arange(4))
+            p_opt = jax.vmap(pick)(cands, p_bias, hip_xy, jnp.arange(4))
+            p_xy = jnp.where(params.terrain_aware > 0.5, p_opt, p_nom)
         else:
             p_xy = p_nom
         p_z = samp(mp.h, p_xy) + z0 + self.ids.foot_radius
@@ -178,12 +189,18 @@ class LocomotionController:
         apex = params.foothold.clearance_m + params.foothold.k_clear * rough * (1.0 - 0.5 * cs.eta)
         poly = jnp.where(chi[:, None], feet[:, :2], target[:, :2])
         d_stab = wbc.polygon_margin(poly[wbc.CCW], icp)  # = wbc.stability_margin at this COM state
-        return cs.replace(f_g=fg, zeta=zeta, target=target, apex=apex, d_stab=d_stab,
+        # d_stab of eq. (20) and Sec. VI-D: the capture point's margin in the polygon of the ground
+        # contacts the feet actually made (a stance foot where it stands, a swinging foot where it
+        # last touched down, from the foot-contact switches). The planned polygon above (swing feet
+        # at their targets) is what the footholds optimise; it runs ahead of the realised one by
+        # half a step, and at speed the capture point sits nearer its front edge.
+        d_contact = wbc.polygon_margin(cs.last_contact[wbc.CCW, :2], icp)
+        return cs.replace(f_g=fg, zeta=zeta, target=target, apex=apex, d_stab=d_stab, d_stab_contact=d_contact,
                           fallback_left=jnp.maximum(cs.fallback_left - 0.01, 0.0))
 
-    def act(self, params: LocoParams, m, cs: LocoState, es):
+    def act(self, params: LocoParams, m, cs: LocoState, view):
         """500 Hz: contact schedule, swing and stance torques."""
-        d = es.data
+        d = view.robot
         p = params.wbc
         phase = gait.advance_phase(cs.phase, cs.f_g, self.dt)
         chi, s = gait.contact_schedule(phase, cs.zeta)
@@ -203,9 +220,9 @@ class LocomotionController:
         u = self.effective_command(cs)
         yaw = robot.yaw(d)
         c, sn = jnp.cos(yaw), jnp.sin(yaw)
-        f_w = R @ es.sens.ft[:3]
-        fdot_w = R @ es.sens.ft_dot[:3]
-        brace = wbc.brace_level(p, es.sens.ft[1], cs.brace, self.dt)
+        f_w = R @ view.ft[:3]
+        fdot_w = R @ view.ft_dot[:3]
+        brace = wbc.brace_level(p, view.ft[1], cs.brace, self.dt)
         p = wbc.brace(p, brace)
         dv = wbc.admittance(f_w[:2], fdot_w[:2], cs.gamma, cs.eta, params.k_a, params.d_a)  # eq. (40)
         v_des_w = jnp.array([c * u[0] - sn * u[1] + dv[0], sn * u[0] + c * u[1] + dv[1], 0.0])
@@ -220,7 +237,8 @@ class LocomotionController:
         # in contact, not merely near the ground: a foot within a few mm of the surface that has
         # not landed yet moves at swing speed (rough, 16 envs x 7 s: 4.9 of 6.5 m of "slip" travel
         # under a 5 mm height band had no contact force)
-        slipping = chi & robot.foot_contact(d, self.ids) & (spd > SLIP_SPEED_MS)
+        touching = robot.foot_contact(d, self.ids)
+        slipping = chi & touching & (spd > SLIP_SPEED_MS)
         hold = jnp.where(jnp.any(slipping), 0.0, 1.0)
         v_int = jnp.clip(cs.v_int + hold * self.dt * e_h, -p.i_max, p.i_max)
         b = p.ki_v * v_int
@@ -233,7 +251,7 @@ class LocomotionController:
         W = wbc.desired_wrench(p, self.mass, R, omega, v_w, z_err, v_des_w, wz_des)
         com = d.subtree_com[self.ids.base_body]
         grip = robot.point_world(d, self.grip_body)
-        W = wbc.interaction_feedforward(W, f_w, R @ es.sens.ft[3:], grip - com, p.k_ff_int)
+        W = wbc.interaction_feedforward(W, f_w, R @ view.ft[3:], grip - com, p.k_ff_int)
         mu = terrain.ground_friction(m, self.tg)
         f_c, resid = wbc.distribute_forces(W, feet - com, chi, mu * 0.9, p)
         infeasible = resid > INFEASIBLE_FRACTION * self.mass * wbc.GRAVITY
@@ -248,13 +266,17 @@ class LocomotionController:
         slip_acc = cs.slip_acc + jnp.where(slipping, spd * self.dt, 0.0)
         ended = cs.chi_prev & (~chi)
         slipped = ended & (slip_acc > SLIP_DIST_M)
+        slip_run = jnp.where(ended, jnp.where(slipped, cs.slip_run + 1, 0), cs.slip_run)
         cs = cs.replace(
             phase=phase, swing_start=swing_start, chi_prev=chi,
+            last_contact=jnp.where(touching[:, None], feet, cs.last_contact),
             fallback_left=jnp.where(infeasible, FALLBACK_S, cs.fallback_left),
             n_infeasible=cs.n_infeasible + infeasible.astype(jnp.int32),
             slip_acc=jnp.where(ended, 0.0, slip_acc),
             support_phases=cs.support_phases + ended.astype(jnp.int32),
             slip_phases=cs.slip_phases + slipped.astype(jnp.int32),
+            slip_run=slip_run,
+            max_slip_run=jnp.maximum(cs.max_slip_run, jnp.max(slip_run)),
             max_tau=jnp.maximum(cs.max_tau, ratio),
             wbc_residual=resid,
             v_int=v_int,
@@ -263,6 +285,8 @@ class LocomotionController:
         return tau, cs
 
     def record(self, cs: LocoState):
-        return {"command": self.effective_command(cs), "d_stab": cs.d_stab, "zeta": cs.zeta,
+        return {"command": self.effective_command(cs), "d_stab": cs.d_stab, "d_stab_contact": cs.d_stab_contact,
+                "zeta": cs.zeta,
                 "f_g": cs.f_g, "wbc_residual": cs.wbc_residual,
-                "slip_phases": cs.slip_phases.sum(), "support_phases": cs.support_phases.sum()}
+                "slip_phases": cs.slip_phases.sum(), "support_phases": cs.support_phases.sum(),
+                "max_slip_run": cs.max_slip_run}

@@ -11,8 +11,10 @@ robot's sensors give: the person tracker's x_r, the robot's own velocity estimat
   J_safe    obstacle clearance and support margin: occupancy of the map cells around the point the
             command reaches in `horizon_s` (Gaussian kernel of width `kernel_m`), plus
             max(0, margin_target - d_stab)^2 / margin_target^2 x ||u_xy||^2 (slow down on a small margin)
-  J_force   the handle force the command would cause through the arm's compliance:
-            (k_arm horizon_s || u_xy - v_person || / f_scale)^2
+  J_force   the handle force the command would cause through the arm's compliance: moving at u
+            for horizon_s against the measured force f changes it by k_arm horizon_s (u - v_robot):
+            || f_xy - k_arm horizon_s (u_xy - v_robot) ||^2 / f_scale^2 (a push is followed, a pull
+            yielded to, until the predicted force is small)
   J_terrain the risk of the cells the command leads into: (1 - rho) + s / slope_max around the reached point
   J_smooth  || u - u_prev ||^2 (weighted like eq. 25's W_u)
 """
@@ -22,8 +24,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from flax import struct
-
-from uasc_jax.numerics import safe_norm
 
 
 @struct.dataclass
@@ -44,9 +44,10 @@ class RobotSafeParams:
 
 
 def robot_safe_params(**overrides) -> RobotSafeParams:
-    """Defaults: weights [1, 2, 0.5, 1, 0.3]; Table I's limits; look-ahead 0.5 s; kernel 0.15 m;
-    margin target 0.06 m; k_arm 170 N/m (the population median); f_scale 38 N (f_crit); 8 steps of 0.2."""
-    p = dict(weights=jnp.asarray([1.0, 2.0, 0.5, 1.0, 0.3]), limits=jnp.asarray([0.8, 0.3, 0.8]),
+    """Defaults: weights [0.5, 2, 1, 1, 1] (J_prog reads the tracker's noisy relative velocity, so it
+    weighs less than the measured force); Table I's limits; look-ahead 0.5 s; kernel 0.15 m; margin
+    target 0.06 m; k_arm 170 N/m (the population median); f_scale 38 N (f_crit); 8 steps of 0.2."""
+    p = dict(weights=jnp.asarray([0.5, 2.0, 1.0, 1.0, 1.0]), limits=jnp.asarray([0.8, 0.3, 0.8]),
              r_nom=jnp.asarray([-0.65, 0.0]), k_r=jnp.asarray([0.5, 0.0]), horizon_s=0.5, kernel_m=0.15,
              margin_target=0.06, k_arm=170.0, f_scale=38.0, slope_max=0.5, w_u=jnp.asarray([1.0, 1.0, 0.5]),
              step=0.2)
@@ -63,6 +64,7 @@ class SafeInputs:
     """What u_r* depends on (all from sensors)."""
 
     x_r: jax.Array  # [5] tracker's relative state (eq. 4)
+    f_int: jax.Array  # [2] measured handle force, planar, sensor (base) frame (N)
     v_robot: jax.Array  # [3] the robot's own velocity estimate (yaw frame)
     cells: jax.Array  # [C, C, 2] map cell centres relative to the base (robot yaw frame, m)
     occupancy: jax.Array  # [C, C] o of eq. (33)
@@ -86,7 +88,7 @@ def cost_terms(p: RobotSafeParams, inp: SafeInputs, u: jax.Array) -> jax.Array:
     k = _kernel(p, inp, u)
     short = jnp.maximum(p.margin_target - inp.d_stab, 0.0) / p.margin_target
     j_safe = jnp.sum(k * inp.occupancy) + short**2 * jnp.sum(u[:2] ** 2)
-    j_force = (p.k_arm * p.horizon_s * safe_norm(u[:2] - v_person) / p.f_scale) ** 2
+    j_force = jnp.sum((inp.f_int - p.k_arm * p.horizon_s * (u[:2] - inp.v_robot[:2])) ** 2) / p.f_scale**2
     j_terr = jnp.sum(k * ((1.0 - inp.rho) + inp.slope / p.slope_max))
     j_smooth = jnp.sum((p.w_u * (u - inp.u_prev)) ** 2)
     return jnp.stack([j_prog, j_safe, j_force, j_terr, j_smooth])

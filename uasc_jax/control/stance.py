@@ -32,17 +32,17 @@ class StanceController:
         self.q_home = jnp.asarray(ids.home_qpos[ids.qpos_joints], dtype=jnp.float32)
         self.limits = jnp.asarray(ids.torque_limits, dtype=jnp.float32)
 
-    def init(self, params, m, es):
+    def init(self, params, m, view, rng=None):
         return jnp.zeros(())
 
-    def plan(self, params, m, cs, es):
+    def plan(self, params, m, cs, view):
         return cs
 
-    def update(self, params, m, cs, es):
+    def update(self, params, m, cs, view):
         return cs
 
-    def act(self, params, m, cs, es):
-        d = es.data
+    def act(self, params, m, cs, view):
+        d = view.robot
         tau = pd_torque(robot.joint_pos(d, self.ids), robot.joint_vel(d, self.ids), self.q_home,
                         params.kp, params.kd, self.limits)
         return tau, cs

@@ -17,7 +17,7 @@ from flax import struct
 from uasc_jax.envs.guidance_env import EnvState, GuidanceEnv
 from uasc_jax.envs.sensors import OBS_DIM
 from uasc_jax.envs.terrain import TerrainBatch, batch_model
-from uasc_jax.rollout import control_tick
+from uasc_jax.rollout import control_tick, init_controller
 
 
 @struct.dataclass
@@ -36,7 +36,7 @@ class BraxGuidanceEnv(Env):
 
     def reset(self, rng: jax.Array) -> State:
         es = self.env.reset(self.sys, rng)
-        cs = self.ctrl.init(self.params, self.sys, es)
+        cs = init_controller(self.env, self.ctrl, self.params, self.sys, es)
         ps = GuidancePipelineState(env=es, ctrl=cs, tick=jnp.zeros((), jnp.int32))
         z = jnp.zeros(())
         return State(pipeline_state=ps, obs=es.obs, reward=z, done=z, metrics={}, info={})

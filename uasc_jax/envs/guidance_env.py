@@ -64,6 +64,25 @@ class StepRecord:
     diverged: jax.Array
 
 
+@struct.dataclass
+class SensorView:
+    """What a controller may read (the paper's sensors, Table I), and nothing else.
+
+    `robot` is the robot's own state estimate: the physics data of the Go2 as its joint encoders,
+    base IMU and foot-contact switches give it (a perfect proprioceptive estimator), with the applied
+    handle wrench erased (the robot knows that wrench only through the F/T sensor). `ft`/`ft_dot`
+    are the filtered F/T readings, `x_r` the person tracker's relative state (eq. 4), `obs` the
+    latest o_k (eq. 5) and `tmap` the local map M_k (eq. 33). No route, no operator state, no label.
+    """
+
+    robot: mjx.Data
+    ft: jax.Array  # [6] filtered F/T wrench, sensor (base) frame (N, N m)
+    ft_dot: jax.Array  # [6] its derivative (N/s, N m/s)
+    x_r: jax.Array  # [5] tracker's x_r (eq. 4)
+    obs: jax.Array  # [OBS_DIM] o_k (eq. 5)
+    tmap: terrain.TerrainMap
+
+
 class GuidanceEnv:
     """Builds the scene once; its methods are pure in (m, state)."""
 
@@ -92,18 +111,21 @@ class GuidanceEnv:
     # ---- reset -------------------------------------------------------------------------------
 
     def reset(self, m: mjx.Model, rng: jax.Array, maneuver=None, operator=None, schedule=None,
-              pool=None) -> EnvState:
+              pool=None, yaw0=None) -> EnvState:
         """Robot in the home pose at the origin. The operator's trial is `schedule` (an
         `operator.Schedule`) or, when None, a random schedule (`operator.random_schedule`) whose
         first maneuver is `maneuver`; maneuver/operator are sampled from the config's allowed sets
         unless given (class id / operator id, traced ints are fine). `pool` replaces the env's
-        operator pool (an argument rather than a constant: calibration sweeps share one compile)."""
+        operator pool (an argument rather than a constant: calibration sweeps share one compile).
+        `yaw0` fixes the start heading (default: uniform in +-0.2 rad); the evaluation's courses
+        start at 0, along the route frame their terrain was laid out in."""
         k_man, k_op, k_yaw, k_op0, k_map, k_next, k_sch = jax.random.split(rng, 7)
         if maneuver is None:
             maneuver = jax.random.choice(k_man, self._maneuver_ids)
         if operator is None:
             operator = jax.random.choice(k_op, self._operator_ids)
-        yaw0 = jax.random.uniform(k_yaw, (), minval=-0.2, maxval=0.2)
+        rand_yaw = jax.random.uniform(k_yaw, (), minval=-0.2, maxval=0.2)
+        yaw0 = rand_yaw if yaw0 is None else jnp.asarray(yaw0, jnp.float32)
         qpos = jnp.asarray(self.ids.home_qpos, dtype=jnp.float32)
         z0 = terrain.height(m, self.tg, jnp.zeros(2))
         qpos = qpos.at[2].add(z0)
@@ -133,6 +155,11 @@ class GuidanceEnv:
         )
         return self.observe(m, s)
 
+    def sensor_view(self, s: EnvState) -> SensorView:
+        """The controller's view of `s` (see SensorView): sensor readings only."""
+        d = s.data.replace(xfrc_applied=jnp.zeros_like(s.data.xfrc_applied))
+        return SensorView(robot=d, ft=s.sens.ft, ft_dot=s.sens.ft_dot, x_r=s.sens.x_r, obs=s.obs, tmap=s.tmap)
+
     # ---- 500 Hz --------------------------------------------------------------------------------
 
     def physics_step(self, m: mjx.Model, s: EnvState, tau: jax.Array) -> EnvState:
@@ -145,10 +172,12 @@ class GuidanceEnv:
             s.op, grip, grip_vel, self.grip_home_z, self.grip_body[:2], robot.yaw(d),
             robot.ang_vel_world(d)[2], k_op, self.cfg.rates.dt,
         )
-        if not self.cfg.with_operator:
+        if self.cfg.pull_n or not self.cfg.with_operator:
+            # the scripted pull: alone when nobody holds the handle, on top of the operator's otherwise
             t_in = (s.t >= self.cfg.pull_start_s) & (s.t < self.cfg.pull_start_s + self.cfg.pull_s)
             lateral = robot.base_rot(d)[:, 1] * jnp.array([1.0, 1.0, 0.0])
-            wrench = jnp.concatenate([lateral * self.cfg.pull_n * t_in, jnp.zeros(3)])
+            pull = jnp.concatenate([lateral * self.cfg.pull_n * t_in, jnp.zeros(3)])
+            wrench = wrench + pull if self.cfg.with_operator else pull
         # wrench at the grip -> force/torque at the base COM (xfrc_applied convention)
         com = d.xipos[self.ids.base_body]
         torque = wrench[3:] + jnp.cross(grip - com, wrench[:3])

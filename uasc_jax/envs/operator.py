@@ -50,6 +50,15 @@ LABEL_TAU_S = 0.1  # smoothing of desired-speed/yaw-rate labels
 WAIST_TAU_S = 0.3  # the waist heading follows the intended heading with this lag
 BODY_TAU_S = 0.25  # walking-velocity response of the body (s)
 K_KEEP = 1.5  # the body follows a displaced handle (1/s per m of reach error)
+# A robot that strays off the person's path is led back: the hand moves toward the path by this
+# fraction of its distance from where the person means it to be, at most GUIDE_MAX_M (0.2 m x
+# 170 N/m: 34 N along the arm)
+K_GUIDE = 1.0
+GUIDE_MAX_M = 0.2
+# People do not keep pushing or pulling hard to walk: above F_COMFORT_N of handle force the person
+# slows, and stands at F_COMFORT_N + F_SPAN_N (FOG's mean force on the real robot: 11.6 N, Table II)
+F_COMFORT_N = 20.0
+F_SPAN_N = 15.0
 K_ROT_NM = 3.0  # yaw coupling of the handle torque (N m / rad)
 D_ROT_NMS = 0.3
 DRIFT_TAU_S = 1.2  # time constant of the hand's slow wandering about the posture
@@ -290,7 +299,9 @@ def maneuver_velocity(p: OperatorParams, man, tau) -> jax.Array:
     mi = jnp.maximum(man, 0)
     d = jnp.asarray(_ROUTE_DIR, dtype=jnp.float32)[mi]
     bend = jnp.asarray(_ROUTE_BEND, dtype=jnp.float32)[mi]
-    v = jnp.stack([d[0] * p.v_pref, d[1] * p.v_lat, bend * p.w_bend * jnp.sin(2 * jnp.pi * tau / p.bend_period_s)])
+    # the S-bend's yaw rate is a cosine: the heading weaves about the segment's start heading (zero
+    # mean), so an S-bend course runs along its start axis
+    v = jnp.stack([d[0] * p.v_pref, d[1] * p.v_lat, bend * p.w_bend * jnp.cos(2 * jnp.pi * tau / p.bend_period_s)])
     lim = jnp.asarray(VELOCITY_LIMITS, dtype=jnp.float32)
     return jnp.where(man >= 0, jnp.clip(v, -lim, lim), 0.0)
 
@@ -441,6 +452,8 @@ def operator_step(
     dir_w = v_int_w / (sp + 1e-6)
     lag = jnp.maximum(-jnp.dot(e, dir_w), 0.0) * (sp > 0.02)
     rate = jnp.clip(1.0 - p.wait_gain * jnp.maximum(lag - 0.05, 0.0), 0.0, 1.0)
+    f_arm = safe_norm(arm_stiffness(p, op.heading) @ (op.hand[:2] - grip_pos[:2]))
+    rate = rate * jnp.clip(1.0 - (f_arm - F_COMFORT_N) / F_SPAN_N, 0.0, 1.0)
     v_walk = rate * v_int_w + K_KEEP * e
     v_walk = v_walk * jnp.minimum(1.0, 1.0 / (safe_norm(v_walk) + 1e-9))
     body_vel = op.body_vel + dt / BODY_TAU_S * (v_walk - op.body_vel)
@@ -453,11 +466,17 @@ def operator_step(
     heading = op.heading + dt * heading_rate
 
     # hand: comfortable grip place + lead (reversed in conflict) + steering + posture + balance + tremor
+    # + leading a stray robot back toward where the person means it to be (`ref`, which itself waits
+    # for a lagging robot through `rate`): a robot that drifts, overshoots or runs the wrong way is
+    # pulled back, so the handle force measures the cooperation
+    base_xy = grip_pos[:2] - _rot2(robot_yaw) @ grip_body_xy
+    guide = K_GUIDE * (op.ref[:2] - base_xy)
+    guide = guide * jnp.minimum(1.0, GUIDE_MAX_M / (safe_norm(guide) + 1e-9))
     steer = R_h @ jnp.array([0.0, STEER_ARM_M * u_int[2]])
     lead = p.lead_s * (v_int_w + steer) * jnp.where(conflict, -1.5, 1.0)
     # the shoulders ride on the thorax, which counter-rotates against the pelvis while walking
     thorax = heading - THORAX_COUNTER * walking * p.pelvis_rot_rad * jnp.sin(0.5 * gait_phase)
-    aim_xy = grip_home(p, waist, thorax) + lead + R_h @ (op.posture + op.drift)
+    aim_xy = grip_home(p, waist, thorax) + lead + guide + R_h @ (op.posture + op.drift)
     tp = op.tremor_phase + 2 * jnp.pi * p.tremor_hz * dt
     tremor = p.tremor_m * jnp.array([jnp.sin(tp[0]), jnp.sin(tp[1]), 0.5 * jnp.sin(tp[0] + tp[1])])
     aim = jnp.concatenate([aim_xy, jnp.array([grip_home_z])])

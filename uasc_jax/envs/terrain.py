@@ -241,6 +241,81 @@ def batch_model(mx, ids: Go2Ids, tb: TerrainBatch, tc: TerrainConfig):
 
 
 # ----------------------------------------------------------------------------------------------
+# The evaluation course (paper Sec. VI-C): every scenario the same length and layout along its
+# route axis: a start on asphalt, a rough or block section with slick patches, an obstacle zone
+# (asphalt, obstacles beside the route), and the end region.
+# ----------------------------------------------------------------------------------------------
+
+COURSE_SECTION_M = (0.8, 2.0)  # along-route extent of the rough/block section (m from the start)
+COURSE_OBSTACLE_M = (2.2, 3.0)  # along-route extent of the obstacle zone
+COURSE_END_M = 3.4  # the end region starts here
+COURSE_RAMP_M = 0.1  # height/friction transitions between sections
+COURSE_CLEARANCE_M = (0.15, 0.3)  # lateral gap between the robot's side and an obstacle on a straight pass
+
+
+def _band(s: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    a = np.clip((s - lo) / COURSE_RAMP_M + 0.5, 0.0, 1.0)
+    b = np.clip((hi - s) / COURSE_RAMP_M + 0.5, 0.0, 1.0)
+    return a * a * (3 - 2 * a) * b * b * (3 - 2 * b)
+
+
+def course_obstacles(tc: TerrainConfig, rng: np.random.Generator, direction, half_width_m: float,
+                     active: bool = True) -> np.ndarray:
+    """Obstacle positions [n_obstacles, 3] in the obstacle zone, alternating sides of the route axis
+    `direction` [2] (unit, world), each centred half_width_m + its own half size + a gap drawn from
+    COURSE_CLEARANCE_M off the axis (the robot passes them on a straight line; a weave or a stray
+    command does not)."""
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    perp = np.array([-d[1], d[0]])
+    kinds = obstacle_slots(tc.n_obstacles)
+    pos = np.zeros((tc.n_obstacles, 3))
+    along = np.linspace(*COURSE_OBSTACLE_M, max(tc.n_obstacles, 1) + 2)[1:-1]
+    side = rng.choice([-1.0, 1.0])
+    for i, kind in enumerate(kinds):
+        if not active:
+            pos[i] = (0.0, 0.0, PARKED_Z)
+            continue
+        half = OBSTACLE_BOX_HALF[0] if kind == "box" else OBSTACLE_CYL_RADIUS
+        off = half_width_m + half + rng.uniform(*COURSE_CLEARANCE_M)
+        xy = along[i] * d + side * off * perp
+        pos[i] = (xy[0], xy[1], OBSTACLE_BOX_HALF[2] if kind == "box" else 0.0)
+        side = -side
+    return pos
+
+
+def make_course_batch(sections, directions, half_widths, tc: TerrainConfig, seeds, with_obstacles: bool = True):
+    """The evaluation course of each env: `sections` [B] terrain names of the section (rough, blocks),
+    `directions` [B, 2] route axes (world), `half_widths` [B] the robot's half extent across the
+    route (m), one seed per env. The env's terrain class (WBC friction cone) is its section's."""
+    sections = check_names("course section", sections, TERRAINS)
+    dirs = np.asarray(directions, float)
+    if dirs.shape != (len(sections), 2) or len(seeds) != len(sections) or len(half_widths) != len(sections):
+        raise ValueError(f"make_course_batch: {len(sections)} sections need [B, 2] directions, B seeds and "
+                         f"B half widths; got {dirs.shape}, {len(seeds)}, {len(half_widths)}")
+    X, Y = grid_xy(tc)
+    hs, mus, obs = [], [], []
+    for name, d, hw, seed in zip(sections, dirs, half_widths, seeds):
+        d = d / np.linalg.norm(d)
+        s = X * d[0] + Y * d[1]
+        band = _band(s, *COURSE_SECTION_M)
+        rng = np.random.default_rng([int(seed), 7])
+        base = generate_heights("asphalt", tc, rng)
+        rough = generate_heights(name, tc, rng)
+        hs.append(base * (1 - band) + rough * band)
+        mu_sec = generate_friction(name, tc, np.random.default_rng([int(seed), 8]))
+        mus.append(np.where(band > 0.5, mu_sec, TERRAIN_SPECS["asphalt"].friction))
+        obs.append(course_obstacles(tc, rng, d, float(hw), with_obstacles))
+    ids = np.array([TERRAINS.index(n) for n in sections])
+    return TerrainBatch(names=sections, class_ids=ids, heights=np.stack(hs), friction=np.stack(mus),
+                        obstacle_pos=np.stack(obs))
+
+
+def course_progress(base_xy, direction) -> jax.Array:
+    """Distance (m) along the route axis from the start (metrics: sections, the end region)."""
+    return jnp.sum(base_xy * direction, axis=-1)
+
+
+# ----------------------------------------------------------------------------------------------
 # JAX queries over one (unbatched) mjx.Model. All take world xy [..., 2].
 # ----------------------------------------------------------------------------------------------
 

@@ -1,0 +1,181 @@
+"""The shared controller (Algorithm 1) in the closed loop: sensors only, every method and variant,
+a trace on the course, the critical set under a handle pull, gradients through 1 s of it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from uasc_jax.control import shared as sh
+from uasc_jax.evaluation import scenarios as sc
+from uasc_jax.models import checkpoint as ck
+
+TRACE_S = 10.0
+PULL_N, PULL_START_S, PULL_S = 45.0, 4.0, 0.4  # a lateral pull on top of the operator's force
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ck.load_default("full")
+
+
+@pytest.fixture(scope="module")
+def trace(model):
+    """One compile: Ours on every scenario and the four baselines on the forward course, paired
+    seeds, a 45 N lateral pull at 4 s, 10 s each."""
+    env = sc.course_env(TRACE_S, pull_n=PULL_N, pull_start_s=PULL_START_S, pull_s=PULL_S)
+    ctrl = sh.SharedController(env)
+    scen = list(sc.SCENARIOS) + ["forward"] * 4
+    methods = ["Ours"] * 5 + ["FOG", "FASC", "MSC-w/o-UA", "UASC-w/o-TFA"]
+    ts = sc.trial_set(list(sc.SCENARIOS), 1, [8], seed=3)
+    ts = sc.TrialSet(tuple(scen), tuple(ts.sections[list(sc.SCENARIOS).index(s)] for s in scen),
+                     np.full(len(scen), 8), np.asarray([ts.seeds[list(sc.SCENARIOS).index(s)] for s in scen]),
+                     np.asarray([sc.SCENARIOS[s].direction for s in scen], np.float32))
+    m_b, axes = sc.course_model(env, ts)
+    ps = sh.stack_params([sh.shared_params(n, model) for n in methods])
+    run = sc.make_trial_rollout(env, ctrl, axes, env.cfg.n_map_ticks, params_axis=0)
+    es, cs, (rec, crec) = run(ps, m_b, *sc.trial_inputs(ts))
+    rec, crec = jax.tree_util.tree_map(np.asarray, (rec, crec))
+    return {"ts": ts, "methods": methods, "rec": rec, "crec": crec, "params": ps, "env": env}
+
+
+def test_every_method_and_variant_is_a_configuration(model):
+    for name in sh.METHODS:
+        p = sh.shared_params(name, model)
+        assert p.method.alpha_const.shape == () and p.loco.terrain_aware in (0.0, 1.0)
+    fog, ours, tfa = (sh.shared_params(n, model) for n in ("FOG", "Ours", "UASC-w/o-TFA"))
+    assert float(fog.method.intent_command) == 0 and float(fog.method.alpha_const) == 1
+    assert float(fog.method.critical_set) == 0 and float(ours.method.adaptive) == 1
+    assert float(tfa.loco.terrain_aware) == 0 and float(ours.loco.terrain_aware) == 1
+    for v in sh.VARIANTS:
+        iv, _, _ = sh.configuration(v)
+        sh.shared_params(v, ck.load_default(iv))
+    with pytest.raises(ValueError, match="needs the 'force_only' intent model"):
+        sh.shared_params("force_only", model)
+    with pytest.raises(ValueError, match="method='Theirs' is not allowed"):
+        sh.configuration("Theirs")
+
+
+def test_closed_loop_runs_every_method_without_nan(trace):
+    rec, crec = trace["rec"], trace["crec"]
+    for k in ("u", "u_h", "u_r", "gamma", "eta", "alpha", "alpha_eff"):
+        assert np.isfinite(crec[k]).all(), k
+    assert not rec.diverged.any()
+    lim = np.asarray(sh.COMMAND_LIMITS)
+    assert (np.abs(crec["u"]) <= lim + 1e-6).all()
+    # the pull and the course do not topple any method within 10 s. The WBC's torque demand saturates
+    # in moments (the 45 N pull, block edges) and is clipped to the limits as the motor drivers do:
+    # it stays within 2.5 x the limit
+    assert not rec.fallen.any() and (crec["max_tau"][:, -1] < 2.5).all()
+    ours = [i for i, m in enumerate(trace["methods"]) if m == "Ours"]
+    assert (crec["alpha"][ours] >= 0.2 - 1e-6).all() and (crec["alpha"][ours] <= 0.9 + 1e-6).all()
+    # before 16 samples the confidence is 0
+    assert (crec["gamma"][:, :15] == 0).all()
+
+
+def test_critical_set_fires_exactly_when_eq_28_holds_and_commands_the_safe_command(trace):
+    crec, methods = trace["crec"], trace["methods"]
+    for i, name in enumerate(methods):
+        expect = (crec["f_norm"][i] > 38.0) | (crec["eta"][i] > 0.82) | (crec["d_stab_seen"][i] < 0.025)
+        expect = expect & (name != "FOG") | crec["fault"][i]
+        np.testing.assert_array_equal(crec["critical"][i], expect)
+    # the 45 N pull crosses f_crit: the critical set fires during it for every method but FOG
+    t = np.arange(crec["critical"].shape[1]) / 50.0
+    during = (t > PULL_START_S + 0.1) & (t < PULL_START_S + PULL_S + 0.1)
+    for i, name in enumerate(methods):
+        if name != "FOG":
+            assert crec["critical"][i, during].any(), name
+            pulled = during & (crec["f_norm"][i] > 38.0)
+            assert pulled.any(), name
+    assert not crec["critical"][methods.index("FOG")].any()
+
+
+def test_safe_command_by_hand():
+    np.testing.assert_allclose(sh.safe_command(jnp.array([20.0, 0.0, 0, 0, 0, 0])), [0.3, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(sh.safe_command(jnp.array([0.0, -60.0, 0, 0, 0, 0])), [0.0, -0.5, 0.0], atol=1e-6)
+    np.testing.assert_allclose(sh.safe_command(jnp.array([np.nan, 1.0, 0, 0, 0, 0])), [0.0, 0.015, 0.0], atol=1e-6)
+
+
+def test_authority_falls_on_rough_ground_and_near_obstacles_and_recovers(trace):
+    """Ours on the forward course: the authority (eq. 23) is lower in the rough section and the
+    obstacle zone than on the asphalt before them, and higher again in the end region."""
+    rec, crec, ts = trace["rec"], trace["crec"], trace["ts"]
+    i = trace["methods"].index("Ours")  # forward
+    prog = rec.base_pos[i, :, :2] @ ts.directions[i]
+    seg = sc.segment_names(prog, ts.sections[i])
+    walking = np.arange(len(prog)) / 50.0 > sc.STAND_S + 1.0
+    a = crec["alpha"][i]
+    means = {s: a[walking & (seg == s) & (prog < 0.8)].mean() if s == "asphalt" else a[walking & (seg == s)].mean()
+             for s in ("asphalt", ts.sections[i], "obstacle")}
+    end = a[prog >= 3.4]
+    assert len(end) > 10, f"the forward trial did not reach the end region in {TRACE_S} s (progress {prog[-1]:.2f} m)"
+    assert means[ts.sections[i]] < means["asphalt"] and means["obstacle"] < means["asphalt"], means
+    assert end.mean() > min(means[ts.sections[i]], means["obstacle"]), (means, end.mean())
+
+
+def test_controller_sees_only_sensors(model):
+    """Replacing every non-sensor field of the environment state (operator, labels, true wrench,
+    flags, key, the applied force in the physics data) changes neither the view nor any output."""
+    env = sc.course_env(1.0)
+    ctrl = sh.SharedController(env)
+    m = env.mx
+    es = env.reset(m, jax.random.PRNGKey(5), 0, 8, schedule=sc.scenario_schedule("forward"), yaw0=0.0)
+    p = sh.shared_params("Ours", model)
+    scramble = lambda x: (x * 7 + 3).astype(x.dtype) if jnp.issubdtype(x.dtype, jnp.number) else ~x  # noqa: E731
+    es2 = es.replace(op=jax.tree_util.tree_map(scramble, es.op), label=jax.tree_util.tree_map(scramble, es.label),
+                     wrench=es.wrench + 50.0, fallen=~es.fallen, collided=~es.collided, diverged=~es.diverged,
+                     rng=jax.random.PRNGKey(99), t=es.t + 3.0,
+                     data=es.data.replace(xfrc_applied=es.data.xfrc_applied + 10.0))
+    v1, v2 = env.sensor_view(es), env.sensor_view(es2)
+    for a, b in zip(jax.tree_util.tree_leaves(v1), jax.tree_util.tree_leaves(v2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    cs = ctrl.init(p, m, v1)
+
+    @jax.jit
+    def outputs(view):
+        c = ctrl.plan(p, m, cs, view)
+        c = ctrl.update(p, m, c, view)
+        tau, c = ctrl.act(p, m, c, view)
+        return tau, c
+
+    o1, o2 = outputs(v1), outputs(v2)
+    for a, b in zip(jax.tree_util.tree_leaves(o1), jax.tree_util.tree_leaves(o2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # and a NaN reading gives the safe command, flagged as a fault
+    bad = v1.replace(obs=v1.obs.at[3].set(jnp.nan))
+    _, c = outputs(bad)
+    assert bool(c.fault) and bool(c.critical)
+    np.testing.assert_allclose(np.asarray(c.u_prev), np.asarray(sh.safe_command(v1.ft)), atol=1e-6)
+
+
+def test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains_is_finite(model):
+    """Reverse mode through 1 s of the closed loop of Ours (operator, sensors, intent ensemble, u_r*,
+    authority, gait, smooth footholds, WBC, admittance, MJX with one solver iteration) with respect
+    to the risk weights, lambda_H, lambda_sigma, lambda_delta, beta, k_a and the WBC gains."""
+    from uasc_jax.config import TerrainConfig
+    from uasc_jax.rollout import rollout
+
+    env = sc.course_env(1.0, with_obstacles=False, terrain=TerrainConfig(solver_iterations=1))
+    ctrl = sh.SharedController(env, smooth=True)
+    m = env.mx
+    es = env.reset(m, jax.random.PRNGKey(0), 0, 8, schedule=sc.scenario_schedule("forward"), yaw0=0.0)
+    p0 = sh.shared_params("Ours", model)
+
+    def objective(tuned):
+        p = p0.replace(auth=p0.auth.replace(risk_weights=tuned["w"], lambda_delta=tuned["l_d"], beta=tuned["beta"]),
+                       conf=p0.conf.replace(lambda_h=tuned["l_h"], lambda_sigma=tuned["l_s"]),
+                       loco=p0.loco.replace(k_a=tuned["k_a"], wbc=tuned["wbc"]))
+        _, _, (rec, crec) = rollout(env, ctrl, p, m, es, env.cfg.n_map_ticks)
+        f2 = jnp.mean(jnp.sum(rec.wrench[:, :2] ** 2, -1))
+        return 1e-3 * f2 + jnp.mean((rec.vel[:, 0] - 0.4) ** 2) + jnp.mean(crec["alpha_eff"])
+
+    x0 = {"w": p0.auth.risk_weights, "l_d": p0.auth.lambda_delta, "beta": p0.auth.beta, "l_h": p0.conf.lambda_h,
+          "l_s": p0.conf.lambda_sigma, "k_a": p0.loco.k_a, "wbc": p0.loco.wbc}
+    j, g = jax.jit(jax.value_and_grad(objective))(x0)
+    assert np.isfinite(float(j))
+    for k, v in g.items():
+        for leaf in jax.tree_util.tree_leaves(v):
+            assert np.all(np.isfinite(np.asarray(leaf))), k
+    for k in ("w", "l_d", "beta", "l_h", "l_s", "k_a"):
+        assert np.abs(np.asarray(g[k])).sum() > 0, k
+    assert abs(float(g["wbc"].kv_xy)) + abs(float(g["wbc"].kp_z)) + abs(float(g["wbc"].kp_rot)) > 0

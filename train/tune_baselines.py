@@ -1,0 +1,132 @@
+"""Sweep of the baselines' free parameters on tuning trials (never evaluation trials).
+
+    python -m train.tune_baselines --out DIR [--trials-per-scenario N] [--export]
+
+FOG's force-to-velocity gain (a factor on the force mapping's gains), FASC's and MSC-w/o-UA's
+constant authority: every candidate of each runs the five scenarios on the training operators
+(0-7) with the tuning seed TUNE_SEED, all candidates and trials in one batched rollout (the
+candidates are a batch axis of the controller's parameters). Each baseline keeps the value with
+its own highest success rate (ties: the lower mean peak force). Writes DIR/sweep.json (every
+candidate's success rate, peak force, slip and completion) and DIR/sweep.png; --export also writes
+the chosen values to uasc_jax/control/baseline_params.json, which `control.shared` loads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+TUNE_SEED = 777  # the evaluation refuses this seed: tuning trials are never evaluation trials
+FOG_GAINS = (0.5, 0.75, 1.0, 1.5, 2.0)
+ALPHAS = (0.2, 0.4, 0.6, 0.75, 0.9)
+
+
+def candidates():
+    """[(baseline, value, method name, shared_params overrides)]"""
+    out = [("FOG", g, "FOG") for g in FOG_GAINS]
+    out += [("FASC", a, "FASC") for a in ALPHAS]
+    out += [("MSC-w/o-UA", a, "MSC-w/o-UA") for a in ALPHAS]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    ap.add_argument("--out", required=True, help="output directory (sweep.json, sweep.png)")
+    ap.add_argument("--trials-per-scenario", type=int, default=2, help="tuning trials per scenario and candidate")
+    ap.add_argument("--export", action="store_true", help="write the chosen values to uasc_jax/control/baseline_params.json")
+    ap.add_argument("--quick", action="store_true", help="forward scenario only, 6 s (a CPU smoke run)")
+    args = ap.parse_args(argv)
+
+    import jax
+
+    from train.train_intent import write_json
+    from uasc_jax import cache
+    from uasc_jax.control import shared as sh
+    from uasc_jax.evaluation import outcome
+    from uasc_jax.evaluation import scenarios as sc
+    from uasc_jax.models.checkpoint import load_default
+
+    cache.enable_compilation_cache()
+    os.makedirs(args.out, exist_ok=True)
+    scen = ["forward"] if args.quick else list(sc.SCENARIOS)
+    base = sc.trial_set(scen, args.trials_per_scenario, range(8), seed=TUNE_SEED)
+    cands = candidates()
+    horizon = 6.0 if args.quick else max(sc.SCENARIOS[s].time_limit_s for s in scen)
+    env = sc.course_env(horizon)
+    model = load_default("full")
+    n = len(base)
+    ts = sc.TrialSet(base.scenarios * len(cands), base.sections * len(cands), np.tile(base.operators, len(cands)),
+                     np.tile(base.seeds, len(cands)), np.tile(base.directions, (len(cands), 1)))
+    ps = []
+    for name, val, method in cands:
+        bp = {"fog_gain": val if name == "FOG" else 1.0, "alpha_const": {"FASC": val, "MSC-w/o-UA": val}}
+        ps += [sh.shared_params(method, model, baseline=bp)] * n
+    m_b, axes = sc.course_model(env, ts)
+    run = sc.make_trial_rollout(env, sh.SharedController(env), axes, env.cfg.n_map_ticks, params_axis=0)
+    t0 = time.time()
+    print(f"{len(ts)} trials ({len(cands)} candidates x {n}) of {horizon:.1f} s ...", file=sys.stderr)
+    _, _, (rec, crec) = run(sh.stack_params(ps), m_b, *sc.trial_inputs(ts))
+    rec, crec = jax.tree_util.tree_map(np.asarray, (rec, crec))
+    wall = time.time() - t0
+    limits = np.asarray([min(sc.SCENARIOS[s].time_limit_s, horizon) for s in ts.scenarios])
+    oc = outcome.outcomes(rec, crec, ts.directions, limits)
+    f_peak = np.linalg.norm(rec.ft[..., :3], axis=-1).max(1)
+    rows = []
+    for c, (name, val, _) in enumerate(cands):
+        sl = slice(c * n, (c + 1) * n)
+        sup = crec["support_phases"][sl, -1].sum()
+        rows.append({"baseline": name, "value": val, "success_rate": float(oc["success"][sl].mean()),
+                     "f_peak": float(f_peak[sl].mean()),
+                     "r_slip": float(crec["slip_phases"][sl, -1].sum() / max(sup, 1)),
+                     "failures": {k: int(oc[k][sl].sum()) for k in outcome.FAILURE_RULES}})
+    chosen = {}
+    for name in ("FOG", "FASC", "MSC-w/o-UA"):
+        r = [x for x in rows if x["baseline"] == name]
+        best = max(r, key=lambda x: (x["success_rate"], -x["f_peak"]))
+        chosen[name] = best["value"]
+    result = {"tune_seed": TUNE_SEED, "operators": list(range(8)), "scenarios": scen,
+              "trials_per_candidate": n, "horizon_s": horizon, "wall_s": round(wall, 1), "candidates": rows,
+              "chosen": chosen, "quick": bool(args.quick)}
+    write_json(os.path.join(args.out, "sweep.json"), result)
+    _plot(rows, os.path.join(args.out, "sweep.png"))
+    if args.export:
+        write_json(sh.BASELINE_PARAMS_JSON, {"fog_gain": chosen["FOG"],
+                                             "alpha_const": {"FASC": chosen["FASC"], "MSC-w/o-UA": chosen["MSC-w/o-UA"]},
+                                             "tuned": True, "source": "python -m train.tune_baselines --export "
+                                             f"--trials-per-scenario {args.trials_per_scenario}",
+                                             "success_rates": {r["baseline"] + "=" + str(r["value"]): r["success_rate"]
+                                                               for r in rows}})
+    print(json.dumps({"chosen": chosen, "wall_s": round(wall, 1)}))
+    return 0
+
+
+def _plot(rows, path):
+    try:
+        import matplotlib
+    except ImportError:  # a bare GPU image: the JSON is the result, the plot is a view of it
+        print(f"matplotlib not installed: {path} not drawn", file=sys.stderr)
+        return
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(11, 3.2))
+    for a, name, xl in zip(ax, ("FOG", "FASC", "MSC-w/o-UA"), ("force gain factor", "alpha_const", "alpha_const")):
+        r = [x for x in rows if x["baseline"] == name]
+        a.plot([x["value"] for x in r], [100 * x["success_rate"] for x in r], "o-", label="success %")
+        a.plot([x["value"] for x in r], [x["f_peak"] for x in r], "s--", label="peak force N")
+        a.set_title(name)
+        a.set_xlabel(xl)
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,317 @@
+"""The uncertainty-adaptive shared controller (paper Algorithm 1) wrapping the locomotion layer,
+and the five methods of Table II and the ablation variants of Table III as values of its parameters.
+
+50 Hz `plan` (one jit-able, vmap-able, differentiable function of `SharedParams`):
+
+  1-2  the intent ensemble over a 16-sample ring buffer of o_k kept in the controller state
+       (eqs. 7-13); the confidence gamma (eqs. 14-16) is 0 until 16 valid samples exist
+  3    gamma (eqs. 14-16)
+  4    m_k (eq. 20) from the local map and the robot's state, eta_k (eq. 21)
+  5    u_h* = Phi(v_d, w_d, mu, x_r) (eq. 17) -- or the force mapping for FOG/FASC -- and
+       u_r* (eqs. 18-19, `robot_safe.robot_safe_command`)
+  6    alpha (eq. 23), its filter (eq. 24), disagreement (eq. 25), effective authority (eq. 26)
+  7-11 the critical set (eq. 28) -> `safe_command`, else the blend (eq. 27)
+
+gamma and eta go on to the gait (eqs. 30-31) and the admittance (eq. 40). The controller reads a
+`SensorView` only (F/T, the person tracker, o_k, the local map, the robot's own state).
+
+Methods (`METHODS`) and Table III variants (`VARIANTS`) are `MethodParams` values (numbers, not
+flags: one compiled rollout runs a batch that mixes them) plus the intent network variant:
+
+  method          u_h*          authority            critical set  eta, gamma -> locomotion  footholds
+  FOG             force map     1 (u = u_h*)         no            no (gamma 1, eta 0)       terrain-aware
+  FASC            force map     constant alpha_c     yes           eta only (gamma 1)        terrain-aware
+  MSC-w/o-UA      Phi (intent)  constant alpha_c     yes           eta only (gamma 1)        terrain-aware
+  UASC-w/o-TFA    Phi (intent)  eqs. (23)-(26)       yes           both                      nominal (eq. 34)
+  Ours            Phi (intent)  eqs. (23)-(26)       yes           both                      terrain-aware
+
+Table III is a cumulative chain in which terrain-aware footholds are the last component added:
+force_only / force_motion / force_motion_context use that intent network under constant authority
+with nominal footholds; +uncertainty_adaptation switches to eqs. (23)-(26) (the same controller as
+UASC-w/o-TFA; the paper's rows for the two differ, 93.3 % vs 86.7 % success); full is Ours.
+The constant authorities and FOG's force gain come from `train/tune_baselines.py` (a sweep that
+maximises each baseline's own success rate on tuning seeds), stored in `BASELINE_PARAMS_JSON`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from uasc_jax.config import MANEUVERS, ConfigError
+from uasc_jax.control import authority as au
+from uasc_jax.control import robot_safe as rs
+from uasc_jax.control.confidence import ConfidenceParams, confidence_params, ensemble_intent
+from uasc_jax.control.guidance import COMMAND_LIMITS, ForceFollowParams, force_follow_params, force_following
+from uasc_jax.control.locomotion import LocomotionController, LocoParams, LocoState, loco_params
+from uasc_jax.envs import robot
+from uasc_jax.envs.sensors import OBS_DIM, NormStats, normalize
+from uasc_jax.models.intent import WINDOW, IntentNet, ensemble_apply, variant_modalities
+from uasc_jax.numerics import safe_norm
+
+BASELINE_PARAMS_JSON = os.path.join(os.path.dirname(__file__), "baseline_params.json")
+SAFE_SPEED_MS = 0.5  # |v| cap of the conservative safe command (m/s): the rough-terrain speed limit
+K_YIELD = 0.015  # safe command's compliance to the handle force (m/s per N): 33 N -> 0.5 m/s
+
+
+@struct.dataclass
+class MethodParams:
+    """Which parts of Algorithm 1 a method uses (each 0 or 1, alpha_const in [0, 1])."""
+
+    intent_command: jax.Array  # 1: u_h* = Phi of the intent estimate (eq. 17); 0: the force mapping
+    adaptive: jax.Array  # 1: authority of eqs. (23)-(26); 0: the constant alpha_const
+    alpha_const: jax.Array  # constant authority of FOG (1), FASC and MSC-w/o-UA
+    critical_set: jax.Array  # 1: the critical set (eq. 28) replaces the command by u_safe
+    risk_to_locomotion: jax.Array  # 1: eta goes to the gait (eqs. 30-31) and the admittance (eq. 40)
+
+
+def method_params(intent_command=1.0, adaptive=1.0, alpha_const=1.0, critical_set=1.0,
+                  risk_to_locomotion=1.0) -> MethodParams:
+    return MethodParams(*(jnp.asarray(x, jnp.float32) for x in (intent_command, adaptive, alpha_const, critical_set,
+                                                                  risk_to_locomotion)))
+
+
+@struct.dataclass
+class SharedParams:
+    """Everything Algorithm 1 and the locomotion layer use: one pytree (vmap over it to sweep)."""
+
+    loco: LocoParams
+    intent: dict  # ensemble parameters, stacked [E, ...]
+    norm: NormStats
+    conf: ConfidenceParams  # eq. (16): lambda_H, lambda_sigma
+    auth: au.AuthorityParams  # eqs. (21)-(28)
+    human: au.HumanCommandParams  # eq. (17)
+    safe: rs.RobotSafeParams  # eqs. (18)-(19)
+    force: ForceFollowParams  # the force mapping of FOG and FASC
+    method: MethodParams
+
+
+# method -> (intent network variant, MethodParams fields, terrain-aware footholds)
+_TABLE2 = {
+    "FOG": ("full", dict(intent_command=0.0, adaptive=0.0, alpha_const=1.0, critical_set=0.0,
+                         risk_to_locomotion=0.0), 1.0),
+    "FASC": ("full", dict(intent_command=0.0, adaptive=0.0, critical_set=1.0, risk_to_locomotion=1.0), 1.0),
+    "MSC-w/o-UA": ("full", dict(intent_command=1.0, adaptive=0.0, critical_set=1.0, risk_to_locomotion=1.0), 1.0),
+    "UASC-w/o-TFA": ("full", dict(intent_command=1.0, adaptive=1.0, critical_set=1.0, risk_to_locomotion=1.0), 0.0),
+    "Ours": ("full", dict(intent_command=1.0, adaptive=1.0, critical_set=1.0, risk_to_locomotion=1.0), 1.0),
+}
+METHODS = tuple(_TABLE2)
+_CONST = dict(intent_command=1.0, adaptive=0.0, critical_set=1.0, risk_to_locomotion=1.0)
+_TABLE3 = {
+    "force_only": ("force_only", _CONST, 0.0),
+    "force_motion": ("force_motion", _CONST, 0.0),
+    "force_motion_context": ("full", _CONST, 0.0),
+    "uncertainty_adaptation": ("full", dict(_CONST, adaptive=1.0), 0.0),
+    "full": ("full", dict(_CONST, adaptive=1.0), 1.0),
+}
+VARIANTS = tuple(_TABLE3)
+# which constant authority a configuration uses (tuned per baseline by train/tune_baselines.py)
+_ALPHA_KEY = {"FASC": "FASC", "MSC-w/o-UA": "MSC-w/o-UA", "force_only": "MSC-w/o-UA",
+              "force_motion": "MSC-w/o-UA", "force_motion_context": "MSC-w/o-UA"}
+
+
+def configuration(name: str):
+    """(intent variant, MethodParams kwargs, terrain_aware) of a method or Table III variant."""
+    table = {**_TABLE2, **_TABLE3}
+    if name not in table:
+        raise ConfigError(f"method={name!r} is not allowed: expected one of {list(METHODS)} or the Table III "
+                          f"variants {list(VARIANTS)}")
+    return table[name]
+
+
+def load_baseline_params(path: str = BASELINE_PARAMS_JSON) -> dict:
+    """The swept baseline parameters: {"fog_gain": k, "alpha_const": {"FASC": a, "MSC-w/o-UA": a}}.
+    Missing file: the untuned defaults (gain 1, alpha 0.6), flagged "tuned": False."""
+    if not os.path.isfile(path):
+        return {"fog_gain": 1.0, "alpha_const": {"FASC": 0.6, "MSC-w/o-UA": 0.6}, "tuned": False}
+    try:
+        with open(path) as f:
+            p = json.load(f)
+        float(p["fog_gain"])
+        {k: float(v) for k, v in p["alpha_const"].items()}
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise ConfigError(f"{path}: malformed baseline parameters ({e})") from None
+    return p
+
+
+def shared_params(name: str, model, baseline: dict | None = None, **method_overrides) -> SharedParams:
+    """The parameter pytree of method / variant `name` with the intent model `model`
+    (`checkpoint.IntentModel`, its variant must be the configuration's)."""
+    variant, mkw, tfa = configuration(name)
+    if model.variant != variant:
+        raise ConfigError(f"method {name!r} needs the {variant!r} intent model, got {model.variant!r}")
+    baseline = load_baseline_params() if baseline is None else baseline
+    mkw = dict(mkw)
+    if name in _ALPHA_KEY:
+        mkw["alpha_const"] = float(baseline["alpha_const"][_ALPHA_KEY[name]])
+    mkw.update(method_overrides)
+    ff = force_follow_params()
+    if name == "FOG":
+        g = float(baseline["fog_gain"])
+        ff = ff.replace(k_f=ff.k_f * g, k_tau=ff.k_tau * g)
+    lp = loco_params()
+    return SharedParams(
+        loco=lp.replace(terrain_aware=jnp.asarray(tfa, jnp.float32)), intent=model.params, norm=model.norm,
+        conf=confidence_params(), auth=au.authority_params(), human=au.human_command_params(),
+        safe=rs.robot_safe_params(), force=ff, method=method_params(**mkw))
+
+
+def stack_params(ps: list) -> SharedParams:
+    """[B] parameter pytrees -> one with a leading batch axis (vmap in_axes 0)."""
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ps)
+
+
+@struct.dataclass
+class SharedState:
+    loco: LocoState
+    buf: jax.Array  # [WINDOW, OBS_DIM] ring buffer of raw o_k (oldest first)
+    n_valid: jax.Array  # consecutive valid samples in the buffer (<= WINDOW)
+    alpha_bar: jax.Array  # eq. (24) filter state
+    u_prev: jax.Array  # [3] last command
+    u_h: jax.Array  # [3] diagnostics of the last tick
+    u_r: jax.Array
+    gamma: jax.Array
+    eta: jax.Array
+    alpha: jax.Array
+    alpha_eff: jax.Array
+    critical: jax.Array
+    fault: jax.Array  # a non-finite reading this tick
+    v_d: jax.Array
+    w_d: jax.Array
+    mu: jax.Array  # [5] maneuver posterior of the method's own estimate
+    cues: jax.Array  # [5] the normalised risk cues of eq. (21)
+    f_norm: jax.Array  # |f_int| the critical set saw (N)
+    d_stab: jax.Array  # d_stab the risk and the critical set saw (m)
+
+
+def safe_command(ft: jax.Array) -> jax.Array:
+    """The conservative safe command of the critical set (eq. 28): no yaw, a slow planar yield to the
+    handle force (K_YIELD m/s per N in the sensor frame, at most SAFE_SPEED_MS): a robot under a
+    strong pull or push, on risky ground or a critical margin neither pushes on nor resists; it
+    stands when nobody pulls, and the critical state ends as the force falls. A non-finite force
+    gives the stop [0, 0, 0]."""
+    f = jnp.where(jnp.isfinite(ft[:2]), ft[:2], 0.0)
+    v = K_YIELD * f
+    v = v * jnp.minimum(1.0, SAFE_SPEED_MS / (safe_norm(v) + 1e-9))
+    return jnp.concatenate([v, jnp.zeros(1)])
+
+
+def map_risk_inputs(view, d_stab) -> jax.Array:
+    """m_k (eq. 20) from the local map and the robot state: relief max(h) - min(h) (m), the mean
+    slope (rad), the mean traversability, the clearance from the base to the nearest occupied map
+    cell (m; 1 m when none is mapped), and the support margin d_stab (m)."""
+    mp = view.tmap
+    base = robot.base_pos(view.robot)[:2]
+    dist = safe_norm(mp.xy - base, axis=-1)
+    d_obs = jnp.min(jnp.where(mp.o > 0.5, dist, 1.0))
+    return au.risk_descriptor(mp.h.max() - mp.h.min(), jnp.mean(mp.s), jnp.mean(mp.rho), d_obs, d_stab)
+
+
+def safe_inputs(view, ft, x_r, d_stab, u_prev) -> rs.SafeInputs:
+    """u_r*'s inputs from the view: map cells in the robot yaw frame relative to the base."""
+    d = view.robot
+    yaw = robot.yaw(d)
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    rel = view.tmap.xy - robot.base_pos(d)[:2]
+    cells = jnp.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
+    v_robot = jnp.where(jnp.isfinite(view.obs[-3:]), view.obs[-3:], 0.0)  # own velocity estimate (xi)
+    return rs.SafeInputs(x_r=x_r, f_int=ft[:2], v_robot=v_robot, cells=cells, occupancy=view.tmap.o, rho=view.tmap.rho,
+                         slope=view.tmap.s, d_stab=d_stab, u_prev=u_prev)
+
+
+def force_intent(ft: jax.Array, u_f: jax.Array):
+    """The force-derived intent estimate of FOG and FASC (for acc_mu): speed |u_f,xy|, yaw rate
+    u_f,z and the class of the force's dominant planar axis (forward/backward/leftward/rightward;
+    an S-bend reads as forward). Returns (v, w, one-hot mu [5])."""
+    fx, fy = ft[0], ft[1]
+    cls = jnp.where(jnp.abs(fx) >= jnp.abs(fy), jnp.where(fx >= 0, 0, 1), jnp.where(fy >= 0, 2, 3))
+    return safe_norm(u_f[:2]), u_f[2], jax.nn.one_hot(cls, len(MANEUVERS))
+
+
+class SharedController:
+    """Algorithm 1 at 50 Hz over the locomotion layer (100 / 500 Hz). `variant` is the intent
+    network's (its modalities fix the parameter structure); everything else is in `SharedParams`."""
+
+    def __init__(self, env, variant: str = "full", smooth: bool = False):
+        self.env = env
+        self.variant = variant
+        self.net = IntentNet(modalities=variant_modalities(variant))
+        # smooth: the soft-argmin foothold selection (differentiable through the footholds)
+        self.loco = LocomotionController(env, terrain_aware=True, smooth=smooth)
+
+    def init(self, params: SharedParams, m, view, rng=None) -> SharedState:
+        z = jnp.zeros(())
+        return SharedState(
+            loco=self.loco.init(params.loco, m, view), buf=jnp.zeros((WINDOW, OBS_DIM)),
+            n_valid=jnp.zeros((), jnp.int32), alpha_bar=params.auth.alpha_min, u_prev=jnp.zeros(3),
+            u_h=jnp.zeros(3), u_r=jnp.zeros(3), gamma=z, eta=z, alpha=z, alpha_eff=z,
+            critical=jnp.zeros((), bool), fault=jnp.zeros((), bool), v_d=z, w_d=z,
+            mu=jnp.full(len(MANEUVERS), 1.0 / len(MANEUVERS)), cues=jnp.zeros(5), f_norm=z, d_stab=z,
+        )
+
+    def intent(self, params: SharedParams, buf):
+        """Steps 1-3: (v_d, w_d, mu, gamma) of the ensemble over the window."""
+        v, w, logits = ensemble_apply(self.net, params.intent, normalize(params.norm, buf))
+        return ensemble_intent(params.conf, v, w, logits)
+
+    def plan(self, params: SharedParams, m, cs: SharedState, view) -> SharedState:
+        mp = params.method
+        ap = params.auth
+        # ring buffer; a non-finite reading is not stored, restarts the valid count and is critical
+        fault = ~(jnp.all(jnp.isfinite(view.obs)) & jnp.all(jnp.isfinite(view.ft)) & jnp.all(jnp.isfinite(view.x_r)))
+        buf = jnp.where(fault, cs.buf, jnp.concatenate([cs.buf[1:], view.obs[None]], 0))
+        n_valid = jnp.where(fault, 0, jnp.minimum(cs.n_valid + 1, WINDOW))
+        ft = jnp.where(jnp.isfinite(view.ft), view.ft, 0.0)
+        x_r = jnp.where(jnp.isfinite(view.x_r), view.x_r, 0.0)
+        v_d, w_d, mu_m, gamma = self.intent(params, buf)  # eqs. (7)-(16)
+        gamma = jnp.where(n_valid >= WINDOW, gamma, 0.0)
+        # human-oriented command: Phi of the intent (eq. 17) or the force mapping
+        u_f = force_following(params.force, ft)
+        u_phi = au.human_command(params.human, v_d, w_d, mu_m, x_r)
+        u_h = mp.intent_command * u_phi + (1.0 - mp.intent_command) * u_f
+        fv, fw, fmu = force_intent(ft, u_f)
+        v_est = mp.intent_command * v_d + (1.0 - mp.intent_command) * fv
+        w_est = mp.intent_command * w_d + (1.0 - mp.intent_command) * fw
+        mu = mp.intent_command * mu_m + (1.0 - mp.intent_command) * fmu
+        # risk (eqs. 20-21)
+        d_stab = cs.loco.d_stab_contact
+        cues = au.risk_cues(ap, map_risk_inputs(view, d_stab), ft[:3])
+        eta = au.locomotion_risk(ap, cues)
+        # robot-safe command (eqs. 18-19)
+        u_r, _ = rs.robot_safe_command(params.safe, safe_inputs(view, ft, x_r, d_stab, cs.u_prev))
+        # authority (eqs. 23-26), blend (eq. 27), critical set (eq. 28)
+        alpha = au.authority(ap, gamma, eta)
+        alpha_bar = au.filter_authority(ap, cs.alpha_bar, alpha)
+        alpha_ad = au.effective_authority(ap, alpha_bar, au.disagreement(ap, u_h, u_r))
+        alpha_eff = mp.adaptive * alpha_ad + (1.0 - mp.adaptive) * mp.alpha_const
+        u = au.blend(alpha_eff, u_h, u_r)
+        crit = (au.critical(ap, ft[:3], eta, d_stab) & (mp.critical_set > 0.5)) | fault | ~jnp.all(jnp.isfinite(u))
+        u = jnp.where(crit, safe_command(view.ft), u)
+        u = jnp.clip(u, -COMMAND_LIMITS, COMMAND_LIMITS)
+        # gamma and eta to the gait (eqs. 30-31) and the admittance (eq. 40)
+        g_loco = mp.adaptive * gamma + (1.0 - mp.adaptive)
+        e_loco = mp.risk_to_locomotion * eta
+        loco = self.loco.set_authority_inputs(self.loco.command(cs.loco, u), g_loco, e_loco)
+        return cs.replace(
+            loco=loco, buf=buf, n_valid=n_valid, alpha_bar=jnp.where(jnp.isfinite(alpha_bar), alpha_bar, ap.alpha_min),
+            u_prev=u, u_h=u_h, u_r=u_r, gamma=gamma, eta=eta, alpha=alpha, alpha_eff=alpha_eff, critical=crit,
+            fault=fault, v_d=v_est, w_d=w_est, mu=mu, cues=cues, f_norm=safe_norm(ft[:3]), d_stab=d_stab,
+        )
+
+    def update(self, params: SharedParams, m, cs: SharedState, view) -> SharedState:
+        return cs.replace(loco=self.loco.update(params.loco, m, cs.loco, view))
+
+    def act(self, params: SharedParams, m, cs: SharedState, view):
+        tau, loco = self.loco.act(params.loco, m, cs.loco, view)
+        return tau, cs.replace(loco=loco)
+
+    def record(self, cs: SharedState) -> dict:
+        r = self.loco.record(cs.loco)
+        r.update(u_h=cs.u_h, u_r=cs.u_r, gamma=cs.gamma, eta=cs.eta, alpha=cs.alpha, alpha_eff=cs.alpha_eff,
+                 critical=cs.critical, fault=cs.fault, v_d=cs.v_d, w_d=cs.w_d, mu=cs.mu, cues=cs.cues,
+                 max_tau=cs.loco.max_tau, u=cs.u_prev, f_norm=cs.f_norm, d_stab_seen=cs.d_stab)
+        return r
