@@ -56,7 +56,8 @@ K_KEEP = 1.5  # the body follows a displaced handle (1/s per m of reach error)
 K_GUIDE = 1.0
 GUIDE_MAX_M = 0.2
 # People do not keep pushing or pulling hard to walk: above F_COMFORT_N of handle force the person
-# slows, and stands at F_COMFORT_N + F_SPAN_N (FOG's mean force on the real robot: 11.6 N, Table II)
+# slows, and stands at F_COMFORT_N + F_SPAN_N (above the leading force of steady walking; FOG's mean
+# force on the real robot: 11.6 N, Table II)
 F_COMFORT_N = 20.0
 F_SPAN_N = 15.0
 K_ROT_NM = 3.0  # yaw coupling of the handle torque (N m / rad)
