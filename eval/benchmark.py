@@ -154,7 +154,8 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
         line = f"  B={B}: bare {B * n_phys / tb:,.0f} steps/s"
         if not bare_only:
             for k in loops:
-                tl = _time(*runs[k][:1], *runs[k][1])
+                fn, fn_args = runs[k]
+                tl = _time(fn, *fn_args)
                 res["closed_loop"][k][str(B)] = B * n_phys / tl
                 res["ratio"][k][str(B)] = tb / tl
                 line += f", {k} {B * n_phys / tl:,.0f} ({tb / tl:.2f})"

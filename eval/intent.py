@@ -29,7 +29,7 @@ import os
 import sys
 import time
 
-from uasc_jax.config import ConfigError
+from uasc_jax.cli import run
 
 VARIANT_CHOICES = ("full", "force_motion", "force_only")
 
@@ -128,8 +128,4 @@ def plot(metrics: dict, path: str) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (ConfigError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    run(main)

@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     from uasc_jax import cache
     from uasc_jax.config import ConfigError
     from uasc_jax.control import shared as sh
+    from uasc_jax.evaluation import outcome
     from uasc_jax.evaluation import scenarios as sc
     from uasc_jax.models.checkpoint import load_default
 
@@ -50,19 +51,13 @@ def main(argv=None) -> int:
     _, _, (rec, crec) = run(sh.shared_params(args.method, load_default(variant)), m_b, *sc.trial_inputs(ts))
     rec, crec = jax.tree_util.tree_map(np.asarray, (rec, crec))
     out = {"method": args.method, "pull_n": args.pull_n, "pull_start_s": args.pull_start, "scenarios": {}}
+    progress = outcome.progress(rec, ts.directions)
     for i, name in enumerate(names):
         T = int(sc.SCENARIOS[name].time_limit_s * env.cfg.rates.control_hz)
-        prog = rec.base_pos[i, :T, :2] @ ts.directions[i]
+        prog = progress[i, :T]
         seg = sc.segment_names(prog, ts.sections[i])
         t = np.arange(T) / env.cfg.rates.control_hz
-        walking = t > sc.STAND_S + 1.0
-        a = crec["alpha"][i, :T]
-        means = {}
-        for s in ("asphalt", ts.sections[i], "obstacle"):
-            sel = walking & (seg == s) & ((prog < 1.0) if s == "asphalt" else True)
-            means[s] = float(a[sel].mean()) if sel.any() else None
-        end = a[prog >= 3.4]
-        means["end"] = float(end.mean()) if len(end) else None
+        means = sc.segment_means(crec["alpha"][i, :T], prog, ts.sections[i], env.cfg.rates.control_hz)
         out["scenarios"][name] = {
             "section": ts.sections[i], "alpha_mean": means,
             "critical_during_pull": bool(crec["critical"][i, (t > args.pull_start) & (t < args.pull_start + 0.5)].any()),
@@ -80,13 +75,11 @@ def main(argv=None) -> int:
 
 
 def _plot(out, path):
-    try:
-        import matplotlib
-    except ImportError:  # a bare GPU image: the JSON is the result, the plot is a view of it
-        print(f"matplotlib not installed: {path} not drawn", file=sys.stderr)
+    from uasc_jax.cli import pyplot
+
+    plt = pyplot(path)
+    if plt is None:
         return
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
     names = list(out["scenarios"])

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from uasc_jax.control import shared as sh
-from uasc_jax.envs import terrain
+from uasc_jax.evaluation import outcome
 from uasc_jax.evaluation import scenarios as sc
 from uasc_jax.models import checkpoint as ck
 
@@ -26,12 +26,9 @@ def trace(model):
     seeds, a 45 N lateral pull at 4 s, 14 s each."""
     env = sc.course_env(TRACE_S, pull_n=PULL_N, pull_start_s=PULL_START_S, pull_s=PULL_S)
     ctrl = sh.SharedController(env)
-    scen = list(sc.SCENARIOS) + ["forward"] * 4
     methods = ["Ours"] * 5 + ["FOG", "FASC", "MSC-w/o-UA", "UASC-w/o-TFA"]
-    ts = sc.trial_set(list(sc.SCENARIOS), 1, [8], seed=3)
-    ts = sc.TrialSet(tuple(scen), tuple(ts.sections[list(sc.SCENARIOS).index(s)] for s in scen),
-                     np.full(len(scen), 8), np.asarray([ts.seeds[list(sc.SCENARIOS).index(s)] for s in scen]),
-                     np.asarray([sc.SCENARIOS[s].direction for s in scen], np.float32))
+    fwd = list(sc.SCENARIOS).index("forward")
+    ts = sc.trial_set(list(sc.SCENARIOS), 1, [8], seed=3).take([0, 1, 2, 3, 4] + [fwd] * 4)
     m_b, axes = sc.course_model(env, ts)
     ps = sh.stack_params([sh.shared_params(n, model) for n in methods])
     run = sc.make_trial_rollout(env, ctrl, axes, env.cfg.n_map_ticks, params_axis=0)
@@ -106,16 +103,13 @@ def test_authority_falls_on_rough_ground_and_near_obstacles_and_recovers(trace):
     obstacle zone than on the asphalt before them, and higher again past the obstacle zone."""
     rec, crec, ts = trace["rec"], trace["crec"], trace["ts"]
     i = trace["methods"].index("Ours")  # forward
-    prog = rec.base_pos[i, :, :2] @ ts.directions[i]
-    seg = sc.segment_names(prog, ts.sections[i])
-    walking = np.arange(len(prog)) / 50.0 > sc.STAND_S + 1.0
-    a = crec["alpha"][i]
-    means = {s: a[walking & (seg == s) & (prog < 0.8)].mean() if s == "asphalt" else a[walking & (seg == s)].mean()
-             for s in ("asphalt", ts.sections[i], "obstacle")}
-    end = a[prog >= terrain.COURSE_OBSTACLE_M[1]]
-    assert len(end) > 10, f"the forward trial did not pass the obstacle zone in {TRACE_S} s (progress {prog[-1]:.2f} m)"
-    assert means[ts.sections[i]] < means["asphalt"] and means["obstacle"] < means["asphalt"], means
-    assert end.mean() > min(means[ts.sections[i]], means["obstacle"]), (means, end.mean())
+    prog = outcome.progress(rec, ts.directions)[i]
+    means = sc.segment_means(crec["alpha"][i], prog, ts.sections[i], min_samples=11)
+    assert means["after"] is not None, f"the forward trial did not pass the obstacle zone in {TRACE_S} s " \
+        f"(progress {prog[-1]:.2f} m)"
+    sec = means[ts.sections[i]]
+    assert sec < means["asphalt"] and means["obstacle"] < means["asphalt"], means
+    assert means["after"] > min(sec, means["obstacle"]), means
 
 
 def test_controller_sees_only_sensors(model):

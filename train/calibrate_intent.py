@@ -23,6 +23,7 @@ import os
 import sys
 import time
 
+from uasc_jax.cli import run
 from uasc_jax.config import ConfigError
 
 TARGETS = {"force_only": 79.3, "force_motion": 86.5}  # Table III, real people
@@ -111,8 +112,4 @@ def _line(name, row, variants):
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (ConfigError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    run(main)

@@ -24,7 +24,7 @@ import shutil
 import sys
 import time
 
-from uasc_jax.config import ConfigError
+from uasc_jax.cli import run
 
 
 def parse_args(argv=None):
@@ -174,8 +174,4 @@ def _plot(history, path):
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (ConfigError, ValueError, FloatingPointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    run(main, (ValueError, FloatingPointError))

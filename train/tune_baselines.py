@@ -61,8 +61,7 @@ def main(argv=None) -> int:
     env = sc.course_env(horizon)
     model = load_default("full")
     n = len(base)
-    ts = sc.TrialSet(base.scenarios * len(cands), base.sections * len(cands), np.tile(base.operators, len(cands)),
-                     np.tile(base.seeds, len(cands)), np.tile(base.directions, (len(cands), 1)))
+    ts = base.take(np.tile(np.arange(n), len(cands)))  # every candidate on the same trials
     ps = []
     for name, val, method in cands:
         bp = {"fog_gain": val if name == "FOG" else 1.0, "alpha_const": {"FASC": val, "MSC-w/o-UA": val}}
@@ -107,13 +106,11 @@ def main(argv=None) -> int:
 
 
 def _plot(rows, path):
-    try:
-        import matplotlib
-    except ImportError:  # a bare GPU image: the JSON is the result, the plot is a view of it
-        print(f"matplotlib not installed: {path} not drawn", file=sys.stderr)
+    from uasc_jax.cli import pyplot
+
+    plt = pyplot(path)
+    if plt is None:
         return
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 3, figsize=(11, 3.2))
     for a, name, xl in zip(ax, ("FOG", "FASC", "MSC-w/o-UA"), ("force gain factor", "alpha_const", "alpha_const")):

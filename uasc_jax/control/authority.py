@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from uasc_jax.envs.operator import VELOCITY_LIMITS
 from uasc_jax.numerics import safe_norm
 
 # eq. (21): [w_h, w_s, w_o, w_f, w_d], the paper's Go2 values (they sum to 1)
@@ -76,12 +77,17 @@ class HumanCommandParams:
     k_r: jax.Array  # [2] relative-position correction (1/s): the robot keeps the person at r_nom
 
 
+# The relative state both commands keep (Phi of eq. 17 and J_prog of eq. 19): the person's waist
+# R_NOM_M behind the base (the mean tracked position in the shipped data), corrected at K_R 1/s along
+# the walking axis and not sideways (the person steers sideways)
+R_NOM_M = (-0.65, 0.0)
+K_R = (0.5, 0.0)
+
+
 def human_command_params() -> HumanCommandParams:
-    """Table I's guidance limits; r_nom -0.65 m behind the base (the mean tracked position in the
-    shipped data); k_r 0.5 1/s along the walking axis, 0 sideways (the person steers sideways)."""
-    return HumanCommandParams(limits=jnp.asarray([0.8, 0.3, 0.8], jnp.float32),
-                              r_nom=jnp.asarray([-0.65, 0.0], jnp.float32),
-                              k_r=jnp.asarray([0.5, 0.0], jnp.float32))
+    """Table I's guidance limits (`operator.VELOCITY_LIMITS`), R_NOM_M and K_R."""
+    return HumanCommandParams(limits=jnp.asarray(VELOCITY_LIMITS, jnp.float32),
+                              r_nom=jnp.asarray(R_NOM_M, jnp.float32), k_r=jnp.asarray(K_R, jnp.float32))
 
 
 def human_command(hp: HumanCommandParams, v_d, w_d, mu: jax.Array, x_r: jax.Array) -> jax.Array:  # eq. (17)
@@ -173,17 +179,21 @@ def critical(p: AuthorityParams, f_int: jax.Array, eta, d_stab) -> jax.Array:  #
     return (safe_norm(f_int) > p.f_crit) | (eta > p.eta_crit) | (d_stab < p.d_crit)
 
 
-def shared_command(p: AuthorityParams, u_h, u_r, u_safe, gamma, eta, alpha_bar_prev, f_int, d_stab):
+def shared_command(p: AuthorityParams, u_h, u_r, u_safe, gamma, eta, alpha_bar_prev, f_int, d_stab,
+                   adaptive=1.0, alpha_const=1.0, use_critical=True):
     """One tick of Algorithm 1's steps 6-11: (u_k, bar alpha_k, diagnostics dict).
 
-    Non-finite inputs make the tick critical (the conservative safe command), never a NaN command."""
+    `adaptive` mixes the effective authority of eqs. (23)-(26) (1) with the constant `alpha_const`
+    (0), `use_critical` switches the critical set (eq. 28) on: the switches of the baseline methods
+    (`control.shared.MethodParams`). Non-finite inputs make the tick critical (the conservative safe
+    command) whatever the switches, never a NaN command."""
     alpha = authority(p, gamma, eta)
     alpha_bar = filter_authority(p, alpha_bar_prev, alpha)
     delta = disagreement(p, u_h, u_r)
-    alpha_eff = effective_authority(p, alpha_bar, delta)
+    alpha_eff = adaptive * effective_authority(p, alpha_bar, delta) + (1.0 - adaptive) * alpha_const
     u = blend(alpha_eff, u_h, u_r)
     finite = jnp.all(jnp.isfinite(u)) & jnp.isfinite(eta) & jnp.isfinite(d_stab) & jnp.all(jnp.isfinite(f_int))
-    crit = critical(p, jnp.where(jnp.isfinite(f_int), f_int, 0.0), eta, d_stab) | ~finite
+    crit = (critical(p, jnp.where(jnp.isfinite(f_int), f_int, 0.0), eta, d_stab) & use_critical) | ~finite
     u = jnp.where(crit, u_safe, u)
     alpha_bar = jnp.where(jnp.isfinite(alpha_bar), alpha_bar, p.alpha_min)
     return u, alpha_bar, {"alpha": alpha, "alpha_bar": alpha_bar, "alpha_eff": alpha_eff, "delta": delta,

@@ -25,6 +25,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from uasc_jax.control.authority import K_R, R_NOM_M
+from uasc_jax.envs.operator import VELOCITY_LIMITS
+
 
 @struct.dataclass
 class RobotSafeParams:
@@ -47,8 +50,8 @@ def robot_safe_params(**overrides) -> RobotSafeParams:
     """Defaults: weights [0.5, 2, 1, 1, 1] (J_prog reads the tracker's noisy relative velocity, so it
     weighs less than the measured force); Table I's limits; look-ahead 0.5 s; kernel 0.15 m; margin
     target 0.06 m; k_arm 170 N/m (the population median); f_scale 38 N (f_crit); 8 steps of 0.2."""
-    p = dict(weights=jnp.asarray([0.5, 2.0, 1.0, 1.0, 1.0]), limits=jnp.asarray([0.8, 0.3, 0.8]),
-             r_nom=jnp.asarray([-0.65, 0.0]), k_r=jnp.asarray([0.5, 0.0]), horizon_s=0.5, kernel_m=0.15,
+    p = dict(weights=jnp.asarray([0.5, 2.0, 1.0, 1.0, 1.0]), limits=jnp.asarray(VELOCITY_LIMITS),
+             r_nom=jnp.asarray(R_NOM_M), k_r=jnp.asarray(K_R), horizon_s=0.5, kernel_m=0.15,
              margin_target=0.06, k_arm=170.0, f_scale=38.0, slope_max=0.5, w_u=jnp.asarray([1.0, 1.0, 0.5]),
              step=0.2)
     iters = overrides.pop("iterations", 8)

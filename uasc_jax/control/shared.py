@@ -50,6 +50,7 @@ from uasc_jax.control.guidance import COMMAND_LIMITS, ForceFollowParams, force_f
 from uasc_jax.control.locomotion import LocomotionController, LocoParams, LocoState, loco_params
 from uasc_jax.envs import robot
 from uasc_jax.envs.sensors import OBS_DIM, NormStats, normalize
+from uasc_jax.models.baselines import axis_class
 from uasc_jax.models.intent import WINDOW, IntentNet, ensemble_apply, variant_modalities
 from uasc_jax.numerics import safe_norm
 
@@ -132,7 +133,8 @@ def load_baseline_params(path: str = BASELINE_PARAMS_JSON) -> dict:
         with open(path) as f:
             p = json.load(f)
         float(p["fog_gain"])
-        {k: float(v) for k, v in p["alpha_const"].items()}
+        float(p["alpha_const"]["FASC"])
+        float(p["alpha_const"]["MSC-w/o-UA"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise ConfigError(f"{path}: malformed baseline parameters ({e})") from None
     return p
@@ -193,7 +195,7 @@ def safe_command(ft: jax.Array) -> jax.Array:
     handle force (K_YIELD m/s per N in the sensor frame, at most SAFE_SPEED_MS): a robot under a
     strong pull or push, on risky ground or a critical margin neither pushes on nor resists; it
     stands when nobody pulls, and the critical state ends as the force falls. A non-finite force
-    gives the stop [0, 0, 0]."""
+    component counts as 0 (all non-finite: the stop [0, 0, 0])."""
     f = jnp.where(jnp.isfinite(ft[:2]), ft[:2], 0.0)
     v = K_YIELD * f
     v = v * jnp.minimum(1.0, SAFE_SPEED_MS / (safe_norm(v) + 1e-9))
@@ -227,8 +229,7 @@ def force_intent(ft: jax.Array, u_f: jax.Array):
     """The force-derived intent estimate of FOG and FASC (for acc_mu): speed |u_f,xy|, yaw rate
     u_f,z and the class of the force's dominant planar axis (forward/backward/leftward/rightward;
     an S-bend reads as forward). Returns (v, w, one-hot mu [5])."""
-    fx, fy = ft[0], ft[1]
-    cls = jnp.where(jnp.abs(fx) >= jnp.abs(fy), jnp.where(fx >= 0, 0, 1), jnp.where(fy >= 0, 2, 3))
+    cls = axis_class(ft[0], ft[1], xp=jnp)  # the force rule's axis classes (models.baselines)
     return safe_norm(u_f[:2]), u_f[2], jax.nn.one_hot(cls, len(MANEUVERS))
 
 
@@ -283,22 +284,20 @@ class SharedController:
         eta = au.locomotion_risk(ap, cues)
         # robot-safe command (eqs. 18-19)
         u_r, _ = rs.robot_safe_command(params.safe, safe_inputs(view, ft, x_r, d_stab, cs.u_prev))
-        # authority (eqs. 23-26), blend (eq. 27), critical set (eq. 28)
-        alpha = au.authority(ap, gamma, eta)
-        alpha_bar = au.filter_authority(ap, cs.alpha_bar, alpha)
-        alpha_ad = au.effective_authority(ap, alpha_bar, au.disagreement(ap, u_h, u_r))
-        alpha_eff = mp.adaptive * alpha_ad + (1.0 - mp.adaptive) * mp.alpha_const
-        u = au.blend(alpha_eff, u_h, u_r)
-        crit = (au.critical(ap, ft[:3], eta, d_stab) & (mp.critical_set > 0.5)) | fault | ~jnp.all(jnp.isfinite(u))
-        u = jnp.where(crit, safe_command(view.ft), u)
-        u = jnp.clip(u, -COMMAND_LIMITS, COMMAND_LIMITS)
+        # authority (eqs. 23-26), blend (eq. 27), critical set (eq. 28); a faulty reading is critical too
+        u_safe = safe_command(view.ft)
+        u, alpha_bar, diag = au.shared_command(ap, u_h, u_r, u_safe, gamma, eta, cs.alpha_bar, ft[:3], d_stab,
+                                               adaptive=mp.adaptive, alpha_const=mp.alpha_const,
+                                               use_critical=mp.critical_set > 0.5)
+        crit = diag["critical"] | fault
+        u = jnp.clip(jnp.where(fault, u_safe, u), -COMMAND_LIMITS, COMMAND_LIMITS)
         # gamma and eta to the gait (eqs. 30-31) and the admittance (eq. 40)
         g_loco = mp.adaptive * gamma + (1.0 - mp.adaptive)
         e_loco = mp.risk_to_locomotion * eta
         loco = self.loco.set_authority_inputs(self.loco.command(cs.loco, u), g_loco, e_loco)
         return cs.replace(
-            loco=loco, buf=buf, n_valid=n_valid, alpha_bar=jnp.where(jnp.isfinite(alpha_bar), alpha_bar, ap.alpha_min),
-            u_prev=u, u_h=u_h, u_r=u_r, gamma=gamma, eta=eta, alpha=alpha, alpha_eff=alpha_eff, critical=crit,
+            loco=loco, buf=buf, n_valid=n_valid, alpha_bar=alpha_bar, u_prev=u, u_h=u_h, u_r=u_r, gamma=gamma, eta=eta,
+            alpha=diag["alpha"], alpha_eff=diag["alpha_eff"], critical=crit,
             fault=fault, v_d=v_est, w_d=w_est, mu=mu, cues=cues, f_norm=safe_norm(ft[:3]), d_stab=d_stab,
         )
 

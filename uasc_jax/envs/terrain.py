@@ -310,10 +310,6 @@ def make_course_batch(sections, directions, half_widths, tc: TerrainConfig, seed
                         obstacle_pos=np.stack(obs))
 
 
-def course_progress(base_xy, direction) -> jax.Array:
-    """Distance (m) along the route axis from the start (metrics: sections, the end region)."""
-    return jnp.sum(base_xy * direction, axis=-1)
-
 
 # ----------------------------------------------------------------------------------------------
 # JAX queries over one (unbatched) mjx.Model. All take world xy [..., 2].

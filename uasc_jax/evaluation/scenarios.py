@@ -75,6 +75,12 @@ class TrialSet:
     def __len__(self):
         return len(self.scenarios)
 
+    def take(self, idx) -> "TrialSet":
+        """The trials at indices idx (repeats allowed: the same trial for several methods)."""
+        idx = np.asarray(idx)
+        return TrialSet(tuple(self.scenarios[i] for i in idx), tuple(self.sections[i] for i in idx),
+                        self.operators[idx], self.seeds[idx], self.directions[idx])
+
 
 def trial_set(scenarios, trials_per_scenario: int, operators, seed: int = 0) -> TrialSet:
     """`trials_per_scenario` trials of each scenario: operators cycle through `operators`, sections
@@ -91,6 +97,9 @@ def trial_set(scenarios, trials_per_scenario: int, operators, seed: int = 0) -> 
             opr.append(ops[k % len(ops)])
             seeds.append(seed * 100003 + list(SCENARIOS).index(sc) * 1009 + k)
             dirs.append(SCENARIOS[sc].direction)
+    if max(seeds) >= 2**31 or seed < 0:
+        raise ConfigError(f"seed={seed!r} is not allowed: expected 0 <= seed <= {(2**31 - 1 - 5 * 1009) // 100003} "
+                          "(trial seeds must fit an int32)")
     return TrialSet(tuple(names), tuple(secs), np.asarray(opr), np.asarray(seeds), np.asarray(dirs, np.float32))
 
 
@@ -115,10 +124,12 @@ def course_model(env: GuidanceEnv, ts: TrialSet, distinct: int | None = None):
 
 def trial_inputs(ts: TrialSet):
     """(keys [B, 2], maneuvers [B], operators [B], schedules [B]) for `make_trial_rollout`."""
-    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in ts.seeds])
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(ts.seeds, jnp.int32))  # = PRNGKey(seed) of each trial
     man = jnp.asarray([maneuver_id(SCENARIOS[s].maneuver) for s in ts.scenarios], jnp.int32)
-    sch = [scenario_schedule(s) for s in ts.scenarios]
-    sch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *sch)
+    names = sorted(set(ts.scenarios))  # one schedule per scenario, gathered per trial
+    per = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[scenario_schedule(s) for s in names])
+    idx = jnp.asarray([names.index(s) for s in ts.scenarios])
+    sch = jax.tree_util.tree_map(lambda x: x[idx], per)
     return keys, man, jnp.asarray(ts.operators, jnp.int32), sch
 
 
@@ -132,6 +143,19 @@ def make_trial_rollout(env: GuidanceEnv, ctrl, m_axes, n_map_ticks: int, params_
         return rollout(env, ctrl, params, m, es, n_map_ticks)
 
     return jax.jit(jax.vmap(one, in_axes=(params_axis, m_axes, 0, 0, 0, 0)))
+
+
+def segment_means(values, progress, section: str, control_hz: int = 50, min_samples: int = 1) -> dict:
+    """Means of a 50 Hz series of one trial over the course parts, from 1 s after the walk starts:
+    `asphalt` before the section, the section (`rough`/`blocks`), `obstacle` (the zone) and `after`
+    (past the obstacle zone); None where the trial has fewer than min_samples such samples."""
+    v, p = np.asarray(values), np.asarray(progress)
+    walking = np.arange(len(p)) / control_hz > STAND_S + 1.0
+    parts = {"asphalt": p < terrain.COURSE_SECTION_M[0],
+             section: (p >= terrain.COURSE_SECTION_M[0]) & (p < terrain.COURSE_SECTION_M[1]),
+             "obstacle": (p >= terrain.COURSE_OBSTACLE_M[0]) & (p < terrain.COURSE_OBSTACLE_M[1]),
+             "after": p >= terrain.COURSE_OBSTACLE_M[1]}
+    return {k: float(v[walking & m].mean()) if (walking & m).sum() >= min_samples else None for k, m in parts.items()}
 
 
 def segment_names(progress: np.ndarray, section: str) -> np.ndarray:

@@ -43,17 +43,18 @@ def window_means(obs: np.ndarray, idx: np.ndarray, cols) -> np.ndarray:
     return (cs[e, t + 1] - cs[e, t + 1 - WINDOW]) / WINDOW
 
 
-def _axis_class(x, y):
-    """Dominant planar axis and sign -> forward / backward / leftward / rightward."""
-    return np.where(np.abs(x) >= np.abs(y), np.where(x >= 0, FWD, BWD), np.where(y >= 0, LEFT, RIGHT))
+def axis_class(x, y, xp=np):
+    """Dominant planar axis and sign -> forward / backward / leftward / rightward (`xp`: numpy, or
+    jax.numpy inside jitted code)."""
+    return xp.where(xp.abs(x) >= xp.abs(y), xp.where(x >= 0, FWD, BWD), xp.where(y >= 0, LEFT, RIGHT))
 
 
 def waist_rule(vx, vy, wz, th_w):
-    return np.where(np.abs(wz) > th_w, SBEND, _axis_class(vx, vy))
+    return np.where(np.abs(wz) > th_w, SBEND, axis_class(vx, vy))
 
 
 def force_rule(fx, fy, th_ratio, th_f):
-    base = _axis_class(fx, fy)
+    base = axis_class(fx, fy)
     sb = (base == FWD) & (fx > th_f) & (np.abs(fy) > th_ratio * fx)
     return np.where(sb, SBEND, base)
 
