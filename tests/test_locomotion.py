@@ -213,7 +213,7 @@ def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys):
     assert set(res["bare"]) == {"8"} and set(res["closed_loop"]) == {"Locomotion", "Ours", "FOG"}
     for k, v in res["closed_loop"].items():
         assert set(v) == {"8"} and v["8"] > 0, k
-        assert res["ratio"][k]["8"] == pytest.approx(res["bare"]["8"] / v["8"], rel=1e-6)
+        assert res["ratio"][k]["8"] == pytest.approx(v["8"] / res["bare"]["8"], rel=1e-6)  # closed loop / bare
     # the profile summary of the traced calls (host thread-pool events on the CPU)
     pr = res["profile"]
     assert pr["envs"] == 8 and set(pr) == {"envs", "bare", "Locomotion", "Ours", "FOG"}
