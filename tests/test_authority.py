@@ -14,9 +14,9 @@ P = au.authority_params()
 
 
 def test_risk_by_hand():
-    # eq. (20) -> cues: dh 0.075 of 0.15 -> 0.5; slope 0.25 of 0.5 -> 0.5; clearance 0.3 of 0.6 -> 1 - 0.5;
+    # eq. (20) -> cues: dh 0.04 of 0.08 -> 0.5; slope 0.05 of 0.10 -> 0.5; clearance 0.5 of 1.0 -> 1 - 0.5;
     # |f| = 5 * 7.6 = 38 N of 76 -> 0.5 (3-4-5 triangle); margin 0.06 of 0.12 -> 1 - 0.5
-    m = au.risk_descriptor(0.075, 0.25, 0.9, 0.3, 0.06)
+    m = au.risk_descriptor(0.04, 0.05, 0.9, 0.5, 0.06)
     f = jnp.array([3 * 7.6, 4 * 7.6, 0.0])
     cues = au.risk_cues(P, m, f)
     np.testing.assert_allclose(cues, [0.5] * 5, atol=1e-6)

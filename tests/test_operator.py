@@ -118,10 +118,6 @@ def test_the_person_waits_for_a_robot_that_does_not_move():
     assert _body_force(stuck)[0][2000:].mean() > 5.0
 
 
-@pytest.mark.xfail(strict=True, reason="known regression (issue 15): with the person leading a stray robot back "
-                   "(operator.K_GUIDE), a perfect follower that moves at the body's velocity drifts from `ref`, and "
-                   "the guiding hand modulates the fore-aft trunk velocity (peak 1.34 Hz, not the 1.86 Hz cadence); "
-                   "K_GUIDE = 0 passes")
 def test_gait_oscillates_at_the_cadence_sways_at_half_and_stops_when_standing():
     out = _jit(1, _sched(("stand", 1.0), ("forward", 4.0), ("stand", 2.0)), 7.0, perfect=True)
     f_step = float(POOL.cadence_hz[1])
@@ -239,3 +235,35 @@ def test_population_is_a_fixed_draw_and_the_ood_set_is_wider():
         assert (vals >= dist.lo - 1e-6).all() and (vals <= dist.hi + 1e-6).all(), name
     with pytest.raises(ValueError, match="not in"):
         popm.ood_group_of(N_POOL)
+
+
+def test_guide_error_corrects_drift_and_overshoot_but_waits_for_a_small_lag():
+    d = jnp.array([1.0, 0.0])  # walking along +x; err = ref - robot
+    np.testing.assert_allclose(opm.guide_error(jnp.array([0.1, 0.3]), d, True), [0.0, 0.3], atol=1e-7)  # lag 0.1: waited for
+    np.testing.assert_allclose(opm.guide_error(jnp.array([-0.2, 0.0]), d, True), [-0.2, 0.0], atol=1e-7)  # ahead: pulled back
+    lag = 0.4  # beyond GUIDE_LAG_M: tugged by the excess
+    np.testing.assert_allclose(opm.guide_error(jnp.array([lag, 0.0]), d, True), [lag - opm.GUIDE_LAG_M, 0.0], atol=1e-6)
+    np.testing.assert_allclose(opm.guide_error(jnp.array([0.1, -0.2]), d, False), [0.1, -0.2], atol=1e-7)  # standing
+
+
+def test_uneven_ground_slows_the_person_and_makes_more_balance_corrections():
+    assert float(opm.ground_irregularity(0.05)) == 0.0 and float(opm.ground_irregularity(0.9)) == 1.0
+    p = opm.select_operator(POOL, 4)
+    sch = _sched(("stand", 0.5), ("forward", 20.0))
+    op0 = opm.init_operator(p, sch, jnp.zeros(3), jnp.array([GRIP_BODY[0], 0.0, GRIP_Z]), jax.random.PRNGKey(0))
+
+    @jax.jit
+    def run(unevenness):
+        def step(op, k):  # a robot that follows the body exactly (no arm force to slow the person)
+            grip = jnp.concatenate([op.ref[:2] + GRIP_BODY[:2], jnp.array([GRIP_Z])])
+            op, _ = opm.operator_step(op, grip, jnp.zeros(3), GRIP_Z, GRIP_BODY[:2], 0.0, 0.0, k, DT, unevenness)
+            return op, (op.u_int[0], op.balance_left > 0)
+        return jax.lax.scan(step, op0, jax.random.split(jax.random.PRNGKey(1), int(20.5 / DT)))[1]
+
+    (u_flat, b_flat), (u_rough, b_rough) = run(0.0), run(1.0)
+    steady = slice(int(3.0 / DT), None)
+    assert float(jnp.median(u_rough[steady])) == pytest.approx((1 - opm.ROUGH_SLOW) * float(jnp.median(u_flat[steady])), rel=0.02)
+    onsets = lambda b: int(jnp.sum(b[1:] & ~b[:-1]))  # noqa: E731
+    # x(1 + ROUGH_EVENTS[0]) = x4 the rate, but a correction (0.3-0.6 s) must end before the next starts:
+    # onsets per second lambda / (1 + lambda D), ~2.7x more at the pool's 0.45/s
+    assert onsets(b_rough) > 1.5 * onsets(b_flat) > 0

@@ -50,12 +50,15 @@ def authority_params(**overrides) -> AuthorityParams:
     """The paper's values (Table I, eq. 21). beta 0.9 per 50 Hz tick (a ~0.2 s time constant of
     eq. 24), W_u = diag(1, 1, 0.5) (a yaw-rate disagreement of 1 rad/s weighs like 0.5 m/s),
     lambda_delta 2 (a 0.35 m/s disagreement halves the authority). The normalisers: f_max = 2 f_crit
-    (76 N: the critical force is half the load scale), dh_max 0.15 m and slope_max 0.5 rad (the
-    rough-terrain class's extremes), d_obs_max 0.6 m, d_stab_max 0.12 m (the footholds' target margin)."""
+    (76 N: the critical force is half the load scale); dh_max 0.08 m (about the swing apex, 0.07 m) and
+    slope_max 0.10 rad, so that the map's ground ahead reads ~0.3 / ~0.1 on asphalt (the relief of
+    0.005 m map noise over the cells is ~0.024 m) and 0.5-1 in the rough and block sections
+    (`map_risk_inputs`); d_obs_max 1.0 m (the map's reach: an obstacle anywhere in it counts),
+    d_stab_max 0.12 m (the footholds' target margin)."""
     p = dict(
         risk_weights=jnp.asarray(RISK_WEIGHTS, jnp.float32), alpha_min=0.20, alpha_max=0.90, beta=0.9,
-        w_u=jnp.asarray([1.0, 1.0, 0.5], jnp.float32), lambda_delta=2.0, f_max=76.0, dh_max=0.15,
-        slope_max=0.5, d_obs_max=0.6, d_stab_max=0.12, eta_crit=0.82, f_crit=38.0, d_crit=0.025,
+        w_u=jnp.asarray([1.0, 1.0, 0.5], jnp.float32), lambda_delta=2.0, f_max=76.0, dh_max=0.08,
+        slope_max=0.10, d_obs_max=1.0, d_stab_max=0.12, eta_crit=0.82, f_crit=38.0, d_crit=0.025,
     )
     unknown = sorted(set(overrides) - set(p))
     if unknown:

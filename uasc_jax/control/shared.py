@@ -202,15 +202,27 @@ def safe_command(ft: jax.Array) -> jax.Array:
     return jnp.concatenate([v, jnp.zeros(1)])
 
 
+RISK_AHEAD_M = 0.45  # the terrain risk cues read the map up to this far ahead of the base (m)
+
+
 def map_risk_inputs(view, d_stab) -> jax.Array:
-    """m_k (eq. 20) from the local map and the robot state: relief max(h) - min(h) (m), the mean
-    slope (rad), the mean traversability, the clearance from the base to the nearest occupied map
-    cell (m; 1 m when none is mapped), and the support margin d_stab (m)."""
+    """m_k (eq. 20) from the local map and the robot state. The terrain terms describe the ground the
+    robot stands on and its next steps, the map cells at most RISK_AHEAD_M ahead of the base (robot yaw
+    frame; the map reaches 0.75 m ahead, so a rough patch counts from about one stride before the
+    feet reach it): relief max(h) - min(h) (m), the mean slope (rad), the mean traversability. Then
+    the clearance from the base to the nearest occupied cell of the whole map (m; 1 m when none is
+    mapped), and the support margin d_stab (m)."""
     mp = view.tmap
     base = robot.base_pos(view.robot)[:2]
-    dist = safe_norm(mp.xy - base, axis=-1)
+    yaw = robot.yaw(view.robot)
+    rel = mp.xy - base
+    near = (jnp.cos(yaw) * rel[..., 0] + jnp.sin(yaw) * rel[..., 1]) <= RISK_AHEAD_M
+    n = jnp.maximum(jnp.sum(near), 1)
+    dh = jnp.max(jnp.where(near, mp.h, -jnp.inf)) - jnp.min(jnp.where(near, mp.h, jnp.inf))
+    dist = safe_norm(rel, axis=-1)
     d_obs = jnp.min(jnp.where(mp.o > 0.5, dist, 1.0))
-    return au.risk_descriptor(mp.h.max() - mp.h.min(), jnp.mean(mp.s), jnp.mean(mp.rho), d_obs, d_stab)
+    return au.risk_descriptor(dh, jnp.sum(jnp.where(near, mp.s, 0.0)) / n, jnp.sum(jnp.where(near, mp.rho, 0.0)) / n,
+                              d_obs, d_stab)
 
 
 def safe_inputs(view, ft, x_r, d_stab, u_prev) -> rs.SafeInputs:

@@ -170,7 +170,7 @@ class GuidanceEnv:
         grip_vel = robot.point_velocity(d, self.grip_body)
         op, wrench = opm.operator_step(
             s.op, grip, grip_vel, self.grip_home_z, self.grip_body[:2], robot.yaw(d),
-            robot.ang_vel_world(d)[2], k_op, self.cfg.rates.dt,
+            robot.ang_vel_world(d)[2], k_op, self.cfg.rates.dt, terrain.unevenness(m, self.tg, s.op.waist),
         )
         if self.cfg.pull_n or not self.cfg.with_operator:
             # the scripted pull: alone when nobody holds the handle, on top of the operator's otherwise

@@ -51,15 +51,24 @@ WAIST_TAU_S = 0.3  # the waist heading follows the intended heading with this la
 BODY_TAU_S = 0.25  # walking-velocity response of the body (s)
 K_KEEP = 1.5  # the body follows a displaced handle (1/s per m of reach error)
 # A robot that strays off the person's path is led back: the hand moves toward the path by this
-# fraction of its distance from where the person means it to be, at most GUIDE_MAX_M (0.2 m x
-# 170 N/m: 34 N along the arm)
+# fraction of its distance from where the person means it to be (`guide_error`), at most
+# GUIDE_MAX_M (0.2 m x 170 N/m: 34 N along the arm)
 K_GUIDE = 1.0
 GUIDE_MAX_M = 0.2
+GUIDE_LAG_M = 0.25  # a robot lagging along the walk is tugged only beyond this (`guide_error`)
 # People do not keep pushing or pulling hard to walk: above F_COMFORT_N of handle force the person
 # slows, and stands at F_COMFORT_N + F_SPAN_N (above the leading force of steady walking; FOG's mean
 # force on the real robot: 11.6 N, Table II)
 F_COMFORT_N = 20.0
 F_SPAN_N = 15.0
+# Uneven ground under the person's own feet (`terrain.unevenness` at the waist, mapped to g in [0, 1]
+# between ROUGH_G0 (asphalt reads ~0.1) and ROUGH_G1): people walking on irregular surfaces walk
+# slower, with more variable steps and more trunk and balance corrections (Menz, Lord & Fitzpatrick
+# 2003, Gait & Posture 18:35-46; Marigold & Patla 2008). Here: the walking speed x (1 - ROUGH_SLOW g),
+# the rates of balance corrections, hesitations and stumbles x (1 + ROUGH_EVENTS g).
+ROUGH_G0, ROUGH_G1 = 0.15, 0.5
+ROUGH_SLOW = 0.25
+ROUGH_EVENTS = (3.0, 2.0, 2.0)  # balance corrections, hesitations, stumbles
 K_ROT_NM = 3.0  # yaw coupling of the handle torque (N m / rad)
 D_ROT_NMS = 0.3
 DRIFT_TAU_S = 1.2  # time constant of the hand's slow wandering about the posture
@@ -356,20 +365,27 @@ def init_operator(params: OperatorParams, schedule: Schedule, base_pose: jax.Arr
     )
 
 
-def _events(op: OperatorState, rng, dt: float) -> OperatorState:
+def ground_irregularity(unevenness) -> jax.Array:
+    """g in [0, 1] of the ground under the person (see ROUGH_G0)."""
+    return jnp.clip((unevenness - ROUGH_G0) / (ROUGH_G1 - ROUGH_G0), 0.0, 1.0)
+
+
+def _events(op: OperatorState, rng, dt: float, g=0.0) -> OperatorState:
     """Starts and counts down the stochastic events (hesitation, balance correction, jerk, stumble,
-    conflict) and lets the hand's posture drift (Ornstein-Uhlenbeck, std posture_m)."""
+    conflict; more of them on uneven ground g) and lets the hand's posture drift (Ornstein-Uhlenbeck,
+    std posture_m)."""
     p = op.params
+    k_b, k_h, k_s = (1.0 + jnp.asarray(ROUGH_EVENTS) * g)
     k = jax.random.split(rng, 9)
     a = dt / DRIFT_TAU_S
     drift = (1 - a) * op.drift + jnp.sqrt(2 * a) * p.posture_m * jnp.array([0.4, 1.0]) * jax.random.normal(k[6], (2,))
     u = jax.random.uniform(k[0], (5,))
     moving = op.t > 1.0
-    start_h = (u[0] < p.hesit_rate * dt) & (op.hesit_left <= 0) & moving
-    start_b = (u[1] < p.balance_rate * dt) & (op.balance_left <= 0)
+    start_h = (u[0] < k_h * p.hesit_rate * dt) & (op.hesit_left <= 0) & moving
+    start_b = (u[1] < k_b * p.balance_rate * dt) & (op.balance_left <= 0)
     start_d = (u[2] < p.disturb_rate * dt) & (op.disturb_left <= 0)
     start_c = (u[3] < p.conflict_rate * dt) & (op.conflict_left <= 0) & moving
-    start_s = (u[4] < p.stumble_rate * dt) & (op.stumble_left <= 0) & moving
+    start_s = (u[4] < k_s * p.stumble_rate * dt) & (op.stumble_left <= 0) & moving
     bdir = jax.random.normal(k[1], (3,)) * jnp.array([0.6, 1.0, 0.3])
     boff = p.balance_m * bdir / (jnp.linalg.norm(bdir) + 1e-6)
     dforce = p.disturb_n * jax.random.normal(k[2], (3,)) * jnp.array([1.0, 1.0, 0.4])
@@ -390,6 +406,18 @@ def _events(op: OperatorState, rng, dt: float) -> OperatorState:
         conflict_left=jnp.where(start_c, p.conflict_s, jnp.maximum(op.conflict_left - dt, 0.0)),
         drift=drift,
     )
+
+
+def guide_error(err: jax.Array, dir_w: jax.Array, moving) -> jax.Array:
+    """The part of the robot's offset from where the person means it to be (`err` = ref - robot, [2])
+    that the hand corrects while walking along `dir_w`: all of it across the walking direction and
+    when the robot is ahead or runs the wrong way, but a lag only beyond GUIDE_LAG_M (a robot that
+    follows the person's own body trails `ref` by about speed x BODY_TAU_S, which nobody tugs at).
+    Standing (`moving` False): the whole offset."""
+    along = jnp.dot(err, dir_w)
+    cross = err - along * dir_w
+    along_c = jnp.minimum(along, 0.0) + jnp.maximum(along - GUIDE_LAG_M, 0.0)
+    return jnp.where(moving, cross + along_c * dir_w, err)
 
 
 def gait_oscillation(p: OperatorParams, body_vel, heading, phase, walking):
@@ -421,6 +449,7 @@ def operator_step(
     robot_wz: jax.Array,
     rng,
     dt: float,
+    unevenness=0.0,
 ):
     """Advances the operator by dt and returns (state, wrench [6] world, at the grip).
 
@@ -429,9 +458,11 @@ def operator_step(
       grip_home_z: grip height when the robot stands on flat ground (the hand's height).
       grip_body_xy: [2] grip offset in the base frame (for the intended robot pose `ref`).
       robot_yaw, robot_wz: heading and yaw rate of the robot base.
+      unevenness: `terrain.unevenness` of the ground under the person (0 flat).
     """
     p = op.params
-    op = _events(op, rng, dt)
+    g = ground_irregularity(unevenness)
+    op = _events(op, rng, dt, g)
     hes = op.hesit_left > 0
     conflict = op.conflict_left > 0
     t = op.t + dt
@@ -441,7 +472,7 @@ def operator_step(
     i = segment_index(sch, t)
     man = sch.man[i]
     tau = t - segment_start(sch, i)
-    u_seg = maneuver_velocity(p, man, tau) * jnp.where(hes, 0.0, 1.0)
+    u_seg = maneuver_velocity(p, man, tau) * jnp.where(hes, 0.0, 1.0 - ROUGH_SLOW * g)
     u_int = op.u_int + dt / p.trans_tau_s * (u_seg - op.u_int)
     psi_int = op.psi_int + dt * u_int[2]
     v_int_w = _rot2(psi_int) @ u_int[:2]
@@ -471,7 +502,7 @@ def operator_step(
     # for a lagging robot through `rate`): a robot that drifts, overshoots or runs the wrong way is
     # pulled back, so the handle force measures the cooperation
     base_xy = grip_pos[:2] - _rot2(robot_yaw) @ grip_body_xy
-    guide = K_GUIDE * (op.ref[:2] - base_xy)
+    guide = K_GUIDE * guide_error(op.ref[:2] - base_xy, dir_w, sp > 0.02)
     guide = guide * jnp.minimum(1.0, GUIDE_MAX_M / (safe_norm(guide) + 1e-9))
     steer = R_h @ jnp.array([0.0, STEER_ARM_M * u_int[2]])
     lead = p.lead_s * (v_int_w + steer) * jnp.where(conflict, -1.5, 1.0)

@@ -419,12 +419,18 @@ SLOPE_MAX = 0.5
 OBS_CLEAR_MAX_M = 1.0
 
 
-def traversability(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
-    """rho in [0, 1] (eq. 20): 1 on flat smooth ground, 0 on steep, broken or occupied ground."""
+def unevenness(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
+    """1 - (1 - bar slope)(1 - bar Delta h) in [0, 1]: 0 on flat smooth ground, 1 on steep or broken
+    ground (the obstacles aside)."""
     s = jnp.clip(slope(m, tg, xy) / SLOPE_MAX, 0.0, 1.0)
     dh = jnp.clip(roughness(m, tg, xy) / DH_MAX_M, 0.0, 1.0)
+    return 1.0 - (1.0 - s) * (1.0 - dh)
+
+
+def traversability(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
+    """rho in [0, 1] (eq. 20): 1 on flat smooth ground, 0 on steep, broken or occupied ground."""
     free = (obstacle_clearance(m, tg, xy) > 0.0).astype(xy.dtype)
-    return (1.0 - s) * (1.0 - dh) * free
+    return (1.0 - unevenness(m, tg, xy)) * free
 
 
 def obstacle_clearance(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
