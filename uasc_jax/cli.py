@@ -27,3 +27,61 @@ def pyplot(path: str):
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def write_json(path: str, obj) -> None:
+    """Writes obj as JSON atomically (a temporary file, then a rename: never a half-written result)."""
+    import json
+    import os
+
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
+
+
+def meta(argv, seed=None, wall_s=None, **extra) -> dict:
+    """Run metadata for every output JSON: command, seed, commit, date, machine, wall time (s)."""
+    import datetime
+    import os
+    import platform
+    import subprocess
+
+    import jax
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=os.path.dirname(os.path.abspath(__file__)), timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    dev = jax.devices()[0]
+    return {"command": "python -m " + " ".join(argv), "seed": seed, "commit": commit,
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "machine": {"host": platform.node(), "cpu_count": os.cpu_count(), "platform": platform.platform(),
+                        "jax_device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__},
+            "wall_s": None if wall_s is None else round(float(wall_s), 1), **extra}
+
+
+class Progress:
+    """A progress bar (tqdm where installed, else a line per update on stderr)."""
+
+    def __init__(self, total: int, desc: str, unit: str = "chunk"):
+        try:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr)
+        except ImportError:
+            self.bar = None
+        self.total, self.desc = total, desc
+
+    def update(self, done: int, label: str = "") -> None:
+        if self.bar is not None:
+            self.bar.n = done
+            self.bar.set_postfix_str(label, refresh=False)
+            self.bar.refresh()
+        else:
+            print(f"{self.desc}: {done}/{self.total} {label}", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

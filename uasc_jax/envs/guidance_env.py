@@ -59,6 +59,7 @@ class StepRecord:
     ft: jax.Array  # [6] filtered sensor wrench
     ref: jax.Array  # [3] operator's reference pose
     waist: jax.Array  # [2]
+    feet: jax.Array  # [4, 3] world positions of the feet (go2_model.LEGS order)
     fallen: jax.Array
     collided: jax.Array
     diverged: jax.Array
@@ -290,6 +291,7 @@ class GuidanceEnv:
             ft=s.sens.ft,
             ref=s.op.ref,
             waist=s.op.waist,
+            feet=d.geom_xpos[self.ids.foot_geoms],
             fallen=s.fallen,
             collided=s.collided,
             diverged=s.diverged,

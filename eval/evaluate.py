@@ -1,0 +1,349 @@
+"""Batch evaluation of the five methods (Table II) and the ablation variants (Table III).
+
+    python -m eval.evaluate --out DIR [--trials-per-scenario N] [--methods ...] [--variants ...]
+                            [--scenarios ...] [--seed S] [--operators heldout|ood]
+
+The paper's protocol (Sec. VI-C): every method and variant runs the same trials (the chosen
+scenarios x N, paired by seed: the same operator, course, slick patches, obstacles and random
+streams), held-out operators by default (`--operators ood`: the out-of-distribution people), as
+batched closed-loop rollouts. Metrics (Sec. VI-D, `uasc_jax.evaluation.metrics`), the failure rules,
+the two-sided Wilcoxon signed-rank test of every metric of every method against Ours paired by trial.
+
+Writes into DIR: table2.{json,csv,md}, table3.{json,csv,md} (ours beside the paper's), report.md,
+fig2.png (per scenario: handle force, base velocity, right-front toe), fig3.png (normalised
+categories), fig4.png (forward base velocity per method), fig5.png + trace_fig5.json (confidence,
+risk and authority over Ours' first forward trial, rough and obstacle intervals shaded), fig6.png
+(ablation trend), fig7.png (box plots over trials). The paper's protocol is 30 trials per scenario
+(`--trials-per-scenario 30`, a GPU run); the default is CPU-sized.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+DEFAULT_TRIALS = 2
+
+
+def _names(s, allowed, what):
+    if s is None:
+        return list(allowed)
+    if s.strip().lower() == "none":
+        return []
+    out = [x.strip() for x in s.split(",") if x.strip()]
+    bad = [x for x in out if x not in allowed]
+    if bad:
+        raise ValueError(f"{what} {bad} not allowed: expected names from {list(allowed)} (comma-separated) or 'none'")
+    return out
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ap = argparse.ArgumentParser(prog="python -m eval.evaluate", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--trials-per-scenario", type=int, default=DEFAULT_TRIALS,
+                    help="trials per scenario and method (default %(default)s; the paper's: 30)")
+    ap.add_argument("--methods", default=None, help="comma-separated Table II methods (default: all five)")
+    ap.add_argument("--variants", default=None, help="comma-separated Table III variants (default: all five; 'none')")
+    ap.add_argument("--scenarios", default=None, help="comma-separated scenarios (default: all five)")
+    ap.add_argument("--seed", type=int, default=0, help="trial seed (default 0; the tuning seed 777 is refused)")
+    ap.add_argument("--operators", default="heldout", choices=("heldout", "ood"),
+                    help="held-out pool operators (8, 9) or the out-of-distribution set (10-19)")
+    ap.add_argument("--chunk-s", type=float, default=2.0, help="simulated seconds per compiled chunk (default 2)")
+    ap.add_argument("--horizon-s", type=float, default=None,
+                    help="simulate at most this long (default: the longest time limit; shorter: a smoke run)")
+    args = ap.parse_args(argv)
+
+    from uasc_jax.control import shared as sh
+    from uasc_jax.evaluation import scenarios as sc
+
+    methods = _names(args.methods, sh.METHODS, "methods")
+    variants = _names(args.variants, sh.VARIANTS, "variants")
+    scenarios = _names(args.scenarios, tuple(sc.SCENARIOS), "scenarios")
+    if methods and "Ours" not in methods:
+        raise ValueError("--methods must include Ours (every method is tested against it)")
+    if not methods and not variants:
+        raise ValueError("nothing to evaluate: --methods and --variants are both empty")
+    if args.trials_per_scenario < 1:
+        raise ValueError(f"--trials-per-scenario {args.trials_per_scenario} must be >= 1")
+    if not scenarios:
+        raise ValueError("--scenarios is empty")
+
+    from uasc_jax import cache
+    from uasc_jax.cli import Progress, meta
+    from uasc_jax.evaluation import protocol
+
+    cache.enable_compilation_cache()
+    t0 = time.time()
+    configs = methods + [v for v in variants if v not in methods]
+    n_trials = args.trials_per_scenario * len(scenarios)
+    print(f"evaluating {len(configs)} configurations x {n_trials} paired trials ({len(scenarios)} scenarios x "
+          f"{args.trials_per_scenario}, {args.operators} operators); each intent-network group compiles once "
+          "(about 2 minutes on a 2-core CPU) ...", file=sys.stderr, flush=True)
+    bar = Progress(1, "rollout", unit="chunk")
+
+    def progress(done, total, label):
+        bar.total = total
+        if bar.bar is not None:
+            bar.bar.total = total
+        bar.update(done, label)
+
+    res = protocol.run_configs(configs, scenarios, args.trials_per_scenario, args.operators, args.seed,
+                               chunk_s=args.chunk_s, horizon_s=args.horizon_s, progress=progress)
+    bar.close()
+    info = meta(["eval.evaluate"] + argv, seed=args.seed, wall_s=time.time() - t0, operators=args.operators,
+                scenarios=scenarios, trials_per_scenario=args.trials_per_scenario)
+    summary = write_outputs(args.out, res, methods, variants, info)
+    print(_console_table(summary), file=sys.stdout)
+    print(f"report: {os.path.join(args.out, 'report.md')} ({info['wall_s']:.0f} s)", file=sys.stderr)
+    return 0
+
+
+def write_outputs(out_dir, res, methods, variants, info) -> dict:
+    """Tables, trace_fig5.json, figures and report.md of the results `res` ({config: Result},
+    `protocol.run_configs`) into out_dir. Returns {"table2": .., "table3": ..} (those written)."""
+    from uasc_jax.cli import write_json
+    from uasc_jax.evaluation import metrics as mt
+
+    os.makedirs(out_dir, exist_ok=True)
+    per = {name: mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits) for name, r in res.items()}
+    n_trials = len(next(iter(res.values())).trials)
+    summary = {}
+    if methods:
+        t2 = table2(per, methods, n_trials, info)
+        write_json(os.path.join(out_dir, "table2.json"), t2)
+        _write_table2_text(t2, out_dir)
+        summary["table2"] = t2
+    if variants:
+        t3 = table3(per, variants, n_trials, info)
+        write_json(os.path.join(out_dir, "table3.json"), t3)
+        _write_table3_text(t3, out_dir)
+        summary["table3"] = t3
+    fig5 = None
+    if "Ours" in res:
+        fig5 = trace_fig5(res["Ours"], info)
+        write_json(os.path.join(out_dir, "trace_fig5.json"), fig5)
+    from eval import figures
+
+    figures.draw_all(out_dir, res, per, summary, fig5)
+    _write_report(out_dir, summary, per, fig5, info)
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------
+# tables
+
+
+def table2(per, methods, n_trials, info) -> dict:
+    from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import outcome
+
+    out = {"methods": {m: mt.aggregate(per[m]) for m in methods},
+           "p_values": mt.p_values({m: per[m] for m in methods}) if len(methods) > 1 else {},
+           "trials_per_method": n_trials, "units": mt.METRIC_UNITS,
+           "failures": {m: {k: int(per[m][k].sum()) for k in outcome.FAILURE_RULES} for m in methods},
+           "paper": {m: {k: ({"mean": v[0], "std": v[1]} if v[1] is not None else v[0]) for k, v in d.items()}
+                     for m, d in mt.PAPER_TABLE2.items()},
+           "meta": info}
+    return out
+
+
+def table3(per, variants, n_trials, info) -> dict:
+    from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import outcome
+
+    return {"variants": {v: mt.aggregate(per[v], mt.TABLE3_METRICS) for v in variants},
+            "trials_per_variant": n_trials, "units": {k: mt.METRIC_UNITS[k] for k in mt.TABLE3_METRICS},
+            "failures": {v: {k: int(per[v][k].sum()) for k in outcome.FAILURE_RULES} for v in variants},
+            "paper": mt.PAPER_TABLE3, "meta": info}
+
+
+def _value(x):
+    return x["mean"] if isinstance(x, dict) else x
+
+
+def _fmt(x, k):
+    from uasc_jax.evaluation import metrics as mt
+
+    if x is None or (isinstance(x, dict) and x["mean"] is None):
+        return "-"
+    digits = 3 if mt.METRIC_UNITS[k] in ("m/s", "rad/s", "m", "m/s^2") else 1
+    if isinstance(x, dict):
+        return f"{x['mean']:.{digits}f} ± {x['std']:.{digits}f}" if x.get("std") is not None else f"{x['mean']:.{digits}f}"
+    return f"{x:.{digits}f}"
+
+
+def _write_table2_text(t2, out_dir):
+    from uasc_jax.evaluation import metrics as mt
+
+    ms = list(t2["methods"])
+    head = "| Method | " + " | ".join(f"{k} ({mt.METRIC_UNITS[k]})" for k in mt.METRICS) + " |"
+    lines = [f"Table II, simulated ({t2['trials_per_method']} paired trials per method; paper's hardware values "
+             "in brackets; p: Wilcoxon vs Ours, * < 0.05)", "", head, "|" + "---|" * (len(mt.METRICS) + 1)]
+    for m in ms:
+        cells = []
+        for k in mt.METRICS:
+            ours = _fmt(t2["methods"][m][k], k)
+            paper = t2["paper"].get(m, {}).get(k)
+            p = t2["p_values"].get(m, {}).get(k)
+            star = "*" if p is not None and p < 0.05 else ""
+            cells.append(f"{ours}{star} [{_fmt(paper, k)}]" if paper is not None else f"{ours}{star}")
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    with open(os.path.join(out_dir, "table2.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    rows = ["method,metric,unit,mean,std,paper_mean,paper_std,p_vs_ours"]
+    for m in ms:
+        for k in mt.METRICS:
+            x = t2["methods"][m][k]
+            pp = t2["paper"].get(m, {}).get(k)
+            p = t2["p_values"].get(m, {}).get(k)
+            rows.append(",".join(str(v) if v is not None else "" for v in (
+                m, k, mt.METRIC_UNITS[k], _value(x), x.get("std") if isinstance(x, dict) else None,
+                _value(pp) if pp is not None else None, pp.get("std") if isinstance(pp, dict) else None, p)))
+    with open(os.path.join(out_dir, "table2.csv"), "w") as f:
+        f.write("\n".join(rows) + "\n")
+
+
+def _write_table3_text(t3, out_dir):
+    from uasc_jax.evaluation import metrics as mt
+
+    ks = mt.TABLE3_METRICS
+    lines = [f"Table III, simulated ({t3['trials_per_variant']} paired trials per variant; paper's in brackets)", "",
+             "| Variant | " + " | ".join(f"{k} ({mt.METRIC_UNITS[k]})" for k in ks) + " |", "|" + "---|" * (len(ks) + 1)]
+    rows = ["variant,metric,unit,value,std,paper"]
+    for v, d in t3["variants"].items():
+        lines.append(f"| {v} | " + " | ".join(f"{_fmt(d[k], k)} [{_fmt(t3['paper'][v][k], k)}]" for k in ks) + " |")
+        for k in ks:
+            rows.append(",".join(str(x) if x is not None else "" for x in (
+                v, k, mt.METRIC_UNITS[k], _value(d[k]), d[k].get("std") if isinstance(d[k], dict) else None,
+                t3["paper"][v][k])))
+    with open(os.path.join(out_dir, "table3.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open(os.path.join(out_dir, "table3.csv"), "w") as f:
+        f.write("\n".join(rows) + "\n")
+
+
+def _console_table(summary) -> str:
+    from uasc_jax.evaluation import metrics as mt
+
+    lines = []
+    if "table2" in summary:
+        ks = ("e_v", "acc_mu", "f_peak", "m_stab", "r_slip", "r_succ", "t_complete")
+        lines.append(f"{'method':14s}" + "".join(f"{k:>12s}" for k in ks))
+        for m, d in summary["table2"]["methods"].items():
+            lines.append(f"{m:14s}" + "".join(f"{_fmt(d[k], k).split(' ')[0]:>12s}" for k in ks))
+    if "table3" in summary:
+        ks = mt.TABLE3_METRICS
+        lines.append(f"{'variant':24s}" + "".join(f"{k:>10s}" for k in ks))
+        for v, d in summary["table3"]["variants"].items():
+            lines.append(f"{v:24s}" + "".join(f"{_fmt(d[k], k).split(' ')[0]:>10s}" for k in ks))
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------
+# fig5 series
+
+
+def trace_fig5(r, info) -> dict:
+    """The series of fig5: Ours' first forward trial (else its first trial), 50 Hz, up to the time
+    limit: t, gamma, eta, alpha (eq. 23), alpha_eff (eq. 26), critical, segment, and the segment means."""
+    import numpy as np
+
+    from uasc_jax.evaluation import outcome
+    from uasc_jax.evaluation import scenarios as sc
+
+    ts = r.trials
+    i = ts.scenarios.index("forward") if "forward" in ts.scenarios else 0
+    T = min(int(round(r.time_limits[i] * 50)), r.crec["alpha"].shape[1])
+    prog = outcome.progress(r.rec, ts.directions)[i, :T]
+    seg = sc.segment_names(prog, ts.sections[i])
+    out = {"method": "Ours", "scenario": ts.scenarios[i], "section": ts.sections[i], "operator": int(ts.operators[i]),
+           "seed": int(ts.seeds[i]), "units": {"t": "s", "gamma": "1", "eta": "1", "alpha": "1", "alpha_eff": "1",
+                                                "progress": "m"},
+           "t": (np.arange(T) / 50.0).round(3).tolist()}
+    for k in ("gamma", "eta", "alpha", "alpha_eff"):
+        out[k] = np.round(r.crec[k][i, :T], 4).tolist()
+        out[k + "_segment_means"] = sc.segment_means(r.crec[k][i, :T], prog, ts.sections[i])
+    out["critical"] = r.crec["critical"][i, :T].astype(int).tolist()
+    out["segment"] = seg.tolist()
+    out["progress"] = np.round(prog, 3).tolist()
+    out["meta"] = info
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# report
+
+
+def claims(t2, t3) -> list:
+    """The paper's claims, checked on this run: [(claim, holds: bool, detail)]."""
+    from uasc_jax.evaluation import metrics as mt
+
+    out = []
+    if t2 is not None and "Ours" in t2["methods"]:
+        ms = t2["methods"]
+        for k in ("e_v", "e_omega", "acc_mu", "f_peak", "m_stab", "r_succ"):
+            vals = {m: _value(d[k]) for m, d in ms.items() if _value(d[k]) is not None}
+            if len(vals) < 2 or "Ours" not in vals:
+                continue
+            best = (min if k in mt.LOWER_IS_BETTER else max)(vals, key=vals.get)
+            ties = [m for m in vals if vals[m] == vals[best]]
+            out.append((f"Ours is best on {k}", "Ours" in ties,
+                        ", ".join(f"{m} {_fmt(ms[m][k], k).split(' ')[0]}" for m in vals)))
+    if t3 is not None:
+        order = [v for v in mt.PAPER_TABLE3 if v in t3["variants"]]
+        if len(order) > 1:
+            for k in mt.TABLE3_METRICS:
+                vals = [_value(t3["variants"][v][k]) for v in order]
+                better = (lambda a, b: b <= a) if k in mt.LOWER_IS_BETTER else (lambda a, b: b >= a)
+                mono = all(better(a, b) for a, b in zip(vals, vals[1:]))
+                out.append((f"the ablation is monotone in {k}", mono,
+                            " -> ".join(f"{v} {_fmt(x, k)}" for v, x in zip(order, vals))))
+    return out
+
+
+def _write_report(out_dir, summary, per, fig5, info):
+    t2, t3 = summary.get("table2"), summary.get("table3")
+    lines = ["# uasc_jax evaluation report", "",
+             "Simulated repeated-trial evaluation of the shared controller of \"Uncertainty Adaptive Shared Control "
+             "with Multimodal Intent Fusion for Human-Guided Quadruped Locomotion on Uneven Terrain\" "
+             "(Tables II and III, Figs. 2-7) on the MJX Go2 with synthetic operators.", "",
+             f"- command: `{info['command']}`", f"- commit {info['commit']}, {info['date']}, "
+             f"{info['machine']['jax_device']}, {info['wall_s']} s wall", "",
+             "The paper's values were measured on the real robot with people; ours are a simulation with a "
+             "calibrated human-partner model (see README). Metric definitions: `uasc_jax/evaluation/metrics.py`.", ""]
+    for name, fn in (("table2", "table2.md"), ("table3", "table3.md")):
+        if os.path.isfile(os.path.join(out_dir, fn)):
+            lines += [open(os.path.join(out_dir, fn)).read(), ""]
+    for t, key in ((t2, "methods"), (t3, "variants")):
+        if t is not None:
+            lines += ["Failed trials by rule (a trial can break several):", "",
+                      "| | " + " | ".join(next(iter(t["failures"].values()))) + " |",
+                      "|---|" + "---|" * len(next(iter(t["failures"].values())))]
+            lines += [f"| {m} | " + " | ".join(str(v) for v in f.values()) + " |" for m, f in t["failures"].items()]
+            lines.append("")
+    cl = claims(t2, t3)
+    if cl:
+        lines += ["## The paper's claims on this run", ""]
+        lines += [f"- {'holds' if ok else 'does not hold'}: {c} ({d})" for c, ok, d in cl]
+        lines.append("")
+    if fig5 is not None:
+        lines += ["## Authority over one trial (fig5.png, trace_fig5.json)", "",
+                  f"Ours, {fig5['scenario']} course with a {fig5['section']} section, operator {fig5['operator']}. "
+                  "Segment means (asphalt before the section, the section, the obstacle zone, after):", ""]
+        for k in ("gamma", "eta", "alpha", "alpha_eff"):
+            mm = fig5[k + "_segment_means"]
+            lines.append(f"- {k}: " + ", ".join(f"{s} {v:.3f}" if v is not None else f"{s} -" for s, v in mm.items()))
+        lines.append("")
+    lines += ["Figures: " + ", ".join(f"[fig{i}](fig{i}.png)" for i in range(2, 8)), ""]
+    with open(os.path.join(out_dir, "report.md"), "w") as f:
+        f.write("\n".join(lines))
+
+
+if __name__ == "__main__":
+    from uasc_jax.cli import run
+
+    run(main)

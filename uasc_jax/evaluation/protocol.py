@@ -1,0 +1,130 @@
+"""The evaluation protocol (paper Sec. VI-C) as batched closed-loop rollouts.
+
+Every configuration (a Table II method or a Table III variant) runs the same trials: the five
+scenarios x N trials, paired by seed (same operator, course, slick patches, obstacles and random
+streams). All configurations that share an intent-network structure run as *one* batch (the
+configuration is a batch axis of the controller's parameters); a batch runs in time chunks of
+CHUNK_S (one compiled chunk function, called repeatedly: a progress bar over chunks, records moved
+to the host per chunk). The horizon is the longest time limit of the chosen scenarios; each trial
+is judged up to its own limit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import numpy as np
+
+from uasc_jax.config import ConfigError
+from uasc_jax.control import shared as sh
+from uasc_jax.envs.population import OOD_OPERATORS
+from uasc_jax.evaluation import scenarios as sc
+from uasc_jax.intent_data import TEST_OPERATORS
+from uasc_jax.rollout import init_controller, rollout
+
+CHUNK_S = 2.0  # simulated seconds per compiled chunk
+OPERATOR_SETS = {"heldout": TEST_OPERATORS, "ood": OOD_OPERATORS}
+TUNING_SEEDS = (777,)  # train/tune_baselines.TUNE_SEED: never an evaluation seed
+
+
+def operator_set(name: str) -> tuple:
+    if name not in OPERATOR_SETS:
+        raise ConfigError(f"operators={name!r} is not allowed: expected one of {list(OPERATOR_SETS)}")
+    return tuple(OPERATOR_SETS[name])
+
+
+def check_configs(names) -> tuple:
+    names = tuple(names)
+    allowed = sh.METHODS + sh.VARIANTS
+    bad = [n for n in names if n not in allowed]
+    if bad or not names:
+        raise ConfigError(f"configuration {bad or names!r} is not allowed: expected names from {list(allowed)}")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"configurations {list(names)} repeat a name")
+    return names
+
+
+@dataclasses.dataclass
+class Result:
+    """Records of every configuration's trials, in `trials` order: rec/crec [B, T, ...] numpy."""
+
+    trials: sc.TrialSet
+    rec: object
+    crec: dict
+    time_limits: np.ndarray
+    wall_s: float
+
+
+def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int):
+    """Jitted (init, chunk): init(params_b, m_b, keys, man, ops, sch) -> (es, cs) and
+    chunk(params_b, m_b, es, cs) -> (es, cs, (rec, crec)) over chunk_ticks map ticks."""
+
+    def init_one(params, m, key, man, op, sch):
+        es = env.reset(m, key, man, op, schedule=sch, yaw0=0.0)
+        state = (es, init_controller(env, ctrl, params, m, es))
+        # strong-typed like the chunk's outputs (a weakly typed leaf would compile the chunk twice)
+        return jax.tree_util.tree_map(lambda x: jax.lax.convert_element_type(x, x.dtype), state)
+
+    def chunk_one(params, m, es, cs):
+        return rollout(env, ctrl, params, m, es, chunk_ticks, cs=cs)
+
+    init = jax.jit(jax.vmap(init_one, in_axes=(0, m_axes, 0, 0, 0, 0)))
+    chunk = jax.jit(jax.vmap(chunk_one, in_axes=(0, m_axes, 0, 0)))
+    return init, chunk
+
+
+def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "heldout", seed: int = 0,
+                models=None, baseline=None, chunk_s: float = CHUNK_S, horizon_s: float | None = None,
+                progress=None, env_overrides=None) -> dict:
+    """Runs every configuration on the same trials. Returns {config: Result}.
+
+    models: {intent variant: IntentModel} (default: the shipped defaults, `checkpoint.load_default`);
+    progress(done_chunks, total_chunks, label) is called after every chunk."""
+    import time
+
+    from uasc_jax.models import checkpoint as ck
+
+    configs = check_configs(configs)
+    scenarios = sc.check_scenarios(scenarios)
+    if seed in TUNING_SEEDS:
+        raise ConfigError(f"seed={seed} is the baselines' tuning seed: evaluation trials must not be tuning trials")
+    ts = sc.trial_set(scenarios, trials_per_scenario, operator_set(operators), seed)
+    limits = np.asarray([sc.SCENARIOS[s].time_limit_s for s in ts.scenarios])
+    horizon = float(horizon_s) if horizon_s is not None else float(limits.max())
+    limits = np.minimum(limits, horizon)
+    env = sc.course_env(chunk_s, **(env_overrides or {}))
+    chunk_ticks = int(round(chunk_s * env.cfg.rates.map_hz))
+    n_chunks = int(math.ceil(horizon / chunk_s - 1e-9))
+    groups = {}
+    for c in configs:
+        groups.setdefault(sh.configuration(c)[0], []).append(c)
+    models = dict(models or {})
+    total = n_chunks * len(groups)
+    done = 0
+    out = {}
+    for variant, names in groups.items():
+        model = models.get(variant) or ck.load_default(variant)
+        n = len(ts)
+        big = ts.take(np.tile(np.arange(n), len(names)))
+        params = sh.stack_params([p for name in names for p in [sh.shared_params(name, model, baseline=baseline)] * n])
+        m_b, axes = sc.course_model(env, big)
+        ctrl = sh.SharedController(env, variant)
+        init, chunk = make_chunk_fns(env, ctrl, axes, chunk_ticks)
+        t0 = time.time()
+        es, cs = init(params, m_b, *sc.trial_inputs(big))
+        recs = []
+        for _ in range(n_chunks):
+            es, cs, r = chunk(params, m_b, es, cs)
+            recs.append(jax.tree_util.tree_map(np.asarray, r))
+            done += 1
+            if progress is not None:
+                progress(done, total, "+".join(names))
+        rec, crec = jax.tree_util.tree_map(lambda *x: np.concatenate(x, axis=1), *recs)
+        wall = time.time() - t0
+        for k, name in enumerate(names):
+            sl = slice(k * n, (k + 1) * n)
+            out[name] = Result(trials=ts, rec=jax.tree_util.tree_map(lambda x: x[sl], rec),
+                               crec={kk: v[sl] for kk, v in crec.items()}, time_limits=limits, wall_s=wall)
+    return out
