@@ -3,13 +3,16 @@
 #   bash scripts/gpu_suite.sh bench OUT   throughput: bare MJX vs closed loop at 1024/4096/16384 envs
 #                                         with a profile of one call at 16384
 #   bash scripts/gpu_suite.sh variants OUT  bare-physics attribution variants of the solver at 16384
+#   bash scripts/gpu_suite.sh eval OUT    the baselines' sweep on tuning seeds (exported to
+#                                         uasc_jax/control/baseline_params.json, copied to OUT), then the
+#                                         full Table II/III protocol (30 trials per scenario); OUT/eval.tgz
 #   bash scripts/gpu_suite.sh loco OUT    64 envs x 20 s on every terrain (both foothold modes), and
 #                                         the 25 N / 0.5 s lateral handle pull on asphalt (64 envs x 6 s:
 #                                         3.5 s after the pull, as in eval/results/)
 # Needs mujoco, mujoco-mjx, jax[cuda] importable (on the lent machine: the carried .whl/ wheels).
 set -euo pipefail
-part=${1:?usage: gpu_suite.sh bench|variants|loco OUT}
-out=${2:?usage: gpu_suite.sh bench|variants|loco OUT}
+part=${1:?usage: gpu_suite.sh bench|variants|eval|loco OUT}
+out=${2:?usage: gpu_suite.sh bench|variants|eval|loco OUT}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 case "$part" in
@@ -21,8 +24,13 @@ case "$part" in
       n=$(echo "$v" | sed 's/--//g; s/[ =]/_/g')
       python -m eval.benchmark --out "$out/$n" --sizes 16384 --seconds 1.0 --bare-only $v 2>&1 | grep -v Deprec | tail -3
     done ;;
+  eval)
+    python -m train.tune_baselines --out "$out/tune" --trials-per-scenario 8 --export 2>&1 | grep -v Deprec
+    cp uasc_jax/control/baseline_params.json "$out/baseline_params.json"
+    python -m eval.evaluate --out "$out/eval" --trials-per-scenario "${TRIALS:-30}" 2>&1 | grep -v Deprec
+    tar czf "$out/eval.tgz" -C "$out" eval tune ;;
   loco)
     python -m eval.locomotion --envs 64 --seconds 20 --out "$out/loco" 2>&1 | grep -v Deprec
     python -m eval.locomotion --terrain asphalt --pull 25 --envs 64 --seconds 6 --out "$out/pull" 2>&1 | grep -v Deprec ;;
-  *) echo "unknown part $part: expected bench, variants or loco" >&2; exit 2 ;;
+  *) echo "unknown part $part: expected bench, variants, eval or loco" >&2; exit 2 ;;
 esac

@@ -20,3 +20,22 @@ def flat_env():
     from uasc_jax.envs.guidance_env import GuidanceEnv
 
     return GuidanceEnv(env_config(episode_s=3.0))
+
+
+TRACE_S = 14.0  # the shared closed-loop trace: every method and the full-network variants, 14 s
+TRACE_PULL = {"pull_n": 45.0, "pull_start_s": 4.0, "pull_s": 0.4}  # a lateral pull on top of the person
+TRACE_VARIANTS = ("force_motion_context", "uncertainty_adaptation", "full")
+
+
+@pytest.fixture(scope="session")
+def trace_results():
+    """One compile for test_shared and test_evaluation: every Table II method and the Table III
+    variants of the full network on every scenario (one held-out trial each, paired seeds), 14 s,
+    with a 45 N lateral pull at 4 s, through the evaluation's own protocol runner."""
+    from uasc_jax.control import shared as sh
+    from uasc_jax.evaluation import protocol
+    from uasc_jax.evaluation import scenarios as sc
+
+    res = protocol.run_configs(list(sh.METHODS) + list(TRACE_VARIANTS), list(sc.SCENARIOS), 1, "heldout", seed=3,
+                               horizon_s=TRACE_S, env_overrides=TRACE_PULL)
+    return {"res": res, "methods": sh.METHODS, "variants": TRACE_VARIANTS}

@@ -11,8 +11,9 @@ from uasc_jax.evaluation import outcome
 from uasc_jax.evaluation import scenarios as sc
 from uasc_jax.models import checkpoint as ck
 
-TRACE_S = 14.0
-PULL_N, PULL_START_S, PULL_S = 45.0, 4.0, 0.4  # a lateral pull on top of the operator's force
+from conftest import TRACE_PULL, TRACE_S
+
+PULL_START_S, PULL_S = TRACE_PULL["pull_start_s"], TRACE_PULL["pull_s"]
 
 
 @pytest.fixture(scope="module")
@@ -21,20 +22,15 @@ def model():
 
 
 @pytest.fixture(scope="module")
-def trace(model):
-    """One compile: Ours on every scenario and the four baselines on the forward course, paired
-    seeds, a 45 N lateral pull at 4 s, 14 s each."""
-    env = sc.course_env(TRACE_S, pull_n=PULL_N, pull_start_s=PULL_START_S, pull_s=PULL_S)
-    ctrl = sh.SharedController(env)
-    methods = ["Ours"] * 5 + ["FOG", "FASC", "MSC-w/o-UA", "UASC-w/o-TFA"]
-    fwd = list(sc.SCENARIOS).index("forward")
-    ts = sc.trial_set(list(sc.SCENARIOS), 1, [8], seed=3).take([0, 1, 2, 3, 4] + [fwd] * 4)
-    m_b, axes = sc.course_model(env, ts)
-    ps = sh.stack_params([sh.shared_params(n, model) for n in methods])
-    run = sc.make_trial_rollout(env, ctrl, axes, env.cfg.n_map_ticks, params_axis=0)
-    es, cs, (rec, crec) = run(ps, m_b, *sc.trial_inputs(ts))
-    rec, crec = jax.tree_util.tree_map(np.asarray, (rec, crec))
-    return {"ts": ts, "methods": methods, "rec": rec, "crec": crec, "params": ps, "env": env}
+def trace(trace_results):
+    """The shared trace (conftest) flattened: per trial its configuration's name, records [N, T]."""
+    res = trace_results["res"]
+    names = list(res)
+    ts0 = res[names[0]].trials
+    n = len(ts0)
+    rec, crec = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *[(res[k].rec, res[k].crec) for k in names])
+    return {"ts": ts0.take(np.tile(np.arange(n), len(names))), "methods": [k for k in names for _ in range(n)],
+            "rec": rec, "crec": crec}
 
 
 def test_every_method_and_variant_is_a_configuration(model):

@@ -1,0 +1,142 @@
+"""The evaluation: metrics by hand on synthetic records, the Wilcoxon test, the CLI's errors, and
+the tables, figures and report written from the shared closed-loop trace (one compile, conftest)."""
+
+import json
+import os
+import types
+
+import numpy as np
+import pytest
+
+from uasc_jax.evaluation import metrics as mt
+from uasc_jax.evaluation import outcome
+from uasc_jax.evaluation.scenarios import STAND_S
+
+HZ = 50
+
+
+def _synthetic(T=200, B=2):
+    """Two trials of T samples (4 s): the first reaches the end region at 3.0 s, the second never."""
+    t = (np.arange(T) + 1) / HZ
+    base = np.zeros((B, T, 3))
+    base[0, :, 0] = np.where(t >= 3.0, 4.0, 1.0)
+    label = types.SimpleNamespace(v_d=np.full((B, T), 0.5, np.float32), w_d=np.zeros((B, T), np.float32),
+                                  maneuver=np.zeros((B, T), np.int32), ambiguous=np.zeros((B, T), bool))
+    label.ambiguous[:, ::4] = True  # every 4th sample is ambiguous: left out of e_v, e_omega, acc_mu
+    ft = np.zeros((B, T, 6), np.float32)
+    ft[:, :, 0] = 10.0
+    ft[0, 120, 0] = 30.0  # the peak of trial 0 (at 2.42 s, inside its walk)
+    rec = types.SimpleNamespace(
+        label=label, base_pos=base, ref=base + np.array([0.3, 0.4, 0.0]), ft=ft,
+        fallen=np.zeros((B, T), bool), collided=np.zeros((B, T), bool), diverged=np.zeros((B, T), bool))
+    mu = np.zeros((B, T, 5), np.float32)
+    mu[..., 0] = 1.0
+    mu[1, : T // 2, 0], mu[1, : T // 2, 2] = 0.0, 1.0  # trial 1 reads the first half as leftward
+    u = np.zeros((B, T, 3), np.float32)
+    u[:, :, 0] = 0.01 * np.arange(T)  # ramp: 0.01 m/s per 50 Hz tick = 0.5 m/s^2
+    slips = np.cumsum(np.ones((B, T)), 1).astype(np.int32) // 10  # a slipped phase every 0.2 s
+    supports = np.cumsum(np.ones((B, T)), 1).astype(np.int32) // 5
+    crec = {"v_d": np.full((B, T), 0.6, np.float32), "w_d": np.full((B, T), 0.1, np.float32), "mu": mu, "u": u,
+            "d_stab_contact": np.full((B, T), 0.05, np.float32), "max_slip_run": np.zeros((B, T), np.int32),
+            "slip_phases": slips, "support_phases": supports}
+    return rec, crec, np.array([[1.0, 0.0], [1.0, 0.0]]), np.array([4.0, 4.0])
+
+
+def test_metrics_by_hand():
+    rec, crec, dirs, limits = _synthetic()
+    res = mt.evaluate_trials(rec, crec, dirs, limits)
+    assert res["t_complete"][0] == pytest.approx(3.0) and np.isnan(res["t_complete"][1])
+    assert list(res["success"]) == [True, False] and res["timeout"][1]
+    np.testing.assert_allclose(res["e_v"], 0.1, atol=1e-6)
+    np.testing.assert_allclose(res["e_omega"], 0.1, atol=1e-6)
+    assert res["acc_mu"][0] == pytest.approx(100.0)
+    # trial 1: walk = (1 s, 4 s]; labelled leftward-read samples are those before 2 s (t <= 2.0)
+    t = (np.arange(200) + 1) / HZ
+    walk = (t > STAND_S) & (t <= 4.0)
+    clear = walk & (np.arange(200) % 4 != 0)
+    right = clear & (np.arange(200) >= 100)
+    assert res["acc_mu"][1] == pytest.approx(100.0 * right.sum() / clear.sum())
+    np.testing.assert_allclose(res["e_rel"], 0.5, atol=1e-6)  # the 3-4-5 offset of ref
+    assert res["f_peak"][0] == pytest.approx(30.0) and res["f_peak"][1] == pytest.approx(10.0)
+    np.testing.assert_allclose(res["j_cmd"], 0.5, rtol=1e-5)
+    np.testing.assert_allclose(res["m_stab"], 5.0, rtol=1e-5)
+    # slipped / support phases over trial 0's walk: samples 50..149 (t in (1, 3])
+    assert res["slip_phases"][0] == (150 // 10 - 50 // 10) and res["support_phases"][0] == (150 // 5 - 50 // 5)
+    agg = mt.aggregate(res)
+    assert agg["r_succ"] == pytest.approx(50.0)
+    assert agg["r_slip"] == pytest.approx(100 * res["slip_phases"].sum() / res["support_phases"].sum())
+    assert agg["t_complete"]["mean"] == pytest.approx(3.0)  # successful trials only
+    assert agg["e_rel"]["std"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_force_rule_judged_up_to_completion():
+    rec, crec, dirs, limits = _synthetic()
+    rec.ft[0, 160:180, 0] = 50.0  # 0.4 s over f_crit, but after trial 0 completed at 3.0 s
+    rec.ft[1, 160:180, 0] = 50.0  # and inside trial 1's walk
+    out = outcome.outcomes(rec, crec, dirs, limits)
+    assert not out["force"][0] and out["force"][1]
+
+
+def test_wilcoxon_against_scipy_and_edge_cases():
+    from scipy.stats import wilcoxon
+
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=20), rng.normal(0.5, size=20)
+    assert mt.wilcoxon_p(a, b) == pytest.approx(wilcoxon(a, b).pvalue)
+    assert mt.wilcoxon_p(a, a) == 1.0
+    assert mt.wilcoxon_p([1.0], [2.0]) is None
+    assert mt.wilcoxon_p(np.r_[a, np.nan], np.r_[b, 1.0]) == pytest.approx(wilcoxon(a, b).pvalue)  # nan pairs dropped
+
+
+def test_evaluate_rejects_bad_arguments(capsys):
+    from eval import evaluate
+
+    with pytest.raises(ValueError, match="methods \\['Theirs'\\] not allowed"):
+        evaluate.main(["--out", "/tmp/x", "--methods", "Theirs,Ours"])
+    with pytest.raises(ValueError, match="must include Ours"):
+        evaluate.main(["--out", "/tmp/x", "--methods", "FOG"])
+    with pytest.raises(ValueError, match="scenarios \\['sideways'\\]"):
+        evaluate.main(["--out", "/tmp/x", "--scenarios", "sideways"])
+    from uasc_jax.config import ConfigError
+    from uasc_jax.evaluation import protocol
+
+    with pytest.raises(ConfigError, match="tuning seed"):
+        protocol.run_configs(["Ours"], ["forward"], 1, seed=777)
+    with pytest.raises(ConfigError, match="operators='nobody'"):
+        protocol.run_configs(["Ours"], ["forward"], 1, operators="nobody")
+
+
+def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_path):
+    """From the shared trace (every method on every scenario, paired seeds): table2/3 in the issue's
+    layout with the paper's values, Wilcoxon p-values, meta; trace_fig5.json; the six figures."""
+    from eval import evaluate
+
+    res = trace_results["res"]
+    seeds = {n: tuple(r.trials.seeds) for n, r in res.items()}
+    assert len(set(seeds.values())) == 1  # every configuration ran the same trials
+    info = {"command": "test", "commit": None, "date": "", "machine": {"jax_device": "cpu"}, "wall_s": 0.0}
+    methods, variants = list(trace_results["methods"]), ["force_motion_context", "uncertainty_adaptation", "full"]
+    evaluate.write_outputs(str(tmp_path), res, methods, variants, info)
+    t2 = json.load(open(tmp_path / "table2.json"))
+    assert set(t2["methods"]) == set(mt.PAPER_TABLE2)
+    for m in t2["methods"].values():
+        assert set(m) == set(mt.METRICS)
+        assert isinstance(m["r_succ"], float) and isinstance(m["r_slip"], float)
+        assert {"mean", "std"} <= set(m["e_v"]) and m["f_peak"]["mean"] > 0
+    assert set(t2["p_values"]) == set(mt.PAPER_TABLE2) - {"Ours"}
+    assert t2["trials_per_method"] == len(res["Ours"].trials) and t2["meta"]["command"] == "test"
+    assert t2["paper"]["Ours"]["r_succ"] == 96.7 and t2["units"]["m_stab"] == "cm"
+    t3 = json.load(open(tmp_path / "table3.json"))
+    assert list(t3["variants"]) == variants and set(t3["variants"]["full"]) == set(mt.TABLE3_METRICS)
+    # UASC-w/o-TFA and the +uncertainty_adaptation variant are one controller here: the same numbers
+    assert t3["variants"]["uncertainty_adaptation"]["acc_mu"] == pytest.approx(
+        t2["methods"]["UASC-w/o-TFA"]["acc_mu"])
+    tr = json.load(open(tmp_path / "trace_fig5.json"))
+    assert {"t", "gamma", "eta", "alpha", "alpha_eff", "critical", "segment"} <= set(tr)
+    assert len(tr["t"]) == len(tr["alpha"]) == len(tr["segment"]) and set(tr["segment"]) <= {
+        "asphalt", "rough", "blocks", "obstacle"}
+    for i in (2, 3, 4, 5, 6, 7):
+        assert os.path.getsize(tmp_path / f"fig{i}.png") > 5000, i
+    rep = open(tmp_path / "report.md").read()
+    assert "Table II" in rep and "The paper's claims on this run" in rep
+    assert open(tmp_path / "table2.csv").readline().startswith("method,metric,unit,mean,std,paper_mean")
