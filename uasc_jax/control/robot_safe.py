@@ -15,7 +15,10 @@ robot's sensors give: the person tracker's x_r, the robot's own velocity estimat
             for horizon_s against the measured force f changes it by k_arm horizon_s (u - v_robot):
             || f_xy - k_arm horizon_s (u_xy - v_robot) ||^2 / f_scale^2 (a push is followed, a pull
             yielded to, until the predicted force is small)
-  J_terrain the risk of the cells the command leads into: (1 - rho) + s / slope_max around the reached point
+  J_terrain the risk of the cells the command leads into, (1 - rho) + s / slope_max averaged over the
+            kernel around the reached point, times ||u_xy||^2: speed into risky ground costs, standing
+            does not (a cost of the reached cells alone would back the robot away from a rough patch
+            ahead instead of slowing it down onto it; measured: u_r* < 0 before the rough section)
   J_smooth  || u - u_prev ||^2 (weighted like eq. 25's W_u)
 """
 
@@ -92,7 +95,8 @@ def cost_terms(p: RobotSafeParams, inp: SafeInputs, u: jax.Array) -> jax.Array:
     short = jnp.maximum(p.margin_target - inp.d_stab, 0.0) / p.margin_target
     j_safe = jnp.sum(k * inp.occupancy) + short**2 * jnp.sum(u[:2] ** 2)
     j_force = jnp.sum((inp.f_int - p.k_arm * p.horizon_s * (u[:2] - inp.v_robot[:2])) ** 2) / p.f_scale**2
-    j_terr = jnp.sum(k * ((1.0 - inp.rho) + inp.slope / p.slope_max))
+    risk = jnp.sum(k * ((1.0 - inp.rho) + inp.slope / p.slope_max)) / (jnp.sum(k) + 1e-6)
+    j_terr = risk * jnp.sum(u[:2] ** 2)
     j_smooth = jnp.sum((p.w_u * (u - inp.u_prev)) ** 2)
     return jnp.stack([j_prog, j_safe, j_force, j_terr, j_smooth])
 
