@@ -10,16 +10,21 @@ import time
 from pathlib import Path
 
 from uasc_jax.cache import enable_compilation_cache
-from uasc_jax.config import TERRAINS
+from uasc_jax.config import PULL_DIRS, TERRAINS
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m eval.locomotion", description=__doc__)
     ap.add_argument("--out", default="out/locomotion", help="output directory (default: %(default)s)")
     ap.add_argument("--envs", type=int, default=8, help="environments per terrain (default: %(default)s)")
     ap.add_argument("--seconds", type=float, default=5.0, help="simulated seconds (default: %(default)s)")
     ap.add_argument("--terrain", default="all", help=f"one of {list(TERRAINS)}, a comma-separated list of them, or 'all'")
-    ap.add_argument("--pull", type=float, default=0.0, help="lateral handle pull (N) for 0.5 s")
+    ap.add_argument("--pull", type=float, default=0.0,
+                    help="handle pull (N), starting at min(2 s, --seconds / 2) into the run (default 0: none)")
+    ap.add_argument("--pull-dir", default="lateral", choices=PULL_DIRS,
+                    help="pull direction in the base frame: lateral (+y), forward (+x), backward (-x) or random "
+                         "(drawn per env) (default: %(default)s)")
+    ap.add_argument("--pull-s", type=float, default=0.5, help="pull duration (s, default: %(default)s)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     enable_compilation_cache()
@@ -34,8 +39,10 @@ def main(argv=None) -> int:
     t0 = time.time()
     print(f"locomotion: {len(terrains)} terrain(s) x {args.envs} envs x {args.seconds} s, both foothold modes",
           file=sys.stderr)
-    res = evaluate(terrains, args.envs, args.seconds, args.seed, args.pull,
-                   progress=lambda m: print(f"  done: {m} ({time.time() - t0:.0f} s)", file=sys.stderr))
+    if args.pull < 0 or args.pull_s <= 0:
+        ap.error(f"--pull {args.pull} / --pull-s {args.pull_s}: expected a force >= 0 and a duration > 0")
+    res = evaluate(terrains, args.envs, args.seconds, args.seed, args.pull, pull_dir=args.pull_dir,
+                   pull_s=args.pull_s, progress=lambda m: print(f"  done: {m} ({time.time() - t0:.0f} s)", file=sys.stderr))
     tmp = out / "locomotion.json.tmp"
     tmp.write_text(json.dumps(res, indent=2))
     tmp.replace(out / "locomotion.json")

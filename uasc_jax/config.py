@@ -15,6 +15,8 @@ TERRAINS = ("asphalt", "leaf_soil", "rocky_mossy", "grass", "rough", "blocks")
 MANEUVERS = ("forward", "backward", "leftward", "rightward", "s_bend")  # class order of Table II
 N_OPERATORS = 10  # the fixed pool (0-9); ids 10-19 are the out-of-distribution set
 N_POOL = 20
+PULL_DIRS = ("lateral", "forward", "backward", "random")  # EnvConfig.pull_dir; base-frame angles below
+PULL_ANGLES = {"lateral": 1.5707963, "forward": 0.0, "backward": 3.1415927}
 
 
 class ConfigError(ValueError):
@@ -202,11 +204,13 @@ class EnvConfig:
     # calibration knobs: ("field*factor", ...) scales the centre and spread of population fields
     # (uasc_jax.envs.population.POPULATION) before the fixed draw; () is the documented population
     population_scale: tuple = ()
-    # scripted handle pull: pull_n newtons along the base's +y axis (lateral) from pull_start_s for
-    # pull_s seconds; the only handle force when with_operator=False, added to the operator's otherwise
+    # scripted handle pull: pull_n newtons from pull_start_s for pull_s seconds along pull_dir in the
+    # base frame (PULL_DIRS: lateral = +y, forward = +x, backward = -x, random = a direction drawn per
+    # episode); the only handle force when with_operator=False, added to the operator's otherwise
     pull_n: float = 0.0
     pull_start_s: float = 2.0
     pull_s: float = 0.5
+    pull_dir: str = "lateral"
     rates: RatesConfig = dataclasses.field(default_factory=RatesConfig)
     terrain: TerrainConfig = dataclasses.field(default_factory=TerrainConfig)
     sensors: SensorConfig = dataclasses.field(default_factory=SensorConfig)
@@ -230,6 +234,8 @@ class EnvConfig:
             _require(ok, "env.population_scale", item, "entries 'field*factor' with a positive factor")
         _require(isinstance(self.n_envs, int) and self.n_envs > 0, "env.n_envs", self.n_envs,
                  "a positive integer")
+        _require(self.pull_dir in PULL_DIRS, "env.pull_dir", self.pull_dir, f"one of {list(PULL_DIRS)}")
+        _require(self.pull_n >= 0 and self.pull_s >= 0, "env.pull_n/pull_s", (self.pull_n, self.pull_s), ">= 0")
         _require(self.episode_s > 0, "env.episode_s", self.episode_s, "> 0 s")
         if not self.with_obstacles and self.terrain.n_obstacles:
             # no obstacle geoms in the scene at all: parked ones never touch anything, but MJX

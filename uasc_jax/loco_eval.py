@@ -49,9 +49,15 @@ def terrain_for(seconds: float) -> TerrainConfig:
     return dataclasses.replace(tc, half_extent_m=(n - 1) * tc.spacing_m / 2, n_grid=n)
 
 
-def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0) -> LocoRun:
+def pull_start(seconds: float) -> float:
+    """When the scripted pull starts (s): 2 s in, or half way through a shorter run."""
+    return min(2.0, seconds / 2)
+
+
+def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0, pull_dir: str = "lateral",
+                pull_s: float = 0.5) -> LocoRun:
     cfg = env_config(episode_s=seconds, with_operator=False, with_obstacles=False, pull_n=pull_n,
-                     pull_start_s=min(2.0, seconds / 2), terrain=terrain_for(seconds))
+                     pull_start_s=pull_start(seconds), pull_s=pull_s, pull_dir=pull_dir, terrain=terrain_for(seconds))
     env = GuidanceEnv(cfg)
     ctrl = LocomotionController(env, terrain_aware=terrain_aware)
     _, axes, _ = env.batch_model(["asphalt"], seed=0)
@@ -95,7 +101,8 @@ def metrics(out: dict, cmds: np.ndarray, control_hz: int) -> dict:
     }
 
 
-def evaluate(terrains, envs: int, seconds: float, seed: int = 0, pull_n: float = 0.0, progress=None) -> dict:
+def evaluate(terrains, envs: int, seconds: float, seed: int = 0, pull_n: float = 0.0, progress=None,
+             pull_dir: str = "lateral", pull_s: float = 0.5) -> dict:
     """{terrain: {"terrain_aware": metrics, "nominal": metrics}} on identical seeds/commands."""
     terrains = check_names("terrain", terrains, TERRAINS)
     if not (isinstance(envs, int) and envs > 0):
@@ -108,7 +115,7 @@ def evaluate(terrains, envs: int, seconds: float, seed: int = 0, pull_n: float =
     keys = jax.random.split(jax.random.PRNGKey(seed), len(names))
     result = {t: {} for t in terrains}
     for mode, aware in (("terrain_aware", True), ("nominal", False)):
-        run = make_runner(seconds, aware, pull_n)
+        run = make_runner(seconds, aware, pull_n, pull_dir, pull_s)
         m_b, _, _ = run.env.batch_model(names, seed=seed)
         out = run.fn(m_b, keys, jnp.asarray(cmds), loco_params())
         out = jax.tree_util.tree_map(np.asarray, out)

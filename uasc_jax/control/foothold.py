@@ -28,6 +28,12 @@ class FootholdParams:
     k_clear: jnp.ndarray  # extra apex per metre of local height variation
     latch_s: jnp.ndarray  # swing progress after which a swing foot's foothold is held (hold_late_swing)
     k_slick: jnp.ndarray  # J_terr per unit friction deficit of the map (unsafe_terrain)
+    # push recovery (capture-point stepping, `push_level`): the Raibert gain k_fb rises towards the
+    # capture-point time constant sqrt(h / g) at push level 1, and the stance widens by widen_push_m
+    cp_margin_m: jnp.ndarray  # push level 0 while the capture point is this far inside the contacts
+    cp_span_m: jnp.ndarray  # ... and 1 this much further out
+    k_cp: jnp.ndarray  # fraction of the capture-point gain reached at push level 1
+    widen_push_m: jnp.ndarray
 
 
 def foothold_params() -> FootholdParams:
@@ -40,6 +46,7 @@ def foothold_params() -> FootholdParams:
         k_fb=a(0.08), k_int=a(0.003), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(1.0e5),
         lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.12), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8), latch_s=a(0.5), k_slick=a(3.0),
+        cp_margin_m=a(0.02), cp_span_m=a(0.05), k_cp=a(0.0), widen_push_m=a(0.0),
     )
 
 
@@ -61,6 +68,23 @@ def nominal_foothold(hip_xy, yaw, r_ref, u, t_step, k_fb, v_err_xy, hip_body):  
     v_hip = v_hip_body @ R.T
     t_step = jnp.broadcast_to(jnp.asarray(t_step), (hip_xy.shape[0],))
     return hip_xy + r_ref @ R.T + v_hip * t_step[:, None] + k_fb * v_err_xy
+
+
+def push_level(fp: FootholdParams, margin_contact):
+    """Push level in [0, 1] from the capture point's margin in the polygon of the feet's actual
+    contacts (capture-point stepping, Pratt et al. 2006, "Capture Point: A Step toward Humanoid Push
+    Recovery"): 0 while it is at least cp_margin_m inside, 1 once it is cp_span_m further out."""
+    return jnp.clip((fp.cp_margin_m - margin_contact) / fp.cp_span_m, 0.0, 1.0)
+
+
+def capture_offset(fp: FootholdParams, push, v_err_xy, com_height, k_fb, f_ext_xy, mass):
+    """Extra foothold offset [2] of a pushed robot, in proportion to push x k_cp: the Raibert
+    feedback k_fb (v - v_cmd) raised to the capture point's sqrt(h / g) (v - v_cmd), plus the shift
+    of the point of support that balances a sustained external force, f_ext h / (m g) (the linear
+    inverted pendulum with an external force), so the swing feet land where the pushed body can be
+    caught."""
+    t_cp = jnp.sqrt(com_height / 9.81)
+    return push * fp.k_cp * (jnp.maximum(t_cp - k_fb, 0.0) * v_err_xy + f_ext_xy * com_height / (mass * 9.81))
 
 
 def biased_foothold(p_nom, f_int_xy, grad_eta, k_int, k_eta):  # eq. (35)

@@ -139,19 +139,29 @@ class LocomotionController:
         d = view.robot
         u = self.effective_command(cs)
         f_w = robot.base_rot(d) @ view.ft[:3]
-        fg = gait.gait_frequency(params.gait, safe_norm(u), cs.eta)
-        zeta = gait.duty_factor(params.gait, cs.eta, safe_norm(f_w), view.ft[1])
+        # push recovery: how far the capture point has left the feet's actual contacts
+        com = d.subtree_com[self.ids.base_body]
+        v = robot.lin_vel_world(d)
+        base_xy = robot.base_pos(d)[:2]
+        z0 = terrain.height(m, self.tg, base_xy)
+        com_h = jnp.maximum(com[2] - z0, 0.05)
+        icp = wbc.capture_point(com[:2], v[:2], com_h)
+        push = fh.push_level(params.foothold, wbc.polygon_margin(cs.last_contact[wbc.CCW, :2], icp))
+        fg = gait.gait_frequency(params.gait, safe_norm(u), cs.eta) + params.gait.k_f_push * push
+        fg = jnp.minimum(fg, params.gait.f_max_hz)
+        zeta = gait.duty_factor(params.gait, cs.eta, safe_norm(f_w), view.ft[1]) + params.gait.k_zeta_push * push
+        zeta = jnp.minimum(zeta, params.gait.zeta_max)
         t_stance = zeta / fg
         _, s_sw = gait.contact_schedule(cs.phase, zeta)
         t_step = (1.0 - s_sw) * gait.swing_duration(fg, zeta) + 0.5 * t_stance
         yaw = robot.yaw(d)
-        base_xy = robot.base_pos(d)[:2]
         hip_xy = d.xpos[self.ids.hip_bodies][:, :2]
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         v_cmd_w = jnp.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
         v_err = robot.lin_vel_world(d)[:2] - v_cmd_w
-        p_nom = fh.nominal_foothold(hip_xy, yaw, self.r_ref, u, t_step, params.foothold.k_fb, v_err,
-                                    self.hip_body)
+        r_ref = self.r_ref + jnp.stack([jnp.zeros(4), jnp.sign(self.r_ref[:, 1]) * params.foothold.widen_push_m * push], -1)
+        p_nom = fh.nominal_foothold(hip_xy, yaw, r_ref, u, t_step, params.foothold.k_fb, v_err, self.hip_body)
+        p_nom = p_nom + fh.capture_offset(params.foothold, push, v_err, com_h, params.foothold.k_fb, f_w[:2], self.mass)
         mp = view.tmap
         samp = lambda field, xy: fh.map_sample(mp, field, xy, yaw, base_xy, self.tc.map_res_m,  # noqa: E731
                                                self.tc.map_ahead_m, self.tc.map_cells)
@@ -159,11 +169,6 @@ class LocomotionController:
         # stance feet where they are, swing feet where they will land (support polygon, d_stab)
         chi, s_now = gait.contact_schedule(cs.phase, cs.zeta)
         feet = robot.foot_pos(d, self.ids)
-        com = d.subtree_com[self.ids.base_body]
-        v = robot.lin_vel_world(d)
-        z0 = terrain.height(m, self.tg, base_xy)
-        com_h = jnp.maximum(com[2] - z0, 0.05)
-        icp = wbc.capture_point(com[:2], v[:2], com_h)
         if self.terrain_aware:
             eps = 0.05
             ex, ey = jnp.array([eps, 0.0]), jnp.array([0.0, eps])

@@ -48,6 +48,10 @@ class WbcParams:
     f_brace_n: jnp.ndarray
     brace_release_s: jnp.ndarray
     k_passive: jnp.ndarray  # fraction of the model's passive joint forces (damping) fed forward on stance legs
+    # bound of the planar velocity feedback's acceleration demand (m/s^2): after a push the base
+    # is brought back to the command no harder than this (a trot on its diagonal tips over at about
+    # g x half-width / COM height ~ 3 m/s^2 sideways)
+    a_max_xy: jnp.ndarray
 
 
 def wbc_params() -> WbcParams:
@@ -58,7 +62,7 @@ def wbc_params() -> WbcParams:
         kp_swing=a(800.0), kd_swing=a(12.0), height_m=a(0.30), k_ff_int=a(1.0),
         ki_v=a(0.8), ki_w=a(1.5), i_max=a([0.15, 0.15, 0.2]), w_moment=a(2.0),
         kp_rot_load=a(800.0), kd_rot_load=a(25.0), w_moment_load=a(40.0), f_brace_n=a(20.0),
-        brace_release_s=a(2.0), k_passive=a(0.5),
+        brace_release_s=a(2.0), k_passive=a(0.5), a_max_xy=a(100.0),
     )
 
 
@@ -86,6 +90,7 @@ def skew(v):
 def desired_wrench(p: WbcParams, mass, R, omega_w, v_w, z_err, v_des_w, wz_des):
     """Base wrench [6] (world, about the COM) from the desired base motion (eq. 39, J_b)."""
     a_xy = p.kv_xy * (v_des_w[:2] - v_w[:2])
+    a_xy = a_xy * jnp.minimum(1.0, p.a_max_xy / (jnp.sqrt(jnp.sum(a_xy**2) + 1e-12)))
     a_z = p.kp_z * z_err - p.kd_z * v_w[2]
     f = mass * jnp.array([a_xy[0], a_xy[1], a_z + GRAVITY])
     # keep the trunk level: rotation error from R's z axis to world z, plus yaw-rate tracking

@@ -16,7 +16,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from uasc_jax.config import MANEUVERS, EnvConfig, check_names
+from uasc_jax.config import MANEUVERS, PULL_ANGLES, EnvConfig, check_names
 from uasc_jax.constants import Go2Ids, ids_from_model
 from uasc_jax.envs import operator as opm
 from uasc_jax.envs import robot, sensors, terrain
@@ -44,6 +44,7 @@ class EnvState:
     collided: jax.Array  # bool, latched: trunk/head touched an obstacle
     diverged: jax.Array  # bool, latched: NaN or blow-up detected; physics frozen since
     rng: jax.Array
+    pull_angle: jax.Array  # base-frame direction of the scripted pull (rad; EnvConfig.pull_dir)
 
 
 @struct.dataclass
@@ -153,8 +154,14 @@ class GuidanceEnv:
             collided=jnp.zeros((), bool),
             diverged=jnp.zeros((), bool),
             rng=k_next,
+            pull_angle=self._pull_angle(rng),
         )
         return self.observe(m, s)
+
+    def _pull_angle(self, rng):
+        if self.cfg.pull_dir == "random":  # its own stream: the episode's other keys stay as they were
+            return jax.random.uniform(jax.random.fold_in(rng, 99), (), minval=-jnp.pi, maxval=jnp.pi)
+        return jnp.asarray(PULL_ANGLES[self.cfg.pull_dir], jnp.float32)
 
     def sensor_view(self, s: EnvState) -> SensorView:
         """The controller's view of `s` (see SensorView): sensor readings only."""
@@ -176,8 +183,9 @@ class GuidanceEnv:
         if self.cfg.pull_n or not self.cfg.with_operator:
             # the scripted pull: alone when nobody holds the handle, on top of the operator's otherwise
             t_in = (s.t >= self.cfg.pull_start_s) & (s.t < self.cfg.pull_start_s + self.cfg.pull_s)
-            lateral = robot.base_rot(d)[:, 1] * jnp.array([1.0, 1.0, 0.0])
-            pull = jnp.concatenate([lateral * self.cfg.pull_n * t_in, jnp.zeros(3)])
+            R = robot.base_rot(d)
+            along = (jnp.cos(s.pull_angle) * R[:, 0] + jnp.sin(s.pull_angle) * R[:, 1]) * jnp.array([1.0, 1.0, 0.0])
+            pull = jnp.concatenate([along * self.cfg.pull_n * t_in, jnp.zeros(3)])
             wrench = wrench + pull if self.cfg.with_operator else pull
         # wrench at the grip -> force/torque at the base COM (xfrc_applied convention)
         com = d.xipos[self.ids.base_body]

@@ -55,7 +55,7 @@ K_KEEP = 1.5  # the body follows a displaced handle (1/s per m of reach error)
 # GUIDE_MAX_M (0.2 m x 170 N/m: 34 N along the arm)
 K_GUIDE = 1.0
 GUIDE_MAX_M = 0.2
-GUIDE_LAG_M = 0.25  # a robot lagging along the walk is tugged only beyond this (`guide_error`)
+GUIDE_LAG_M = 0.1  # a robot lagging along the walk is tugged only beyond this (`guide_error`)
 # People do not keep pushing or pulling hard to walk: above F_COMFORT_N of handle force the person
 # slows, and stands at F_COMFORT_N + F_SPAN_N (above the leading force of steady walking; FOG's mean
 # force on the real robot: 11.6 N, Table II)
@@ -68,7 +68,7 @@ F_SPAN_N = 15.0
 # the rates of balance corrections, hesitations and stumbles x (1 + ROUGH_EVENTS g).
 ROUGH_G0, ROUGH_G1 = 0.15, 0.5
 ROUGH_SLOW = 0.25
-ROUGH_EVENTS = (3.0, 2.0, 2.0)  # balance corrections, hesitations, stumbles
+ROUGH_EVENTS = (2.0, 1.0, 1.0)  # balance corrections, hesitations, stumbles
 K_ROT_NM = 3.0  # yaw coupling of the handle torque (N m / rad)
 D_ROT_NMS = 0.3
 DRIFT_TAU_S = 1.2  # time constant of the hand's slow wandering about the posture
