@@ -128,9 +128,10 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
     assert t2["paper"]["Ours"]["r_succ"] == 96.7 and t2["units"]["m_stab"] == "cm"
     t3 = json.load(open(tmp_path / "table3.json"))
     assert list(t3["variants"]) == variants and set(t3["variants"]["full"]) == set(mt.TABLE3_METRICS)
-    # UASC-w/o-TFA and the +uncertainty_adaptation variant are one controller here: the same numbers
-    assert t3["variants"]["uncertainty_adaptation"]["acc_mu"] == pytest.approx(
-        t2["methods"]["UASC-w/o-TFA"]["acc_mu"])
+    # the table's numbers are its configurations' own trials
+    assert t3["variants"]["full"]["r_succ"] == pytest.approx(100.0 * np.mean(
+        mt.evaluate_trials(res["full"].rec, res["full"].crec, res["full"].trials.directions,
+                           res["full"].time_limits)["success"]))
     tr = json.load(open(tmp_path / "trace_fig5.json"))
     assert {"t", "gamma", "eta", "alpha", "alpha_eff", "critical", "segment"} <= set(tr)
     assert len(tr["t"]) == len(tr["alpha"]) == len(tr["segment"]) and set(tr["segment"]) <= {

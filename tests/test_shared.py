@@ -41,6 +41,11 @@ def test_every_method_and_variant_is_a_configuration(model):
     assert float(fog.method.intent_command) == 0 and float(fog.method.alpha_const) == 1
     assert float(fog.method.critical_set) == 0 and float(ours.method.adaptive) == 1
     assert float(tfa.loco.terrain_aware) == 0 and float(ours.loco.terrain_aware) == 1
+    # UASC-w/o-TFA and Table III's +uncertainty adaptation are one controller (the paper's rows differ);
+    # in a batch they still diverge after seconds: XLA's vector lanes round differently, and walking is chaotic
+    ua = sh.shared_params("uncertainty_adaptation", model)
+    for a, b in zip(jax.tree_util.tree_leaves((ua.method, ua.loco)), jax.tree_util.tree_leaves((tfa.method, tfa.loco))):
+        np.testing.assert_array_equal(a, b)
     for v in sh.VARIANTS:
         iv, _, _ = sh.configuration(v)
         sh.shared_params(v, ck.load_default(iv))
