@@ -264,6 +264,6 @@ def test_uneven_ground_slows_the_person_and_makes_more_balance_corrections():
     steady = slice(int(3.0 / DT), None)
     assert float(jnp.median(u_rough[steady])) == pytest.approx((1 - opm.ROUGH_SLOW) * float(jnp.median(u_flat[steady])), rel=0.02)
     onsets = lambda b: int(jnp.sum(b[1:] & ~b[:-1]))  # noqa: E731
-    # x(1 + ROUGH_EVENTS[0]) = x3 the rate, but a correction (0.3-0.6 s) must end before the next starts:
-    # onsets per second lambda / (1 + lambda D), ~2.2x more at the pool's 0.45/s
-    assert onsets(b_rough) > 1.5 * onsets(b_flat) > 0
+    # x(1 + ROUGH_EVENTS[0]) = x2 the rate, but a correction (0.3-0.6 s) must end before the next starts:
+    # onsets per second lambda / (1 + lambda D), ~1.7x more at the pool's 0.45/s
+    assert onsets(b_rough) > 1.3 * onsets(b_flat) > 0

@@ -45,7 +45,7 @@ def main(argv=None) -> int:
 
     import jax
 
-    from train.train_intent import write_json
+    from uasc_jax.cli import meta, write_json
     from uasc_jax import cache
     from uasc_jax.control import shared as sh
     from uasc_jax.evaluation import outcome
@@ -91,7 +91,11 @@ def main(argv=None) -> int:
         chosen[name] = best["value"]
     result = {"tune_seed": TUNE_SEED, "operators": list(range(8)), "scenarios": scen,
               "trials_per_candidate": n, "horizon_s": horizon, "wall_s": round(wall, 1), "candidates": rows,
-              "chosen": chosen, "quick": bool(args.quick)}
+              "chosen": chosen, "quick": bool(args.quick),
+              "units": {"success_rate": "fraction of trials", "f_peak": "N (mean over trials)",
+                        "r_slip": "slipped / support phases"},
+              "meta": meta(["train.tune_baselines"] + list(sys.argv[1:] if argv is None else argv), seed=TUNE_SEED,
+                           wall_s=wall)}
     write_json(os.path.join(args.out, "sweep.json"), result)
     _plot(rows, os.path.join(args.out, "sweep.png"))
     if args.export:
