@@ -267,11 +267,37 @@ def trace_fig5(r, info) -> dict:
     for k in ("gamma", "eta", "alpha", "alpha_eff"):
         out[k] = np.round(r.crec[k][i, :T], 4).tolist()
         out[k + "_segment_means"] = sc.segment_means(r.crec[k][i, :T], prog, ts.sections[i])
+    allp = outcome.progress(r.rec, ts.directions)
+    out["over_trials"] = authority_pattern(r.crec["alpha"], allp, ts.sections)
     out["critical"] = r.crec["critical"][i, :T].astype(int).tolist()
     out["segment"] = seg.tolist()
     out["progress"] = np.round(prog, 3).tolist()
     out["meta"] = info
     return out
+
+
+def authority_pattern(alpha, progress, sections, min_samples: int = 11) -> dict:
+    """Fig. 5's claim over trials [N, T]: among the trials with samples in every course part (asphalt,
+    the section, the obstacle zone, after), how many have a lower mean alpha in the section and in the
+    obstacle zone than on the asphalt before them, and a higher one after than the lower of the two;
+    and the mean differences over those trials."""
+    import numpy as np
+
+    from uasc_jax.evaluation import scenarios as sc
+
+    rows = []
+    for a, p, sec in zip(alpha, progress, sections):
+        mm = sc.segment_means(a, p, sec, min_samples=min_samples)
+        if any(v is None for v in mm.values()):
+            continue
+        rows.append((mm[sec] - mm["asphalt"], mm["obstacle"] - mm["asphalt"], mm["after"] - min(mm[sec], mm["obstacle"])))
+    r = np.asarray(rows).reshape(-1, 3)
+    mean = r.mean(0) if len(r) else [None] * 3
+    return {"n": int(len(r)), "n_trials": int(len(alpha)), "section_lower": int((r[:, 0] < 0).sum()),
+            "obstacle_lower": int((r[:, 1] < 0).sum()), "recovers": int((r[:, 2] > 0).sum()),
+            "mean_section_minus_asphalt": None if mean[0] is None else float(mean[0]),
+            "mean_obstacle_minus_asphalt": None if mean[1] is None else float(mean[1]),
+            "mean_after_minus_low": None if mean[2] is None else float(mean[2])}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -337,6 +363,12 @@ def _write_report(out_dir, summary, per, fig5, info):
         for k in ("gamma", "eta", "alpha", "alpha_eff"):
             mm = fig5[k + "_segment_means"]
             lines.append(f"- {k}: " + ", ".join(f"{s} {v:.3f}" if v is not None else f"{s} -" for s, v in mm.items()))
+        ot = fig5["over_trials"]
+        lines += ["", f"Over all {ot['n_trials']} trials of Ours ({ot['n']} reach past the obstacle zone within the "
+                  f"horizon): alpha lower in the section than on the asphalt before it in {ot['section_lower']}, lower in "
+                  f"the obstacle zone in {ot['obstacle_lower']}, higher after than the lower of the two in "
+                  f"{ot['recovers']}; mean differences {ot['mean_section_minus_asphalt']}, "
+                  f"{ot['mean_obstacle_minus_asphalt']}, {ot['mean_after_minus_low']}."]
         lines.append("")
     lines += ["Figures: " + ", ".join(f"[fig{i}](fig{i}.png)" for i in range(2, 8)), ""]
     with open(os.path.join(out_dir, "report.md"), "w") as f:

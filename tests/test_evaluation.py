@@ -136,8 +136,25 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
     assert {"t", "gamma", "eta", "alpha", "alpha_eff", "critical", "segment"} <= set(tr)
     assert len(tr["t"]) == len(tr["alpha"]) == len(tr["segment"]) and set(tr["segment"]) <= {
         "asphalt", "rough", "blocks", "obstacle"}
+    assert tr["over_trials"]["n_trials"] == len(res["Ours"].trials)
     for i in (2, 3, 4, 5, 6, 7):
         assert os.path.getsize(tmp_path / f"fig{i}.png") > 5000, i
     rep = open(tmp_path / "report.md").read()
     assert "Table II" in rep and "The paper's claims on this run" in rep
     assert open(tmp_path / "table2.csv").readline().startswith("method,metric,unit,mean,std,paper_mean")
+
+
+def test_authority_pattern_by_hand():
+    from eval.evaluate import authority_pattern
+
+    t = np.arange(1000) / HZ
+    prog = np.clip(0.25 * (t - 1.0), 0.0, None)  # 0.25 m/s from 1 s: asphalt, section, obstacles, after
+    alpha = np.where((prog >= 0.8) & (prog < 3.0), 0.3, 0.6)  # low through the section and the obstacle zone
+    flat = np.full(1000, 0.5)
+    short = prog.copy()
+    short[:] = np.minimum(prog, 1.0)  # never reaches the obstacle zone: not counted
+    pat = authority_pattern(np.stack([alpha, flat, alpha]), np.stack([prog, prog, short]), ["rough", "blocks", "rough"])
+    assert pat["n"] == 2 and pat["n_trials"] == 3
+    assert pat["section_lower"] == 1 and pat["obstacle_lower"] == 1 and pat["recovers"] == 1
+    assert pat["mean_section_minus_asphalt"] == pytest.approx(-0.15)
+    assert pat["mean_after_minus_low"] == pytest.approx(0.15)
