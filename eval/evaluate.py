@@ -341,10 +341,10 @@ def _write_report(out_dir, summary, per, fig5, info):
              f"{info['machine']['jax_device']}, {info['wall_s']} s wall", "",
              "The paper's values were measured on the real robot with people; ours are a simulation with a "
              "calibrated human-partner model (see README). Metric definitions: `uasc_jax/evaluation/metrics.py`.", ""]
-    for name, fn in (("table2", "table2.md"), ("table3", "table3.md")):
+    for fn in ("table2.md", "table3.md"):
         if os.path.isfile(os.path.join(out_dir, fn)):
             lines += [open(os.path.join(out_dir, fn)).read(), ""]
-    for t, key in ((t2, "methods"), (t3, "variants")):
+    for t in (t2, t3):
         if t is not None:
             lines += ["Failed trials by rule (a trial can break several):", "",
                       "| | " + " | ".join(next(iter(t["failures"].values()))) + " |",

@@ -4,7 +4,6 @@ footholds on the same seeds and commands. Writes DIR/locomotion.json."""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -43,9 +42,14 @@ def main(argv=None) -> int:
         ap.error(f"--pull {args.pull} / --pull-s {args.pull_s}: expected a force >= 0 and a duration > 0")
     res = evaluate(terrains, args.envs, args.seconds, args.seed, args.pull, pull_dir=args.pull_dir,
                    pull_s=args.pull_s, progress=lambda m: print(f"  done: {m} ({time.time() - t0:.0f} s)", file=sys.stderr))
-    tmp = out / "locomotion.json.tmp"
-    tmp.write_text(json.dumps(res, indent=2))
-    tmp.replace(out / "locomotion.json")
+    from uasc_jax.cli import meta, write_json
+
+    doc = dict(res)
+    doc["units"] = {"falls": "envs", "v_err": "m/s", "w_err": "rad/s", "slip_rate": "slipped / support phases",
+                    "m_stab_cm": "cm"}
+    doc["meta"] = meta(["eval.locomotion"] + list(sys.argv[1:] if argv is None else argv), seed=args.seed,
+                       wall_s=time.time() - t0, pull_n=args.pull, pull_dir=args.pull_dir, pull_s=args.pull_s)
+    write_json(str(out / "locomotion.json"), doc)
     print(f"{'terrain':12s} {'mode':14s} {'falls':>5s} {'v_err':>6s} {'w_err':>6s} {'slip':>6s} {'m_stab':>7s}")
     for t, modes in res.items():
         for mode, r in modes.items():

@@ -5,13 +5,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import TRACE_PULL, TRACE_S
 
 from uasc_jax.control import shared as sh
 from uasc_jax.evaluation import outcome
 from uasc_jax.evaluation import scenarios as sc
 from uasc_jax.models import checkpoint as ck
-
-from conftest import TRACE_PULL, TRACE_S
 
 PULL_START_S, PULL_S = TRACE_PULL["pull_start_s"], TRACE_PULL["pull_s"]
 

@@ -45,8 +45,8 @@ def main(argv=None) -> int:
 
     import jax
 
-    from uasc_jax.cli import meta, write_json
     from uasc_jax import cache
+    from uasc_jax.cli import meta, write_json
     from uasc_jax.control import shared as sh
     from uasc_jax.evaluation import outcome
     from uasc_jax.evaluation import scenarios as sc
