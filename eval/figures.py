@@ -9,6 +9,8 @@ import os
 
 import numpy as np
 
+from uasc_jax.evaluation.metrics import METRIC_UNITS
+
 CONTROL_HZ = 50
 FR = 1  # right-front foot (go2_model.LEGS = FL, FR, RL, RR)
 
@@ -55,8 +57,8 @@ def fig2(plt, path, r):
 
 def category_scores(methods: dict) -> dict:
     """Fig. 3's normalised categories per method in [0, 1] (larger is better): speed accuracy,
-    interaction load and slip resistance as min-over-methods / value of e_v, f_peak, r_slip; task
-    success r_succ / 100."""
+    interaction load as min-over-methods / value of e_v and f_peak, slip resistance as
+    (min + 1) / (value + 1) of r_slip (%, so that a zero slip rate stays finite), task success r_succ / 100."""
     def mean(d, k):
         return d[k]["mean"] if isinstance(d[k], dict) else d[k]
 
@@ -67,7 +69,7 @@ def category_scores(methods: dict) -> dict:
     for m, d in methods.items():
         out[m] = {"speed accuracy": min(ev.values()) / max(ev[m], 1e-9),
                   "interaction load": min(fp.values()) / max(fp[m], 1e-9),
-                  "slip resistance": (min(sl.values()) + 0.1) / (sl[m] + 0.1),
+                  "slip resistance": (min(sl.values()) + 1.0) / (sl[m] + 1.0),
                   "task success": mean(d, "r_succ") / 100.0}
     return out
 
@@ -82,7 +84,8 @@ def fig3(plt, path, t2):
     ax.set_xticks(np.arange(len(cats)) + 0.4 - w / 2)
     ax.set_xticklabels(cats)
     ax.set_ylabel("normalised score (1 best)")
-    ax.legend(fontsize=7, ncol=3)
+    ax.set_ylim(0, 1.3)
+    ax.legend(fontsize=7, ncol=5, loc="upper center")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -141,7 +144,7 @@ def fig6(plt, path, t3):
         a.plot(range(len(vs)), [t3["paper"][v][k] for v in vs], "s--", label="paper")
         a.set_xticks(range(len(vs)))
         a.set_xticklabels([v.replace("_", "\n") for v in vs], fontsize=6)
-        a.set_title(k)
+        a.set_title(f"{k} ({METRIC_UNITS[k]})")
     ax[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -156,7 +159,7 @@ def fig7(plt, path, per, methods):
         a.boxplot(data)
         a.set_xticks(range(1, len(methods) + 1))
         a.set_xticklabels(methods, rotation=30, fontsize=7)
-        a.set_title(k)
+        a.set_title(f"{k} ({METRIC_UNITS[k]}) over trials")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
