@@ -65,11 +65,13 @@ F_SPAN_N = 15.0
 # between ROUGH_G0 (asphalt reads ~0.1) and ROUGH_G1): people walking on irregular surfaces walk
 # slower, with more variable steps and more trunk and balance corrections (Menz, Lord & Fitzpatrick
 # 2003, Gait & Posture 18:35-46; Marigold & Patla 2008). Here: the walking speed x (1 - ROUGH_SLOW g),
-# the rates of balance corrections, hesitations and stumbles x (1 + ROUGH_EVENTS g). (x(3, 2, 2) put the
-# force-only model's held-out accuracy at 68 %, x(2, 1, 1) at 73.7 %: Table III's 79.3 +- 4 bounds them.)
+# the rates of balance corrections, hesitations and stumbles x (1 + ROUGH_EVENTS g). Table III's force-only
+# accuracy (79.3 +- 4 on held-out people) bounds them: the force-only model's held-out accuracy was 68 % at
+# x(3, 2, 2) with ROUGH_SLOW 0.25, 73.7 % at x(2, 1, 1) and 73.9 % at x(1, 0.5, 0.5) (rough 71.6, blocks 65.6,
+# the other terrains 75-78 %).
 ROUGH_G0, ROUGH_G1 = 0.15, 0.5
-ROUGH_SLOW = 0.25
-ROUGH_EVENTS = (1.0, 0.5, 0.5)  # balance corrections, hesitations, stumbles
+ROUGH_SLOW = 0.1
+ROUGH_EVENTS = (1.0, 0.25, 0.25)  # balance corrections, hesitations, stumbles
 K_ROT_NM = 3.0  # yaw coupling of the handle torque (N m / rad)
 D_ROT_NMS = 0.3
 DRIFT_TAU_S = 1.2  # time constant of the hand's slow wandering about the posture
