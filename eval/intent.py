@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     from uasc_jax.cache import enable_compilation_cache
 
     enable_compilation_cache()
-    from train.train_intent import write_json
+    from uasc_jax.cli import write_json
     from uasc_jax.intent_data import IntentData, data_config_from, data_fingerprint
     from uasc_jax.models.checkpoint import DEFAULTS_DIR, load_default, load_model
     from uasc_jax.models.training import heldout_report

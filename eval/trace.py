@@ -29,8 +29,8 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from train.train_intent import write_json
     from uasc_jax import cache
+    from uasc_jax.cli import write_json
     from uasc_jax.config import ConfigError
     from uasc_jax.control import shared as sh
     from uasc_jax.evaluation import outcome

@@ -58,7 +58,7 @@ def main(argv=None) -> int:
     from uasc_jax.cache import enable_compilation_cache
 
     enable_compilation_cache()
-    from train.train_intent import write_json
+    from uasc_jax.cli import write_json
     from uasc_jax.intent_data import DataConfig, generate
     from uasc_jax.models.baselines import evaluate_baselines, fit_baselines
     from uasc_jax.models.checkpoint import IntentModel

@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     from uasc_jax.models.training import heldout_report
 
     cache.enable_compilation_cache()
-    from train.train_intent import write_json
+    from uasc_jax.cli import write_json
 
     keys = ("acc_mu", "e_v", "e_omega", "gamma_ambiguous_mean", "gamma_steady_mean", "n_samples")
     rep_path = os.path.join(os.path.dirname(os.path.abspath(args.out)), "closed_loop.json")

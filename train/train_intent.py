@@ -24,7 +24,7 @@ import shutil
 import sys
 import time
 
-from uasc_jax.cli import run
+from uasc_jax.cli import run, write_json
 
 
 def parse_args(argv=None):
@@ -146,12 +146,6 @@ def main(argv=None) -> int:
     return 0
 
 
-def write_json(path, obj):
-    """Writes obj as JSON atomically (a temporary file, then a rename: never a half-written result)."""
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
 
 
 def _plot(history, path):

@@ -146,7 +146,11 @@ class LocomotionController:
         z0 = terrain.height(m, self.tg, base_xy)
         com_h = jnp.maximum(com[2] - z0, 0.05)
         icp = wbc.capture_point(com[:2], v[:2], com_h)
-        push = fh.push_level(params.foothold, wbc.polygon_margin(cs.last_contact[wbc.CCW, :2], icp))
+        # d_stab of eq. (20) and Sec. VI-D: the capture point's margin in the polygon of the ground
+        # contacts the feet actually made (a stance foot where it stands, a swinging foot where it
+        # last touched down, from the foot-contact switches); it also sets the push level
+        d_contact = wbc.polygon_margin(cs.last_contact[wbc.CCW, :2], icp)
+        push = fh.push_level(params.foothold, d_contact)
         fg = gait.gait_frequency(params.gait, safe_norm(u), cs.eta) + params.gait.k_f_push * push
         fg = jnp.minimum(fg, params.gait.f_max_hz)
         zeta = gait.duty_factor(params.gait, cs.eta, safe_norm(f_w), view.ft[1]) + params.gait.k_zeta_push * push
@@ -194,12 +198,9 @@ class LocomotionController:
         apex = params.foothold.clearance_m + params.foothold.k_clear * rough * (1.0 - 0.5 * cs.eta)
         poly = jnp.where(chi[:, None], feet[:, :2], target[:, :2])
         d_stab = wbc.polygon_margin(poly[wbc.CCW], icp)  # = wbc.stability_margin at this COM state
-        # d_stab of eq. (20) and Sec. VI-D: the capture point's margin in the polygon of the ground
-        # contacts the feet actually made (a stance foot where it stands, a swinging foot where it
-        # last touched down, from the foot-contact switches). The planned polygon above (swing feet
-        # at their targets) is what the footholds optimise; it runs ahead of the realised one by
-        # half a step, and at speed the capture point sits nearer its front edge.
-        d_contact = wbc.polygon_margin(cs.last_contact[wbc.CCW, :2], icp)
+        # The planned polygon (swing feet at their targets) is what the footholds optimise; it runs
+        # ahead of the realised one (d_contact, above) by half a step, and at speed the capture point
+        # sits nearer its front edge.
         return cs.replace(f_g=fg, zeta=zeta, target=target, apex=apex, d_stab=d_stab, d_stab_contact=d_contact,
                           fallback_left=jnp.maximum(cs.fallback_left - 0.01, 0.0))
 
