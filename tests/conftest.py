@@ -31,11 +31,12 @@ TRACE_VARIANTS = ("force_motion_context", "uncertainty_adaptation", "full")
 def trace_results():
     """One compile for test_shared and test_evaluation: every Table II method and the Table III
     variants of the full network on every scenario (one held-out trial each, paired seeds), 14 s,
-    with a 45 N lateral pull at 4 s, through the evaluation's own protocol runner."""
+    with a 45 N lateral pull at 4 s, through the evaluation's own protocol runner; every tick's
+    Algorithm 1 inputs are recorded too (the deployment runtime's replay, test_deploy)."""
     from uasc_jax.control import shared as sh
     from uasc_jax.evaluation import protocol
     from uasc_jax.evaluation import scenarios as sc
 
     res = protocol.run_configs(list(sh.METHODS) + list(TRACE_VARIANTS), list(sc.SCENARIOS), 1, "heldout", seed=3,
-                               horizon_s=TRACE_S, env_overrides=TRACE_PULL)
+                               horizon_s=TRACE_S, env_overrides=TRACE_PULL, record_inputs=True)
     return {"res": res, "methods": sh.METHODS, "variants": TRACE_VARIANTS}

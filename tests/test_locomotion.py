@@ -194,6 +194,24 @@ def test_slip_is_contact_point_sliding_not_rolling():
     assert np.allclose(np.asarray(slide), [0.1, -0.05])
 
 
+def test_push_level_and_capture_offset_by_hand():
+    """Capture-point stepping: the push level rises from 0 (capture point 2 cm inside the feet's contacts)
+    to 1 (3 cm outside); the offset adds the capture point's velocity feedback beyond Raibert's and the
+    support shift f h_grip / (m g) that balances a sustained pull at the grip."""
+    from uasc_jax.control import foothold as fh
+
+    fp = fh.foothold_params()
+    lv = [float(fh.push_level(fp, jnp.asarray(m))) for m in (0.05, 0.02, -0.005, -0.03, -0.2)]
+    assert lv == pytest.approx([0.0, 0.0, 0.5, 1.0, 1.0])
+    v_err, f_ext, h, mass, lever = jnp.array([0.0, 0.4]), jnp.array([0.0, 38.0]), 0.3, 15.0, 0.6
+    off = np.asarray(fh.capture_offset(fp, 1.0, v_err, h, fp.k_fb, f_ext, mass, lever))
+    t_cp = np.sqrt(h / 9.81)
+    expect_y = float(fp.k_cp) * ((t_cp - float(fp.k_fb)) * 0.4 + 38.0 * lever / (mass * 9.81))
+    np.testing.assert_allclose(off, [0.0, expect_y], rtol=1e-5)
+    assert expect_y > 0.15  # a 38 N pull at the grip moves the support some 15 cm towards it
+    assert np.allclose(fh.capture_offset(fp, 0.0, v_err, h, fp.k_fb, f_ext, mass, lever), 0.0)
+
+
 def test_stability_margin_by_hand():
     feet = jnp.array([[0.2, 0.1], [0.2, -0.1], [-0.2, 0.1], [-0.2, -0.1]])
     assert float(wbc.stability_margin(feet, jnp.zeros(2), jnp.zeros(2), 0.27)) == pytest.approx(0.1)
@@ -240,8 +258,11 @@ def test_locomotion_eval_short_run_forward_walks(tmp_path):
     res = json.loads((tmp_path / "locomotion.json").read_text())["asphalt"]
     for mode in ("terrain_aware", "nominal"):
         r = res[mode]
-        assert set(r) == {"envs", "falls", "v_err", "w_err", "slip_rate", "m_stab_cm"}
-        assert r["envs"] == 3 and 0 <= r["slip_rate"] <= 1 and np.isfinite(r["v_err"])
+        assert set(r) == {"envs", "falls", "v_err", "w_err", "slip_rate", "m_stab_cm", "max_tau_ratio"}
+        assert r["envs"] == 3 and r["falls"] == 0
+        assert r["v_err"] < 0.15 and r["w_err"] < 0.2  # tracks the commanded velocity (m/s, rad/s)
+        assert r["max_tau_ratio"] < 1.0  # no joint asked for more than its torque limit
+        assert r["slip_rate"] <= 0.05 and r["m_stab_cm"] > 5.0
 
 
 # The reverse-mode test of the locomotion layer (its gains, smooth footholds, WBC, MJX) is part of

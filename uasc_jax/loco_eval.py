@@ -55,21 +55,26 @@ def pull_start(seconds: float) -> float:
 
 
 def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0, pull_dir: str = "lateral",
-                pull_s: float = 0.5) -> LocoRun:
+                pull_s: float = 0.5, per_env_pull: bool = False) -> LocoRun:
+    """per_env_pull: fn takes two more batched arguments, each env's pull magnitude (N) and base-frame
+    direction (rad), so one compile covers a table of forces and directions (pull_n must then be > 0)."""
     cfg = env_config(episode_s=seconds, with_operator=False, with_obstacles=False, pull_n=pull_n,
                      pull_start_s=pull_start(seconds), pull_s=pull_s, pull_dir=pull_dir, terrain=terrain_for(seconds))
     env = GuidanceEnv(cfg)
     ctrl = LocomotionController(env, terrain_aware=terrain_aware)
     _, axes, _ = env.batch_model(["asphalt"], seed=0)
 
-    def one(m, rng, u, p):
+    def one(m, rng, u, p, pull=None, angle=None):
         es = env.reset(m, rng, 0, 0)
+        if pull is not None:
+            es = es.replace(pull_n=pull, pull_angle=angle)
         cs = ctrl.command(init_controller(env, ctrl, p, m, es), u)
         es, cs, (rec, crec) = rollout(env, ctrl, p, m, es, cfg.n_map_ticks, cs)
         return {"vel": rec.vel, "fallen": rec.fallen[-1] | rec.diverged[-1], "d_stab": crec["d_stab"],
-                "slip": crec["slip_phases"], "support": crec["support_phases"]}
+                "slip": crec["slip_phases"], "support": crec["support_phases"], "max_tau": crec["max_tau"][-1]}
 
-    fn = jax.jit(jax.vmap(one, in_axes=(axes, 0, 0, None)))
+    in_axes = (axes, 0, 0, None) + ((0, 0) if per_env_pull else ())
+    fn = jax.jit(jax.vmap(one, in_axes=in_axes))
     return LocoRun(env=env, fn=fn, axes=axes, n_ticks=cfg.n_map_ticks)
 
 
@@ -98,6 +103,8 @@ def metrics(out: dict, cmds: np.ndarray, control_hz: int) -> dict:
         "w_err": float(w_err[sel].mean()),
         "slip_rate": float(slip.sum() / max(sup.sum(), 1.0)),
         "m_stab_cm": float(100 * np.asarray(out["d_stab"])[sel][:, int(SETTLE_S * control_hz):].mean()),
+        # the largest demanded |tau| / limit of any joint and env (the applied torque is clipped at 1)
+        "max_tau_ratio": float(np.asarray(out["max_tau"]).max()),
     }
 
 

@@ -46,7 +46,7 @@ def foothold_params() -> FootholdParams:
         k_fb=a(0.08), k_int=a(0.003), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(1.0e5),
         lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.12), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8), latch_s=a(0.5), k_slick=a(3.0),
-        cp_margin_m=a(0.02), cp_span_m=a(0.05), k_cp=a(0.0), widen_push_m=a(0.0),
+        cp_margin_m=a(0.02), cp_span_m=a(0.05), k_cp=a(1.0), widen_push_m=a(0.0),
     )
 
 
@@ -77,14 +77,16 @@ def push_level(fp: FootholdParams, margin_contact):
     return jnp.clip((fp.cp_margin_m - margin_contact) / fp.cp_span_m, 0.0, 1.0)
 
 
-def capture_offset(fp: FootholdParams, push, v_err_xy, com_height, k_fb, f_ext_xy, mass):
+def capture_offset(fp: FootholdParams, push, v_err_xy, com_height, k_fb, f_ext_xy, mass, lever_h):
     """Extra foothold offset [2] of a pushed robot, in proportion to push x k_cp: the Raibert
     feedback k_fb (v - v_cmd) raised to the capture point's sqrt(h / g) (v - v_cmd), plus the shift
-    of the point of support that balances a sustained external force, f_ext h / (m g) (the linear
-    inverted pendulum with an external force), so the swing feet land where the pushed body can be
-    caught."""
+    of the centre of pressure that balances a sustained external force f_ext applied lever_h above
+    the ground (the handle's grip): with the feet holding the force, the moment about the COM is
+    f_ext (lever_h - h) from the handle plus f_ext h from the feet, so the support must move
+    f_ext lever_h / (m g) towards the pull (the linear inverted pendulum with an external force),
+    and the swing feet land where the pushed body can be caught."""
     t_cp = jnp.sqrt(com_height / 9.81)
-    return push * fp.k_cp * (jnp.maximum(t_cp - k_fb, 0.0) * v_err_xy + f_ext_xy * com_height / (mass * 9.81))
+    return push * fp.k_cp * (jnp.maximum(t_cp - k_fb, 0.0) * v_err_xy + f_ext_xy * lever_h / (mass * 9.81))
 
 
 def biased_foothold(p_nom, f_int_xy, grad_eta, k_int, k_eta):  # eq. (35)

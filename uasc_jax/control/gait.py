@@ -34,7 +34,7 @@ def gait_params() -> GaitParams:
         f0_hz=a(2.4), k_fu=a(0.5), k_feta=a(0.6), f_min_hz=a(1.6), f_max_hz=a(3.0),
         zeta0=a(0.62), k_zeta_eta=a(0.2), k_zeta_f=a(0.1), k_zeta_lat=a(0.0), zeta_min=a(0.5),
         zeta_max=a(0.75),
-        f_max_n=a(38.0), k_f_push=a(0.0), k_zeta_push=a(0.0),
+        f_max_n=a(38.0), k_f_push=a(0.4), k_zeta_push=a(0.0),
     )
 
 

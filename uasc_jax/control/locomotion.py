@@ -165,7 +165,9 @@ class LocomotionController:
         v_err = robot.lin_vel_world(d)[:2] - v_cmd_w
         r_ref = self.r_ref + jnp.stack([jnp.zeros(4), jnp.sign(self.r_ref[:, 1]) * params.foothold.widen_push_m * push], -1)
         p_nom = fh.nominal_foothold(hip_xy, yaw, r_ref, u, t_step, params.foothold.k_fb, v_err, self.hip_body)
-        p_nom = p_nom + fh.capture_offset(params.foothold, push, v_err, com_h, params.foothold.k_fb, f_w[:2], self.mass)
+        lever_h = robot.point_world(d, self.grip_body)[2] - z0  # the handle's grip above the ground
+        p_nom = p_nom + fh.capture_offset(params.foothold, push, v_err, com_h, params.foothold.k_fb, f_w[:2], self.mass,
+                                          lever_h)
         mp = view.tmap
         samp = lambda field, xy: fh.map_sample(mp, field, xy, yaw, base_xy, self.tc.map_res_m,  # noqa: E731
                                                self.tc.map_ahead_m, self.tc.map_cells)
@@ -295,4 +297,4 @@ class LocomotionController:
                 "zeta": cs.zeta,
                 "f_g": cs.f_g, "wbc_residual": cs.wbc_residual,
                 "slip_phases": cs.slip_phases.sum(), "support_phases": cs.support_phases.sum(),
-                "max_slip_run": cs.max_slip_run}
+                "max_slip_run": cs.max_slip_run, "max_tau": cs.max_tau}

@@ -45,18 +45,21 @@ class RobotSafeParams:
     f_scale: jax.Array  # force normaliser (N)
     slope_max: jax.Array  # slope normaliser (rad)
     w_u: jax.Array  # [3] smoothing weights
-    step: jax.Array  # projected-gradient step size
+    step: jax.Array  # largest projected-gradient step length (`curvature_step`)
+    radius: jax.Array  # trust region of one step (m/s, rad/s)
     iterations: int = struct.field(pytree_node=False, default=8)
 
 
 def robot_safe_params(**overrides) -> RobotSafeParams:
     """Defaults: weights [0.5, 2, 1, 1, 1] (J_prog reads the tracker's noisy relative velocity, so it
     weighs less than the measured force); Table I's limits; look-ahead 0.5 s; kernel 0.15 m; margin
-    target 0.06 m; k_arm 170 N/m (the population median); f_scale 38 N (f_crit); 8 steps of 0.2."""
+    target 0.06 m; k_arm 170 N/m (the population median); f_scale 38 N (f_crit); 8 steps of at most 0.2
+    and 0.2 m/s each (the trust region kept every one of 512 random starts at or below its start cost,
+    where 0.3 let one rise)."""
     p = dict(weights=jnp.asarray([0.5, 2.0, 1.0, 1.0, 1.0]), limits=jnp.asarray(VELOCITY_LIMITS),
              r_nom=jnp.asarray(R_NOM_M), k_r=jnp.asarray(K_R), horizon_s=0.5, kernel_m=0.15,
              margin_target=0.06, k_arm=170.0, f_scale=38.0, slope_max=0.5, w_u=jnp.asarray([1.0, 1.0, 0.5]),
-             step=0.2)
+             step=0.2, radius=0.2)
     iters = overrides.pop("iterations", 8)
     unknown = sorted(set(overrides) - set(p))
     if unknown:
@@ -106,27 +109,31 @@ def cost(p: RobotSafeParams, inp: SafeInputs, u: jax.Array) -> jax.Array:  # eq.
     return jnp.dot(p.weights, cost_terms(p, inp, u))
 
 
+def curvature_step(g, hg, step, radius):
+    """The step length along -g that minimises J_r's quadratic model, |g|^2 / g^T H g, at most `step`
+    (also where the curvature is negative) and moving the command at most `radius` (a trust region:
+    the map kernels make J_r non-convex): |g|^2 / max(g^T H g, |g|^2 / step, |g|^3 / radius). 0 at g = 0."""
+    g2 = jnp.sum(g * g)
+    return g2 / jnp.maximum(jnp.maximum(jnp.sum(g * hg), g2 / step), g2 * jnp.sqrt(g2 + 1e-12) / radius + 1e-12)
+
+
 def robot_safe_command(p: RobotSafeParams, inp: SafeInputs, u0: jax.Array | None = None):  # eq. (18)
     """u_r* = argmin_u J_r over the box (eq. 18): `p.iterations` projected-gradient steps from u0
-    (default: the last command, projected), each step halved until it does not increase J_r (a
-    fixed 4-step backtracking, so the result is never worse than the start). Returns (u, J_r(u))."""
+    (default: the last command, projected), u <- clip(u - s g), each of the length s that minimises
+    the quadratic model of J_r along the gradient (`curvature_step`; g^T H g from an exact
+    Hessian-vector product), at most p.step. There is no accept/reject test: the result is a smooth
+    function of the inputs (bar the box and the cap), so the NumPy runtime (`uasc_jax.deploy`)
+    reproduces it to float32 rounding. (A backtracking line search's decisions between candidates of
+    nearly equal cost flipped with the summation order: jit and eager JAX differed by up to 2.6e-4 m/s.)
+    Returns (u, J_r(u))."""
     lim = p.limits
     u = jnp.clip(inp.u_prev if u0 is None else u0, -lim, lim)
     grad = jax.grad(lambda v: cost(p, inp, v))
 
     def step(u, _):
         g = grad(u)
-        j0 = cost(p, inp, u)
-
-        def try_step(carry, _):
-            best, jbest, s = carry
-            cand = jnp.clip(u - s * g, -lim, lim)
-            jc = cost(p, inp, cand)
-            better = jc < jbest
-            return (jnp.where(better, cand, best), jnp.where(better, jc, jbest), s * 0.5), None
-
-        (u_new, _, _), _ = jax.lax.scan(try_step, (u, j0, p.step), None, 4)
-        return u_new, None
+        _, hg = jax.jvp(grad, (u,), (g,))
+        return jnp.clip(u - curvature_step(g, hg, p.step, p.radius) * g, -lim, lim), None
 
     u, _ = jax.lax.scan(step, u, None, p.iterations)
     return u, cost(p, inp, u)

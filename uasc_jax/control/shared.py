@@ -35,6 +35,7 @@ maximises each baseline's own success rate on tuning seeds), stored in `BASELINE
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -188,6 +189,7 @@ class SharedState:
     cues: jax.Array  # [5] the normalised risk cues of eq. (21)
     f_norm: jax.Array  # |f_int| the critical set saw (N)
     d_stab: jax.Array  # d_stab the risk and the critical set saw (m)
+    inputs: PlanInputs | None = None  # the last tick's inputs (SharedController(record_inputs=True) only)
 
 
 def safe_command(ft: jax.Array) -> jax.Array:
@@ -205,36 +207,55 @@ def safe_command(ft: jax.Array) -> jax.Array:
 RISK_AHEAD_M = 0.45  # the terrain risk cues read the map up to this far ahead of the base (m)
 
 
-def map_risk_inputs(view, d_stab) -> jax.Array:
+@struct.dataclass
+class PlanInputs:
+    """Everything Algorithm 1 reads at one 50 Hz tick: the sensors' readings (the deployment
+    runtime's inputs, `uasc_jax.deploy`). Map fields are M_k of eq. (33), [C, C]."""
+
+    obs: jax.Array  # [OBS_DIM] o_k (eq. 5), raw
+    ft: jax.Array  # [6] filtered F/T wrench, sensor (base) frame (N, N m)
+    x_r: jax.Array  # [5] person tracker's relative state (eq. 4)
+    map_h: jax.Array  # [C, C] height relative to the ground under the base (m)
+    map_slope: jax.Array  # [C, C] slope (rad)
+    map_rho: jax.Array  # [C, C] traversability in [0, 1]
+    map_occupancy: jax.Array  # [C, C] occupancy in [0, 1]
+    map_xy: jax.Array  # [C, C, 2] cell centres relative to the base, robot yaw frame (m)
+    d_stab: jax.Array  # support margin on the feet's actual contacts (m), from the locomotion layer
+
+
+def plan_inputs(view, d_stab) -> PlanInputs:
+    """The tick's PlanInputs from a SensorView: the map cells moved into the robot yaw frame."""
+    d = view.robot
+    yaw = robot.yaw(d)
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    rel = view.tmap.xy - robot.base_pos(d)[:2]
+    cells = jnp.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
+    mp = view.tmap
+    return PlanInputs(obs=view.obs, ft=view.ft, x_r=view.x_r, map_h=mp.h, map_slope=mp.s, map_rho=mp.rho,
+                      map_occupancy=mp.o, map_xy=cells, d_stab=jnp.asarray(d_stab, jnp.float32))
+
+
+def map_risk_inputs(inp: PlanInputs) -> jax.Array:
     """m_k (eq. 20) from the local map and the robot state. The terrain terms describe the ground the
     robot stands on and its next steps, the map cells at most RISK_AHEAD_M ahead of the base (robot yaw
     frame; the map reaches 0.75 m ahead, so a rough patch counts from about one stride before the
     feet reach it): relief max(h) - min(h) (m), the mean slope (rad), the mean traversability. Then
     the clearance from the base to the nearest occupied cell of the whole map (m; 1 m when none is
     mapped), and the support margin d_stab (m)."""
-    mp = view.tmap
-    base = robot.base_pos(view.robot)[:2]
-    yaw = robot.yaw(view.robot)
-    rel = mp.xy - base
-    near = (jnp.cos(yaw) * rel[..., 0] + jnp.sin(yaw) * rel[..., 1]) <= RISK_AHEAD_M
+    near = inp.map_xy[..., 0] <= RISK_AHEAD_M
     n = jnp.maximum(jnp.sum(near), 1)
-    dh = jnp.max(jnp.where(near, mp.h, -jnp.inf)) - jnp.min(jnp.where(near, mp.h, jnp.inf))
-    dist = safe_norm(rel, axis=-1)
-    d_obs = jnp.min(jnp.where(mp.o > 0.5, dist, 1.0))
-    return au.risk_descriptor(dh, jnp.sum(jnp.where(near, mp.s, 0.0)) / n, jnp.sum(jnp.where(near, mp.rho, 0.0)) / n,
-                              d_obs, d_stab)
+    dh = jnp.max(jnp.where(near, inp.map_h, -jnp.inf)) - jnp.min(jnp.where(near, inp.map_h, jnp.inf))
+    dist = safe_norm(inp.map_xy, axis=-1)
+    d_obs = jnp.min(jnp.where(inp.map_occupancy > 0.5, dist, 1.0))
+    return au.risk_descriptor(dh, jnp.sum(jnp.where(near, inp.map_slope, 0.0)) / n,
+                              jnp.sum(jnp.where(near, inp.map_rho, 0.0)) / n, d_obs, inp.d_stab)
 
 
-def safe_inputs(view, ft, x_r, d_stab, u_prev) -> rs.SafeInputs:
-    """u_r*'s inputs from the view: map cells in the robot yaw frame relative to the base."""
-    d = view.robot
-    yaw = robot.yaw(d)
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    rel = view.tmap.xy - robot.base_pos(d)[:2]
-    cells = jnp.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
-    v_robot = jnp.where(jnp.isfinite(view.obs[-3:]), view.obs[-3:], 0.0)  # own velocity estimate (xi)
-    return rs.SafeInputs(x_r=x_r, f_int=ft[:2], v_robot=v_robot, cells=cells, occupancy=view.tmap.o, rho=view.tmap.rho,
-                         slope=view.tmap.s, d_stab=d_stab, u_prev=u_prev)
+def safe_inputs(inp: PlanInputs, ft, x_r, u_prev) -> rs.SafeInputs:
+    """u_r*'s inputs; the robot's own velocity estimate is the context xi's last three elements."""
+    v_robot = jnp.where(jnp.isfinite(inp.obs[-3:]), inp.obs[-3:], 0.0)
+    return rs.SafeInputs(x_r=x_r, f_int=ft[:2], v_robot=v_robot, cells=inp.map_xy, occupancy=inp.map_occupancy,
+                         rho=inp.map_rho, slope=inp.map_slope, d_stab=inp.d_stab, u_prev=u_prev)
 
 
 def force_intent(ft: jax.Array, u_f: jax.Array):
@@ -249,9 +270,11 @@ class SharedController:
     """Algorithm 1 at 50 Hz over the locomotion layer (100 / 500 Hz). `variant` is the intent
     network's (its modalities fix the parameter structure); everything else is in `SharedParams`."""
 
-    def __init__(self, env, variant: str = "full", smooth: bool = False):
+    def __init__(self, env, variant: str = "full", smooth: bool = False, record_inputs: bool = False):
         self.env = env
         self.variant = variant
+        # record_inputs: every tick's PlanInputs go into the records (deployment replay, eval/replay.py)
+        self.record_inputs = record_inputs
         self.net = IntentNet(modalities=variant_modalities(variant))
         # smooth: the soft-argmin foothold selection (differentiable through the footholds)
         self.loco = LocomotionController(env, terrain_aware=True, smooth=smooth)
@@ -264,6 +287,7 @@ class SharedController:
             u_h=jnp.zeros(3), u_r=jnp.zeros(3), gamma=z, eta=z, alpha=z, alpha_eff=z,
             critical=jnp.zeros((), bool), fault=jnp.zeros((), bool), v_d=z, w_d=z,
             mu=jnp.full(len(MANEUVERS), 1.0 / len(MANEUVERS)), cues=jnp.zeros(5), f_norm=z, d_stab=z,
+            inputs=plan_inputs(view, jnp.zeros(())) if self.record_inputs else None,
         )
 
     def intent(self, params: SharedParams, buf):
@@ -272,14 +296,27 @@ class SharedController:
         return ensemble_intent(params.conf, v, w, logits)
 
     def plan(self, params: SharedParams, m, cs: SharedState, view) -> SharedState:
+        inp = plan_inputs(view, cs.loco.d_stab_contact)
+        cs = self.tick(params, cs, inp)
+        if self.record_inputs:
+            cs = cs.replace(inputs=inp)
+        # gamma and eta to the gait (eqs. 30-31) and the admittance (eq. 40)
+        mp = params.method
+        g_loco = mp.adaptive * cs.gamma + (1.0 - mp.adaptive)
+        e_loco = mp.risk_to_locomotion * cs.eta
+        return cs.replace(loco=self.loco.set_authority_inputs(self.loco.command(cs.loco, cs.u_prev), g_loco, e_loco))
+
+    def tick(self, params: SharedParams, cs: SharedState, inp: PlanInputs) -> SharedState:
+        """Algorithm 1 for one 50 Hz tick on the sensors' readings alone (what `uasc_jax.deploy`
+        reproduces in NumPy): the new command is `u_prev` of the returned state."""
         mp = params.method
         ap = params.auth
         # ring buffer; a non-finite reading is not stored, restarts the valid count and is critical
-        fault = ~(jnp.all(jnp.isfinite(view.obs)) & jnp.all(jnp.isfinite(view.ft)) & jnp.all(jnp.isfinite(view.x_r)))
-        buf = jnp.where(fault, cs.buf, jnp.concatenate([cs.buf[1:], view.obs[None]], 0))
+        fault = ~(jnp.all(jnp.isfinite(inp.obs)) & jnp.all(jnp.isfinite(inp.ft)) & jnp.all(jnp.isfinite(inp.x_r)))
+        buf = jnp.where(fault, cs.buf, jnp.concatenate([cs.buf[1:], inp.obs[None]], 0))
         n_valid = jnp.where(fault, 0, jnp.minimum(cs.n_valid + 1, WINDOW))
-        ft = jnp.where(jnp.isfinite(view.ft), view.ft, 0.0)
-        x_r = jnp.where(jnp.isfinite(view.x_r), view.x_r, 0.0)
+        ft = jnp.where(jnp.isfinite(inp.ft), inp.ft, 0.0)
+        x_r = jnp.where(jnp.isfinite(inp.x_r), inp.x_r, 0.0)
         v_d, w_d, mu_m, gamma = self.intent(params, buf)  # eqs. (7)-(16)
         gamma = jnp.where(n_valid >= WINDOW, gamma, 0.0)
         # human-oriented command: Phi of the intent (eq. 17) or the force mapping
@@ -291,26 +328,21 @@ class SharedController:
         w_est = mp.intent_command * w_d + (1.0 - mp.intent_command) * fw
         mu = mp.intent_command * mu_m + (1.0 - mp.intent_command) * fmu
         # risk (eqs. 20-21)
-        d_stab = cs.loco.d_stab_contact
-        cues = au.risk_cues(ap, map_risk_inputs(view, d_stab), ft[:3])
+        cues = au.risk_cues(ap, map_risk_inputs(inp), ft[:3])
         eta = au.locomotion_risk(ap, cues)
         # robot-safe command (eqs. 18-19)
-        u_r, _ = rs.robot_safe_command(params.safe, safe_inputs(view, ft, x_r, d_stab, cs.u_prev))
+        u_r, _ = rs.robot_safe_command(params.safe, safe_inputs(inp, ft, x_r, cs.u_prev))
         # authority (eqs. 23-26), blend (eq. 27), critical set (eq. 28); a faulty reading is critical too
-        u_safe = safe_command(view.ft)
-        u, alpha_bar, diag = au.shared_command(ap, u_h, u_r, u_safe, gamma, eta, cs.alpha_bar, ft[:3], d_stab,
+        u_safe = safe_command(inp.ft)
+        u, alpha_bar, diag = au.shared_command(ap, u_h, u_r, u_safe, gamma, eta, cs.alpha_bar, ft[:3], inp.d_stab,
                                                adaptive=mp.adaptive, alpha_const=mp.alpha_const,
                                                use_critical=mp.critical_set > 0.5)
         crit = diag["critical"] | fault
         u = jnp.clip(jnp.where(fault, u_safe, u), -COMMAND_LIMITS, COMMAND_LIMITS)
-        # gamma and eta to the gait (eqs. 30-31) and the admittance (eq. 40)
-        g_loco = mp.adaptive * gamma + (1.0 - mp.adaptive)
-        e_loco = mp.risk_to_locomotion * eta
-        loco = self.loco.set_authority_inputs(self.loco.command(cs.loco, u), g_loco, e_loco)
         return cs.replace(
-            loco=loco, buf=buf, n_valid=n_valid, alpha_bar=alpha_bar, u_prev=u, u_h=u_h, u_r=u_r, gamma=gamma, eta=eta,
+            buf=buf, n_valid=n_valid, alpha_bar=alpha_bar, u_prev=u, u_h=u_h, u_r=u_r, gamma=gamma, eta=eta,
             alpha=diag["alpha"], alpha_eff=diag["alpha_eff"], critical=crit,
-            fault=fault, v_d=v_est, w_d=w_est, mu=mu, cues=cues, f_norm=safe_norm(ft[:3]), d_stab=d_stab,
+            fault=fault, v_d=v_est, w_d=w_est, mu=mu, cues=cues, f_norm=safe_norm(ft[:3]), d_stab=inp.d_stab,
         )
 
     def update(self, params: SharedParams, m, cs: SharedState, view) -> SharedState:
@@ -325,4 +357,6 @@ class SharedController:
         r.update(u_h=cs.u_h, u_r=cs.u_r, gamma=cs.gamma, eta=cs.eta, alpha=cs.alpha, alpha_eff=cs.alpha_eff,
                  critical=cs.critical, fault=cs.fault, v_d=cs.v_d, w_d=cs.w_d, mu=cs.mu, cues=cs.cues,
                  max_tau=cs.loco.max_tau, u=cs.u_prev, f_norm=cs.f_norm, d_stab_seen=cs.d_stab)
+        if self.record_inputs:
+            r.update({f"in_{f.name}": getattr(cs.inputs, f.name) for f in dataclasses.fields(cs.inputs)})
         return r

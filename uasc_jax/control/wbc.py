@@ -62,7 +62,7 @@ def wbc_params() -> WbcParams:
         kp_swing=a(800.0), kd_swing=a(12.0), height_m=a(0.30), k_ff_int=a(1.0),
         ki_v=a(0.8), ki_w=a(1.5), i_max=a([0.15, 0.15, 0.2]), w_moment=a(2.0),
         kp_rot_load=a(800.0), kd_rot_load=a(25.0), w_moment_load=a(40.0), f_brace_n=a(20.0),
-        brace_release_s=a(2.0), k_passive=a(0.5), a_max_xy=a(100.0),
+        brace_release_s=a(2.0), k_passive=a(0.5), a_max_xy=a(4.0),
     )
 
 

@@ -45,6 +45,7 @@ class EnvState:
     diverged: jax.Array  # bool, latched: NaN or blow-up detected; physics frozen since
     rng: jax.Array
     pull_angle: jax.Array  # base-frame direction of the scripted pull (rad; EnvConfig.pull_dir)
+    pull_n: jax.Array  # its magnitude (N; EnvConfig.pull_n at reset, a state so one batch can mix forces)
 
 
 @struct.dataclass
@@ -155,6 +156,7 @@ class GuidanceEnv:
             diverged=jnp.zeros((), bool),
             rng=k_next,
             pull_angle=self._pull_angle(rng),
+            pull_n=jnp.asarray(self.cfg.pull_n, jnp.float32),
         )
         return self.observe(m, s)
 
@@ -185,7 +187,7 @@ class GuidanceEnv:
             t_in = (s.t >= self.cfg.pull_start_s) & (s.t < self.cfg.pull_start_s + self.cfg.pull_s)
             R = robot.base_rot(d)
             along = (jnp.cos(s.pull_angle) * R[:, 0] + jnp.sin(s.pull_angle) * R[:, 1]) * jnp.array([1.0, 1.0, 0.0])
-            pull = jnp.concatenate([along * self.cfg.pull_n * t_in, jnp.zeros(3)])
+            pull = jnp.concatenate([along * s.pull_n * t_in, jnp.zeros(3)])
             wrench = wrench + pull if self.cfg.with_operator else pull
         # wrench at the grip -> force/torque at the base COM (xfrc_applied convention)
         com = d.xipos[self.ids.base_body]

@@ -23,6 +23,23 @@ OBS_FIELDS = (
     ("xi", 9),
 )
 OBS_DIM = sum(n for _, n in OBS_FIELDS)
+# Every element of o_k: (name, unit, sensor, rate of the sensor in Hz). o_k itself is assembled at the
+# 50 Hz control rate from the latest readings (the deployment manifest's observation layout).
+_FT, _TRK, _IMU, _MAP, _ODO = "handle F/T (8 Hz low-pass)", "rear depth camera person tracker", "waist IMU", \
+    "RGB-D local map", "legged odometry"
+OBS_LAYOUT = (
+    ("f_int_x", "N", _FT, 100), ("f_int_y", "N", _FT, 100), ("f_int_z", "N", _FT, 100),
+    ("f_dot_x", "N/s", _FT, 100), ("f_dot_y", "N/s", _FT, 100), ("f_dot_z", "N/s", _FT, 100),
+    ("r_x", "m", _TRK, 100), ("r_y", "m", _TRK, 100), ("r_dot_x", "m/s", _TRK, 100), ("r_dot_y", "m/s", _TRK, 100),
+    ("delta_psi", "rad", _TRK, 100),
+    ("v_h_x", "m/s", _IMU, 100), ("v_h_y", "m/s", _IMU, 100), ("omega_h_z", "rad/s", _IMU, 100),
+    ("a_h_x", "m/s^2", _IMU, 100), ("a_h_y", "m/s^2", _IMU, 100), ("a_h_z", "m/s^2", _IMU, 100),
+    ("relief", "1 (/ 0.06 m)", _MAP, 10), ("slope", "1 (/ 0.5 rad)", _MAP, 10), ("traversability", "1", _MAP, 10),
+    ("obstacle_clearance", "1 (/ 1 m)", "obstacle detector", 10),
+    ("obstacle_bearing_cos", "1", "obstacle detector", 10), ("obstacle_bearing_sin", "1", "obstacle detector", 10),
+    ("v_robot_x", "m/s", _ODO, 50), ("v_robot_y", "m/s", _ODO, 50), ("omega_robot_z", "rad/s", _ODO, 50),
+)
+assert len(OBS_LAYOUT) == OBS_DIM
 BRANCHES = {"force": (0, 6), "motion": (6, 17), "context": (17, 26)}
 assert BRANCHES["context"][1] == OBS_DIM
 

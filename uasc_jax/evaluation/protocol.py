@@ -77,11 +77,12 @@ def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int):
 
 def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "heldout", seed: int = 0,
                 models=None, baseline=None, chunk_s: float = CHUNK_S, horizon_s: float | None = None,
-                progress=None, env_overrides=None) -> dict:
+                progress=None, env_overrides=None, record_inputs: bool = False) -> dict:
     """Runs every configuration on the same trials. Returns {config: Result}.
 
     models: {intent variant: IntentModel} (default: the shipped defaults, `checkpoint.load_default`);
-    progress(done_chunks, total_chunks, label) is called after every chunk."""
+    progress(done_chunks, total_chunks, label) is called after every chunk; record_inputs adds every tick's
+    Algorithm 1 inputs to crec (`in_*` keys, `shared.PlanInputs`: the deployment replay)."""
     import time
 
     from uasc_jax.models import checkpoint as ck
@@ -110,7 +111,7 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
         big = ts.take(np.tile(np.arange(n), len(names)))
         params = sh.stack_params([p for name in names for p in [sh.shared_params(name, model, baseline=baseline)] * n])
         m_b, axes = sc.course_model(env, big)
-        ctrl = sh.SharedController(env, variant)
+        ctrl = sh.SharedController(env, variant, record_inputs=record_inputs)
         init, chunk = make_chunk_fns(env, ctrl, axes, chunk_ticks)
         t0 = time.time()
         es, cs = init(params, m_b, *sc.trial_inputs(big))

@@ -1,0 +1,220 @@
+"""Exports the shared controller to a versioned deployment artifact.
+
+    python -m eval.export --out ARTIFACT [--checkpoint DIR] [--tuned DIR] [--method Ours]
+
+ARTIFACT/ holds
+  manifest.json  schema version, creation time, git commit, every controller parameter, the
+                 normalisation statistics, the observation layout (every element of o_k: name, unit,
+                 sensor, rate), the maneuver class order, the control rate, the runtime's `inputs`
+                 (shape, unit, valid range) and `outputs`, and a SHA-256 of every other file
+  params.npz     the intent ensemble's parameters, member{i}/<module>/<kernel|bias>
+  intent.onnx    the ensemble as an ONNX graph (ONNX's GRU operator), the metadata embedded
+Read it with `uasc_jax.deploy.SharedControlRuntime(ARTIFACT)` (NumPy only). The directory is written
+next to ARTIFACT and renamed into place when complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import os
+import shutil
+import sys
+
+import numpy as np
+
+from uasc_jax.cli import meta, run
+from uasc_jax.config import MANEUVERS, ConfigError
+from uasc_jax.control import authority as au
+from uasc_jax.control import shared as sh
+from uasc_jax.control.guidance import COMMAND_LIMITS
+from uasc_jax.deploy.runtime import SCHEMA_VERSION, sha256
+from uasc_jax.envs.sensors import BRANCHES, OBS_DIM, OBS_LAYOUT
+from uasc_jax.models import checkpoint as ck
+from uasc_jax.models.intent import ENCODER_UNITS, GRU_UNITS, WINDOW, variant_modalities
+from uasc_jax.models.onnx_export import flat_member_params, intent_onnx
+
+CONTROL_HZ = 50
+# names a tuning run (train/tune.py's tune.json "tuned") may set, and where they live in SharedParams
+TUNABLE = {
+    "risk_weights": lambda p, v: p.replace(auth=p.auth.replace(risk_weights=np.asarray(v, np.float32))),
+    "lambda_h": lambda p, v: p.replace(conf=p.conf.replace(lambda_h=np.float32(v))),
+    "lambda_sigma": lambda p, v: p.replace(conf=p.conf.replace(lambda_sigma=np.float32(v))),
+    "lambda_delta": lambda p, v: p.replace(auth=p.auth.replace(lambda_delta=np.float32(v))),
+    "beta": lambda p, v: p.replace(auth=p.auth.replace(beta=np.float32(v))),
+    "k_a": lambda p, v: p.replace(loco=p.loco.replace(k_a=np.float32(v))),
+}
+
+
+def apply_tuned(params: sh.SharedParams, tuned_dir: str) -> tuple[sh.SharedParams, dict]:
+    """SharedParams with the values of tuned_dir/tune.json's "tuned" mapping (names of TUNABLE)."""
+    path = os.path.join(tuned_dir, "tune.json")
+    if not os.path.isfile(path):
+        raise ConfigError(f"--tuned {tuned_dir!r}: no tune.json there (the output directory of train/tune.py)")
+    try:
+        with open(path) as f:
+            tuned = json.load(f)["tuned"]
+        items = dict(tuned)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise ConfigError(f"{path}: malformed (expected a 'tuned' mapping: {e})") from None
+    unknown = sorted(set(items) - set(TUNABLE))
+    if unknown:
+        raise ConfigError(f"{path}: unknown tuned parameters {unknown}; known: {sorted(TUNABLE)}")
+    for name, value in items.items():
+        arr = np.asarray(value, np.float64)
+        if not np.all(np.isfinite(arr)):
+            raise ConfigError(f"{path}: tuned {name} = {value!r} is not finite")
+        params = TUNABLE[name](params, value)
+    return params, items
+
+
+def _f(x):
+    a = np.asarray(x, np.float64)
+    return float(a) if a.ndim == 0 else a.tolist()
+
+
+def _group(struct_obj) -> dict:
+    import dataclasses
+
+    return {f.name: _f(getattr(struct_obj, f.name)) if f.name != "iterations" else int(getattr(struct_obj, f.name))
+            for f in dataclasses.fields(struct_obj)}
+
+
+def controller_parameters(p: sh.SharedParams) -> dict:
+    """Every parameter the runtime uses, by the equations' groups."""
+    human = _group(p.human)
+    human["directions"] = [list(d) for d in au.MANEUVER_DIRECTIONS]
+    return {
+        "confidence": _group(p.conf),  # eq. (16): lambda_H, lambda_sigma
+        "authority": _group(p.auth),  # eqs. (21)-(28): risk weights, bounds, beta, W_u, lambda_delta, thresholds
+        "human_command": human,  # eq. (17)
+        "robot_safe": _group(p.safe),  # eqs. (18)-(19): weights, iterations, horizon, kernel, ...
+        "force_follow": _group(p.force),  # FOG / FASC's force mapping
+        "method": _group(p.method),
+        "safe_command": {"k_yield": sh.K_YIELD, "safe_speed": sh.SAFE_SPEED_MS},  # eq. (28)'s command
+        "command_limits": _f(COMMAND_LIMITS),
+        "risk_ahead_m": sh.RISK_AHEAD_M,
+        # the locomotion layer's gains of the same law (eq. 40 K_a = k_a gamma (1 - eta)); the Go2's
+        # sport-mode velocity interface takes the command only, its own controller realises it
+        "locomotion": {"k_a": _f(p.loco.k_a), "d_a": _f(p.loco.d_a)},
+    }
+
+
+def input_spec(norm_mean, norm_std, tc) -> dict:
+    """The runtime's inputs: shape, unit and valid range (outside it, `step` reports out_of_range)."""
+    c = tc.map_cells
+    half = (c - 1) / 2 * tc.map_res_m
+    lo = (np.asarray(norm_mean) - 10 * np.asarray(norm_std)).tolist()
+    hi = (np.asarray(norm_mean) + 10 * np.asarray(norm_std)).tolist()
+    return {
+        "obs": {"shape": [OBS_DIM], "unit": "per element, see observation", "range": [lo, hi],
+                "range_note": "training mean +- 10 std per element"},
+        "ft": {"shape": [6], "unit": "N, N, N, N m, N m, N m (sensor frame, 8 Hz low-pass)",
+               "range": [[-200.0] * 3 + [-30.0] * 3, [200.0] * 3 + [30.0] * 3]},
+        "x_r": {"shape": [5], "unit": "m, m, m/s, m/s, rad (robot yaw frame)",
+                "range": [[-3.0, -3.0, -3.0, -3.0, -math.pi], [3.0, 3.0, 3.0, 3.0, math.pi]]},
+        "map_h": {"shape": [c, c], "unit": "m (relative to the ground under the base)", "range": [-0.5, 0.5]},
+        "map_slope": {"shape": [c, c], "unit": "rad", "range": [0.0, math.pi / 2]},
+        "map_rho": {"shape": [c, c], "unit": "1 (traversability)", "range": [0.0, 1.0]},
+        "map_occupancy": {"shape": [c, c], "unit": "1 (occupancy)", "range": [0.0, 1.0]},
+        "map_xy": {"shape": [c, c, 2], "unit": "m (cell centres relative to the base, robot yaw frame)",
+                   "range": [-half - 0.5, tc.map_ahead_m + half + 0.5]},
+        "d_stab": {"shape": [], "unit": "m (capture-point margin in the feet's contact polygon)", "range": [-1.0, 1.0]},
+    }
+
+
+OUTPUTS = {
+    "command": "[vx, vy, wz] in m/s, m/s, rad/s, robot yaw frame (the Go2 sport-mode Move(vx, vy, vyaw))",
+    "gamma": "intent confidence in [0, 1] (eqs. 14-16)", "eta": "locomotion risk in [0, 1] (eq. 21)",
+    "alpha": "authority (eq. 23)", "alpha_eff": "effective authority (eq. 26)",
+    "critical": "the critical set (eq. 28): command replaced by the conservative safe command",
+    "fault": "a non-finite reading this tick (safe command)", "out_of_range": "inputs outside their range",
+    "u_h": "human-oriented command (eq. 17)", "u_r": "robot-safe command (eqs. 18-19)",
+    "v_d": "intended speed (m/s)", "w_d": "intended yaw rate (rad/s)", "mu": "maneuver posterior [5]",
+}
+
+
+def export(out: str, checkpoint: str | None = None, tuned: str | None = None, method: str = "Ours",
+           argv=None) -> dict:
+    """Writes the artifact directory `out`; returns its manifest."""
+    from uasc_jax.config import TerrainConfig
+
+    variant = sh.configuration(method)[0]
+    model = ck.load_model(checkpoint) if checkpoint else ck.load_default(variant)
+    params = sh.shared_params(method, model)
+    tuned_values = {}
+    if tuned:
+        params, tuned_values = apply_tuned(params, tuned)
+    modalities = variant_modalities(model.variant)
+    branches = [(n, BRANCHES[n]) for n in modalities]
+    tmp = out.rstrip("/") + ".partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    flat = {}
+    for i in range(model.members):
+        flat.update({f"member{i}/{k}": v for k, v in flat_member_params(model.params, i).items()})
+    np.savez(os.path.join(tmp, "params.npz"), **flat)
+    mean, std = np.asarray(model.norm.mean, np.float32), np.asarray(model.norm.std, np.float32)
+    info = meta(argv or ["eval.export"])
+    observation = [{"index": i, "name": n, "unit": u, "sensor": s, "rate_hz": r,
+                    "branch": next(b for b, (lo, hi) in BRANCHES.items() if lo <= i < hi)}
+                   for i, (n, u, s, r) in enumerate(OBS_LAYOUT)]
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "git_commit": info["commit"],
+        "paper": "Uncertainty Adaptive Shared Control with Multimodal Intent Fusion for Human-Guided Quadruped "
+                 "Locomotion on Uneven Terrain (Algorithm 1)",
+        "method": method,
+        "control_hz": CONTROL_HZ,
+        "window": WINDOW,
+        "maneuvers": list(MANEUVERS),
+        "intent": {"variant": model.variant, "members": model.members, "modalities": list(modalities),
+                   "branches": {n: list(BRANCHES[n]) for n in modalities}, "encoder_units": ENCODER_UNITS,
+                   "gru_units": GRU_UNITS, "params_file": "params.npz", "onnx_file": "intent.onnx",
+                   "checkpoint": os.path.abspath(checkpoint) if checkpoint else f"shipped default ({variant})",
+                   "test_metrics": model.info.get("test_metrics")},
+        "normalization": {"mean": mean.tolist(), "std": std.tolist()},
+        "observation": observation,
+        "parameters": controller_parameters(params),
+        "tuned": tuned_values,
+        "map": {"cells": TerrainConfig().map_cells, "res_m": TerrainConfig().map_res_m,
+                "ahead_m": TerrainConfig().map_ahead_m},
+        "inputs": input_spec(mean, std, TerrainConfig()),
+        "outputs": OUTPUTS,
+    }
+    meta_props = {"uasc_schema_version": SCHEMA_VERSION, "git_commit": info["commit"], "method": method,
+                  "variant": model.variant, "window": WINDOW, "maneuvers": json.dumps(list(MANEUVERS)),
+                  "observation": json.dumps([o["name"] for o in observation]),
+                  "outputs": "v [E, N] m/s, w [E, N] rad/s, logits [E, N, 5] (softmax -> maneuver posterior)"}
+    model_onnx = intent_onnx(model.params, mean, std, branches, WINDOW, meta_props)
+    with open(os.path.join(tmp, "intent.onnx"), "wb") as f:
+        f.write(model_onnx.SerializeToString())
+    manifest["files"] = {n: sha256(os.path.join(tmp, n)) for n in ("params.npz", "intent.onnx")}
+    with open(os.path.join(tmp, "manifest.json"), "w") as f:
+        json.dump(manifest, f, indent=1)
+    if os.path.isdir(out):
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return manifest
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m eval.export", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True, help="artifact directory to write (replaced if it exists)")
+    ap.add_argument("--checkpoint", default=None,
+                    help="intent model directory (train/train_intent.py output; default: the shipped model)")
+    ap.add_argument("--tuned", default=None, help="train/tune.py output directory whose tune.json 'tuned' values apply")
+    ap.add_argument("--method", default="Ours", help="method or Table III variant to export (default: %(default)s)")
+    args = ap.parse_args(argv)
+    man = export(args.out, args.checkpoint, args.tuned, args.method, ["eval.export"] + list(sys.argv[1:] if argv is None else argv))
+    print(f"wrote {args.out}: {man['method']} ({man['intent']['variant']} intent, {man['intent']['members']} members), "
+          f"files {', '.join(man['files'])}")
+    return 0
+
+
+if __name__ == "__main__":
+    run(main, errors=(ValueError, OSError))

@@ -1,0 +1,495 @@
+"""Algorithm 1 of "Uncertainty Adaptive Shared Control with Multimodal Intent Fusion for Human-Guided
+Quadruped Locomotion on Uneven Terrain" for one 50 Hz tick, in NumPy: what
+`uasc_jax.control.shared.SharedController.tick` computes in JAX, read from an exported artifact
+(`eval/export.py`). Nothing here imports jax, flax or mujoco.
+
+Each function names the equation it reproduces; the JAX originals are the reference (tests compare the
+two on recorded closed-loop trials).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+F = np.float32
+
+
+class ArtifactError(ValueError):
+    """The artifact directory is missing, incomplete, corrupt or of another schema. Names the path."""
+
+
+class InputError(ValueError):
+    """An input of `step` is missing or has the wrong shape. Names the input."""
+
+
+def sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+# ---- the intent ensemble (eqs. 7-13) -----------------------------------------------------------
+
+def dense(p, x):
+    return x @ p["kernel"] + p["bias"]
+
+
+class Ensemble:
+    """The intent ensemble (eqs. 7-13) over a sliding window, members batched. The encoders (eqs. 7-9)
+    and the GRU's input projections act on each sample alone, so they are computed once per sample and
+    kept in a ring buffer beside the window; each tick runs the GRU (flax.linen.GRUCell: r, z gates, the
+    reset applied to the recurrent term with its bias; eq. 10) over the window from a zero carry, and
+    the heads (eqs. 11-13).
+
+    Arranged for few NumPy calls (the tick budget is 1 ms): the first encoder layers of all branches and
+    members are one matrix on the shared sample, the second layers one block-diagonal matrix per member;
+    the gates use
+    sigmoid(a) = (1 + tanh(a / 2)) / 2 with the halves folded into the weights; the first step starts from
+    the zero carry without a product; the three heads are one
+    matrix."""
+
+    def __init__(self, members: list, branches, mean, std, window: int):
+        st = lambda f: np.stack([f(p) for p in members])  # noqa: E731
+        n_e = len(members)
+        self.mean, self.std = mean, std
+        d_in = len(mean)
+        enc = [(lo, hi, {k: st(lambda p, n=n, k=k: p[f"phi_{n[0]}"][k[0]][k[1]])
+                         for k in (("fc1", "kernel"), ("fc1", "bias"), ("fc2", "kernel"), ("fc2", "bias"))})
+               for n, (lo, hi) in branches]
+        u = enc[0][2][("fc1", "kernel")].shape[-1]
+        nb = len(enc)
+        w1 = np.zeros((d_in, n_e, nb * u), F)
+        b1 = np.zeros((n_e, nb * u), F)
+        w2 = np.zeros((n_e, nb * u, nb * u), F)
+        b2 = np.zeros((n_e, nb * u), F)
+        for j, (lo, hi, e) in enumerate(enc):
+            sl = slice(j * u, (j + 1) * u)
+            w1[lo:hi, :, sl] = e[("fc1", "kernel")].transpose(1, 0, 2)
+            b1[:, sl] = e[("fc1", "bias")]
+            w2[:, sl, sl] = e[("fc2", "kernel")]
+            b2[:, sl] = e[("fc2", "bias")]
+        self.w1, self.b1 = w1.reshape(d_in, n_e * nb * u), b1.reshape(-1)
+        self.w2, self.b2 = w2, b2[:, None]
+        self.n_e, self.feat = n_e, nb * u
+        g = lambda name, part: st(lambda p: p["gru"][name][part])  # noqa: E731
+        H = self.hdim = g("hn", "kernel").shape[1]
+        half = np.concatenate([np.full(2 * H, 0.5, F), np.ones(H, F)])  # r, z pre-activations halved
+        self.w_in = np.concatenate([g("ir", "kernel"), g("iz", "kernel"), g("in", "kernel")], -1) * half
+        self.b_in = (np.concatenate([g("ir", "bias"), g("iz", "bias"), g("in", "bias")], -1) * half)[:, None]
+        b_hn = g("hn", "bias")
+        w_h = np.concatenate([g("hr", "kernel"), g("hz", "kernel"), g("hn", "kernel")], -1)  # [E, H, 3H]
+        b_h = np.concatenate([np.zeros_like(b_hn), np.zeros_like(b_hn), b_hn], -1)
+        self.w_h = np.ascontiguousarray(w_h * np.concatenate([np.full(2 * H, 0.5, F), np.ones(H, F)]))
+        self.b_h = b_h[:, None]
+        self.w_head = np.concatenate([st(lambda p, h=h: p[h]["kernel"]) for h in ("head_v", "head_w", "head_mu")], -1)
+        self.b_head = np.concatenate([st(lambda p, h=h: p[h]["bias"]) for h in ("head_v", "head_w", "head_mu")], -1)[:, None]
+        self.window = window
+        self.reset()
+
+    def project(self, obs):
+        """Encoders and GRU input projections of raw samples obs [N, OBS_DIM] -> [E, N, 3H]."""
+        x = ((obs - self.mean) / self.std).astype(F)
+        h1 = np.tanh(x @ self.w1 + self.b1).reshape(len(x), self.n_e, self.feat).transpose(1, 0, 2)
+        return np.tanh(h1 @ self.w2 + self.b2) @ self.w_in + self.b_in
+
+    def reset(self):
+        self.proj = np.repeat(self.project(np.zeros((1, len(self.mean)), F)), self.window, 1)  # [E, W, 3H]
+
+    def push(self, obs):
+        self.proj = np.concatenate([self.proj[:, 1:], self.project(obs[None])], 1)
+
+    def outputs(self, proj=None):
+        """(v [E, N], w [E, N], logits [E, N, 5]) over windows of projections [E, N, W, 3H]."""
+        proj = self.proj[:, None] if proj is None else proj
+        H = self.hdim
+        # step 0 from the zero carry: the recurrent term is its bias alone
+        hp = self.b_h
+        xp = proj[:, :, 0]
+        rz = np.tanh(xp[..., :2 * H] + hp[..., :2 * H]) * 0.5 + 0.5  # sigmoid of r and z
+        n = np.tanh(xp[..., 2 * H:] + rz[..., :H] * hp[..., 2 * H:])
+        h = n - rz[..., H:] * n
+        for t in range(1, proj.shape[2]):
+            xp = proj[:, :, t]
+            hp = h @ self.w_h
+            hp += self.b_h
+            rz = np.tanh(xp[..., :2 * H] + hp[..., :2 * H]) * 0.5 + 0.5
+            n = np.tanh(xp[..., 2 * H:] + rz[..., :H] * hp[..., 2 * H:])
+            h = n + rz[..., H:] * (h - n)  # (1 - z) n + z h
+        out = h @ self.w_head + self.b_head
+        return out[..., 0], out[..., 1], out[..., 2:]
+
+    def windows(self, windows):
+        """Outputs over raw windows [N, W, OBS_DIM] (the replay's batch check)."""
+        n, w, d = windows.shape
+        return self.outputs(self.project(windows.reshape(-1, d)).reshape(-1, n, w, 3 * self.hdim))
+
+
+def confidence(lambda_h, lambda_sigma, mu, v, w):  # eqs. (14)-(16)
+    """gamma = clip(1 - lambda_H H(mu) / log M - lambda_sigma sigma^2, 0, 1): H of eq. (14) over the
+    mean posterior mu (a list), sigma^2 of eq. (15) the members' variance of v and w (lists), averaged."""
+    e = len(v)
+    vm, wm = sum(v) / e, sum(w) / e
+    sigma2 = 0.5 * (sum((x - vm) ** 2 for x in v) / e + sum((x - wm) ** 2 for x in w) / e)
+    ent = -sum(m * math.log(m) for m in mu if m > 0)
+    return min(max(1.0 - lambda_h * ent / math.log(len(mu)) - lambda_sigma * sigma2, 0.0), 1.0)
+
+
+def _clip(x, lo, hi):
+    return lo if x < lo else hi if x > hi else x
+
+
+def _finite(x) -> float:
+    return x if math.isfinite(x) else 0.0
+
+
+# ---- commands (3-vectors as lists of Python floats) ------------------------------------------------
+
+def human_command(hp, v_d, w_d, mu, x_r):  # eq. (17)
+    """u_h* = Phi(v_d, w_d, mu, x_r): posterior-weighted direction x v_d, plus k_r (r - r_nom), boxed."""
+    dx = sum(m * d[0] for m, d in zip(mu, hp["directions"]))
+    dy = sum(m * d[1] for m, d in zip(mu, hp["directions"]))
+    v = max(v_d, 0.0)
+    (kx, ky), (rx, ry), lim = hp["k_r"], hp["r_nom"], hp["limits"]
+    return [_clip(v * dx + kx * (x_r[0] - rx), -lim[0], lim[0]), _clip(v * dy + ky * (x_r[1] - ry), -lim[1], lim[1]),
+            _clip(w_d, -lim[2], lim[2])]
+
+
+def force_following(fp, ft, limits):
+    """The force mapping of FOG / FASC (uasc_jax.control.guidance.force_following)."""
+    n = math.sqrt(ft[0] ** 2 + ft[1] ** 2 + 1e-12)
+    sc = _clip((n - fp["deadband_n"]) / (n + 1e-6), 0.0, 1.0)
+    fx, fy = ft[0] * sc, ft[1] * sc
+    u = (fp["k_f"][0] * fx, fp["k_f"][1] * fy, fp["k_tau"] * ft[5] + fp["k_fy_w"] * fy)
+    return [_clip(x, -lv, lv) for x, lv in zip(u, limits)]
+
+
+def force_intent(ft, u_f, n_classes):
+    """FOG's / FASC's force-derived intent: (|u_f,xy|, u_f,z, one-hot of the force's dominant axis)."""
+    fx, fy = ft[0], ft[1]
+    cls = (0 if fx >= 0 else 1) if abs(fx) >= abs(fy) else (2 if fy >= 0 else 3)
+    return math.sqrt(u_f[0] ** 2 + u_f[1] ** 2 + 1e-12), u_f[2], [1.0 if i == cls else 0.0 for i in range(n_classes)]
+
+
+def safe_command(sp, ft):  # eq. (28)'s conservative command
+    """No yaw; a planar yield k_yield f (sensor frame), at most safe_speed; non-finite components 0."""
+    vx, vy = sp["k_yield"] * _finite(ft[0]), sp["k_yield"] * _finite(ft[1])
+    sc = min(1.0, sp["safe_speed"] / (math.sqrt(vx * vx + vy * vy + 1e-12) + 1e-9))
+    return [vx * sc, vy * sc, 0.0]
+
+
+# ---- the robot-safe command (eqs. 18-19) --------------------------------------------------------
+
+def safe_grad_hvp(c, inp, u):  # eq. (19)
+    """The gradient g of J_r at u = (vx, vy, wz) and the Hessian-vector product H g, the terms of
+    uasc_jax.control.robot_safe.cost_terms differentiated by hand (`c`: the parameters as Python
+    floats, `robot_safe_constants`; the 2-vector algebra in Python floats, the map sums in NumPy,
+    float64).
+
+    With the kernel k_c = exp(-|e_c|^2 / kappa^2), e_c = c - H u over the cells c, every map term is a
+    weighted kernel sum S_a = sum_c a_c k_c (a: occupancy, the cell risk, 1) with
+    grad S_a = b sum_c a_c k_c e_c and D_d grad S_a = b (b sum_c a_c k_c (e_c . d) e_c - H S_a d),
+    b = 2 H / kappa^2; the terrain term's risk is S_risk / S_1 (quotient rule). The kernel factors as
+    exp(-|c|^2 / kappa^2) (per tick) x exp(b c . u) x exp(-H^2 |u|^2 / kappa^2) (a scalar), and the sums
+    over e_c expand into sums over c, so an iteration takes eight array operations."""
+    H, b = c["H"], c["b"]
+    ux, uy, uz = u
+    cells = inp["cells"]
+    cu = math.exp(-(H * H) * (ux * ux + uy * uy) / c["kap2"])
+    ka = inp["w3a"] * np.exp(cells @ np.array([b * ux, b * uy]))  # [3, C*C] / cu
+    S0, S1, S2 = (ka.sum(-1) * cu).tolist()
+    (m0x, m0y), (m1x, m1y), (m2x, m2y) = ((ka @ cells) * cu).tolist()  # sum_c a_c k_c c
+    g0x, g0y = b * (m0x - H * ux * S0), b * (m0y - H * uy * S0)
+    g1x, g1y = b * (m1x - H * ux * S1), b * (m1y - H * uy * S1)
+    g2x, g2y = b * (m2x - H * ux * S2), b * (m2y - H * uy * S2)
+    s1 = S2 + 1e-6
+    risk = S1 / s1
+    grx, gry = (g1x * s1 - S1 * g2x) / s1**2, (g1y * s1 - S1 * g2y) / s1**2
+    u2 = ux * ux + uy * uy
+    w0, w1, w2, w3, w4 = c["w"]
+    sh2 = c["short2"]
+    efx = inp["fx"] - c["kH"] * (ux - inp["vx"])
+    efy = inp["fy"] - c["kH"] * (uy - inp["vy"])
+    cf, kH = c["c_f"], c["kH"]
+    (qx, qy, qz), (px_, py_, pz_) = c["wu2"], inp["u_prev"]
+    gx = (2 * w4 * qx * (ux - px_) + 2 * w0 * (ux - inp["tx"]) + w1 * (g0x + 2 * sh2 * ux) - cf / kH * efx
+          + w3 * (grx * u2 + 2 * risk * ux))
+    gy = (2 * w4 * qy * (uy - py_) + 2 * w0 * (uy - inp["ty"]) + w1 * (g0y + 2 * sh2 * uy) - cf / kH * efy
+          + w3 * (gry * u2 + 2 * risk * uy))
+    gz = 2 * w4 * qz * (uz - pz_)
+    # sum_c a_c k_c (e_c . d) e_c with d = g: e_c . d = c . d - H u . d
+    kcd = ka * (cells @ np.array([gx, gy]))
+    (n0x, n0y), (n1x, n1y), (n2x, n2y) = ((kcd @ cells) * cu).tolist()  # sum a k (c . d) c
+    T0, T1, T2 = (kcd.sum(-1) * cu).tolist()  # sum a k (c . d)
+    hud = H * (ux * gx + uy * gy)
+
+    def d_grad(nx, ny, T, mx, my, S):  # D_d grad S_a
+        px = nx - H * ux * T - hud * mx + H * hud * ux * S
+        py = ny - H * uy * T - hud * my + H * hud * uy * S
+        return b * (b * px - H * S * gx), b * (b * py - H * S * gy)
+
+    D0x, D0y = d_grad(n0x, n0y, T0, m0x, m0y, S0)
+    D1x, D1y = d_grad(n1x, n1y, T1, m1x, m1y, S1)
+    D2x, D2y = d_grad(n2x, n2y, T2, m2x, m2y, S2)
+    dS1, dS2 = g1x * gx + g1y * gy, g2x * gx + g2y * gy
+    s1_2, s1_3 = s1**2, s1**3
+    drx = D1x / s1 - g1x * dS2 / s1_2 - dS1 * g2x / s1_2 - S1 * D2x / s1_2 + 2 * S1 * g2x * dS2 / s1_3
+    dry = D1y / s1 - g1y * dS2 / s1_2 - dS1 * g2y / s1_2 - S1 * D2y / s1_2 + 2 * S1 * g2y * dS2 / s1_3
+    ud, grd = 2 * (ux * gx + uy * gy), grx * gx + gry * gy
+    hx = (2 * w4 * qx * gx + 2 * w0 * gx + w1 * (D0x + 2 * sh2 * gx) + cf * gx
+          + w3 * (drx * u2 + grx * ud + 2 * grd * ux + 2 * risk * gx))
+    hy = (2 * w4 * qy * gy + 2 * w0 * gy + w1 * (D0y + 2 * sh2 * gy) + cf * gy
+          + w3 * (dry * u2 + gry * ud + 2 * grd * uy + 2 * risk * gy))
+    hz = 2 * w4 * qz * gz
+    return (gx, gy, gz), (hx, hy, hz)
+
+
+def curvature_step(g, hg, step, radius):
+    """robot_safe.curvature_step: |g|^2 / max(g^T H g, |g|^2 / step, |g|^3 / radius)."""
+    g2 = g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
+    ghg = g[0] * hg[0] + g[1] * hg[1] + g[2] * hg[2]
+    return g2 / max(ghg, g2 / step, g2 * math.sqrt(g2 + 1e-12) / radius + 1e-12)
+
+
+def robot_safe_constants(rp) -> dict:
+    """The robot-safe parameters as Python floats (the solver's scalar algebra is faster in them)."""
+    H, kap = float(rp["horizon_s"]), float(rp["kernel_m"])
+    return {"H": H, "kap2": kap * kap, "b": 2.0 * H / (kap * kap), "w": [float(x) for x in rp["weights"]],
+            "kH": float(rp["k_arm"]) * H, "c_f": 2.0 * float(rp["weights"][2]) * (float(rp["k_arm"]) * H / float(rp["f_scale"])) ** 2,
+            "wu2": [float(x) ** 2 for x in rp["w_u"]], "lim": [float(x) for x in rp["limits"]],
+            "step": float(rp["step"]), "radius": float(rp["radius"]), "iterations": int(rp["iterations"]),
+            "margin": float(rp["margin_target"]), "slope_max": float(rp["slope_max"]),
+            "k_r": [float(x) for x in rp["k_r"]], "r_nom": [float(x) for x in rp["r_nom"]]}
+
+
+def robot_safe_command(rp, inp, c=None):  # eq. (18)
+    """u_r* = argmin J_r over the box: `iterations` projected-gradient steps u <- clip(u - s g) from the
+    last command, s from the curvature along g (robot_safe.robot_safe_command)."""
+    c = robot_safe_constants(rp) if c is None else c
+    cell_risk = ((1.0 - inp["rho"]) + inp["slope"] * (1.0 / c["slope_max"])).reshape(-1)
+    x_r = [float(x) for x in inp["x_r"]]
+    vx, vy = float(inp["v_robot"][0]), float(inp["v_robot"][1])
+    cells = inp["cells"].reshape(-1, 2).astype(np.float64)
+    w3 = np.stack([inp["occupancy"].reshape(-1), cell_risk, np.ones_like(cell_risk)]).astype(np.float64)
+    q = {"cells": cells, "w3a": w3 * np.exp((cells * cells).sum(-1) * (-1.0 / c["kap2"])),
+         "tx": vx + x_r[2] + c["k_r"][0] * (x_r[0] - c["r_nom"][0]),
+         "ty": vy + x_r[3] + c["k_r"][1] * (x_r[1] - c["r_nom"][1]),
+         "fx": float(inp["f_int"][0]), "fy": float(inp["f_int"][1]), "vx": vx, "vy": vy,
+         "u_prev": [float(x) for x in inp["u_prev"]]}
+    c = dict(c, short2=(max(c["margin"] - float(inp["d_stab"]), 0.0) / c["margin"]) ** 2)
+    lim = c["lim"]
+    u = [min(max(x, -lv), lv) for x, lv in zip(q["u_prev"], lim)]
+    for _ in range(c["iterations"]):
+        g, hg = safe_grad_hvp(c, q, u)
+        s = curvature_step(g, hg, c["step"], c["radius"])
+        u = [min(max(x - s * gi, -lv), lv) for x, gi, lv in zip(u, g, lim)]
+    return np.asarray(u, F)
+
+
+# ---- risk and authority (eqs. 20-28) ------------------------------------------------------------
+
+def risk_descriptor(inp, near, n_near, dist, d_stab):  # eq. (20)
+    """m_k = [relief, mean slope, mean traversability] of the cells at most RISK_AHEAD_M ahead of the
+    base (`near`, n_near of them), [clearance to the nearest occupied cell (1 m when none; `dist` the
+    cells' distances), d_stab] (shared.map_risk_inputs)."""
+    h = inp["map_h"][near]
+    d_obs = float(np.where(inp["map_occupancy"] > 0.5, dist, 1.0).min())
+    return [float(h.max() - h.min()), float(inp["map_slope"][near].sum()) / n_near,
+            float(inp["map_rho"][near].sum()) / n_near, d_obs, d_stab]
+
+
+def risk_cues(ap, m_k, f_norm):  # eq. (21)'s normalised cues
+    return [_clip(m_k[0] / ap["dh_max"], 0.0, 1.0), _clip(m_k[1] / ap["slope_max"], 0.0, 1.0),
+            1.0 - _clip(m_k[3] / ap["d_obs_max"], 0.0, 1.0), _clip(f_norm / ap["f_max"], 0.0, 1.0),
+            1.0 - _clip(m_k[4] / ap["d_stab_max"], 0.0, 1.0)]
+
+
+def shared_command(ap, mp, u_h, u_r, u_safe, gamma, eta, alpha_bar_prev, f_norm, d_stab):  # eqs. (23)-(28)
+    """(u_k, bar alpha_k, alpha_k, tilde alpha_k, critical) of authority.shared_command."""
+    alpha = _clip(ap["alpha_min"] + (ap["alpha_max"] - ap["alpha_min"]) * gamma * (1.0 - eta),
+                  ap["alpha_min"], ap["alpha_max"])  # eq. (23)
+    alpha_bar = ap["beta"] * alpha_bar_prev + (1.0 - ap["beta"]) * alpha  # eq. (24)
+    delta = math.sqrt(sum((w * (a - b)) ** 2 for w, a, b in zip(ap["w_u"], u_h, u_r)) + 1e-12)  # eq. (25)
+    a_ad = alpha_bar * math.exp(-ap["lambda_delta"] * delta)  # eq. (26)
+    alpha_eff = mp["adaptive"] * a_ad + (1.0 - mp["adaptive"]) * mp["alpha_const"]
+    u = [alpha_eff * a + (1.0 - alpha_eff) * b for a, b in zip(u_h, u_r)]  # eq. (27)
+    finite = all(math.isfinite(x) for x in u) and math.isfinite(eta) and math.isfinite(d_stab) and math.isfinite(f_norm)
+    crit = (f_norm > ap["f_crit"]) or (eta > ap["eta_crit"]) or (d_stab < ap["d_crit"])  # eq. (28)
+    crit = (crit and mp["critical_set"] > 0.5) or not finite
+    if crit:
+        u = u_safe
+    if not math.isfinite(alpha_bar):
+        alpha_bar = ap["alpha_min"]
+    return u, alpha_bar, alpha, alpha_eff, bool(crit)
+
+
+# ---- the runtime -------------------------------------------------------------------------------
+
+def _tree(npz, prefix):
+    out = {}
+    for key in npz.files:
+        if not key.startswith(prefix):
+            continue
+        node = out
+        parts = key[len(prefix):].split("/")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = npz[key].astype(F)
+    return out
+
+
+def _arrays(d):
+    return {k: (_arrays(v) if isinstance(v, dict) else np.asarray(v, F) if isinstance(v, list) else
+                (F(v) if isinstance(v, float) else v)) for k, v in d.items()}
+
+
+class SharedControlRuntime:
+    """The exported shared controller. `step(inputs)` runs Algorithm 1 for one 50 Hz tick and keeps
+    the controller's state (the 16-sample window, the authority filter, the last command).
+
+    Inputs (names, shapes, units and ranges in the manifest's `inputs`): `obs` [26] o_k, `ft` [6] the
+    filtered handle wrench, `x_r` [5] the tracker's relative state, `map_h`, `map_slope`, `map_rho`,
+    `map_occupancy` [C, C] and `map_xy` [C, C, 2] the local map and its cell centres in the robot yaw
+    frame, `d_stab` the support margin (m). Returns `command` [vx, vy, wz] (m/s, m/s, rad/s, robot
+    yaw frame) and the diagnostics `gamma`, `eta`, `alpha`, `alpha_eff`, `critical`, `fault`
+    (a non-finite reading: the conservative safe command), `u_h`, `u_r`, `v_d`, `w_d`, `mu`."""
+
+    def __init__(self, artifact_dir: str, verify: bool = True):
+        path = os.path.join(artifact_dir, "manifest.json")
+        if not os.path.isfile(path):
+            raise ArtifactError(f"{artifact_dir}: no manifest.json (not an exported artifact; run eval/export.py)")
+        try:
+            with open(path) as f:
+                man = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ArtifactError(f"{path}: not valid JSON ({e})") from None
+        if man.get("schema_version") != SCHEMA_VERSION:
+            raise ArtifactError(f"{path}: schema_version {man.get('schema_version')!r}, this runtime reads "
+                                f"{SCHEMA_VERSION}")
+        for name, digest in man.get("files", {}).items():
+            fp = os.path.join(artifact_dir, name)
+            if not os.path.isfile(fp):
+                raise ArtifactError(f"{fp}: listed in the manifest but missing")
+            if verify and sha256(fp) != digest:
+                raise ArtifactError(f"{fp}: SHA-256 does not match the manifest (corrupt or edited)")
+        try:
+            npz = np.load(os.path.join(artifact_dir, man["intent"]["params_file"]))
+            e = man["intent"]["members"]
+            members = [_tree(npz, f"member{i}/") for i in range(e)]
+            if any(not m for m in members):
+                raise KeyError("member parameters")
+            self.mean = np.asarray(man["normalization"]["mean"], F)
+            self.std = np.asarray(man["normalization"]["std"], F)
+            self.branches = [(n, tuple(man["intent"]["branches"][n])) for n in man["intent"]["modalities"]]
+            p = man["parameters"]
+            self.window = int(man["window"])
+            self.n_classes = len(man["maneuvers"])
+            self.auth, self.safe = _arrays(p["authority"]), _arrays(p["robot_safe"])
+            self.safe["iterations"] = int(p["robot_safe"]["iterations"])
+            self.safe_c = robot_safe_constants(self.safe)
+            self.pc = p  # JSON numbers: Python floats and lists of them
+            for group in ("confidence", "authority", "human_command", "force_follow", "method", "safe_command"):
+                if not isinstance(p[group], dict):
+                    raise TypeError(f"parameters.{group} is not a mapping")
+            self.risk_ahead_m = F(p["risk_ahead_m"])
+            self.inputs = man["inputs"]
+            self._specs = {n: (tuple(sp["shape"]), *(np.asarray(b, F) for b in sp["range"])) for n, sp in self.inputs.items()}
+            self.ensemble = Ensemble(members, self.branches, self.mean, self.std, self.window)
+        except (KeyError, TypeError, ValueError, OSError) as err:
+            raise ArtifactError(f"{artifact_dir}: incomplete or corrupt artifact ({err!r})") from None
+        self.manifest = man
+        self.reset()
+
+    def reset(self):
+        """The state at power-up: empty window (confidence 0 until 16 samples), alpha_bar = alpha_min."""
+        self.buf = np.zeros((self.window, len(self.mean)), F)
+        self.n_valid = 0
+        self.alpha_bar = float(self.auth["alpha_min"])
+        self.u_prev = np.zeros(3, F)
+        if hasattr(self, "ensemble"):
+            self.ensemble.reset()
+
+    def _check(self, inputs):
+        """The inputs as float32 arrays of the manifest's shapes, and the names of those with a finite
+        value outside the manifest's range."""
+        out, outside = {}, []
+        for name, (shape, lo, hi) in self._specs.items():
+            if name not in inputs:
+                spec = self.inputs[name]
+                raise InputError(f"input {name!r} is missing (expected shape {spec['shape']}, {spec['unit']})")
+            a = np.asarray(inputs[name], F)
+            if a.shape != shape:
+                raise InputError(f"input {name!r} has shape {list(a.shape)}, expected {list(shape)}")
+            # NaN compares false: only finite values outside the range count
+            if (a < lo).any() or (a > hi).any():
+                outside.append(name)
+            out[name] = a
+        return out, outside
+
+    def intent(self):
+        """(v_d, w_d, mu [5] list, gamma) of the ensemble over the window (eqs. 7-16)."""
+        v, w, logits = self.ensemble.outputs()
+        lg = logits[:, 0]
+        ex = np.exp(lg - lg.max(-1, keepdims=True))
+        mu = (ex / ex.sum(-1, keepdims=True)).mean(0).tolist()
+        v, w = v[:, 0].tolist(), w[:, 0].tolist()
+        gamma = confidence(self.pc["confidence"]["lambda_h"], self.pc["confidence"]["lambda_sigma"], mu, v, w)
+        return sum(v) / len(v), sum(w) / len(w), mu, gamma
+
+    def step(self, inputs: dict) -> dict:
+        inp, outside = self._check(inputs)
+        pc = self.pc
+        mp, ap = pc["method"], pc["authority"]
+        obs = inp["obs"]
+        ft_l, x_r_l = inp["ft"].tolist(), inp["x_r"].tolist()
+        fault = not (np.isfinite(obs).all() and all(math.isfinite(x) for x in ft_l + x_r_l))
+        if fault:
+            self.n_valid = 0
+        else:
+            self.buf = np.concatenate([self.buf[1:], obs[None]], 0)
+            self.ensemble.push(obs)
+            self.n_valid = min(self.n_valid + 1, self.window)
+        ft = [_finite(x) for x in ft_l]
+        x_r = [_finite(x) for x in x_r_l]
+        v_d, w_d, mu_m, gamma = self.intent()
+        if self.n_valid < self.window:
+            gamma = 0.0
+        u_f = force_following(pc["force_follow"], ft, pc["command_limits"])
+        u_phi = human_command(pc["human_command"], v_d, w_d, mu_m, x_r)
+        ic = mp["intent_command"]
+        u_h = [ic * a + (1.0 - ic) * b for a, b in zip(u_phi, u_f)]
+        fv, fw, fmu = force_intent(ft, u_f, self.n_classes)
+        d_stab = float(inp["d_stab"])
+        xy = inp["map_xy"]
+        near = xy[..., 0] <= self.risk_ahead_m
+        dist = np.sqrt((xy * xy).sum(-1) + F(1e-12))
+        m_k = risk_descriptor(inp, near, max(int(near.sum()), 1), dist, d_stab)
+        f_norm = math.sqrt(ft[0] ** 2 + ft[1] ** 2 + ft[2] ** 2 + 1e-12)
+        cues = risk_cues(ap, m_k, f_norm)
+        eta = _clip(sum(wi * c for wi, c in zip(ap["risk_weights"], cues)), 0.0, 1.0)  # eq. (21)
+        v_robot = np.where(np.isfinite(obs[-3:]), obs[-3:], 0.0)
+        safe_in = dict(x_r=x_r, f_int=ft[:2], v_robot=v_robot, cells=xy, occupancy=inp["map_occupancy"],
+                       rho=inp["map_rho"], slope=inp["map_slope"], d_stab=d_stab, u_prev=self.u_prev)
+        u_r = robot_safe_command(self.safe, safe_in, self.safe_c).tolist()
+        u_safe = safe_command(pc["safe_command"], ft_l)
+        u, self.alpha_bar, alpha, alpha_eff, crit = shared_command(
+            ap, mp, u_h, u_r, u_safe, gamma, eta, self.alpha_bar, f_norm, d_stab)
+        crit = crit or fault
+        lim = pc["command_limits"]
+        u = np.asarray([_clip(x, -lv, lv) for x, lv in zip(u_safe if fault else u, lim)], F)
+        self.u_prev = u
+        return {"command": u.copy(), "gamma": F(gamma), "eta": F(eta), "alpha": F(alpha), "alpha_eff": F(alpha_eff),
+                "critical": bool(crit), "fault": bool(fault), "out_of_range": outside, "u_h": np.asarray(u_h, F),
+                "u_r": np.asarray(u_r, F), "v_d": F(ic * v_d + (1.0 - ic) * fv), "w_d": F(ic * w_d + (1.0 - ic) * fw),
+                "mu": np.asarray([ic * a + (1.0 - ic) * b for a, b in zip(mu_m, fmu)], F)}
