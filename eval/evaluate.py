@@ -85,14 +85,9 @@ def main(argv=None) -> int:
           "(about 2 minutes on a 2-core CPU) ...", file=sys.stderr, flush=True)
     bar = Progress(1, "rollout", unit="chunk")
 
-    def progress(done, total, label):
-        bar.total = total
-        if bar.bar is not None:
-            bar.bar.total = total
-        bar.update(done, label)
-
     res = protocol.run_configs(configs, scenarios, args.trials_per_scenario, args.operators, args.seed,
-                               chunk_s=args.chunk_s, horizon_s=args.horizon_s, progress=progress)
+                               chunk_s=args.chunk_s, horizon_s=args.horizon_s,
+                               progress=lambda done, total, label: bar.update(done, label, total))
     bar.close()
     info = meta(["eval.evaluate"] + argv, seed=args.seed, wall_s=time.time() - t0, operators=args.operators,
                 scenarios=scenarios, trials_per_scenario=args.trials_per_scenario)

@@ -110,7 +110,7 @@ def main(argv=None):
     scen = [s for s in args.scenarios.split(",") if s]
     bar = Progress(0, f"simulate {method}")
     crec = record(method, scen, args.trials_per_scenario, args.seconds, args.seed,
-                  progress=lambda d, n, _lbl: (setattr(bar, "total", n), bar.update(d)))
+                  progress=lambda d, n, label: bar.update(d, label, n))
     bar.close()
     bar = Progress(len(crec["u"]), "replay", unit="trial")
     rep = replay_runtime(rt, crec, progress=bar.update)

@@ -6,13 +6,16 @@
 #   bash scripts/gpu_suite.sh eval OUT    the baselines' sweep on tuning seeds (exported to
 #                                         uasc_jax/control/baseline_params.json, copied to OUT), then the
 #                                         full Table II/III protocol (30 trials per scenario); OUT/eval.tgz
+#   bash scripts/gpu_suite.sh push OUT    the push-recovery table: falls under 25/35/50/70 N handle pulls, lateral,
+#                                         forward, backward, asphalt and rough, both foothold modes, 64 envs each,
+#                                         and the 2 s / 38 N sustained pull (eval/push_recovery.py)
 #   bash scripts/gpu_suite.sh loco OUT    64 envs x 20 s on every terrain (both foothold modes), and
 #                                         the 25 N / 0.5 s lateral handle pull on asphalt (64 envs x 6 s:
 #                                         3.5 s after the pull, as in eval/results/)
 # Needs mujoco, mujoco-mjx, jax[cuda] importable (on the lent machine: the carried .whl/ wheels).
 set -euo pipefail
-part=${1:?usage: gpu_suite.sh bench|variants|eval|loco OUT}
-out=${2:?usage: gpu_suite.sh bench|variants|eval|loco OUT}
+part=${1:?usage: gpu_suite.sh bench|variants|eval|push|loco OUT}
+out=${2:?usage: gpu_suite.sh bench|variants|eval|push|loco OUT}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 case "$part" in
@@ -29,8 +32,10 @@ case "$part" in
     cp uasc_jax/control/baseline_params.json "$out/baseline_params.json"
     python -m eval.evaluate --out "$out/eval" --trials-per-scenario "${TRIALS:-30}" 2>&1 | grep -v Deprec
     tar czf "$out/eval.tgz" -C "$out" eval tune ;;
+  push)
+    python -m eval.push_recovery --out "$out/push" --envs 64 2>&1 | grep -v Deprec ;;
   loco)
     python -m eval.locomotion --envs 64 --seconds 20 --out "$out/loco" 2>&1 | grep -v Deprec
     python -m eval.locomotion --terrain asphalt --pull 25 --envs 64 --seconds 6 --out "$out/pull" 2>&1 | grep -v Deprec ;;
-  *) echo "unknown part $part: expected bench, variants, eval or loco" >&2; exit 2 ;;
+  *) echo "unknown part $part: expected bench, variants, eval, push or loco" >&2; exit 2 ;;
 esac

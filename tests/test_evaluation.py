@@ -104,6 +104,15 @@ def test_evaluate_rejects_bad_arguments(capsys):
         protocol.run_configs(["Ours"], ["forward"], 1, seed=777)
     with pytest.raises(ConfigError, match="operators='nobody'"):
         protocol.run_configs(["Ours"], ["forward"], 1, operators="nobody")
+    # the baselines' sweep: tuning seeds and training operators only, candidates under distinct labels
+    with pytest.raises(ConfigError, match="not a tuning seed"):
+        protocol.run_configs(["FOG"], ["forward"], 1, operators=range(8), seed=3, tuning=True)
+    with pytest.raises(ConfigError, match="include evaluation operators"):
+        protocol.run_configs(["FOG"], ["forward"], 1, operators=range(10), seed=777, tuning=True)
+    with pytest.raises(ConfigError, match="repeat a label"):
+        protocol.run_configs([("a", "FOG", None), ("a", "FASC", None)], ["forward"], 1)
+    with pytest.raises(ConfigError, match="'Theirs'"):
+        protocol.run_configs([("a", "Theirs", None)], ["forward"], 1)
 
 
 def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_path):

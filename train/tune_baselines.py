@@ -4,8 +4,10 @@
 
 FOG's force-to-velocity gain (a factor on the force mapping's gains), FASC's and MSC-w/o-UA's
 constant authority: every candidate of each runs the five scenarios on the training operators
-(0-7) with the tuning seed TUNE_SEED, all candidates and trials in one batched rollout (the
-candidates are a batch axis of the controller's parameters). Each baseline keeps the value with
+(0-7) with the tuning seed TUNE_SEED through the evaluation's own protocol runner
+(`evaluation.protocol.run_configs`: paired trials, 2 s chunks of one compiled function, a progress
+bar; the candidates are a batch axis of the controller's parameters), judged by the evaluation's
+failure rules. Each baseline keeps the value with
 its own highest success rate (ties: the lower mean peak force). Writes DIR/sweep.json (every
 candidate's success rate, peak force, slip and completion) and DIR/sweep.png; --export also writes
 the chosen values to uasc_jax/control/baseline_params.json, which `control.shared` loads.
@@ -43,47 +45,42 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="forward scenario only, 6 s (a CPU smoke run)")
     args = ap.parse_args(argv)
 
-    import jax
-
     from uasc_jax import cache
-    from uasc_jax.cli import meta, write_json
+    from uasc_jax.cli import Progress, meta, write_json
     from uasc_jax.control import shared as sh
-    from uasc_jax.evaluation import outcome
+    from uasc_jax.evaluation import outcome, protocol
     from uasc_jax.evaluation import scenarios as sc
-    from uasc_jax.models.checkpoint import load_default
 
+    if args.trials_per_scenario < 1:
+        raise SystemExit("error: --trials-per-scenario must be >= 1")
     cache.enable_compilation_cache()
     os.makedirs(args.out, exist_ok=True)
     scen = ["forward"] if args.quick else list(sc.SCENARIOS)
-    base = sc.trial_set(scen, args.trials_per_scenario, range(8), seed=TUNE_SEED)
     cands = candidates()
     horizon = 6.0 if args.quick else max(sc.SCENARIOS[s].time_limit_s for s in scen)
-    env = sc.course_env(horizon)
-    model = load_default("full")
-    n = len(base)
-    ts = base.take(np.tile(np.arange(n), len(cands)))  # every candidate on the same trials
-    ps = []
-    for name, val, method in cands:
-        bp = {"fog_gain": val if name == "FOG" else 1.0, "alpha_const": {"FASC": val, "MSC-w/o-UA": val}}
-        ps += [sh.shared_params(method, model, baseline=bp)] * n
-    m_b, axes = sc.course_model(env, ts)
-    run = sc.make_trial_rollout(env, sh.SharedController(env), axes, env.cfg.n_map_ticks, params_axis=0)
+    entries = [(f"{name}={val}", method, {"fog_gain": val if name == "FOG" else 1.0,
+                                          "alpha_const": {"FASC": val, "MSC-w/o-UA": val}})
+               for name, val, method in cands]
     t0 = time.time()
-    print(f"{len(ts)} trials ({len(cands)} candidates x {n}) of {horizon:.1f} s ...", file=sys.stderr)
-    _, _, (rec, crec) = run(sh.stack_params(ps), m_b, *sc.trial_inputs(ts))
-    rec, crec = jax.tree_util.tree_map(np.asarray, (rec, crec))
+    print(f"{len(cands)} candidates x {len(scen) * args.trials_per_scenario} tuning trials of {horizon:.1f} s ...",
+          file=sys.stderr)
+    bar = Progress(1, "sweep")
+    res = protocol.run_configs(entries, scen, args.trials_per_scenario, operators=range(8), seed=TUNE_SEED,
+                               horizon_s=horizon, tuning=True,
+                               progress=lambda d, total, label: bar.update(d, "", total))
+    bar.close()
     wall = time.time() - t0
-    limits = np.asarray([min(sc.SCENARIOS[s].time_limit_s, horizon) for s in ts.scenarios])
-    oc = outcome.outcomes(rec, crec, ts.directions, limits)
-    f_peak = np.linalg.norm(rec.ft[..., :3], axis=-1).max(1)
+    n = len(res[entries[0][0]].trials)
     rows = []
-    for c, (name, val, _) in enumerate(cands):
-        sl = slice(c * n, (c + 1) * n)
-        sup = crec["support_phases"][sl, -1].sum()
-        rows.append({"baseline": name, "value": val, "success_rate": float(oc["success"][sl].mean()),
-                     "f_peak": float(f_peak[sl].mean()),
-                     "r_slip": float(crec["slip_phases"][sl, -1].sum() / max(sup, 1)),
-                     "failures": {k: int(oc[k][sl].sum()) for k in outcome.FAILURE_RULES}})
+    for (label, _, _), (name, val, _) in zip(entries, cands):
+        r = res[label]
+        oc = outcome.outcomes(r.rec, r.crec, r.trials.directions, r.time_limits)
+        f_peak = np.linalg.norm(r.rec.ft[..., :3], axis=-1).max(1)
+        sup = r.crec["support_phases"][:, -1].sum()
+        rows.append({"baseline": name, "value": val, "success_rate": float(oc["success"].mean()),
+                     "f_peak": float(f_peak.mean()),
+                     "r_slip": float(r.crec["slip_phases"][:, -1].sum() / max(sup, 1)),
+                     "failures": {k: int(oc[k].sum()) for k in outcome.FAILURE_RULES}})
     chosen = {}
     for name in ("FOG", "FASC", "MSC-w/o-UA"):
         r = [x for x in rows if x["baseline"] == name]

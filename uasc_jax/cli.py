@@ -74,7 +74,12 @@ class Progress:
             self.bar = None
         self.total, self.desc = total, desc
 
-    def update(self, done: int, label: str = "") -> None:
+    def update(self, done: int, label: str = "", total: int | None = None) -> None:
+        """Shows `done` of the total (`total`: a new total, for work whose size is known only once it runs)."""
+        if total is not None:
+            self.total = total
+            if self.bar is not None:
+                self.bar.total = total
         if self.bar is not None:
             self.bar.n = done
             self.bar.set_postfix_str(label, refresh=False)

@@ -46,6 +46,17 @@ def check_configs(names) -> tuple:
     return names
 
 
+def check_entries(configs) -> list:
+    """[(label, configuration name, baseline parameters or None)] from names or such triples (a sweep
+    runs one configuration with several baseline parameter sets under distinct labels)."""
+    entries = [(c, c, None) if isinstance(c, str) else tuple(c) for c in configs]
+    check_configs(sorted({e[1] for e in entries}))
+    labels = [e[0] for e in entries]
+    if len(set(labels)) != len(labels):
+        raise ConfigError(f"configurations {labels} repeat a label")
+    return entries
+
+
 @dataclasses.dataclass
 class Result:
     """Records of every configuration's trials, in `trials` order: rec/crec [B, T, ...] numpy."""
@@ -77,21 +88,32 @@ def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int):
 
 def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "heldout", seed: int = 0,
                 models=None, baseline=None, chunk_s: float = CHUNK_S, horizon_s: float | None = None,
-                progress=None, env_overrides=None, record_inputs: bool = False) -> dict:
+                progress=None, env_overrides=None, record_inputs: bool = False, tuning: bool = False) -> dict:
     """Runs every configuration on the same trials. Returns {config: Result}.
 
     models: {intent variant: IntentModel} (default: the shipped defaults, `checkpoint.load_default`);
     progress(done_chunks, total_chunks, label) is called after every chunk; record_inputs adds every tick's
-    Algorithm 1 inputs to crec (`in_*` keys, `shared.PlanInputs`: the deployment replay)."""
+    Algorithm 1 inputs to crec (`in_*` keys, `shared.PlanInputs`: the deployment replay).
+    configs: names, or (label, name, baseline parameters) triples (results keyed by label).
+    tuning: the baselines' sweep (train/tune_baselines.py): `seed` must be a tuning seed and `operators`
+    the training operators' indices; otherwise a tuning seed is refused."""
     import time
 
     from uasc_jax.models import checkpoint as ck
 
-    configs = check_configs(configs)
+    entries = check_entries(configs)
     scenarios = sc.check_scenarios(scenarios)
-    if seed in TUNING_SEEDS:
-        raise ConfigError(f"seed={seed} is the baselines' tuning seed: evaluation trials must not be tuning trials")
-    ts = sc.trial_set(scenarios, trials_per_scenario, operator_set(operators), seed)
+    if tuning:
+        if seed not in TUNING_SEEDS:
+            raise ConfigError(f"seed={seed} is not a tuning seed {TUNING_SEEDS}")
+        ops = tuple(operators)
+        if set(ops) & (set(OPERATOR_SETS["heldout"]) | set(OPERATOR_SETS["ood"])):
+            raise ConfigError(f"tuning operators {ops} include evaluation operators")
+    else:
+        if seed in TUNING_SEEDS:
+            raise ConfigError(f"seed={seed} is the baselines' tuning seed: evaluation trials must not be tuning trials")
+        ops = operator_set(operators)
+    ts = sc.trial_set(scenarios, trials_per_scenario, ops, seed)
     limits = np.asarray([sc.SCENARIOS[s].time_limit_s for s in ts.scenarios])
     horizon = float(horizon_s) if horizon_s is not None else float(limits.max())
     limits = np.minimum(limits, horizon)
@@ -99,17 +121,19 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
     chunk_ticks = int(round(chunk_s * env.cfg.rates.map_hz))
     n_chunks = int(math.ceil(horizon / chunk_s - 1e-9))
     groups = {}
-    for c in configs:
-        groups.setdefault(sh.configuration(c)[0], []).append(c)
+    for e in entries:
+        groups.setdefault(sh.configuration(e[1])[0], []).append(e)
     models = dict(models or {})
     total = n_chunks * len(groups)
     done = 0
     out = {}
-    for variant, names in groups.items():
+    for variant, group in groups.items():
         model = models.get(variant) or ck.load_default(variant)
         n = len(ts)
+        names = [label for label, _, _ in group]
         big = ts.take(np.tile(np.arange(n), len(names)))
-        params = sh.stack_params([p for name in names for p in [sh.shared_params(name, model, baseline=baseline)] * n])
+        params = sh.stack_params([p for _, name, bp in group
+                                  for p in [sh.shared_params(name, model, baseline=bp or baseline)] * n])
         m_b, axes = sc.course_model(env, big)
         ctrl = sh.SharedController(env, variant, record_inputs=record_inputs)
         init, chunk = make_chunk_fns(env, ctrl, axes, chunk_ticks)
