@@ -339,9 +339,9 @@ def _write_report(out_dir, summary, per, fig5, info):
     for fn in ("table2.md", "table3.md"):
         if os.path.isfile(os.path.join(out_dir, fn)):
             lines += [open(os.path.join(out_dir, fn)).read(), ""]
-    for t in (t2, t3):
+    for t, what in ((t2, "Table II methods"), (t3, "Table III variants")):
         if t is not None:
-            lines += ["Failed trials by rule (a trial can break several):", "",
+            lines += [f"Failed trials by rule, {what} (a trial can break several):", "",
                       "| | " + " | ".join(next(iter(t["failures"].values()))) + " |",
                       "|---|" + "---|" * len(next(iter(t["failures"].values())))]
             lines += [f"| {m} | " + " | ".join(str(v) for v in f.values()) + " |" for m, f in t["failures"].items()]

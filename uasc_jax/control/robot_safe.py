@@ -123,7 +123,7 @@ def robot_safe_command(p: RobotSafeParams, inp: SafeInputs, u0: jax.Array | None
     the quadratic model of J_r along the gradient (`curvature_step`; g^T H g from an exact
     Hessian-vector product), at most p.step. There is no accept/reject test: the result is a smooth
     function of the inputs (bar the box and the cap), so the NumPy runtime (`uasc_jax.deploy`)
-    reproduces it to float32 rounding. (A backtracking line search's decisions between candidates of
+    reproduces it to float32 rounding. Gradients treat each step's length as a constant. (A backtracking line search's decisions between candidates of
     nearly equal cost flipped with the summation order: jit and eager JAX differed by up to 2.6e-4 m/s.)
     Returns (u, J_r(u))."""
     lim = p.limits
@@ -133,7 +133,10 @@ def robot_safe_command(p: RobotSafeParams, inp: SafeInputs, u0: jax.Array | None
     def step(u, _):
         g = grad(u)
         _, hg = jax.jvp(grad, (u,), (g,))
-        return jnp.clip(u - curvature_step(g, hg, p.step, p.radius) * g, -lim, lim), None
+        # the step length is a constant of the backward pass (its derivative would differentiate the
+        # Hessian-vector product again: the closed-loop gradient tests took 1.6x as long)
+        s = jax.lax.stop_gradient(curvature_step(g, hg, p.step, p.radius))
+        return jnp.clip(u - s * g, -lim, lim), None
 
     u, _ = jax.lax.scan(step, u, None, p.iterations)
     return u, cost(p, inp, u)

@@ -208,8 +208,8 @@ def safe_grad_hvp(c, inp, u):  # eq. (19)
     cells = inp["cells"]
     cu = math.exp(-(H * H) * (ux * ux + uy * uy) / c["kap2"])
     ka = inp["w3a"] * np.exp(cells @ np.array([b * ux, b * uy]))  # [3, C*C] / cu
-    S0, S1, S2 = (ka.sum(-1) * cu).tolist()
-    (m0x, m0y), (m1x, m1y), (m2x, m2y) = ((ka @ cells) * cu).tolist()  # sum_c a_c k_c c
+    S0, S1, S2 = (x * cu for x in ka.sum(-1).tolist())
+    (m0x, m0y), (m1x, m1y), (m2x, m2y) = ((x * cu, y * cu) for x, y in (ka @ cells).tolist())  # sum_c a_c k_c c
     g0x, g0y = b * (m0x - H * ux * S0), b * (m0y - H * uy * S0)
     g1x, g1y = b * (m1x - H * ux * S1), b * (m1y - H * uy * S1)
     g2x, g2y = b * (m2x - H * ux * S2), b * (m2y - H * uy * S2)
@@ -230,8 +230,8 @@ def safe_grad_hvp(c, inp, u):  # eq. (19)
     gz = 2 * w4 * qz * (uz - pz_)
     # sum_c a_c k_c (e_c . d) e_c with d = g: e_c . d = c . d - H u . d
     kcd = ka * (cells @ np.array([gx, gy]))
-    (n0x, n0y), (n1x, n1y), (n2x, n2y) = ((kcd @ cells) * cu).tolist()  # sum a k (c . d) c
-    T0, T1, T2 = (kcd.sum(-1) * cu).tolist()  # sum a k (c . d)
+    (n0x, n0y), (n1x, n1y), (n2x, n2y) = ((x * cu, y * cu) for x, y in (kcd @ cells).tolist())  # sum a k (c.d) c
+    T0, T1, T2 = (x * cu for x in kcd.sum(-1).tolist())  # sum a k (c . d)
     hud = H * (ux * gx + uy * gy)
 
     def d_grad(nx, ny, T, mx, my, S):  # D_d grad S_a
@@ -405,6 +405,8 @@ class SharedControlRuntime:
             self.risk_ahead_m = F(p["risk_ahead_m"])
             self.inputs = man["inputs"]
             self._specs = {n: (tuple(sp["shape"]), *(np.asarray(b, F) for b in sp["range"])) for n, sp in self.inputs.items()}
+            self._lo = np.concatenate([np.broadcast_to(lo, sh).reshape(-1) for sh, lo, _ in self._specs.values()])
+            self._hi = np.concatenate([np.broadcast_to(hi, sh).reshape(-1) for sh, _, hi in self._specs.values()])
             self.ensemble = Ensemble(members, self.branches, self.mean, self.std, self.window)
         except (KeyError, TypeError, ValueError, OSError) as err:
             raise ArtifactError(f"{artifact_dir}: incomplete or corrupt artifact ({err!r})") from None
@@ -413,7 +415,6 @@ class SharedControlRuntime:
 
     def reset(self):
         """The state at power-up: empty window (confidence 0 until 16 samples), alpha_bar = alpha_min."""
-        self.buf = np.zeros((self.window, len(self.mean)), F)
         self.n_valid = 0
         self.alpha_bar = float(self.auth["alpha_min"])
         self.u_prev = np.zeros(3, F)
@@ -422,20 +423,21 @@ class SharedControlRuntime:
 
     def _check(self, inputs):
         """The inputs as float32 arrays of the manifest's shapes, and the names of those with a finite
-        value outside the manifest's range."""
-        out, outside = {}, []
-        for name, (shape, lo, hi) in self._specs.items():
+        value outside the manifest's range (one comparison over all inputs; names only when one is)."""
+        out = {}
+        for name, (shape, _, _) in self._specs.items():
             if name not in inputs:
                 spec = self.inputs[name]
                 raise InputError(f"input {name!r} is missing (expected shape {spec['shape']}, {spec['unit']})")
             a = np.asarray(inputs[name], F)
             if a.shape != shape:
                 raise InputError(f"input {name!r} has shape {list(a.shape)}, expected {list(shape)}")
-            # NaN compares false: only finite values outside the range count
-            if (a < lo).any() or (a > hi).any():
-                outside.append(name)
             out[name] = a
-        return out, outside
+        flat = np.concatenate([a.reshape(-1) for a in out.values()])
+        # NaN compares false: only finite values outside the range count
+        if not ((flat < self._lo).any() or (flat > self._hi).any()):
+            return out, []
+        return out, [n for n, (_, lo, hi) in self._specs.items() if (out[n] < lo).any() or (out[n] > hi).any()]
 
     def intent(self):
         """(v_d, w_d, mu [5] list, gamma) of the ensemble over the window (eqs. 7-16)."""
@@ -457,7 +459,6 @@ class SharedControlRuntime:
         if fault:
             self.n_valid = 0
         else:
-            self.buf = np.concatenate([self.buf[1:], obs[None]], 0)
             self.ensemble.push(obs)
             self.n_valid = min(self.n_valid + 1, self.window)
         ft = [_finite(x) for x in ft_l]
