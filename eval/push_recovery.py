@@ -66,8 +66,7 @@ def sustained_pull(envs: int, seed: int = 77) -> dict:
     from uasc_jax.control.locomotion import loco_params
 
     out = {}
-    cmds = le.sample_commands(SUSTAINED["terrain"], envs, np.random.default_rng(seed))
-    cmds[:, :] = 0.0  # standing: the side-step is the pull's alone
+    cmds = np.zeros((envs, 3), np.float32)  # standing: the side-step is the pull's alone
     keys = jax.random.split(jax.random.PRNGKey(seed), envs)
     for mode, aware in MODES:
         runner = le.make_runner(SUSTAINED["seconds"], aware, pull_n=SUSTAINED["force_n"], pull_s=SUSTAINED["pull_s"])

@@ -36,10 +36,6 @@ def sha256(path: str) -> str:
     return h.hexdigest()
 
 
-def _sigmoid(x):
-    return 1.0 / (1.0 + np.exp(-x))
-
-
 # ---- the intent ensemble (eqs. 7-13) -----------------------------------------------------------
 
 def dense(p, x):
@@ -273,10 +269,10 @@ def robot_safe_constants(rp) -> dict:
             "k_r": [float(x) for x in rp["k_r"]], "r_nom": [float(x) for x in rp["r_nom"]]}
 
 
-def robot_safe_command(rp, inp, c=None):  # eq. (18)
+def robot_safe_command(c, inp):  # eq. (18)
     """u_r* = argmin J_r over the box: `iterations` projected-gradient steps u <- clip(u - s g) from the
-    last command, s from the curvature along g (robot_safe.robot_safe_command)."""
-    c = robot_safe_constants(rp) if c is None else c
+    last command, s from the curvature along g (robot_safe.robot_safe_command); `c` is
+    `robot_safe_constants` of the manifest's robot_safe group."""
     cell_risk = ((1.0 - inp["rho"]) + inp["slope"] * (1.0 / c["slope_max"])).reshape(-1)
     x_r = [float(x) for x in inp["x_r"]]
     vx, vy = float(inp["v_robot"][0]), float(inp["v_robot"][1])
@@ -289,11 +285,11 @@ def robot_safe_command(rp, inp, c=None):  # eq. (18)
          "u_prev": [float(x) for x in inp["u_prev"]]}
     c = dict(c, short2=(max(c["margin"] - float(inp["d_stab"]), 0.0) / c["margin"]) ** 2)
     lim = c["lim"]
-    u = [min(max(x, -lv), lv) for x, lv in zip(q["u_prev"], lim)]
+    u = [_clip(x, -lv, lv) for x, lv in zip(q["u_prev"], lim)]
     for _ in range(c["iterations"]):
         g, hg = safe_grad_hvp(c, q, u)
         s = curvature_step(g, hg, c["step"], c["radius"])
-        u = [min(max(x - s * gi, -lv), lv) for x, gi, lv in zip(u, g, lim)]
+        u = [_clip(x - s * gi, -lv, lv) for x, gi, lv in zip(u, g, lim)]
     return np.asarray(u, F)
 
 
@@ -349,11 +345,6 @@ def _tree(npz, prefix):
     return out
 
 
-def _arrays(d):
-    return {k: (_arrays(v) if isinstance(v, dict) else np.asarray(v, F) if isinstance(v, list) else
-                (F(v) if isinstance(v, float) else v)) for k, v in d.items()}
-
-
 class SharedControlRuntime:
     """The exported shared controller. `step(inputs)` runs Algorithm 1 for one 50 Hz tick and keeps
     the controller's state (the 16-sample window, the authority filter, the last command).
@@ -395,9 +386,7 @@ class SharedControlRuntime:
             p = man["parameters"]
             self.window = int(man["window"])
             self.n_classes = len(man["maneuvers"])
-            self.auth, self.safe = _arrays(p["authority"]), _arrays(p["robot_safe"])
-            self.safe["iterations"] = int(p["robot_safe"]["iterations"])
-            self.safe_c = robot_safe_constants(self.safe)
+            self.safe_c = robot_safe_constants(p["robot_safe"])
             self.pc = p  # JSON numbers: Python floats and lists of them
             for group in ("confidence", "authority", "human_command", "force_follow", "method", "safe_command"):
                 if not isinstance(p[group], dict):
@@ -416,7 +405,7 @@ class SharedControlRuntime:
     def reset(self):
         """The state at power-up: empty window (confidence 0 until 16 samples), alpha_bar = alpha_min."""
         self.n_valid = 0
-        self.alpha_bar = float(self.auth["alpha_min"])
+        self.alpha_bar = float(self.pc["authority"]["alpha_min"])
         self.u_prev = np.zeros(3, F)
         if hasattr(self, "ensemble"):
             self.ensemble.reset()
@@ -482,7 +471,7 @@ class SharedControlRuntime:
         v_robot = np.where(np.isfinite(obs[-3:]), obs[-3:], 0.0)
         safe_in = dict(x_r=x_r, f_int=ft[:2], v_robot=v_robot, cells=xy, occupancy=inp["map_occupancy"],
                        rho=inp["map_rho"], slope=inp["map_slope"], d_stab=d_stab, u_prev=self.u_prev)
-        u_r = robot_safe_command(self.safe, safe_in, self.safe_c).tolist()
+        u_r = robot_safe_command(self.safe_c, safe_in).tolist()
         u_safe = safe_command(pc["safe_command"], ft_l)
         u, self.alpha_bar, alpha, alpha_eff, crit = shared_command(
             ap, mp, u_h, u_r, u_safe, gamma, eta, self.alpha_bar, f_norm, d_stab)
