@@ -57,7 +57,7 @@ def pull_start(seconds: float) -> float:
 def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0, pull_dir: str = "lateral",
                 pull_s: float = 0.5, per_env_pull: bool = False) -> LocoRun:
     """per_env_pull: fn takes two more batched arguments, each env's pull magnitude (N) and base-frame
-    direction (rad), so one compile covers a table of forces and directions (pull_n must then be > 0)."""
+    direction (rad), so one compile covers a table of forces and directions."""
     cfg = env_config(episode_s=seconds, with_operator=False, with_obstacles=False, pull_n=pull_n,
                      pull_start_s=pull_start(seconds), pull_s=pull_s, pull_dir=pull_dir, terrain=terrain_for(seconds))
     env = GuidanceEnv(cfg)
