@@ -53,6 +53,9 @@ def main(argv=None) -> int:
     ap.add_argument("--operators", default="heldout", choices=("heldout", "ood"),
                     help="held-out pool operators (8, 9) or the out-of-distribution set (10-19)")
     ap.add_argument("--chunk-s", type=float, default=2.0, help="simulated seconds per compiled chunk (default 2)")
+    ap.add_argument("--params", default=None, metavar="DIR",
+                    help="train/tune.py output directory: its tune.json 'tuned' values (risk weights, lambda gains, "
+                         "beta, k_a) replace the nominal ones in every configuration")
     ap.add_argument("--horizon-s", type=float, default=None,
                     help="simulate at most this long (default: the longest time limit; shorter: a smoke run)")
     args = ap.parse_args(argv)
@@ -76,9 +79,15 @@ def main(argv=None) -> int:
     from uasc_jax.cli import Progress, meta
     from uasc_jax.evaluation import protocol
 
+    configs = methods + [v for v in variants if v not in methods]
+    tuned = None
+    if args.params is not None:
+        from uasc_jax import tuning
+
+        tuned = tuning.load_tuned(args.params)
+        configs = [(c, c, None, lambda p: tuning.apply_tuned(p, args.params)[0]) for c in configs]
     cache.enable_compilation_cache()
     t0 = time.time()
-    configs = methods + [v for v in variants if v not in methods]
     n_trials = args.trials_per_scenario * len(scenarios)
     print(f"evaluating {len(configs)} configurations x {n_trials} paired trials ({len(scenarios)} scenarios x "
           f"{args.trials_per_scenario}, {args.operators} operators); each intent-network group compiles once "
@@ -90,7 +99,7 @@ def main(argv=None) -> int:
                                progress=lambda done, total, label: bar.update(done, label, total))
     bar.close()
     info = meta(["eval.evaluate"] + argv, seed=args.seed, wall_s=time.time() - t0, operators=args.operators,
-                scenarios=scenarios, trials_per_scenario=args.trials_per_scenario)
+                scenarios=scenarios, trials_per_scenario=args.trials_per_scenario, tuned_params=tuned)
     summary = write_outputs(args.out, res, methods, variants, info)
     print(_console_table(summary), file=sys.stdout)
     print(f"report: {os.path.join(args.out, 'report.md')} ({info['wall_s']:.0f} s)", file=sys.stderr)

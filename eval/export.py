@@ -26,7 +26,7 @@ import sys
 import numpy as np
 
 from uasc_jax.cli import meta, run
-from uasc_jax.config import MANEUVERS, ConfigError
+from uasc_jax.config import MANEUVERS
 from uasc_jax.control import authority as au
 from uasc_jax.control import shared as sh
 from uasc_jax.control.guidance import COMMAND_LIMITS
@@ -35,41 +35,9 @@ from uasc_jax.envs.sensors import BRANCHES, OBS_DIM, OBS_LAYOUT
 from uasc_jax.models import checkpoint as ck
 from uasc_jax.models.intent import ENCODER_UNITS, GRU_UNITS, WINDOW, variant_modalities
 from uasc_jax.models.onnx_export import flat_member_params, intent_onnx
+from uasc_jax.tuning import apply_tuned
 
 CONTROL_HZ = 50
-# names a tuning run (train/tune.py's tune.json "tuned") may set, and where they live in SharedParams
-TUNABLE = {
-    "risk_weights": lambda p, v: p.replace(auth=p.auth.replace(risk_weights=np.asarray(v, np.float32))),
-    "lambda_h": lambda p, v: p.replace(conf=p.conf.replace(lambda_h=np.float32(v))),
-    "lambda_sigma": lambda p, v: p.replace(conf=p.conf.replace(lambda_sigma=np.float32(v))),
-    "lambda_delta": lambda p, v: p.replace(auth=p.auth.replace(lambda_delta=np.float32(v))),
-    "beta": lambda p, v: p.replace(auth=p.auth.replace(beta=np.float32(v))),
-    "k_a": lambda p, v: p.replace(loco=p.loco.replace(k_a=np.float32(v))),
-}
-
-
-def apply_tuned(params: sh.SharedParams, tuned_dir: str) -> tuple[sh.SharedParams, dict]:
-    """SharedParams with the values of tuned_dir/tune.json's "tuned" mapping (names of TUNABLE)."""
-    path = os.path.join(tuned_dir, "tune.json")
-    if not os.path.isfile(path):
-        raise ConfigError(f"--tuned {tuned_dir!r}: no tune.json there (the output directory of train/tune.py)")
-    try:
-        with open(path) as f:
-            tuned = json.load(f)["tuned"]
-        items = dict(tuned)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise ConfigError(f"{path}: malformed (expected a 'tuned' mapping: {e})") from None
-    unknown = sorted(set(items) - set(TUNABLE))
-    if unknown:
-        raise ConfigError(f"{path}: unknown tuned parameters {unknown}; known: {sorted(TUNABLE)}")
-    for name, value in items.items():
-        arr = np.asarray(value, np.float64)
-        if not np.all(np.isfinite(arr)):
-            raise ConfigError(f"{path}: tuned {name} = {value!r} is not finite")
-        params = TUNABLE[name](params, value)
-    return params, items
-
-
 def _f(x):
     a = np.asarray(x, np.float64)
     return float(a) if a.ndim == 0 else a.tolist()

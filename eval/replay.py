@@ -9,7 +9,8 @@ runtime's step time.
 ARTIFACT comes from eval/export.py (`--artifact` missing: exported first into DIR/artifact from the
 shipped defaults). Writes DIR/replay.json with `steps`, `max_abs_diff` {command, gamma, eta, alpha,
 alpha_eff, v_d, w_d, mu, onnx_v, onnx_w, onnx_logits}, `critical_mismatches`, `step_ms_median`,
-`step_ms_p99`, the tolerance and whether every difference is within it (`pass`).
+`step_ms_p99` (the replay's own steps), `timing` (the median and p99 step time over --timing-steps
+ticks of the recorded inputs, 10 000 by default), the tolerance and whether every difference is within it (`pass`).
 """
 
 from __future__ import annotations
@@ -62,6 +63,22 @@ def replay_runtime(rt, crec: dict, progress=None) -> dict:
             "step_ms_median": float(np.median(ms)), "step_ms_p99": float(np.percentile(ms, 99))}
 
 
+def step_timing(rt, crec: dict, n_steps: int = 10_000) -> dict:
+    """The runtime's step time over n_steps ticks of the recorded inputs, taken trial-interleaved
+    (tick t of every trial, then t + 1): {"steps", "median_ms", "p99_ms"}. The issue's measure:
+    the median over 10 000 steps."""
+    n_tr, n_t = crec["u"].shape[:2]
+    ticks = [{k: crec[f"in_{k}"][i % n_tr, (i // n_tr) % n_t] for k in INPUT_KEYS} for i in range(n_steps)]
+    rt.reset()
+    times = []
+    for inp in ticks:
+        t0 = time.perf_counter()
+        rt.step(inp)
+        times.append(time.perf_counter() - t0)
+    ms = 1e3 * np.asarray(times)
+    return {"steps": int(n_steps), "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99))}
+
+
 def windows_of(crec: dict, max_windows: int = 2048) -> np.ndarray:
     """Full 16-sample windows of recorded o_k [N, 16, OBS_DIM], spread over the trials."""
     from uasc_jax.models.intent import WINDOW
@@ -93,6 +110,8 @@ def main(argv=None):
     ap.add_argument("--trials-per-scenario", type=int, default=1)
     ap.add_argument("--seconds", type=float, default=12.0, help="simulated seconds per trial (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--timing-steps", type=int, default=10_000,
+                    help="steps of the step-time measurement over the recorded inputs (default %(default)s)")
     args = ap.parse_args(argv)
     if args.trials_per_scenario < 1 or not args.seconds > 0:
         raise ValueError("--trials-per-scenario must be >= 1 and --seconds > 0")
@@ -119,6 +138,7 @@ def main(argv=None):
     if not rt.manifest["intent"]["checkpoint"].startswith("shipped"):
         model = ck.load_model(rt.manifest["intent"]["checkpoint"])
     rep["max_abs_diff"].update(onnx_parity(artifact, windows_of(crec), model))
+    rep["timing"] = step_timing(rt, crec, args.timing_steps)
     rep.update(tolerance=TOLERANCE, scenarios=scen, method=method, artifact=os.path.abspath(artifact),
                **{"pass": bool(max(rep["max_abs_diff"].values()) <= TOLERANCE and rep["critical_mismatches"] == 0)})
     rep["meta"] = meta(["eval.replay"] + list(sys.argv[1:] if argv is None else argv), seed=args.seed,
@@ -129,6 +149,8 @@ def main(argv=None):
         print(f"  {k:12s} {v:.2e}")
     print(f"  critical flag mismatches {rep['critical_mismatches']}; runtime step median {rep['step_ms_median']:.3f} ms "
           f"(p99 {rep['step_ms_p99']:.3f}); {'PASS' if rep['pass'] else 'FAIL'} at {TOLERANCE:g}")
+    tm = rep["timing"]
+    print(f"  step time over {tm['steps']:,} recorded ticks: median {tm['median_ms']:.3f} ms, p99 {tm['p99_ms']:.3f} ms")
     return 0 if rep["pass"] else 1
 
 

@@ -25,6 +25,7 @@ def flat_env():
 TRACE_S = 14.0  # the shared closed-loop trace: every method and the full-network variants, 14 s
 TRACE_PULL = {"pull_n": 45.0, "pull_start_s": 4.0, "pull_s": 0.4}  # a lateral pull on top of the person
 TRACE_VARIANTS = ("force_motion_context", "uncertainty_adaptation", "full")
+PROBE_WEIGHTS = (0.05, 0.05, 0.10, 0.40, 0.40)  # Ours with other risk weights (a params_fn entry of the trace)
 
 
 @pytest.fixture(scope="session")
@@ -32,11 +33,18 @@ def trace_results():
     """One compile for test_shared and test_evaluation: every Table II method and the Table III
     variants of the full network on every scenario (one held-out trial each, paired seeds), 14 s,
     with a 45 N lateral pull at 4 s, through the evaluation's own protocol runner; every tick's
-    Algorithm 1 inputs are recorded too (the deployment runtime's replay, test_deploy)."""
+    Algorithm 1 inputs are recorded too (the deployment runtime's replay, test_deploy). In the same
+    batch, "probe": Ours with PROBE_WEIGHTS as its risk weights (a params_fn entry: weight vectors as a
+    batch axis, as eval/sensitivity.py runs them)."""
+    import jax.numpy as jnp
+
     from uasc_jax.control import shared as sh
     from uasc_jax.evaluation import protocol
     from uasc_jax.evaluation import scenarios as sc
 
-    res = protocol.run_configs(list(sh.METHODS) + list(TRACE_VARIANTS), list(sc.SCENARIOS), 1, "heldout", seed=3,
-                               horizon_s=TRACE_S, env_overrides=TRACE_PULL, record_inputs=True)
-    return {"res": res, "methods": sh.METHODS, "variants": TRACE_VARIANTS}
+    probe = ("probe", "Ours", None,
+             lambda p: p.replace(auth=p.auth.replace(risk_weights=jnp.asarray(PROBE_WEIGHTS, jnp.float32))))
+    res = protocol.run_configs(list(sh.METHODS) + list(TRACE_VARIANTS) + [probe], list(sc.SCENARIOS), 1, "heldout",
+                               seed=3, horizon_s=TRACE_S, env_overrides=TRACE_PULL, record_inputs=True)
+    probe_res = res.pop("probe")
+    return {"res": res, "probe": probe_res, "methods": sh.METHODS, "variants": TRACE_VARIANTS}

@@ -89,20 +89,11 @@ def test_onnx_intent_matches_jax(artifact, ours):
 
 def test_runtime_step_fits_the_50hz_tick(artifact, ours):
     """Median over 10 000 ticks of recorded inputs within 2 ms, a tenth of the 20 ms tick. (The export
-    issue asks for 1 ms: measured 0.98-1.06 ms medians on this 2-core VM, whose speed varied by 1.3x
-    between identical runs, so the test holds the bound the tick needs; eval/replay.py reports the median.)"""
-    import time
-
-    rt = SharedControlRuntime(artifact)
-    n_tr, n_t = ours["u"].shape[:2]
-    ticks = [{k: ours[f"in_{k}"][i % n_tr, (i // n_tr) % n_t] for k in replay.INPUT_KEYS} for i in range(10_000)]
-    times = []
-    for inp in ticks:
-        t0 = time.perf_counter()
-        rt.step(inp)
-        times.append(time.perf_counter() - t0)
-    assert np.median(times) <= 2e-3, f"median {1e3 * np.median(times):.3f} ms"
-    assert np.percentile(times, 99) <= 10e-3, f"p99 {1e3 * np.percentile(times, 99):.3f} ms"
+    issue asks for 1 ms, which eval/replay.py measures and reports (`timing`); this 2-core VM's speed
+    varied by 1.3x between identical runs and CI's machine is another, so the test holds the bound
+    the tick needs with room, not the issue's target.)"""
+    tm = replay.step_timing(SharedControlRuntime(artifact), ours, 10_000)
+    assert tm["median_ms"] <= 2.0 and tm["p99_ms"] <= 10.0, tm
 
 
 def test_runtime_faults_to_the_safe_command_and_rejects_bad_inputs(artifact, ours):

@@ -22,6 +22,7 @@ from uasc_jax.numerics import safe_norm
 
 # eq. (21): [w_h, w_s, w_o, w_f, w_d], the paper's Go2 values (they sum to 1)
 RISK_WEIGHTS = (0.18, 0.18, 0.20, 0.22, 0.22)
+RISK_WEIGHT_NAMES = ("w_h", "w_s", "w_o", "w_f", "w_d")
 RISK_CUES = ("height_variation", "slope", "obstacle_proximity", "interaction_load", "stability_loss")
 
 

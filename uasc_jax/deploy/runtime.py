@@ -116,13 +116,21 @@ class Ensemble:
         rz = np.tanh(xp[..., :2 * H] + hp[..., :2 * H]) * 0.5 + 0.5  # sigmoid of r and z
         n = np.tanh(xp[..., 2 * H:] + rz[..., :H] * hp[..., 2 * H:])
         h = n - rz[..., H:] * n
-        for t in range(1, proj.shape[2]):
+        w_h, b_h = self.w_h, self.b_h
+        for t in range(1, proj.shape[2]):  # in place: eight array operations per step
             xp = proj[:, :, t]
-            hp = h @ self.w_h
-            hp += self.b_h
-            rz = np.tanh(xp[..., :2 * H] + hp[..., :2 * H]) * 0.5 + 0.5
-            n = np.tanh(xp[..., 2 * H:] + rz[..., :H] * hp[..., 2 * H:])
-            h = n + rz[..., H:] * (h - n)  # (1 - z) n + z h
+            hp = np.matmul(h, w_h)
+            hp += b_h
+            a = xp[..., :2 * H] + hp[..., :2 * H]
+            np.tanh(a, out=a)
+            a *= 0.5
+            a += 0.5  # sigmoid of r and z
+            n = a[..., :H] * hp[..., 2 * H:]
+            n += xp[..., 2 * H:]
+            np.tanh(n, out=n)
+            h -= n
+            h *= a[..., H:]
+            h += n  # (1 - z) n + z h
         out = h @ self.w_head + self.b_head
         return out[..., 0], out[..., 1], out[..., 2:]
 
@@ -204,8 +212,9 @@ def safe_grad_hvp(c, inp, u):  # eq. (19)
     cells = inp["cells"]
     cu = math.exp(-(H * H) * (ux * ux + uy * uy) / c["kap2"])
     ka = inp["w3a"] * np.exp(cells @ np.array([b * ux, b * uy]))  # [3, C*C] / cu
-    S0, S1, S2 = (x * cu for x in ka.sum(-1).tolist())
-    (m0x, m0y), (m1x, m1y), (m2x, m2y) = ((x * cu, y * cu) for x, y in (ka @ cells).tolist())  # sum_c a_c k_c c
+    # sum_c a_c k_c [c, 1] of the three weightings in one product (cells1 = [c, 1])
+    (m0x, m0y, S0), (m1x, m1y, S1), (m2x, m2y, S2) = ((x * cu, y * cu, z * cu) for x, y, z in
+                                                      (ka @ inp["cells1"]).tolist())
     g0x, g0y = b * (m0x - H * ux * S0), b * (m0y - H * uy * S0)
     g1x, g1y = b * (m1x - H * ux * S1), b * (m1y - H * uy * S1)
     g2x, g2y = b * (m2x - H * ux * S2), b * (m2y - H * uy * S2)
@@ -226,8 +235,9 @@ def safe_grad_hvp(c, inp, u):  # eq. (19)
     gz = 2 * w4 * qz * (uz - pz_)
     # sum_c a_c k_c (e_c . d) e_c with d = g: e_c . d = c . d - H u . d
     kcd = ka * (cells @ np.array([gx, gy]))
-    (n0x, n0y), (n1x, n1y), (n2x, n2y) = ((x * cu, y * cu) for x, y in (kcd @ cells).tolist())  # sum a k (c.d) c
-    T0, T1, T2 = (x * cu for x in kcd.sum(-1).tolist())  # sum a k (c . d)
+    # sum a k (c . d) [c, 1]
+    (n0x, n0y, T0), (n1x, n1y, T1), (n2x, n2y, T2) = ((x * cu, y * cu, z * cu) for x, y, z in
+                                                      (kcd @ inp["cells1"]).tolist())
     hud = H * (ux * gx + uy * gy)
 
     def d_grad(nx, ny, T, mx, my, S):  # D_d grad S_a
@@ -269,16 +279,21 @@ def robot_safe_constants(rp) -> dict:
             "k_r": [float(x) for x in rp["k_r"]], "r_nom": [float(x) for x in rp["r_nom"]]}
 
 
+CONVERGED = 1e-9  # a step that moved u by less than this (m/s, rad/s) ends the iterations early
+
+
 def robot_safe_command(c, inp):  # eq. (18)
     """u_r* = argmin J_r over the box: `iterations` projected-gradient steps u <- clip(u - s g) from the
     last command, s from the curvature along g (robot_safe.robot_safe_command); `c` is
-    `robot_safe_constants` of the manifest's robot_safe group."""
+    `robot_safe_constants` of the manifest's robot_safe group. A step that moves u by less than
+    CONVERGED ends the loop: the fixed-count JAX solver's later steps are smaller still (the step
+    length follows the curvature), far below the 1e-5 parity the replay checks."""
     cell_risk = ((1.0 - inp["rho"]) + inp["slope"] * (1.0 / c["slope_max"])).reshape(-1)
     x_r = [float(x) for x in inp["x_r"]]
     vx, vy = float(inp["v_robot"][0]), float(inp["v_robot"][1])
     cells = inp["cells"].reshape(-1, 2).astype(np.float64)
     w3 = np.stack([inp["occupancy"].reshape(-1), cell_risk, np.ones_like(cell_risk)]).astype(np.float64)
-    q = {"cells": cells, "w3a": w3 * np.exp((cells * cells).sum(-1) * (-1.0 / c["kap2"])),
+    q = {"cells": cells, "cells1": np.concatenate([cells, np.ones((len(cells), 1))], 1), "w3a": w3 * np.exp((cells * cells).sum(-1) * (-1.0 / c["kap2"])),
          "tx": vx + x_r[2] + c["k_r"][0] * (x_r[0] - c["r_nom"][0]),
          "ty": vy + x_r[3] + c["k_r"][1] * (x_r[1] - c["r_nom"][1]),
          "fx": float(inp["f_int"][0]), "fy": float(inp["f_int"][1]), "vx": vx, "vy": vy,
@@ -289,7 +304,11 @@ def robot_safe_command(c, inp):  # eq. (18)
     for _ in range(c["iterations"]):
         g, hg = safe_grad_hvp(c, q, u)
         s = curvature_step(g, hg, c["step"], c["radius"])
-        u = [_clip(x - s * gi, -lv, lv) for x, gi, lv in zip(u, g, lim)]
+        u_new = [_clip(x - s * gi, -lv, lv) for x, gi, lv in zip(u, g, lim)]
+        moved = max(abs(a - b) for a, b in zip(u_new, u))
+        u = u_new
+        if moved < CONVERGED:  # the remaining iterations would move u by less than float32 resolves
+            break
     return np.asarray(u, F)
 
 

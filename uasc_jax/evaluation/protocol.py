@@ -47,9 +47,16 @@ def check_configs(names) -> tuple:
 
 
 def check_entries(configs) -> list:
-    """[(label, configuration name, baseline parameters or None)] from names or such triples (a sweep
-    runs one configuration with several baseline parameter sets under distinct labels)."""
-    entries = [(c, c, None) if isinstance(c, str) else tuple(c) for c in configs]
+    """[(label, configuration name, baseline parameters or None, params_fn or None)] from names, such
+    triples or quadruples (a sweep runs one configuration with several baseline parameter sets, or
+    with its `SharedParams` changed by params_fn(p) -> p, under distinct labels)."""
+    entries = []
+    for c in configs:
+        e = (c, c, None, None) if isinstance(c, str) else tuple(c) + (None,) * (4 - len(tuple(c)))
+        if len(e) != 4 or not isinstance(e[0], str) or (e[3] is not None and not callable(e[3])):
+            raise ConfigError(f"configuration entry {c!r} is not allowed: expected a name or (label, name, "
+                              "baseline or None[, params_fn])")
+        entries.append(e)
     check_configs(sorted({e[1] for e in entries}))
     labels = [e[0] for e in entries]
     if len(set(labels)) != len(labels):
@@ -86,6 +93,11 @@ def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int):
     return init, chunk
 
 
+def _entry_params(name, model, baseline, fn):
+    p = sh.shared_params(name, model, baseline=baseline)
+    return p if fn is None else fn(p)
+
+
 def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "heldout", seed: int = 0,
                 models=None, baseline=None, chunk_s: float = CHUNK_S, horizon_s: float | None = None,
                 progress=None, env_overrides=None, record_inputs: bool = False, tuning: bool = False) -> dict:
@@ -94,7 +106,9 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
     models: {intent variant: IntentModel} (default: the shipped defaults, `checkpoint.load_default`);
     progress(done_chunks, total_chunks, label) is called after every chunk; record_inputs adds every tick's
     Algorithm 1 inputs to crec (`in_*` keys, `shared.PlanInputs`: the deployment replay).
-    configs: names, or (label, name, baseline parameters) triples (results keyed by label).
+    configs: names, or (label, name, baseline parameters[, params_fn]) entries (results keyed by label;
+    params_fn(SharedParams) -> SharedParams changes one entry's parameters, e.g. its risk weights: all
+    entries of one intent-network group still run as one batch).
     tuning: the baselines' sweep (train/tune_baselines.py): `seed` must be a tuning seed and `operators`
     the training operators' indices; otherwise a tuning seed is refused."""
     import time
@@ -130,10 +144,10 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
     for variant, group in groups.items():
         model = models.get(variant) or ck.load_default(variant)
         n = len(ts)
-        names = [label for label, _, _ in group]
+        names = [e[0] for e in group]
         big = ts.take(np.tile(np.arange(n), len(names)))
-        params = sh.stack_params([p for _, name, bp in group
-                                  for p in [sh.shared_params(name, model, baseline=bp or baseline)] * n])
+        params = sh.stack_params([p for _, name, bp, fn in group
+                                  for p in [_entry_params(name, model, bp or baseline, fn)] * n])
         m_b, axes = sc.course_model(env, big)
         ctrl = sh.SharedController(env, variant, record_inputs=record_inputs)
         init, chunk = make_chunk_fns(env, ctrl, axes, chunk_ticks)

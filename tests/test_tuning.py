@@ -1,0 +1,167 @@
+"""Risk-weight sensitivity (eq. 22, eval/sensitivity.py) and end-to-end tuning (uasc_jax.tuning,
+train/tune.py): the weight vectors, the bound on closed-loop cues, weights as a batch axis of the
+protocol runner, the parametrisation, the objective by hand, the ES and finite-difference estimators,
+the tuned-values file."""
+
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import PROBE_WEIGHTS
+
+from uasc_jax import tuning as tn
+from uasc_jax.config import ConfigError
+from uasc_jax.control import authority as au
+from uasc_jax.control import shared as sh
+from uasc_jax.models import checkpoint as ck
+
+
+def test_sensitivity_weight_vectors_are_the_nominal_the_32_corners_and_the_1d_sweep():
+    from eval.sensitivity import weight_vectors
+
+    v = weight_vectors((0.5, 2.0))
+    labels = [lab for lab, _ in v]
+    assert len(v) == 1 + 32 + 5 * 2 and len(set(labels)) == len(labels)
+    w = np.stack([x for _, x in v])
+    np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-12)
+    assert (w > 0).all()
+    np.testing.assert_allclose(w[0], au.RISK_WEIGHTS)
+    l1 = np.abs(w[1:33] - w[0]).sum(1)
+    assert round(float(l1.max()), 4) == 0.0998
+    # the 1-D sweep: w_f doubled -> 0.44 / 1.22 before renormalisation
+    i = labels.index("w_f x2")
+    assert w[i][3] == pytest.approx(0.44 / 1.22) and w[i][0] == pytest.approx(0.18 / 1.22)
+
+
+def test_closed_loop_risk_changes_stay_within_the_eq22_bound(trace_results):
+    """Every risk-cue sample the controller saw in the shared trace (8 configurations x 5 scenarios x
+    14 s, and the probe): the largest change of the unclipped score over the 32 corners is within the
+    bound 0.0499 of eq. (22), and the samples are not trivial (the bound is approached)."""
+    from eval.sensitivity import delta_eta_samples
+
+    cues = np.concatenate([np.asarray(r.crec["cues"]).reshape(-1, 5)
+                           for r in list(trace_results["res"].values()) + [trace_results["probe"]]])
+    assert cues.shape[0] > 25_000 and (cues >= 0).all() and (cues <= 1).all()
+    w = np.asarray(au.RISK_WEIGHTS)
+    corners = au.perturbed_weight_corners()
+    d = delta_eta_samples(cues, corners, w)
+    bound = au.risk_change_bound(w, corners[np.argmax(np.abs(corners - w).sum(1))])
+    assert d.max() <= bound + 1e-12
+    assert d.max() > 0.2 * bound
+    # brute force on a subset
+    sub = cues[::97]
+    brute = np.max(np.abs(sub @ corners.T - (sub @ w)[:, None]), 1)
+    np.testing.assert_allclose(delta_eta_samples(sub, corners, w), brute, atol=1e-12)
+
+
+def test_risk_weights_are_a_batch_axis_of_the_protocol_runner(trace_results):
+    """The probe (Ours with other risk weights, a params_fn entry in the same batch as the methods)
+    computes eta with its own weights and Ours with the nominal ones (eq. 21 on the recorded cues)."""
+    probe, ours = trace_results["probe"].crec, trace_results["res"]["Ours"].crec
+    np.testing.assert_allclose(probe["eta"], np.clip(probe["cues"] @ np.asarray(PROBE_WEIGHTS), 0, 1), atol=1e-5)
+    np.testing.assert_allclose(ours["eta"], np.clip(ours["cues"] @ np.asarray(au.RISK_WEIGHTS), 0, 1), atol=1e-5)
+    nominal_on_probe = np.clip(probe["cues"] @ np.asarray(au.RISK_WEIGHTS), 0, 1)
+    assert np.abs(probe["eta"] - nominal_on_probe).max() > 0.05
+
+
+@pytest.fixture(scope="module")
+def p0():
+    return sh.shared_params("Ours", ck.load_default("full"))
+
+
+def test_theta_parametrisation_round_trips_and_keeps_the_weights_on_the_simplex(p0):
+    th = tn.nominal_theta(p0)
+    assert th.shape == (len(tn.TUNED),)
+    p = tn.to_params(th, p0)
+    np.testing.assert_allclose(p.auth.risk_weights, p0.auth.risk_weights, rtol=1e-5)
+    for a, b in ((p.conf.lambda_h, p0.conf.lambda_h), (p.conf.lambda_sigma, p0.conf.lambda_sigma),
+                 (p.auth.lambda_delta, p0.auth.lambda_delta), (p.auth.beta, p0.auth.beta), (p.loco.k_a, p0.loco.k_a)):
+        assert float(a) == pytest.approx(float(b), rel=1e-5)
+    q = tn.to_params(th + jnp.asarray(np.random.default_rng(0).normal(0, 3, th.shape), jnp.float32), p0)
+    w = np.asarray(q.auth.risk_weights)
+    assert (w > 0).all() and w.sum() == pytest.approx(1.0, abs=1e-6)
+    assert 0 < float(q.auth.beta) < 1 and float(q.loco.k_a) > 0
+    tv = tn.tuned_values(th)
+    assert set(tv) == set(tn.TUNABLE) and len(tv["risk_weights"]) == 5
+
+
+def _records(T=50, f=(0.0, 0.0, 0.0), base=(0.0, 0.0), ref=(0.0, 0.0), feet_v=0.0, d_stab=0.1):
+    from types import SimpleNamespace
+
+    t = np.arange(T) / 50.0
+    feet = np.zeros((T, 4, 3), np.float32)
+    feet[:, :, 2] = [0.02, 0.02, 0.10, 0.10]  # two feet down, two 8 cm up
+    feet[:, :2, 0] += feet_v * t[:, None]
+    rec = SimpleNamespace(ft=jnp.tile(jnp.asarray(list(f) + [0, 0, 0], jnp.float32), (T, 1)),
+                          base_pos=jnp.tile(jnp.asarray(list(base) + [0.3], jnp.float32), (T, 1)),
+                          ref=jnp.tile(jnp.asarray(list(ref) + [0.0], jnp.float32), (T, 1)), feet=jnp.asarray(feet))
+    return rec, {"d_stab_contact": jnp.full(T, d_stab)}
+
+
+def test_objective_terms_by_hand():
+    t = tn.objective_terms(*_records(f=(38.0, 0.0, 0.0), base=(0.3, 0.4), feet_v=0.05, d_stab=0.025))
+    assert float(t["force"]) == pytest.approx(1.0, rel=1e-4)  # constant 38 N: its 8-norm / f_crit
+    assert float(t["track"]) == pytest.approx(0.5 / 0.3, rel=1e-4)  # the 3-4-5 offset, 0.3 m scale
+    assert float(t["slip"]) == pytest.approx(0.05 / 0.1, rel=1e-2)  # the stance feet slide at 5 cm/s
+    assert float(t["fail"]) == pytest.approx(0.5 + 0.5, rel=1e-4)  # both at their thresholds: 2 x sigmoid(0)
+    calm = tn.objective_terms(*_records(f=(10.0, 0.0, 0.0), d_stab=0.1))
+    assert float(calm["slip"]) < 2e-4 and float(calm["track"]) < 1e-3 and float(calm["fail"]) < 1e-4
+    j = tn.segment_objective(*_records(f=(38.0, 0.0, 0.0), base=(0.3, 0.4), feet_v=0.05, d_stab=0.025))
+    w = tn.OBJECTIVE_WEIGHTS
+    assert float(j) == pytest.approx(w["force"] + w["track"] * 0.5 / 0.3 + w["slip"] * 0.5 + w["fail"], rel=1e-2)
+
+
+def test_es_and_central_differences_recover_a_known_gradient():
+    a = jnp.asarray([1.0, -2.0, 0.5, 3.0])
+    quad = lambda th: jnp.sum(a * th**2, -1) + th[..., 0] * th[..., 1]  # noqa: E731
+    th = jnp.asarray([0.3, -0.2, 0.1, 0.4])
+    g_true = 2 * a * th + jnp.asarray([th[1], th[0], 0.0, 0.0])
+    pts, fd = tn.central_differences(quad, th, 1e-2)
+    assert pts.shape == (9, 4)
+    np.testing.assert_allclose(fd, g_true, rtol=1e-3, atol=1e-4)
+    g, cand, j = tn.es_step(jax.random.PRNGKey(0), th, 1e-2, quad, pairs=4000)
+    assert cand.shape == (8001, 4) and j.shape == (8001,)
+    assert float(jnp.dot(g, g_true) / (jnp.linalg.norm(g) * jnp.linalg.norm(g_true))) > 0.95
+
+
+def test_tuned_values_file_is_checked(tmp_path, p0):
+    d = tmp_path / "t"
+    d.mkdir()
+    good = tn.tuned_values(tn.nominal_theta(p0))
+    good["lambda_delta"] = 1.25
+    (d / "tune.json").write_text(json.dumps({"tuned": good}))
+    p, items = tn.apply_tuned(p0, str(d))
+    assert float(p.auth.lambda_delta) == pytest.approx(1.25) and items["lambda_delta"] == 1.25
+    for bad, msg in (({"risk_weights": [0.5, 0.5, 0.5, 0.0, 0.0]}, "summing to 1"), ({"beta": 1.5}, "beta"),
+                     ({"k_a": -1.0}, "positive"), ({"lambda_x": 1.0}, "unknown"), ({"beta": float("nan")}, "finite")):
+        (d / "tune.json").write_text(json.dumps({"tuned": bad}))
+        with pytest.raises(ConfigError, match=msg):
+            tn.load_tuned(str(d))
+    with pytest.raises(ConfigError, match="no tune.json"):
+        tn.load_tuned(str(tmp_path / "missing"))
+
+
+@pytest.mark.parametrize("args, msg", [(["--iters", "0"], "--iters 0 must be >= 1"),
+                                       (["--horizon-s", "0.25"], "multiple of the 0.1 s")])
+def test_tune_cli_refuses_bad_settings(tmp_path, args, msg):
+    r = subprocess.run([sys.executable, "-m", "train.tune", "--out", str(tmp_path / "o")] + args,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and msg in r.stderr
+
+
+def test_sensitivity_cli_refuses_bad_factors(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "eval.sensitivity", "--out", str(tmp_path / "o"), "--factors", "0,1.5"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "every factor must be > 0" in r.stderr
+
+
+def test_evaluate_and_export_refuse_a_tuned_directory_without_tune_json(tmp_path):
+    for mod in ("eval.evaluate", "eval.export"):
+        flag = "--params" if mod == "eval.evaluate" else "--tuned"
+        r = subprocess.run([sys.executable, "-m", mod, "--out", str(tmp_path / "o"), flag, str(tmp_path / "none")],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and "no tune.json" in r.stderr, (mod, r.stderr[-500:])

@@ -1,0 +1,347 @@
+"""Gradient-based end-to-end tuning of the risk weights and lambda gains through the simulator, with an
+evolution-strategies run at the same simulation budget as the gradient-free reference.
+
+    python -m train.tune --out DIR [--quick] [--iters N] [--envs N] [--horizon-s H] [--lr LR]
+                         [--es-pairs K] [--sigma S] [--heldout-trials N] [--heldout-s T] [--x64]
+
+Tuned (`uasc_jax.tuning`): the five risk weights of eq. (21) (a softmax keeps them on the simplex),
+lambda_H and lambda_sigma (eq. 16), lambda_delta (eq. 26), the filter beta (eq. 24) and the
+admittance compliance k_a (eq. 40), of Ours. The objective J (`tuning.segment_objective`): a smooth
+peak force, foot slip speed, tracking error and a smooth surrogate of the margin and force failure
+rules, over H-second closed-loop segments.
+
+1. A pool of start states: a forward rollout of the nominal controller on the course, training
+   operators (0-7) and the tuning seed (777, never an evaluation seed), cut every H seconds after the
+   standing start.
+2. Gradient tuning (optax Adam): each iteration differentiates J over H seconds from `--envs` pool
+   states (MJX reverse mode with one solver iteration and the smooth foothold choice; per-environment
+   gradients, the non-finite ones dropped and counted), an orbax checkpoint of theta and the
+   optimiser state every iteration (DIR/checkpoints).
+3. The gradient check: on one pool state, the autodiff gradient of J against central finite
+   differences of the same function (step `--fd-step` in theta), relative error per parameter. Run
+   with `--x64` for the float64 check (float32 differences of a 1 s rollout are noise-limited).
+4. ES (antithetic, `tuning.es_step`) with Adam on its estimate, on the evaluation's own physics and
+   foothold settings, at the same number of simulated physics steps as the gradient run.
+5. Held-out: nominal, gradient-tuned and ES-tuned parameters run `--heldout-s` seconds from the course
+   start on held-out operators (8, 9) and seed 778 (not tuning trials), evaluation settings; J over the
+   walk (after the standing start) for each.
+
+Writes DIR/tune.json (`objective_trace`, `tuned`, `nominal`, `grad_check`, `finite_fraction`,
+`objective_nominal_heldout`, `objective_tuned_heldout`, `es` {the same for the ES run}, `sim_steps`
+{"gradient": n, "es": n}, `meta`), DIR/tune.png, and DIR/checkpoints/. `eval/evaluate.py --params DIR`
+and `eval/export.py --tuned DIR` take the tuned values. `--quick`: a CPU run of about 10 minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+QUICK = dict(iters=6, envs=3, es_pairs=4, heldout_trials=3, heldout_s=4.0, pool_s=4.0)
+FULL = dict(iters=30, envs=3, es_pairs=4, heldout_trials=6, heldout_s=8.0, pool_s=8.0)
+TUNE_SEED = 777
+HELDOUT_SEED = 778
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ap = argparse.ArgumentParser(prog="python -m train.tune", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--quick", action="store_true", help="CPU-sized: 6 iterations, 3 envs, 4 s held-out rollouts")
+    ap.add_argument("--iters", type=int, default=None, help="gradient iterations (default 30; quick 6)")
+    ap.add_argument("--envs", type=int, default=None, help="environments per gradient iteration (default 3)")
+    ap.add_argument("--horizon-s", type=float, default=1.0, help="truncated horizon of a segment (s, default 1)")
+    ap.add_argument("--lr", type=float, default=0.05, help="Adam step size in theta (default 0.05)")
+    ap.add_argument("--es-pairs", type=int, default=None, help="ES antithetic pairs per iteration (default 4)")
+    ap.add_argument("--sigma", type=float, default=0.1, help="ES perturbation scale in theta (default 0.1)")
+    ap.add_argument("--fd-step", type=float, default=0.05, help="finite-difference step in theta (default 0.05)")
+    ap.add_argument("--heldout-trials", type=int, default=None, help="held-out trials (default 6; quick 3)")
+    ap.add_argument("--heldout-s", type=float, default=None, help="held-out rollout length (s, default 8; quick 4)")
+    ap.add_argument("--x64", action="store_true", help="float64 throughout (the gradient check's precision)")
+    args = ap.parse_args(argv)
+    base = QUICK if args.quick else FULL
+    cfg = {k: (getattr(args, k) if getattr(args, k, None) is not None else v) for k, v in base.items()}
+    for k in ("iters", "envs", "es_pairs", "heldout_trials"):
+        if int(cfg[k]) < 1:
+            raise ValueError(f"--{k.replace('_', '-')} {cfg[k]} must be >= 1")
+    H = float(args.horizon_s)
+    if H <= 0 or abs(H * 10 - round(H * 10)) > 1e-9:
+        raise ValueError(f"--horizon-s {H}: expected a positive multiple of the 0.1 s map period")
+    if cfg["pool_s"] < 1.0 + 2 * H:
+        cfg["pool_s"] = 1.0 + 2 * H
+
+    import jax
+
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    import optax
+    import orbax.checkpoint as ocp
+
+    from uasc_jax import cache
+    from uasc_jax import tuning as tn
+    from uasc_jax.cli import Progress, meta, write_json
+    from uasc_jax.config import TerrainConfig
+    from uasc_jax.control import shared as sh
+    from uasc_jax.evaluation import protocol
+    from uasc_jax.evaluation import scenarios as sc
+    from uasc_jax.intent_data import TEST_OPERATORS, TRAIN_OPERATORS
+    from uasc_jax.models import checkpoint as ck
+    from uasc_jax.rollout import rollout
+
+    cache.enable_compilation_cache()
+    t0 = time.time()
+    out_dir = os.path.abspath(args.out)
+    os.makedirs(out_dir, exist_ok=True)
+    fdt = jnp.float64 if args.x64 else jnp.float32
+
+    def cast(tree):
+        return jax.tree_util.tree_map(lambda x: x.astype(fdt) if hasattr(x, "dtype") and
+                                      jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+    model = ck.load_default("full")
+    p0 = cast(sh.shared_params("Ours", model))
+    theta0 = tn.nominal_theta(p0).astype(fdt)
+    P = theta0.shape[0]
+    n_es = 2 * cfg["es_pairs"] + 1  # the forward batch: ES members, FD points, held-out configurations
+    ticks = int(round(H * 10))
+    env = sc.course_env(H)  # the evaluation's settings
+    env_g = sc.course_env(H, terrain=TerrainConfig(solver_iterations=tn.GRAD_SOLVER_ITERATIONS))
+    ctrl = sh.SharedController(env)
+    ctrl_g = sh.SharedController(env_g, smooth=True)
+    physics_per_segment = ticks * env.cfg.rates.control_per_map * env.cfg.rates.sensor_per_control * \
+        env.cfg.rates.physics_per_sensor
+
+    # 1. pool of start states (forward, nominal, training operators, tuning seed): n_es trials
+    scen = list(sc.SCENARIOS)
+    k_per = int(np.ceil(n_es / len(scen)))
+    ts = sc.trial_set(scen, k_per, TRAIN_OPERATORS, TUNE_SEED).take(np.arange(n_es) % (k_per * len(scen)))
+    m_b, axes = sc.course_model(env, ts)
+    m_g, axes_g = sc.course_model(env_g, ts)
+    init, chunk = protocol.make_chunk_fns(env, ctrl, axes, ticks)
+    stack = lambda x, n: jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), x)  # noqa: E731
+    params_nom = stack(p0, n_es)
+    n_pool_chunks = int(round(cfg["pool_s"] / H))
+    print(f"tune: pool of start states ({n_es} trials x {cfg['pool_s']:g} s, forward; compiles first) ...",
+          file=sys.stderr, flush=True)
+    bar = Progress(n_pool_chunks, "pool", unit="segment")
+    es_s, cs_s = init(params_nom, m_b, *sc.trial_inputs(ts))
+    pool = []
+    for k in range(n_pool_chunks):
+        es_s, cs_s, _ = chunk(params_nom, m_b, es_s, cs_s)
+        if (k + 1) * H >= sc.STAND_S and (k + 1) * H <= cfg["pool_s"] - H + 1e-9:
+            pool.append((es_s, cs_s))
+        bar.update(k + 1)
+    bar.close()
+    n_pool = len(pool) * n_es
+    pool_idx = lambda i: (int(i) // n_es, int(i) % n_es)  # noqa: E731
+
+    def gather(idx, m_src, ax):
+        """States and models of the pool entries idx (a list of flat indices)."""
+        es_l, cs_l = [], []
+        for i in idx:
+            c, e = pool_idx(i)
+            es_l.append(tn.take_envs(pool[c][0], [e]))
+            cs_l.append(tn.take_envs(pool[c][1], [e]))
+        cat = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *xs)  # noqa: E731
+        envs = [pool_idx(i)[1] for i in idx]
+        return cat(es_l), cat(cs_l), tn.take_envs(m_src, envs, ax)
+
+    # 2. gradient tuning
+    def env_objective(theta, m, es, cs):
+        p = tn.to_params(theta, p0)
+        _, _, (rec, crec) = rollout(env_g, ctrl_g, p, m, es, ticks, cs=cs)
+        return tn.segment_objective(rec, crec)
+
+    vg = jax.jit(jax.vmap(jax.value_and_grad(env_objective), in_axes=(0, axes_g, 0, 0)))
+    nE = cfg["envs"]
+    opt = optax.adam(args.lr)
+    rng = np.random.default_rng(TUNE_SEED)
+    theta = theta0
+    st = opt.init(theta)
+    ckptr = ocp.StandardCheckpointer()
+    ck_dir = os.path.join(out_dir, "checkpoints")
+    trace, finite, grad_steps = [], [], 0
+    print(f"tune: gradient tuning ({cfg['iters']} iterations x {nE} envs x {H:g} s; the reverse-mode compile takes "
+          "several minutes on a 2-core CPU) ...", file=sys.stderr, flush=True)
+    bar = Progress(cfg["iters"], "gradient", unit="iter")
+    for it in range(cfg["iters"]):
+        idx = rng.choice(n_pool, nE, replace=nE > n_pool)
+        es_i, cs_i, m_i = gather(idx, m_g, axes_g)
+        j, g = vg(jnp.broadcast_to(theta, (nE, P)), m_i, es_i, cs_i)
+        ok = np.all(np.isfinite(np.asarray(g)), axis=1) & np.isfinite(np.asarray(j))
+        finite.append(ok)
+        grad_steps += nE * physics_per_segment
+        gm = jnp.asarray(np.asarray(g)[ok].mean(0) if ok.any() else np.zeros(P), fdt)
+        upd, st = opt.update(gm, st, theta)
+        theta = optax.apply_updates(theta, upd)
+        trace.append(float(np.asarray(j)[ok].mean()) if ok.any() else None)
+        ckptr.save(os.path.join(ck_dir, f"step_{it + 1:04d}"), {"theta": theta, "opt_state": st, "iteration": it + 1},
+                   force=True)
+        bar.update(it + 1, f"J {trace[-1]:.4f}" if trace[-1] is not None else "J nan")
+    bar.close()
+    ckptr.wait_until_finished()
+    theta_g = theta
+
+    # 3. gradient check on the first pool state, the same function (reverse-mode settings)
+    print("tune: gradient check (central differences of the same function) ...", file=sys.stderr, flush=True)
+    es_c, cs_c, m_c = gather([0] * nE, m_g, axes_g)
+    _, g_auto = vg(jnp.broadcast_to(theta0, (nE, P)), m_c, es_c, cs_c)
+    g_auto = np.asarray(g_auto)[0]
+
+    def fd_values(points):
+        vals = []
+        for s in range(0, len(points), nE):
+            chunk_pts = points[s:s + nE]
+            pad = nE - len(chunk_pts)
+            th = jnp.concatenate([chunk_pts, jnp.broadcast_to(chunk_pts[-1:], (pad, P))]) if pad else chunk_pts
+            j, _ = vg(th, m_c, es_c, cs_c)
+            vals.extend(np.asarray(j)[:len(chunk_pts)].tolist())
+        return np.asarray(vals)
+
+    _, g_fd = tn.central_differences(fd_values, theta0, args.fd_step)
+    g_fd = np.asarray(g_fd)
+    scale = np.maximum(np.abs(g_fd), 1e-3 * np.max(np.abs(g_fd)) + 1e-12)
+    rel = np.abs(g_auto - g_fd) / scale
+    grad_check = {name: float(rel[i]) for i, name in enumerate(tn.TUNED)}
+
+    # 4. ES at the same number of simulated physics steps, evaluation settings
+    es_iters = max(1, int(round(grad_steps / (n_es * physics_per_segment))))
+    key = jax.random.PRNGKey(TUNE_SEED)
+    theta = theta0
+    st = opt.init(theta)
+    es_trace, es_steps = [], 0
+
+    def fitness(cands, i):
+        es_r, cs_r, m_r = gather([i] * n_es, m_b, axes)
+        pb = jax.vmap(tn.to_params, in_axes=(0, None))(cands, p0)
+        _, _, (rec, crec) = chunk(pb, m_r, es_r, cs_r)
+        return np.asarray(tn.batch_objective(rec, crec))
+
+    bar = Progress(es_iters, "ES", unit="iter")
+    for it in range(es_iters):
+        key, k1 = jax.random.split(key)
+        i = int(rng.integers(n_pool))
+        gest, _, jv = tn.es_step(k1, theta, args.sigma, lambda c: fitness(c, i), cfg["es_pairs"])
+        es_steps += n_es * physics_per_segment
+        upd, st = opt.update(gest.astype(fdt), st, theta)
+        theta = optax.apply_updates(theta, upd)
+        es_trace.append(float(np.asarray(jv)[-1]))
+        bar.update(it + 1, f"J {es_trace[-1]:.4f}")
+    bar.close()
+    theta_es = theta
+
+    # 5. held-out: nominal, gradient-tuned, ES-tuned from the course start, evaluation settings
+    nh = cfg["heldout_trials"]
+    print(f"tune: held-out rollouts ({nh} trials x 3 parameter sets x {cfg['heldout_s']:g} s) ...", file=sys.stderr,
+          flush=True)
+    hts = sc.trial_set(scen, int(np.ceil(nh / len(scen))), TEST_OPERATORS, HELDOUT_SEED)
+    hts = hts.take(np.arange(nh) % len(hts))
+    sets = {"nominal": theta0, "gradient": theta_g, "es": theta_es}
+    obj_h = {k: [] for k in sets}
+    per_batch = max(1, n_es // len(sets))
+    n_h_chunks = int(round(cfg["heldout_s"] / H))
+    bar = Progress(int(np.ceil(nh / per_batch)) * n_h_chunks, "held-out", unit="segment")
+    done = 0
+    for s in range(0, nh, per_batch):
+        tr = list(range(s, min(nh, s + per_batch)))
+        # n_es slots: each parameter set on each trial of this batch, the rest padding (repeats)
+        slots = [(name, t) for name in sets for t in tr]
+        slots += [slots[-1]] * (n_es - len(slots))
+        tsb = hts.take([t for _, t in slots])
+        mh, _ = sc.course_model(env, tsb)
+        pb = jax.vmap(tn.to_params, in_axes=(0, None))(jnp.stack([sets[n] for n, _ in slots]), p0)
+        e_h, c_h = init(pb, mh, *sc.trial_inputs(tsb))
+        recs = []
+        for _ in range(n_h_chunks):
+            e_h, c_h, r = chunk(pb, mh, e_h, c_h)
+            recs.append(r)
+            done += 1
+            bar.update(done)
+        rec, crec = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x, axis=1), *recs)
+        walk = int(round(sc.STAND_S * 50))
+        rec = jax.tree_util.tree_map(lambda x: x[:, walk:], rec)
+        crec = {k: v[:, walk:] for k, v in crec.items()}
+        j = np.asarray(tn.batch_objective(rec, crec))
+        seen = set()
+        for q, (name, t) in enumerate(slots):
+            if (name, t) not in seen:
+                seen.add((name, t))
+                obj_h[name].append(float(j[q]))
+    bar.close()
+    mean = lambda v: float(np.mean(v))  # noqa: E731
+    nat = tn.tuned_values
+    finite_all = np.concatenate(finite)
+    res = {
+        "objective_trace": trace,
+        "tuned": nat(theta_g), "nominal": nat(theta0),
+        "grad_check": grad_check,
+        "grad_check_detail": {"autodiff": g_auto.tolist(), "finite_difference": g_fd.tolist(), "fd_step": args.fd_step,
+                              "dtype": "float64" if args.x64 else "float32"},
+        "finite_fraction": float(finite_all.mean()),
+        "objective_nominal_heldout": mean(obj_h["nominal"]),
+        "objective_tuned_heldout": mean(obj_h["gradient"]),
+        "heldout_per_trial": obj_h,
+        "es": {"objective_trace": es_trace, "tuned": nat(theta_es), "iterations": es_iters, "pairs": cfg["es_pairs"],
+               "sigma": args.sigma, "objective_tuned_heldout": mean(obj_h["es"]),
+               "objective_nominal_heldout": mean(obj_h["nominal"])},
+        "sim_steps": {"gradient": int(grad_steps), "es": int(es_steps)},
+        "settings": {"horizon_s": H, "iters": cfg["iters"], "envs": nE, "lr": args.lr, "pool_states": n_pool,
+                     "grad_solver_iterations": tn.GRAD_SOLVER_ITERATIONS, "eval_solver_iterations":
+                     int(env.cfg.terrain.solver_iterations), "heldout_trials": nh, "heldout_s": cfg["heldout_s"],
+                     "objective_weights": tn.OBJECTIVE_WEIGHTS, "tune_seed": TUNE_SEED, "heldout_seed": HELDOUT_SEED},
+        "units": {"objective": "1 (J, uasc_jax.tuning)", "k_a": "m/s per N", "lambda_sigma": "s^2/m^2",
+                  "beta": "1 per 50 Hz tick", "sim_steps": "physics steps (500 Hz) simulated forward"},
+    }
+    res["meta"] = meta(["train.tune"] + argv, seed=TUNE_SEED, wall_s=time.time() - t0, quick=bool(args.quick))
+    write_json(os.path.join(out_dir, "tune.json"), res)
+    _plot(os.path.join(out_dir, "tune.png"), res)
+    print(_summary(res))
+    print(f"wrote {os.path.join(out_dir, 'tune.json')} ({res['meta']['wall_s']:.0f} s)", file=sys.stderr)
+    return 0
+
+
+def _summary(r) -> str:
+    lines = [f"{'parameter':>14} {'nominal':>10} {'gradient':>10} {'ES':>10} {'grad check rel err':>20}"]
+    flat = lambda d: dict(zip(r["grad_check"], d["risk_weights"] + [d[k] for k in list(d)[1:]]))  # noqa: E731
+    nom, gr, es = flat(r["nominal"]), flat(r["tuned"]), flat(r["es"]["tuned"])
+    for k in r["grad_check"]:
+        lines.append(f"{k:>14} {nom[k]:10.4g} {gr[k]:10.4g} {es[k]:10.4g} {r['grad_check'][k]:20.3g}")
+    lines.append(f"held-out J: nominal {r['objective_nominal_heldout']:.4f}, gradient {r['objective_tuned_heldout']:.4f}, "
+                 f"ES {r['es']['objective_tuned_heldout']:.4f}; finite gradients {100 * r['finite_fraction']:.1f} %; "
+                 f"sim steps gradient {r['sim_steps']['gradient']:,} ES {r['sim_steps']['es']:,}")
+    return "\n".join(lines)
+
+
+def _plot(path, r):
+    from uasc_jax.cli import pyplot
+
+    plt = pyplot(path)
+    if plt is None:
+        return
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    ax[0].plot(range(1, len(r["objective_trace"]) + 1), r["objective_trace"], "o-", label="gradient (per-iteration J)")
+    n = len(r["objective_trace"])
+    es = r["es"]["objective_trace"]
+    if es:
+        ax[0].plot([n * (i + 1) / len(es) for i in range(len(es))], es, "s-", label="ES centre J (same sim budget)")
+    ax[0].set(xlabel="gradient iteration (ES scaled to equal simulation steps)", ylabel="J on the iteration's segments",
+              title="tuning objective")
+    ax[0].legend(fontsize=8)
+    names = ["nominal", "gradient", "es"]
+    vals = [r["objective_nominal_heldout"], r["objective_tuned_heldout"], r["es"]["objective_tuned_heldout"]]
+    ax[1].bar(names, vals, color=["gray", "tab:blue", "tab:orange"])
+    ax[1].set(ylabel="held-out J (walk, evaluation settings)", title="held-out operators and seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    from uasc_jax.cli import run
+
+    run(main)

@@ -1,0 +1,183 @@
+"""End-to-end tuning of the risk weights and the lambda gains through the simulator (train/tune.py).
+
+The tuned parameters, in an unconstrained vector theta (`TUNED`, `to_params`):
+  risk weights  w = softmax(z) (eq. 21; z [5], so w stays on the simplex; z0 = log w0)
+  lambda_H      exp(.)  eq. (16)        lambda_sigma  exp(.)  eq. (16)
+  lambda_delta  exp(.)  eq. (26)        beta          sigmoid(.)  eq. (24), in (0, 1)
+  k_a           exp(.)  eq. (40) admittance compliance (m/s per N)
+
+The closed-loop objective (`segment_objective`, per environment, over a rollout segment's 50 Hz
+records; lower is better), built from the paper's metrics (Sec. VI-D) with smooth surrogates:
+  J = 1.0 * f_soft / f_crit            peak force: the 8-norm of |f| over the segment (N / 38 N)
+    + 0.5 * v_slip / 0.1               slip: the mean horizontal speed of the feet on the ground
+                                       (weighted by sigmoid((0.02 - (z_i - min_j z_j)) / 0.005): a
+                                       foot within ~2 cm of the lowest is a stance foot) over 0.1 m/s
+    + 1.0 * e_rel / 0.3                tracking: mean |p_base - p_ref| in the plane over 0.3 m (e_rel)
+    + 2.0 * fail_soft                  failure: the mean over ticks of sigmoid((d_crit - d_stab)/5 mm)
+                                       + sigmoid((|f| - f_crit)/2 N) (the margin and force rules)
+The person's reference pose enters the objective only (never the controller).
+
+Truncated horizons: gradients flow through H-second segments (default 1 s) of the MJX closed loop,
+started from states of a forward rollout of the nominal controller (`start_pool`): the segments
+see the course where the nominal controller walks it. MJX reverse mode runs with one Newton
+solver iteration (`GRAD_SOLVER_ITERATIONS`) and the smooth (soft-argmin) foothold choice; forward
+evaluations (the pool, ES, finite differences, held-out objectives) use the evaluation's settings.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from uasc_jax.config import ConfigError
+from uasc_jax.control import authority as au
+
+TUNED = ("w_h", "w_s", "w_o", "w_f", "w_d", "lambda_h", "lambda_sigma", "lambda_delta", "beta", "k_a")
+GRAD_SOLVER_ITERATIONS = 1
+F_CRIT_N = 38.0
+D_CRIT_M = 0.025
+OBJECTIVE_WEIGHTS = {"force": 1.0, "slip": 0.5, "track": 1.0, "fail": 2.0}
+
+
+def nominal_theta(p) -> jax.Array:
+    """theta [10] of the parameters in SharedParams p (the paper's / Table I's nominal values)."""
+    w = p.auth.risk_weights
+    return jnp.concatenate([jnp.log(w), jnp.stack([
+        jnp.log(p.conf.lambda_h), jnp.log(p.conf.lambda_sigma), jnp.log(p.auth.lambda_delta),
+        jnp.log(p.auth.beta / (1.0 - p.auth.beta)), jnp.log(p.loco.k_a)])]).astype(jnp.float32)
+
+
+def natural(theta) -> dict:
+    """theta -> {name: value} in the parameters' own units (TUNED order; risk weights on the simplex)."""
+    theta = jnp.asarray(theta)
+    w = jax.nn.softmax(theta[:5])
+    rest = [jnp.exp(theta[5]), jnp.exp(theta[6]), jnp.exp(theta[7]), jax.nn.sigmoid(theta[8]), jnp.exp(theta[9])]
+    return dict(zip(TUNED, list(w) + rest))
+
+
+def tuned_values(theta) -> dict:
+    """theta -> tune.json's `tuned` mapping: {"risk_weights": [5], "lambda_h", "lambda_sigma",
+    "lambda_delta", "beta", "k_a"} (the names `apply_tuned` and eval/export.py read)."""
+    v = {k: float(x) for k, x in natural(theta).items()}
+    return {"risk_weights": [v[k] for k in au.RISK_WEIGHT_NAMES],
+            **{k: v[k] for k in ("lambda_h", "lambda_sigma", "lambda_delta", "beta", "k_a")}}
+
+
+# names a tuning run (tune.json "tuned") may set, and where they live in SharedParams
+TUNABLE = {
+    "risk_weights": lambda p, v: p.replace(auth=p.auth.replace(risk_weights=np.asarray(v, np.float32))),
+    "lambda_h": lambda p, v: p.replace(conf=p.conf.replace(lambda_h=np.float32(v))),
+    "lambda_sigma": lambda p, v: p.replace(conf=p.conf.replace(lambda_sigma=np.float32(v))),
+    "lambda_delta": lambda p, v: p.replace(auth=p.auth.replace(lambda_delta=np.float32(v))),
+    "beta": lambda p, v: p.replace(auth=p.auth.replace(beta=np.float32(v))),
+    "k_a": lambda p, v: p.replace(loco=p.loco.replace(k_a=np.float32(v))),
+}
+
+
+def load_tuned(tuned_dir: str) -> dict:
+    """tuned_dir/tune.json's "tuned" mapping, checked: known names, finite values, risk weights [5]
+    non-negative and summing to 1, beta in (0, 1), the gains positive."""
+    path = os.path.join(tuned_dir, "tune.json")
+    if not os.path.isfile(path):
+        raise ConfigError(f"{tuned_dir!r}: no tune.json there (the output directory of train/tune.py)")
+    try:
+        with open(path) as f:
+            items = dict(json.load(f)["tuned"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise ConfigError(f"{path}: malformed (expected a 'tuned' mapping: {e})") from None
+    unknown = sorted(set(items) - set(TUNABLE))
+    if unknown:
+        raise ConfigError(f"{path}: unknown tuned parameters {unknown}; known: {sorted(TUNABLE)}")
+    for name, value in items.items():
+        try:
+            arr = np.asarray(value, np.float64)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{path}: tuned {name} = {value!r} is not a number") from None
+        if not np.all(np.isfinite(arr)):
+            raise ConfigError(f"{path}: tuned {name} = {value!r} is not finite")
+        if name == "risk_weights" and (arr.shape != (5,) or np.any(arr < 0) or abs(arr.sum() - 1.0) > 1e-4):
+            raise ConfigError(f"{path}: tuned risk_weights {value!r}: expected 5 non-negative weights summing to 1")
+        if name == "beta" and not 0.0 < float(arr) < 1.0:
+            raise ConfigError(f"{path}: tuned beta {value!r}: expected a value in (0, 1)")
+        if name in ("lambda_h", "lambda_sigma", "lambda_delta", "k_a") and not (arr.shape == () and float(arr) > 0):
+            raise ConfigError(f"{path}: tuned {name} {value!r}: expected a positive number")
+    return items
+
+
+def apply_tuned(params, tuned_dir: str):
+    """(SharedParams with tuned_dir/tune.json's "tuned" values, those values) (`load_tuned`)."""
+    items = load_tuned(tuned_dir)
+    for name, value in items.items():
+        params = TUNABLE[name](params, value)
+    return params, items
+
+
+def to_params(theta, p):
+    """SharedParams p with the tuned parameters of theta."""
+    v = natural(theta)
+    dt = p.auth.risk_weights.dtype
+    w = jnp.stack([v[k] for k in au.RISK_WEIGHT_NAMES]).astype(dt)
+    return p.replace(auth=p.auth.replace(risk_weights=w, lambda_delta=v["lambda_delta"].astype(dt),
+                                         beta=v["beta"].astype(dt)),
+                     conf=p.conf.replace(lambda_h=v["lambda_h"].astype(dt), lambda_sigma=v["lambda_sigma"].astype(dt)),
+                     loco=p.loco.replace(k_a=v["k_a"].astype(dt)))
+
+
+def objective_terms(rec, crec, control_hz: int = 50) -> dict:
+    """The four terms of J (module docstring) of one environment's records [T, ...]."""
+    f = jnp.sqrt(jnp.sum(rec.ft[:, :3] ** 2, -1) + 1e-6)
+    f_soft = jnp.mean(f**8) ** (1.0 / 8.0)
+    feet = rec.feet  # [T, 4, 3]
+    low = jax.nn.sigmoid((0.02 - (feet[..., 2] - jnp.min(feet[..., 2], -1, keepdims=True))) / 0.005)
+    v = jnp.sqrt(jnp.sum((jnp.diff(feet[..., :2], axis=0) * control_hz) ** 2, -1) + 1e-10)  # [T-1, 4]
+    wl = low[1:] * low[:-1]
+    v_slip = jnp.sum(wl * v) / (jnp.sum(wl) + 1e-6)
+    e_rel = jnp.mean(jnp.sqrt(jnp.sum((rec.base_pos[:, :2] - rec.ref[:, :2]) ** 2, -1) + 1e-8))
+    fail = jnp.mean(jax.nn.sigmoid((D_CRIT_M - crec["d_stab_contact"]) / 0.005) + jax.nn.sigmoid((f - F_CRIT_N) / 2.0))
+    return {"force": f_soft / F_CRIT_N, "slip": v_slip / 0.1, "track": e_rel / 0.3, "fail": fail}
+
+
+def segment_objective(rec, crec, control_hz: int = 50) -> jax.Array:
+    """J of one environment's records (module docstring)."""
+    t = objective_terms(rec, crec, control_hz)
+    return sum(OBJECTIVE_WEIGHTS[k] * t[k] for k in OBJECTIVE_WEIGHTS)
+
+
+def batch_objective(rec, crec, control_hz: int = 50) -> jax.Array:
+    """[B] J of batched records [B, T, ...]."""
+    return jax.vmap(lambda r, c: segment_objective(r, c, control_hz))(rec, crec)
+
+
+def take_envs(tree, idx, axes=None):
+    """The environments idx of a batched pytree (axes: a pytree of in_axes, None leaves not batched)."""
+    idx = np.asarray(idx)
+    if axes is None:
+        return jax.tree_util.tree_map(lambda x: x[idx], tree)
+    return jax.tree_util.tree_map(lambda x, a: x if a is None else jnp.take(x, idx, axis=a), tree, axes,
+                                  is_leaf=lambda x: x is None)
+
+
+def es_step(key, theta, sigma: float, fitness_fn, pairs: int):
+    """One antithetic evolution-strategies estimate (Salimans et al. 2017): 2 * pairs perturbations
+    theta +- sigma eps; returns (gradient estimate of the objective, the 2 * pairs + 1 parameter
+    vectors evaluated, their objective values). fitness_fn([N, 10] thetas) -> [N] objectives (the
+    centre last)."""
+    eps = jax.random.normal(key, (pairs, theta.shape[0]), theta.dtype)
+    cand = jnp.concatenate([theta[None] + sigma * eps, theta[None] - sigma * eps, theta[None]], 0)
+    j = jnp.asarray(fitness_fn(cand))
+    g = jnp.sum((j[:pairs] - j[pairs:2 * pairs])[:, None] * eps, 0) / (2.0 * sigma * pairs)
+    return g, cand, j
+
+
+def central_differences(fn, theta, h: float):
+    """The central finite differences of fn at theta along each axis with step h: ([2P + 1, P] points
+    (theta + h e_i, theta - h e_i, ..., theta), fd [P] from fn's values [2P + 1] at them)."""
+    P = theta.shape[0]
+    e = jnp.eye(P, dtype=theta.dtype) * h
+    pts = jnp.concatenate([theta[None] + e, theta[None] - e, theta[None]], 0)
+    j = jnp.asarray(fn(pts))
+    return pts, (j[:P] - j[P:2 * P]) / (2.0 * h)
