@@ -17,12 +17,15 @@ rules, over H-second closed-loop segments.
    states (MJX reverse mode with one solver iteration and the smooth foothold choice; per-environment
    gradients, the non-finite ones dropped and counted), an orbax checkpoint of theta and the
    optimiser state every iteration (DIR/checkpoints).
-3. The gradient check: on one pool state, the autodiff gradient of J against central finite
-   differences of the same function (step `--fd-step` in theta), relative error per parameter. Run
-   with `--x64` for the float64 check (float32 differences of a 1 s rollout are noise-limited).
+3. The gradient check (run first): on one pool state, the autodiff gradient of J against central
+   finite differences of the same function (step `--fd-step` in theta), relative error per parameter
+   (|g_auto - g_fd| / max(|g_fd|, 1e-3 max|g_fd|)). `--x64 --check-only` runs it alone in float64
+   (DIR/grad_check.json); float32 differences of a 1 s contact-rich rollout are noise-limited.
 4. ES (antithetic, `tuning.es_step`) with Adam on its estimate, on the evaluation's own physics and
    foothold settings, at the same number of simulated physics steps as the gradient run.
-5. Held-out: nominal, gradient-tuned and ES-tuned parameters run `--heldout-s` seconds from the course
+5. Selection on tuning data: the snapshots of each run (nominal start, 1/4, 1/2, 3/4, end) on three fixed
+   pool states with the evaluation's settings; the lowest mean J is that run's result (`selection`).
+6. Held-out: nominal, gradient-tuned and ES-tuned parameters run `--heldout-s` seconds from the course
    start on held-out operators (8, 9) and seed 778 (not tuning trials), evaluation settings; J over the
    walk (after the standing start) for each.
 
@@ -39,10 +42,11 @@ import os
 import sys
 import time
 
-QUICK = dict(iters=6, envs=3, es_pairs=4, heldout_trials=3, heldout_s=4.0, pool_s=4.0)
+QUICK = dict(iters=10, envs=3, es_pairs=4, heldout_trials=3, heldout_s=4.0, pool_s=4.0)
 FULL = dict(iters=30, envs=3, es_pairs=4, heldout_trials=6, heldout_s=8.0, pool_s=8.0)
 TUNE_SEED = 777
 HELDOUT_SEED = 778
+VAL_STATES = 3  # pool states of the snapshot selection
 
 
 def main(argv=None) -> int:
@@ -50,8 +54,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m train.tune", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     ap.add_argument("--out", required=True, help="output directory")
-    ap.add_argument("--quick", action="store_true", help="CPU-sized: 6 iterations, 3 envs, 4 s held-out rollouts")
-    ap.add_argument("--iters", type=int, default=None, help="gradient iterations (default 30; quick 6)")
+    ap.add_argument("--quick", action="store_true", help="CPU-sized: 10 iterations, 3 envs, 4 s held-out rollouts")
+    ap.add_argument("--iters", type=int, default=None, help="gradient iterations (default 30; quick 10)")
     ap.add_argument("--envs", type=int, default=None, help="environments per gradient iteration (default 3)")
     ap.add_argument("--horizon-s", type=float, default=1.0, help="truncated horizon of a segment (s, default 1)")
     ap.add_argument("--lr", type=float, default=0.05, help="Adam step size in theta (default 0.05)")
@@ -61,6 +65,8 @@ def main(argv=None) -> int:
     ap.add_argument("--heldout-trials", type=int, default=None, help="held-out trials (default 6; quick 3)")
     ap.add_argument("--heldout-s", type=float, default=None, help="held-out rollout length (s, default 8; quick 4)")
     ap.add_argument("--x64", action="store_true", help="float64 throughout (the gradient check's precision)")
+    ap.add_argument("--check-only", action="store_true",
+                    help="only the gradient check (DIR/grad_check.json): with --x64, the float64 check")
     args = ap.parse_args(argv)
     base = QUICK if args.quick else FULL
     cfg = {k: (getattr(args, k) if getattr(args, k, None) is not None else v) for k, v in base.items()}
@@ -74,9 +80,6 @@ def main(argv=None) -> int:
         cfg["pool_s"] = 1.0 + 2 * H
 
     import jax
-
-    if args.x64:
-        jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
     import optax
@@ -103,7 +106,9 @@ def main(argv=None) -> int:
         return jax.tree_util.tree_map(lambda x: x.astype(fdt) if hasattr(x, "dtype") and
                                       jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
-    model = ck.load_default("full")
+    model = ck.load_default("full")  # float32 as stored; cast below
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
     p0 = cast(sh.shared_params("Ours", model))
     theta0 = tn.nominal_theta(p0).astype(fdt)
     P = theta0.shape[0]
@@ -122,6 +127,7 @@ def main(argv=None) -> int:
     ts = sc.trial_set(scen, k_per, TRAIN_OPERATORS, TUNE_SEED).take(np.arange(n_es) % (k_per * len(scen)))
     m_b, axes = sc.course_model(env, ts)
     m_g, axes_g = sc.course_model(env_g, ts)
+    m_b, m_g = cast(m_b), cast(m_g)
     init, chunk = protocol.make_chunk_fns(env, ctrl, axes, ticks)
     stack = lambda x, n: jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), x)  # noqa: E731
     params_nom = stack(p0, n_es)
@@ -129,7 +135,7 @@ def main(argv=None) -> int:
     print(f"tune: pool of start states ({n_es} trials x {cfg['pool_s']:g} s, forward; compiles first) ...",
           file=sys.stderr, flush=True)
     bar = Progress(n_pool_chunks, "pool", unit="segment")
-    es_s, cs_s = init(params_nom, m_b, *sc.trial_inputs(ts))
+    es_s, cs_s = cast(init(params_nom, m_b, *sc.trial_inputs(ts)))
     pool = []
     for k in range(n_pool_chunks):
         es_s, cs_s, _ = chunk(params_nom, m_b, es_s, cs_s)
@@ -159,35 +165,7 @@ def main(argv=None) -> int:
 
     vg = jax.jit(jax.vmap(jax.value_and_grad(env_objective), in_axes=(0, axes_g, 0, 0)))
     nE = cfg["envs"]
-    opt = optax.adam(args.lr)
-    rng = np.random.default_rng(TUNE_SEED)
-    theta = theta0
-    st = opt.init(theta)
-    ckptr = ocp.StandardCheckpointer()
-    ck_dir = os.path.join(out_dir, "checkpoints")
-    trace, finite, grad_steps = [], [], 0
-    print(f"tune: gradient tuning ({cfg['iters']} iterations x {nE} envs x {H:g} s; the reverse-mode compile takes "
-          "several minutes on a 2-core CPU) ...", file=sys.stderr, flush=True)
-    bar = Progress(cfg["iters"], "gradient", unit="iter")
-    for it in range(cfg["iters"]):
-        idx = rng.choice(n_pool, nE, replace=nE > n_pool)
-        es_i, cs_i, m_i = gather(idx, m_g, axes_g)
-        j, g = vg(jnp.broadcast_to(theta, (nE, P)), m_i, es_i, cs_i)
-        ok = np.all(np.isfinite(np.asarray(g)), axis=1) & np.isfinite(np.asarray(j))
-        finite.append(ok)
-        grad_steps += nE * physics_per_segment
-        gm = jnp.asarray(np.asarray(g)[ok].mean(0) if ok.any() else np.zeros(P), fdt)
-        upd, st = opt.update(gm, st, theta)
-        theta = optax.apply_updates(theta, upd)
-        trace.append(float(np.asarray(j)[ok].mean()) if ok.any() else None)
-        ckptr.save(os.path.join(ck_dir, f"step_{it + 1:04d}"), {"theta": theta, "opt_state": st, "iteration": it + 1},
-                   force=True)
-        bar.update(it + 1, f"J {trace[-1]:.4f}" if trace[-1] is not None else "J nan")
-    bar.close()
-    ckptr.wait_until_finished()
-    theta_g = theta
-
-    # 3. gradient check on the first pool state, the same function (reverse-mode settings)
+    # 3. (first) the gradient check on the first pool state, the same function (reverse-mode settings)
     print("tune: gradient check (central differences of the same function) ...", file=sys.stderr, flush=True)
     es_c, cs_c, m_c = gather([0] * nE, m_g, axes_g)
     _, g_auto = vg(jnp.broadcast_to(theta0, (nE, P)), m_c, es_c, cs_c)
@@ -209,6 +187,46 @@ def main(argv=None) -> int:
     rel = np.abs(g_auto - g_fd) / scale
     grad_check = {name: float(rel[i]) for i, name in enumerate(tn.TUNED)}
 
+    if args.check_only:
+        chk = {"grad_check": grad_check, "grad_check_detail": {"autodiff": g_auto.tolist(), "finite_difference": g_fd.tolist(),
+               "fd_step": args.fd_step, "dtype": "float64" if args.x64 else "float32"},
+               "meta": meta(["train.tune"] + argv, seed=TUNE_SEED, wall_s=time.time() - t0)}
+        write_json(os.path.join(out_dir, "grad_check.json"), chk)
+        print("\n".join(f"{k:>14} autodiff {a_: .4e}  fd {f_: .4e}  rel {grad_check[k]:.3g}"
+                        for k, a_, f_ in zip(tn.TUNED, g_auto, g_fd)))
+        return 0
+
+    opt = optax.adam(args.lr)
+    rng = np.random.default_rng(TUNE_SEED)
+    theta = theta0
+    st = opt.init(theta)
+    ckptr = ocp.StandardCheckpointer()
+    ck_dir = os.path.join(out_dir, "checkpoints")
+    trace, finite, grad_steps = [], [], 0
+    print(f"tune: gradient tuning ({cfg['iters']} iterations x {nE} envs x {H:g} s; the reverse-mode compile takes "
+          "several minutes on a 2-core CPU) ...", file=sys.stderr, flush=True)
+    bar = Progress(cfg["iters"], "gradient", unit="iter")
+    snaps_g = {0: theta0}
+    keep = {max(1, round(cfg["iters"] * q)) for q in (0.25, 0.5, 0.75, 1.0)}
+    for it in range(cfg["iters"]):
+        idx = rng.choice(n_pool, nE, replace=nE > n_pool)
+        es_i, cs_i, m_i = gather(idx, m_g, axes_g)
+        j, g = vg(jnp.broadcast_to(theta, (nE, P)), m_i, es_i, cs_i)
+        ok = np.all(np.isfinite(np.asarray(g)), axis=1) & np.isfinite(np.asarray(j))
+        finite.append(ok)
+        grad_steps += nE * physics_per_segment
+        gm = jnp.asarray(np.asarray(g)[ok].mean(0) if ok.any() else np.zeros(P), fdt)
+        upd, st = opt.update(gm, st, theta)
+        theta = optax.apply_updates(theta, upd)
+        trace.append(float(np.asarray(j)[ok].mean()) if ok.any() else None)
+        ckptr.save(os.path.join(ck_dir, f"step_{it + 1:04d}"), {"theta": theta, "opt_state": st, "iteration": it + 1},
+                   force=True)
+        bar.update(it + 1, f"J {trace[-1]:.4f}" if trace[-1] is not None else "J nan")
+        if it + 1 in keep:
+            snaps_g[it + 1] = theta
+    bar.close()
+    ckptr.wait_until_finished()
+
     # 4. ES at the same number of simulated physics steps, evaluation settings
     es_iters = max(1, int(round(grad_steps / (n_es * physics_per_segment))))
     key = jax.random.PRNGKey(TUNE_SEED)
@@ -223,6 +241,8 @@ def main(argv=None) -> int:
         return np.asarray(tn.batch_objective(rec, crec))
 
     bar = Progress(es_iters, "ES", unit="iter")
+    snaps_es = {0: theta0}
+    keep_es = {max(1, round(es_iters * q)) for q in (0.25, 0.5, 0.75, 1.0)}
     for it in range(es_iters):
         key, k1 = jax.random.split(key)
         i = int(rng.integers(n_pool))
@@ -232,8 +252,37 @@ def main(argv=None) -> int:
         theta = optax.apply_updates(theta, upd)
         es_trace.append(float(np.asarray(jv)[-1]))
         bar.update(it + 1, f"J {es_trace[-1]:.4f}")
+        if it + 1 in keep_es:
+            snaps_es[it + 1] = theta
     bar.close()
-    theta_es = theta
+
+    # model selection on tuning data: every snapshot (the nominal start among them) on VAL_STATES fixed
+    # pool states with the evaluation settings; the lowest mean J is the result (so a run whose steps
+    # do not help returns the nominal values). Its simulation is counted in both methods' budgets.
+    val = [int(v) for v in np.linspace(0, n_pool - 1, VAL_STATES)]
+
+    def select(snaps):
+        items = list(snaps.items())
+        slots = [(k, v) for k, _ in items for v in val]
+        js = []
+        for s0 in range(0, len(slots), n_es):
+            part = slots[s0:s0 + n_es]
+            part_full = part + [part[-1]] * (n_es - len(part))
+            es_r, cs_r, m_r = gather([v for _, v in part_full], m_b, axes)
+            pb = jax.vmap(tn.to_params, in_axes=(0, None))(jnp.stack([snaps[k] for k, _ in part_full]), p0)
+            _, _, (rec, crec) = chunk(pb, m_r, es_r, cs_r)
+            js.extend(np.asarray(tn.batch_objective(rec, crec))[:len(part)].tolist())
+        per = {k: float(np.mean([j for (kk, _), j in zip(slots, js) if kk == k])) for k, _ in items}
+        best = min(per, key=per.get)
+        n_calls = int(np.ceil(len(slots) / n_es))
+        return snaps[best], {"validation_objective": {str(k): v for k, v in per.items()}, "chosen_iteration": best}, \
+            n_calls * n_es * physics_per_segment
+
+    print("tune: selecting among snapshots on tuning validation states ...", file=sys.stderr, flush=True)
+    theta_g, sel_g, steps_sel_g = select(snaps_g)
+    theta_es, sel_es, steps_sel_es = select(snaps_es)
+    grad_steps += steps_sel_g
+    es_steps += steps_sel_es
 
     # 5. held-out: nominal, gradient-tuned, ES-tuned from the course start, evaluation settings
     nh = cfg["heldout_trials"]
@@ -253,9 +302,9 @@ def main(argv=None) -> int:
         slots = [(name, t) for name in sets for t in tr]
         slots += [slots[-1]] * (n_es - len(slots))
         tsb = hts.take([t for _, t in slots])
-        mh, _ = sc.course_model(env, tsb)
+        mh = cast(sc.course_model(env, tsb)[0])
         pb = jax.vmap(tn.to_params, in_axes=(0, None))(jnp.stack([sets[n] for n, _ in slots]), p0)
-        e_h, c_h = init(pb, mh, *sc.trial_inputs(tsb))
+        e_h, c_h = cast(init(pb, mh, *sc.trial_inputs(tsb)))
         recs = []
         for _ in range(n_h_chunks):
             e_h, c_h, r = chunk(pb, mh, e_h, c_h)
@@ -283,11 +332,12 @@ def main(argv=None) -> int:
         "grad_check_detail": {"autodiff": g_auto.tolist(), "finite_difference": g_fd.tolist(), "fd_step": args.fd_step,
                               "dtype": "float64" if args.x64 else "float32"},
         "finite_fraction": float(finite_all.mean()),
+        "selection": sel_g,
         "objective_nominal_heldout": mean(obj_h["nominal"]),
         "objective_tuned_heldout": mean(obj_h["gradient"]),
         "heldout_per_trial": obj_h,
         "es": {"objective_trace": es_trace, "tuned": nat(theta_es), "iterations": es_iters, "pairs": cfg["es_pairs"],
-               "sigma": args.sigma, "objective_tuned_heldout": mean(obj_h["es"]),
+               "sigma": args.sigma, "objective_tuned_heldout": mean(obj_h["es"]), "selection": sel_es,
                "objective_nominal_heldout": mean(obj_h["nominal"])},
         "sim_steps": {"gradient": int(grad_steps), "es": int(es_steps)},
         "settings": {"horizon_s": H, "iters": cfg["iters"], "envs": nE, "lr": args.lr, "pool_states": n_pool,

@@ -20,6 +20,13 @@ import jax
 from uasc_jax.envs.guidance_env import GuidanceEnv
 
 
+def _like(new, old):
+    """new with old's dtypes (a no-op where they agree, i.e. always in float32). Under jax_enable_x64
+    (train/tune.py --x64) a state cast to float64 stays float64 through the scans although some
+    functions build float32 values: their float32 rounding enters, the state does not drift to it."""
+    return jax.tree_util.tree_map(lambda a, b: a.astype(b.dtype) if a.dtype != b.dtype else a, new, old)
+
+
 def init_controller(env: GuidanceEnv, ctrl, params, m, es):
     """The controller's initial state from the first sensor view and its own key (folded from the
     env's, so a seed fixes both)."""
@@ -33,21 +40,22 @@ def control_tick(env: GuidanceEnv, ctrl, params, m, es, cs, plan: bool = True):
 
     def t500(carry, _):
         es, cs = carry
-        tau, cs = ctrl.act(params, m, cs, env.sensor_view(es))
-        return (env.physics_step(m, es, tau), cs), None
+        tau, cs2 = ctrl.act(params, m, cs, env.sensor_view(es))
+        return _like((env.physics_step(m, es, tau), cs2), (es, cs)), None
 
     def t100(carry, _):
         es, cs = carry
         es = env.sense(m, es)
         cs = ctrl.update(params, m, cs, env.sensor_view(es))
-        carry, _ = jax.lax.scan(t500, (es, cs), None, r.physics_per_sensor)
-        return carry, None
+        carry2, _ = jax.lax.scan(t500, _like((es, cs), carry), None, r.physics_per_sensor)
+        return _like(carry2, carry), None
 
+    es0, cs0 = es, cs
     es = env.observe(m, es)
     if plan:
         cs = ctrl.plan(params, m, cs, env.sensor_view(es))
-    (es, cs), _ = jax.lax.scan(t100, (es, cs), None, r.sensor_per_control)
-    return es, cs
+    (es, cs), _ = jax.lax.scan(t100, _like((es, cs), (es0, cs0)), None, r.sensor_per_control)
+    return _like((es, cs), (es0, cs0))
 
 
 def rollout(env: GuidanceEnv, ctrl, params, m, es, n_map_ticks: int, cs=None):
@@ -67,7 +75,8 @@ def rollout(env: GuidanceEnv, ctrl, params, m, es, n_map_ticks: int, cs=None):
     def t10(carry, _):
         es, cs = carry
         es = env.perceive(m, es)
-        return jax.lax.scan(t50, (es, cs), None, r.control_per_map)
+        out, recs = jax.lax.scan(t50, _like((es, cs), carry), None, r.control_per_map)
+        return _like(out, carry), recs
 
     (es, cs), recs = jax.lax.scan(t10, (es, cs), None, n_map_ticks)
     recs = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), recs)

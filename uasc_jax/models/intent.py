@@ -60,7 +60,8 @@ class IntentNet(nn.Module):
         x = jnp.concatenate(feats, axis=-1)
         batch = x.shape[:-2]
         x = x.reshape((-1,) + x.shape[-2:])
-        h = nn.RNN(nn.GRUCell(features=GRU_UNITS), name="gru")(x)[:, -1]  # eq. (10)
+        # the carry in the input's precision (float64 windows: train/tune.py --x64)
+        h = nn.RNN(nn.GRUCell(features=GRU_UNITS, param_dtype=x.dtype), name="gru")(x)[:, -1]  # eq. (10)
         h = h.reshape(batch + (GRU_UNITS,))
         v = nn.Dense(1, name="head_v")(h)[..., 0]  # eq. (11)
         w = nn.Dense(1, name="head_w")(h)[..., 0]  # eq. (12)
