@@ -98,7 +98,9 @@ OUTPUTS = {
     "gamma": "intent confidence in [0, 1] (eqs. 14-16)", "eta": "locomotion risk in [0, 1] (eq. 21)",
     "alpha": "authority (eq. 23)", "alpha_eff": "effective authority (eq. 26)",
     "critical": "the critical set (eq. 28): command replaced by the conservative safe command",
-    "fault": "a non-finite reading this tick (safe command)", "out_of_range": "inputs outside their range",
+    "fault": "an unusable reading this tick: non-finite, missing, misshapen, or a wrench beyond the F/T range "
+             "(safe command; the stop when the wrench is unusable; NaN diagnostics where not computed)",
+    "fault_reason": "list of why the tick faulted", "out_of_range": "inputs outside their range",
     "u_h": "human-oriented command (eq. 17)", "u_r": "robot-safe command (eqs. 18-19)",
     "v_d": "intended speed (m/s)", "w_d": "intended yaw rate (rad/s)", "mu": "maneuver posterior [5]",
 }

@@ -13,7 +13,7 @@ from eval import replay
 from uasc_jax.config import ConfigError
 from uasc_jax.control import authority as au
 from uasc_jax.control import shared as sh
-from uasc_jax.deploy import ArtifactError, InputError, SharedControlRuntime
+from uasc_jax.deploy import ArtifactError, SharedControlRuntime
 from uasc_jax.envs.sensors import OBS_DIM
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
@@ -112,15 +112,64 @@ def test_runtime_faults_to_the_safe_command_and_rejects_bad_inputs(artifact, our
     expect = np.asarray(sh.safe_command(ft))
     np.testing.assert_allclose(out["command"], expect, atol=1e-6)
     assert np.all(np.isfinite(out["command"]))
-    with pytest.raises(InputError, match="'ft'.*shape"):
-        rt.step(dict(inp, ft=np.zeros(5)))
-    with pytest.raises(InputError, match="'d_stab' is missing"):
-        rt.step({k: v for k, v in inp.items() if k != "d_stab"})
-    assert "map_rho" in rt.step(dict(inp, map_rho=np.full_like(inp["map_rho"], 3.0)))["out_of_range"]
+    # malformed inputs: the stop, fault set, the reason named, never an exception
+    for bad, why in ((dict(inp, ft=np.zeros(5)), "'ft' has shape [5]"),
+                     ({k: v for k, v in inp.items() if k != "d_stab"}, "'d_stab' is missing"),
+                     (dict(inp, x_r="five"), "'x_r' is not numeric"),
+                     (dict(inp, ft=np.asarray([900.0, 0, 0, 0, 0, 0])), "'ft' outside the sensor's range")):
+        out = rt.step(bad)
+        assert out["fault"] and out["critical"] and any(why in r for r in out["fault_reason"]), out["fault_reason"]
+        np.testing.assert_array_equal(out["command"], np.zeros(3))
+    out = rt.step(dict(inp, map_rho=np.full_like(inp["map_rho"], 3.0)))
+    assert "map_rho" in out["out_of_range"] and not out["fault"] and np.all(np.isfinite(out["command"]))
+
+
+def test_runtime_fuzz_of_malformed_inputs_never_raises_and_commands_finitely(artifact, ours):
+    """10 000 ticks of recorded inputs, each corrupted at random: NaN or inf entries, a wrong shape, a
+    missing key, a force far beyond the sensor's range, a non-numeric value, an extra dimension or
+    garbage of every input at once. `step` never raises, every command is finite and inside the
+    command limits, and `fault` is set on every tick but those with a non-finite map cell or margin
+    (readings Algorithm 1 itself guards: they make the tick critical or saturate a risk cue)."""
+    rt = SharedControlRuntime(artifact)
+    lim = np.asarray(rt.pc["command_limits"], np.float32)
+    rng = np.random.default_rng(0)
+    n_tr, n_t = ours["u"].shape[:2]
+    kinds = ("nan", "inf", "shape", "missing", "force", "text", "ndim", "all")
+    counts = dict.fromkeys(kinds, 0)
+    for i in range(10_000):
+        inp = {k: np.array(ours[f"in_{k}"][i % n_tr, (i // n_tr) % n_t]) for k in replay.INPUT_KEYS}
+        kind = kinds[rng.integers(len(kinds))]
+        key = replay.INPUT_KEYS[rng.integers(len(replay.INPUT_KEYS))]
+        if kind in ("nan", "inf"):
+            a = np.array(inp[key], np.float32).reshape(-1)
+            a[rng.integers(a.size)] = np.nan if kind == "nan" else rng.choice([np.inf, -np.inf])
+            inp[key] = a.reshape(np.shape(inp[key]))
+        elif kind == "shape":
+            inp[key] = np.zeros(np.size(inp[key]) + 1, np.float32)
+        elif kind == "missing":
+            del inp[key]
+        elif kind == "force":
+            inp["ft"] = np.asarray(inp["ft"], np.float32) + np.float32(rng.choice([-1, 1]) * rng.uniform(300, 1e6))
+        elif kind == "text":
+            inp[key] = "garbage"
+        elif kind == "ndim":
+            inp[key] = np.asarray(inp[key])[None]
+        else:
+            inp = {k: rng.normal(0, 1e4, np.shape(v)).astype(np.float32) * np.nan ** rng.integers(2)
+                   for k, v in inp.items()}
+        out = rt.step(inp)
+        counts[kind] += 1
+        u = np.asarray(out["command"])
+        assert u.shape == (3,) and np.all(np.isfinite(u)) and np.all(np.abs(u) <= lim + 1e-6), (kind, key, u)
+        if kind not in ("nan", "inf") or key in ("obs", "ft", "x_r"):
+            assert out["fault"] and out["fault_reason"], (kind, key)
+    assert min(counts.values()) > 1000
 
 
 def test_artifact_errors_name_the_problem(artifact, tmp_path):
     import shutil
+
+    from uasc_jax.deploy.runtime import sha256
 
     with pytest.raises(ArtifactError, match="no manifest.json"):
         SharedControlRuntime(str(tmp_path))
@@ -133,6 +182,19 @@ def test_artifact_errors_name_the_problem(artifact, tmp_path):
         SharedControlRuntime(str(bad))
     (bad / "params.npz").unlink()
     with pytest.raises(ArtifactError, match="params.npz: listed in the manifest but missing"):
+        SharedControlRuntime(str(bad))
+    # a shape mismatch (a params file of another GRU size, its digest updated): named at load
+    npz = dict(np.load(os.path.join(artifact, "params.npz")))
+    npz["member2/gru/hn/kernel"] = np.zeros((32, 32), np.float32)
+    np.savez(bad / "params.npz", **npz)
+    man = json.load(open(bad / "manifest.json"))
+    man["files"]["params.npz"] = sha256(str(bad / "params.npz"))
+    (bad / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ArtifactError, match=r"params.npz: array 'member2/gru/hn/kernel' has shape \[32, 32\]"):
+        SharedControlRuntime(str(bad))
+    man["schema_version"] = 99
+    (bad / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ArtifactError, match="schema_version 99"):
         SharedControlRuntime(str(bad))
 
 

@@ -24,10 +24,6 @@ class ArtifactError(ValueError):
     """The artifact directory is missing, incomplete, corrupt or of another schema. Names the path."""
 
 
-class InputError(ValueError):
-    """An input of `step` is missing or has the wrong shape. Names the input."""
-
-
 def sha256(path: str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -318,9 +314,11 @@ def risk_descriptor(inp, near, n_near, dist, d_stab):  # eq. (20)
     """m_k = [relief, mean slope, mean traversability] of the cells at most RISK_AHEAD_M ahead of the
     base (`near`, n_near of them), [clearance to the nearest occupied cell (1 m when none; `dist` the
     cells' distances), d_stab] (shared.map_risk_inputs)."""
-    h = inp["map_h"][near]
+    h = inp["map_h"]
+    # as shared.map_risk_inputs: no near cell (a corrupt map) gives -inf, a relief cue of 0
+    dh = float(np.where(near, h, -np.inf).max() - np.where(near, h, np.inf).min())
     d_obs = float(np.where(inp["map_occupancy"] > 0.5, dist, 1.0).min())
-    return [float(h.max() - h.min()), float(inp["map_slope"][near].sum()) / n_near,
+    return [dh, float(inp["map_slope"][near].sum()) / n_near,
             float(inp["map_rho"][near].sum()) / n_near, d_obs, d_stab]
 
 
@@ -364,6 +362,42 @@ def _tree(npz, prefix):
     return out
 
 
+# inputs whose value outside the manifest's range is a sensor fault (the F/T sensor cannot read it), not
+# only a diagnostic (`out_of_range`)
+FAULT_ON_RANGE = ("ft",)
+
+
+def member_shapes(intent: dict, n_classes: int) -> dict:
+    """{key: shape} every member's parameters must have, from the manifest's intent description."""
+    u, h = int(intent["encoder_units"]), int(intent["gru_units"])
+    nb = len(intent["modalities"])
+    out = {}
+    for name in intent["modalities"]:
+        lo, hi = intent["branches"][name]
+        out.update({f"phi_{name[0]}/fc1/kernel": (hi - lo, u), f"phi_{name[0]}/fc1/bias": (u,),
+                    f"phi_{name[0]}/fc2/kernel": (u, u), f"phi_{name[0]}/fc2/bias": (u,)})
+    for g in ("ir", "iz", "in"):
+        out.update({f"gru/{g}/kernel": (nb * u, h), f"gru/{g}/bias": (h,)})
+    out.update({"gru/hr/kernel": (h, h), "gru/hz/kernel": (h, h), "gru/hn/kernel": (h, h), "gru/hn/bias": (h,),
+                "head_v/kernel": (h, 1), "head_v/bias": (1,), "head_w/kernel": (h, 1), "head_w/bias": (1,),
+                "head_mu/kernel": (h, n_classes), "head_mu/bias": (n_classes,)})
+    return out
+
+
+def check_params_file(path: str, npz, intent: dict, n_classes: int) -> None:
+    """Every member's parameters present with the manifest's shapes, else an ArtifactError naming the
+    file and the array."""
+    want = member_shapes(intent, n_classes)
+    for i in range(int(intent["members"])):
+        for key, shape in want.items():
+            k = f"member{i}/{key}"
+            if k not in npz.files:
+                raise ArtifactError(f"{path}: array {k!r} is missing")
+            if tuple(npz[k].shape) != shape:
+                raise ArtifactError(f"{path}: array {k!r} has shape {list(npz[k].shape)}, the manifest's "
+                                    f"intent description needs {list(shape)}")
+
+
 class SharedControlRuntime:
     """The exported shared controller. `step(inputs)` runs Algorithm 1 for one 50 Hz tick and keeps
     the controller's state (the 16-sample window, the authority filter, the last command).
@@ -394,7 +428,9 @@ class SharedControlRuntime:
             if verify and sha256(fp) != digest:
                 raise ArtifactError(f"{fp}: SHA-256 does not match the manifest (corrupt or edited)")
         try:
-            npz = np.load(os.path.join(artifact_dir, man["intent"]["params_file"]))
+            npz_path = os.path.join(artifact_dir, man["intent"]["params_file"])
+            npz = np.load(npz_path)
+            check_params_file(npz_path, npz, man["intent"], len(man["maneuvers"]))
             e = man["intent"]["members"]
             members = [_tree(npz, f"member{i}/") for i in range(e)]
             if any(not m for m in members):
@@ -416,6 +452,8 @@ class SharedControlRuntime:
             self._lo = np.concatenate([np.broadcast_to(lo, sh).reshape(-1) for sh, lo, _ in self._specs.values()])
             self._hi = np.concatenate([np.broadcast_to(hi, sh).reshape(-1) for sh, _, hi in self._specs.values()])
             self.ensemble = Ensemble(members, self.branches, self.mean, self.std, self.window)
+        except ArtifactError:
+            raise
         except (KeyError, TypeError, ValueError, OSError) as err:
             raise ArtifactError(f"{artifact_dir}: incomplete or corrupt artifact ({err!r})") from None
         self.manifest = man
@@ -430,22 +468,48 @@ class SharedControlRuntime:
             self.ensemble.reset()
 
     def _check(self, inputs):
-        """The inputs as float32 arrays of the manifest's shapes, and the names of those with a finite
-        value outside the manifest's range (one comparison over all inputs; names only when one is)."""
-        out = {}
+        """(the inputs as float32 arrays of the manifest's shapes, the names of those with a finite value
+        outside the manifest's range, the malformed ones: missing, not numeric, or of another shape,
+        each with why). One comparison over all inputs; names only when one is out of range."""
+        out, bad = {}, []
+        if not isinstance(inputs, dict):
+            return {}, [], [f"inputs is a {type(inputs).__name__}, not a dict"]
         for name, (shape, _, _) in self._specs.items():
             if name not in inputs:
                 spec = self.inputs[name]
-                raise InputError(f"input {name!r} is missing (expected shape {spec['shape']}, {spec['unit']})")
-            a = np.asarray(inputs[name], F)
+                bad.append(f"input {name!r} is missing (expected shape {spec['shape']}, {spec['unit']})")
+                continue
+            try:
+                a = np.asarray(inputs[name], F)
+            except (TypeError, ValueError):
+                bad.append(f"input {name!r} is not numeric")
+                continue
             if a.shape != shape:
-                raise InputError(f"input {name!r} has shape {list(a.shape)}, expected {list(shape)}")
+                bad.append(f"input {name!r} has shape {list(a.shape)}, expected {list(shape)}")
+                continue
             out[name] = a
+        if bad:
+            return out, [], bad
         flat = np.concatenate([a.reshape(-1) for a in out.values()])
         # NaN compares false: only finite values outside the range count
         if not ((flat < self._lo).any() or (flat > self._hi).any()):
-            return out, []
-        return out, [n for n, (_, lo, hi) in self._specs.items() if (out[n] < lo).any() or (out[n] > hi).any()]
+            return out, [], []
+        return out, [n for n, (_, lo, hi) in self._specs.items() if (out[n] < lo).any() or (out[n] > hi).any()], []
+
+    def _fault_tick(self, reasons, ft, outside):
+        """The tick of an unusable reading: the safe command (yielding to a usable wrench `ft`, else the
+        stop), the window restarted, the authority filter kept."""
+        self.n_valid = 0
+        if ft is None:
+            u = np.zeros(3, F)
+        else:
+            u = np.asarray(safe_command(self.pc["safe_command"], ft), F)
+        self.u_prev = u
+        nan3 = np.full(3, np.nan, F)
+        return {"command": u.copy(), "gamma": F(0.0), "eta": F(np.nan), "alpha": F(np.nan), "alpha_eff": F(np.nan),
+                "critical": True, "fault": True, "fault_reason": list(reasons), "out_of_range": outside,
+                "u_h": nan3, "u_r": nan3.copy(), "v_d": F(np.nan), "w_d": F(np.nan),
+                "mu": np.full(self.n_classes, np.nan, F)}
 
     def intent(self):
         """(v_d, w_d, mu [5] list, gamma) of the ensemble over the window (eqs. 7-16)."""
@@ -458,7 +522,20 @@ class SharedControlRuntime:
         return sum(v) / len(v), sum(w) / len(w), mu, gamma
 
     def step(self, inputs: dict) -> dict:
-        inp, outside = self._check(inputs)
+        """One 50 Hz tick. Never raises on bad readings: a missing, non-numeric or misshapen input, a
+        non-finite reading, or a handle wrench outside the F/T sensor's range sets `fault` (the reasons
+        in `fault_reason`) and commands the conservative safe command (eq. 28's; the stop [0, 0, 0]
+        when the wrench itself is unusable), and the 16-sample window restarts."""
+        with np.errstate(all="ignore"):  # a corrupt reading's NaN/inf is handled, not warned about each tick
+            return self._step(inputs)
+
+    def _step(self, inputs):
+        inp, outside, malformed = self._check(inputs)
+        if malformed:
+            return self._fault_tick(malformed, None, outside)
+        if any(n in FAULT_ON_RANGE for n in outside):
+            return self._fault_tick([f"input {n!r} outside the sensor's range {self.inputs[n]['range']}"
+                                     for n in outside if n in FAULT_ON_RANGE], None, outside)
         pc = self.pc
         mp, ap = pc["method"], pc["authority"]
         obs = inp["obs"]
@@ -498,7 +575,9 @@ class SharedControlRuntime:
         lim = pc["command_limits"]
         u = np.asarray([_clip(x, -lv, lv) for x, lv in zip(u_safe if fault else u, lim)], F)
         self.u_prev = u
+        reason = ["a non-finite reading (obs, ft or x_r)"] if fault else []
         return {"command": u.copy(), "gamma": F(gamma), "eta": F(eta), "alpha": F(alpha), "alpha_eff": F(alpha_eff),
-                "critical": bool(crit), "fault": bool(fault), "out_of_range": outside, "u_h": np.asarray(u_h, F),
+                "critical": bool(crit), "fault": bool(fault), "fault_reason": reason, "out_of_range": outside,
+                "u_h": np.asarray(u_h, F),
                 "u_r": np.asarray(u_r, F), "v_d": F(ic * v_d + (1.0 - ic) * fv), "w_d": F(ic * w_d + (1.0 - ic) * fw),
                 "mu": np.asarray([ic * a + (1.0 - ic) * b for a, b in zip(mu_m, fmu)], F)}
