@@ -34,9 +34,20 @@ def ours(trace_results):
     return trace_results["res"]["Ours"].crec
 
 
-def test_runtime_imports_no_jax_flax_or_mujoco():
-    code = ("import sys, uasc_jax.deploy; print(sorted(m for m in ('jax', 'flax', 'mujoco', 'optax', 'orbax') "
-            "if m in sys.modules))")
+def test_runtime_imports_and_steps_with_jax_flax_and_mujoco_blocked(artifact, ours):
+    """In a fresh interpreter where importing jax, flax, mujoco, optax or orbax raises ImportError, the
+    runtime imports, loads the artifact and steps a recorded tick to a finite command."""
+    tick = os.path.join(os.path.dirname(artifact), "tick.npz")
+    np.savez(tick, **{k: ours[f"in_{k}"][0, 20] for k in replay.INPUT_KEYS})
+    code = ("import sys\n"
+            "for m in ('jax', 'jaxlib', 'flax', 'mujoco', 'optax', 'orbax'): sys.modules[m] = None\n"
+            "import numpy as np\n"
+            "from uasc_jax.deploy import SharedControlRuntime\n"
+            f"rt = SharedControlRuntime({artifact!r})\n"
+            f"inp = dict(np.load({tick!r}))\n"
+            "out = rt.step(inp)\n"
+            "assert np.all(np.isfinite(out['command'])) and not out['fault'], out\n"
+            "print(sorted(m for m in ('jax', 'flax', 'mujoco', 'optax', 'orbax') if sys.modules.get(m)))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
