@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import compile_fast
 
 from uasc_jax.config import MANEUVERS, env_config
 from uasc_jax.control.stance import StanceController, stance_params
@@ -93,12 +94,11 @@ def test_rollout_gradient_wrt_controller_params_is_finite():
     m0 = env.mx
     es = env.reset(m0, jax.random.PRNGKey(0), 0, 0)
 
-    @jax.jit
     def loss(p):
         es2, _, (rec, _) = rollout(env, ctrl, p, m0, es, 1)
         return jnp.mean((rec.base_pos[:, 2] - 0.27) ** 2) + jnp.mean(rec.vel ** 2)
 
-    g = jax.grad(loss)(stance_params())
+    g = compile_fast(jax.grad(loss), stance_params())(stance_params())
     assert np.isfinite(float(g.kp)) and np.isfinite(float(g.kd))
     assert abs(float(g.kp)) + abs(float(g.kd)) > 0
 

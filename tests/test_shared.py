@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TRACE_PULL, TRACE_S
+from conftest import TRACE_PULL, TRACE_S, compile_fast
 
 from uasc_jax.control import shared as sh
 from uasc_jax.evaluation import outcome
@@ -174,7 +174,7 @@ def test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains
 
     x0 = {"w": p0.auth.risk_weights, "l_d": p0.auth.lambda_delta, "beta": p0.auth.beta, "l_h": p0.conf.lambda_h,
           "l_s": p0.conf.lambda_sigma, "k_a": p0.loco.k_a, "wbc": p0.loco.wbc}
-    j, g = jax.jit(jax.value_and_grad(objective))(x0)
+    j, g = compile_fast(jax.value_and_grad(objective), x0)(x0)
     assert np.isfinite(float(j))
     for k, v in g.items():
         for leaf in jax.tree_util.tree_leaves(v):

@@ -4,8 +4,6 @@ protocol runner, the parametrisation, the objective by hand, the ES and finite-d
 the tuned-values file."""
 
 import json
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -148,20 +146,24 @@ def test_tuned_values_file_is_checked(tmp_path, p0):
 @pytest.mark.parametrize("args, msg", [(["--iters", "0"], "--iters 0 must be >= 1"),
                                        (["--horizon-s", "0.25"], "multiple of the 0.1 s")])
 def test_tune_cli_refuses_bad_settings(tmp_path, args, msg):
-    r = subprocess.run([sys.executable, "-m", "train.tune", "--out", str(tmp_path / "o")] + args,
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and msg in r.stderr
+    from train import tune
+
+    with pytest.raises(ValueError, match=msg):
+        tune.main(["--out", str(tmp_path / "o")] + args)
 
 
 def test_sensitivity_cli_refuses_bad_factors(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "eval.sensitivity", "--out", str(tmp_path / "o"), "--factors", "0,1.5"],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "every factor must be > 0" in r.stderr
+    from eval import sensitivity
+
+    with pytest.raises(ValueError, match="every factor must be > 0"):
+        sensitivity.main(["--out", str(tmp_path / "o"), "--factors", "0,1.5"])
 
 
 def test_evaluate_and_export_refuse_a_tuned_directory_without_tune_json(tmp_path):
-    for mod in ("eval.evaluate", "eval.export"):
-        flag = "--params" if mod == "eval.evaluate" else "--tuned"
-        r = subprocess.run([sys.executable, "-m", mod, "--out", str(tmp_path / "o"), flag, str(tmp_path / "none")],
-                           capture_output=True, text=True, timeout=120)
-        assert r.returncode == 2 and "no tune.json" in r.stderr, (mod, r.stderr[-500:])
+    from eval import evaluate, export
+
+    with pytest.raises(ConfigError, match="no tune.json"):
+        evaluate.main(["--out", str(tmp_path / "o"), "--params", str(tmp_path / "none")])
+    with pytest.raises(ConfigError, match="no tune.json"):
+        export.main(["--out", str(tmp_path / "o"), "--tuned", str(tmp_path / "none")])
+    assert not (tmp_path / "o").exists()
