@@ -19,7 +19,6 @@ risk and authority over Ours' first forward trial, rough and obstacle intervals 
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -41,8 +40,9 @@ def _names(s, allowed, what):
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    ap = argparse.ArgumentParser(prog="python -m eval.evaluate", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    from uasc_jax.cli import parser
+
+    ap = parser("eval.evaluate", __doc__)
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--trials-per-scenario", type=int, default=DEFAULT_TRIALS,
                     help="trials per scenario and method (default %(default)s; the paper's: 30)")

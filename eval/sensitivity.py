@@ -27,7 +27,6 @@ the forward scenario, one trial, factors 0.5 and 1.5; its samples fall short of 
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -65,8 +64,9 @@ def delta_eta_samples(cues, corners, w):
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    ap = argparse.ArgumentParser(prog="python -m eval.sensitivity", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    from uasc_jax.cli import parser
+
+    ap = parser("eval.sensitivity", __doc__)
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--quick", action="store_true", help="CPU-sized: forward scenario, 1 trial, factors 0.5,1.5")
     ap.add_argument("--scenarios", default=None, help="comma-separated scenarios (default: all five; quick: forward)")

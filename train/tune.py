@@ -37,7 +37,6 @@ and `eval/export.py --tuned DIR` take the tuned values. `--quick`: a CPU run of 
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -51,8 +50,9 @@ VAL_STATES = 3  # pool states of the snapshot selection
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    ap = argparse.ArgumentParser(prog="python -m train.tune", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    from uasc_jax.cli import parser
+
+    ap = parser("train.tune", __doc__)
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--quick", action="store_true", help="CPU-sized: 10 iterations, 3 envs, 4 s held-out rollouts")
     ap.add_argument("--iters", type=int, default=None, help="gradient iterations (default 30; quick 10)")

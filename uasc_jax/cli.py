@@ -15,6 +15,15 @@ def run(main, errors=(ValueError,)) -> None:
         sys.exit(2)
 
 
+def parser(prog: str, doc: str):
+    """The ArgumentParser of an entry point: `python -m prog`, its module docstring's first paragraph
+    as the description and the whole docstring as the epilog of `--help`."""
+    import argparse
+
+    return argparse.ArgumentParser(prog=f"python -m {prog}", description=doc.split("\n\n")[0],
+                                   formatter_class=argparse.RawDescriptionHelpFormatter, epilog=doc)
+
+
 def pyplot(path: str):
     """matplotlib.pyplot on the Agg backend, or None (with a note that `path` is not drawn) where
     matplotlib is not installed (a bare GPU image: the JSON is the result, the plot a view of it)."""
