@@ -23,7 +23,8 @@ from uasc_jax.envs.guidance_env import GuidanceEnv
 def _like(new, old):
     """new with old's dtypes (a no-op where they agree, i.e. always in float32). Under jax_enable_x64
     (train/tune.py --x64) a state cast to float64 stays float64 through the scans although some
-    functions build float32 values: their float32 rounding enters, the state does not drift to it."""
+    functions build float32 values: their float32 rounding enters, the state does not drift to it.
+    Applied where a scan's carry enters it and in the innermost body: a scan returns its input types."""
     return jax.tree_util.tree_map(lambda a, b: a.astype(b.dtype) if a.dtype != b.dtype else a, new, old)
 
 
@@ -47,15 +48,15 @@ def control_tick(env: GuidanceEnv, ctrl, params, m, es, cs, plan: bool = True):
         es, cs = carry
         es = env.sense(m, es)
         cs = ctrl.update(params, m, cs, env.sensor_view(es))
-        carry2, _ = jax.lax.scan(t500, _like((es, cs), carry), None, r.physics_per_sensor)
-        return _like(carry2, carry), None
+        carry, _ = jax.lax.scan(t500, _like((es, cs), carry), None, r.physics_per_sensor)
+        return carry, None
 
     es0, cs0 = es, cs
     es = env.observe(m, es)
     if plan:
         cs = ctrl.plan(params, m, cs, env.sensor_view(es))
     (es, cs), _ = jax.lax.scan(t100, _like((es, cs), (es0, cs0)), None, r.sensor_per_control)
-    return _like((es, cs), (es0, cs0))
+    return es, cs
 
 
 def rollout(env: GuidanceEnv, ctrl, params, m, es, n_map_ticks: int, cs=None):
@@ -75,8 +76,7 @@ def rollout(env: GuidanceEnv, ctrl, params, m, es, n_map_ticks: int, cs=None):
     def t10(carry, _):
         es, cs = carry
         es = env.perceive(m, es)
-        out, recs = jax.lax.scan(t50, _like((es, cs), carry), None, r.control_per_map)
-        return _like(out, carry), recs
+        return jax.lax.scan(t50, _like((es, cs), carry), None, r.control_per_map)
 
     (es, cs), recs = jax.lax.scan(t10, (es, cs), None, n_map_ticks)
     recs = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), recs)

@@ -496,14 +496,10 @@ class SharedControlRuntime:
             return out, [], []
         return out, [n for n, (_, lo, hi) in self._specs.items() if (out[n] < lo).any() or (out[n] > hi).any()], []
 
-    def _fault_tick(self, reasons, ft, outside):
-        """The tick of an unusable reading: the safe command (yielding to a usable wrench `ft`, else the
-        stop), the window restarted, the authority filter kept."""
+    def _fault_tick(self, reasons, outside):
+        """The tick of an unusable reading: the stop, the window restarted, the authority filter kept."""
         self.n_valid = 0
-        if ft is None:
-            u = np.zeros(3, F)
-        else:
-            u = np.asarray(safe_command(self.pc["safe_command"], ft), F)
+        u = np.zeros(3, F)
         self.u_prev = u
         nan3 = np.full(3, np.nan, F)
         return {"command": u.copy(), "gamma": F(0.0), "eta": F(np.nan), "alpha": F(np.nan), "alpha_eff": F(np.nan),
@@ -532,10 +528,10 @@ class SharedControlRuntime:
     def _step(self, inputs):
         inp, outside, malformed = self._check(inputs)
         if malformed:
-            return self._fault_tick(malformed, None, outside)
+            return self._fault_tick(malformed, outside)
         if any(n in FAULT_ON_RANGE for n in outside):
             return self._fault_tick([f"input {n!r} outside the sensor's range {self.inputs[n]['range']}"
-                                     for n in outside if n in FAULT_ON_RANGE], None, outside)
+                                     for n in outside if n in FAULT_ON_RANGE], outside)
         pc = self.pc
         mp, ap = pc["method"], pc["authority"]
         obs = inp["obs"]
