@@ -129,8 +129,7 @@ def main(argv=None) -> int:
     m_g, axes_g = sc.course_model(env_g, ts)
     m_b, m_g = cast(m_b), cast(m_g)
     init, chunk = protocol.make_chunk_fns(env, ctrl, axes, ticks)
-    stack = lambda x, n: jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), x)  # noqa: E731
-    params_nom = stack(p0, n_es)
+    params_nom = sh.stack_params([p0] * n_es)
     n_pool_chunks = int(round(cfg["pool_s"] / H))
     print(f"tune: pool of start states ({n_es} trials x {cfg['pool_s']:g} s, forward; compiles first) ...",
           file=sys.stderr, flush=True)
