@@ -85,6 +85,8 @@ def test_batched_and_unbatched_steps_agree_and_nan_is_flagged_per_env(setup):
 
 
 def test_rollout_gradient_wrt_controller_params_is_finite():
+    """d loss / d (kp, kd) through a rollout of MJX physics, in forward mode (two tangents: half the
+    compile of reverse mode; reverse mode through the whole closed loop is test_shared's)."""
     from uasc_jax.config import TerrainConfig
 
     # reverse mode through MJX needs a single solver iteration (see TerrainConfig)
@@ -98,7 +100,7 @@ def test_rollout_gradient_wrt_controller_params_is_finite():
         es2, _, (rec, _) = rollout(env, ctrl, p, m0, es, 1)
         return jnp.mean((rec.base_pos[:, 2] - 0.27) ** 2) + jnp.mean(rec.vel ** 2)
 
-    g = compile_fast(jax.grad(loss), stance_params())(stance_params())
+    g = compile_fast(jax.jacfwd(loss), stance_params())(stance_params())
     assert np.isfinite(float(g.kp)) and np.isfinite(float(g.kd))
     assert abs(float(g.kp)) + abs(float(g.kd)) > 0
 

@@ -102,6 +102,9 @@ class GuidanceEnv:
         self.grip_home_z = float(self.ids.home_qpos[2] + HANDLE_GRIP[2])
         self._maneuver_ids = jnp.asarray([MANEUVERS.index(n) for n in cfg.maneuvers])
         self._operator_ids = jnp.asarray(cfg.operators)
+        # reset compiled once per env (an eager reset dispatches each small op on its own: 65 s
+        # against a 14 s compile on a 2-core CPU); inside a traced caller it inlines as usual
+        self._reset_jit = jax.jit(self._reset)
 
     # ---- batching helpers ------------------------------------------------------------------
 
@@ -115,6 +118,11 @@ class GuidanceEnv:
 
     def reset(self, m: mjx.Model, rng: jax.Array, maneuver=None, operator=None, schedule=None,
               pool=None, yaw0=None) -> EnvState:
+        """The jit-compiled `_reset` (same arguments)."""
+        return self._reset_jit(m, rng, maneuver, operator, schedule, pool, yaw0)
+
+    def _reset(self, m: mjx.Model, rng: jax.Array, maneuver=None, operator=None, schedule=None,
+               pool=None, yaw0=None) -> EnvState:
         """Robot in the home pose at the origin. The operator's trial is `schedule` (an
         `operator.Schedule`) or, when None, a random schedule (`operator.random_schedule`) whose
         first maneuver is `maneuver`; maneuver/operator are sampled from the config's allowed sets
