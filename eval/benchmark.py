@@ -3,7 +3,15 @@ asphalt, a rough/block section with slick patches, obstacles; foot contacts) and
 `Locomotion` (operator + sensing + gait + footholds + WBC under a fixed command) and the shared
 controller of `Ours` and of `FOG` (+ the intent ensemble, u_r*, the authority law). Plus MuJoCo C
 (`mujoco.rollout`, all CPU threads). Writes DIR/benchmark.json (`closed_loop` and `ratio` as
-{method: {"<envs>": value}}) and prints a table."""
+{method: {"<envs>": value}}) and prints a table.
+
+Two more parts (`--parts`, default all three on a GPU; `--quick` runs `physics` only):
+`table2`: the wall time of the Table II protocol (the five methods x `--table2-trials` trials per
+scenario, metrics included) in a child process with an empty compilation cache (`cold`: compile
+included), its second run in that process (`warm`: compile excluded) and a new process on the cache the
+first one filled (`cached`); `intent`: `python -m train.train_intent` (data generation + the default
+recipe) in a child process, `intent_train_s`. An existing DIR/benchmark.json is updated part by part (a
+GPU call of 10 minutes can make one part), each part's command under `commands`."""
 
 from __future__ import annotations
 
@@ -84,6 +92,16 @@ def _traced(fn, args, trace_dir: str, n_steps: int) -> dict:
         return profile_summary(trace_dir, n_steps)
     except Exception as e:  # noqa: BLE001 - the profile is diagnostics, the timings are the result
         return {"error": f"profiling failed: {e!r}"}
+
+
+def _commit() -> str | None:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=os.path.dirname(os.path.abspath(__file__)), timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def _tree_bytes(tree) -> int:
@@ -202,8 +220,76 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
     return res
 
 
+def _table2_child(trials: int, cache_dir: str, runs: int) -> dict:
+    """In this (fresh) process: the Table II protocol `runs` times on the compilation cache cache_dir."""
+    from uasc_jax.control import shared as sh
+    from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import protocol
+    from uasc_jax.evaluation import scenarios as sc
+
+    enable_compilation_cache(cache_dir)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    walls = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        res = protocol.run_configs(list(sh.METHODS), list(sc.SCENARIOS), trials, "heldout", seed=0)
+        succ = {k: float(np.mean(mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits)["r_succ"]))
+                for k, r in res.items()}
+        walls.append(time.perf_counter() - t0)
+    return {"walls_s": walls, "r_succ": succ, "trials_per_method": len(next(iter(res.values())).trials)}
+
+
+def _child(args: list[str], timeout_s: float) -> tuple[dict | None, float, str]:
+    """Runs `python -m eval.benchmark ARGS` (its last stdout line is JSON); (result, wall s, stderr tail)."""
+    import subprocess
+
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "eval.benchmark", *args], capture_output=True, text=True,
+                       timeout=timeout_s)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        return None, wall, p.stderr[-2000:]
+    return json.loads(p.stdout.strip().splitlines()[-1]), wall, ""
+
+
+def table2_wall(trials: int, timeout_s: float = 3000.0) -> dict:
+    """`table2_wall_s` {cold, warm, cached} of the Table II protocol (see the module docstring)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="uasc_cache_") as cache_dir:
+        a, wall_a, err = _child(["--table2-child", str(trials), "--cache-dir", cache_dir, "--runs", "2"], timeout_s)
+        if a is None:
+            return {"error": f"cold/warm child failed: {err}"}
+        b, wall_b, err = _child(["--table2-child", str(trials), "--cache-dir", cache_dir, "--runs", "1"], timeout_s)
+    out = {"cold": a["walls_s"][0], "warm": a["walls_s"][1], "cached": None if b is None else b["walls_s"][0],
+           "process_wall_s": {"cold_and_warm": wall_a, "cached": wall_b}, "trials_per_method": a["trials_per_method"],
+           "r_succ": a["r_succ"]}
+    if b is None:
+        out["error"] = f"cached child failed: {err}"
+    return out
+
+
+def intent_train_wall(timeout_s: float = 3000.0) -> dict:
+    """Wall time of `python -m train.train_intent --out TMP` (the walker data + the default training recipe)."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="uasc_intent_") as d:
+        t0 = time.perf_counter()
+        p = subprocess.run([sys.executable, "-m", "train.train_intent", "--out", d], capture_output=True, text=True,
+                           timeout=timeout_s)
+        wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        return {"intent_train_s": None, "intent_train_error": p.stderr[-2000:]}
+    return {"intent_train_s": wall, "intent_train_command": "python -m train.train_intent --out TMP"}
+
+
+PARTS = ("physics", "table2", "intent")
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m eval.benchmark", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     ap.add_argument("--out", default="out/benchmark", help="output directory (default: %(default)s)")
     ap.add_argument("--quick", action="store_true", help="small sizes on the CPU (for tests)")
     ap.add_argument("--sizes", default="1024,4096,16384", help="comma-separated batch sizes")
@@ -222,7 +308,23 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", action="store_true",
                     help="trace one call of each at the largest size (jax.profiler, DIR/trace) and summarise "
                          "device time per physics step and the top ops into benchmark.json")
+    ap.add_argument("--parts", default=None,
+                    help=f"comma-separated parts of {list(PARTS)} (default: all; --quick: physics)")
+    ap.add_argument("--table2-trials", type=int, default=30,
+                    help="trials per scenario of the timed Table II protocol (default 30: 150 per method)")
+    ap.add_argument("--table2-child", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--cache-dir", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--runs", type=int, default=1, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.table2_child is not None:  # the timed child process of the table2 part
+        print(json.dumps(_table2_child(args.table2_child, args.cache_dir, args.runs)))
+        return 0
+    parts = ["physics"] if args.quick and args.parts is None else (args.parts or ",".join(PARTS)).split(",")
+    bad = [x for x in parts if x not in PARTS]
+    if bad or not parts:
+        ap.error(f"--parts {bad or parts} not allowed: expected names from {list(PARTS)}")
+    if args.table2_trials <= 0:
+        ap.error(f"--table2-trials must be positive, got {args.table2_trials}")
     enable_compilation_cache()
     sizes = [8] if args.quick else [int(s) for s in args.sizes.split(",")]
     seconds = 0.1 if args.quick else args.seconds
@@ -237,32 +339,62 @@ def main(argv=None) -> int:
                                     max_contact_points=args.max_contacts), args.set)
     except ConfigError as e:
         ap.error(f"--set: {e}")
-    res = bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, tc=tc, bare_only=args.bare_only,
-                profile_dir=str(Path(args.out) / "trace") if args.profile else None, terrain_set=tuple(args.set))
-    res["date"] = datetime.date.today().isoformat()
-    res["command"] = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
     out = Path(args.out)
+    prev = out / "benchmark.json"
+    res = json.loads(prev.read_text()) if prev.exists() and set(parts) != set(PARTS) else {}
+    command = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
+    commands = res.get("commands", {})
+    if "physics" in parts:
+        res.update(bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, tc=tc, bare_only=args.bare_only,
+                         profile_dir=str(Path(args.out) / "trace") if args.profile else None,
+                         terrain_set=tuple(args.set)))
+    if "table2" in parts:
+        print(f"table2: the Table II protocol ({args.table2_trials} trials per scenario x 5 methods) cold, warm and "
+              "cached, in child processes ...", file=sys.stderr, flush=True)
+        res["table2_wall_s"] = table2_wall(args.table2_trials)
+    if "intent" in parts:
+        print("intent: python -m train.train_intent (data + default training) in a child process ...", file=sys.stderr,
+              flush=True)
+        res.update(intent_train_wall())
+    for part in parts:
+        commands[part] = command
+    res["device"] = str(jax.devices()[0].device_kind)
+    res["commands"] = commands
+    res["date"] = datetime.date.today().isoformat()
+    res["command"] = command
+    res["commit"] = _commit()
     out.mkdir(parents=True, exist_ok=True)
-    (out / "benchmark.json").write_text(json.dumps(res, indent=2))
-    print(f"device: {res['device']}; scene contacts {res['contacts']}, solver iterations "
-          f"{res['solver_iterations']}, line search {res['ls_iterations']}")
-    loops = list(res["closed_loop"])
-    print(f"{'envs':>7s} {'bare steps/s':>14s}" + "".join(f" {k + ' steps/s':>20s} {'ratio':>6s}" for k in loops))
-    for n in res["bare"]:
-        row = f"{n:>7s} {res['bare'][n]:14,.0f}"
-        for k in loops:
-            row += f" {res['closed_loop'][k].get(n, float('nan')):20,.0f} {res['ratio'][k].get(n, float('nan')):6.2f}"
-        print(row)
-    print(f"MuJoCo C ({res['cpu_threads']} threads): {res['cpu_mujoco_steps_per_s']:,.0f} steps/s; "
-          f"memory/env {res['mem_per_env_bytes']:,} bytes ({res['mem_per_env_source']})")
-    for part, pr in res.get("profile", {}).items():
-        if isinstance(pr, dict) and "top" in pr:
-            print(f"profile {part} ({res['profile']['envs']} envs, {pr['plane']}): {pr['device_us_per_step']:.1f} us "
-                  f"device time and {pr['kernels_per_step']:.0f} kernels per physics step "
-                  f"(mean {pr['mean_kernel_us']:.1f} us); top: "
-                  + ", ".join(f"{t['op']} {100 * t['share']:.0f}%" for t in pr["top"][:5]))
-        elif isinstance(pr, dict):
-            print(f"profile {part}: {pr.get('error')}")
+    from uasc_jax.cli import write_json
+
+    write_json(str(out / "benchmark.json"), res)
+    if "bare" in res:
+        print(f"device: {res['device']}; scene contacts {res['contacts']}, solver iterations "
+              f"{res['solver_iterations']}, line search {res['ls_iterations']}")
+        loops = list(res["closed_loop"])
+        print(f"{'envs':>7s} {'bare steps/s':>14s}" + "".join(f" {k + ' steps/s':>20s} {'ratio':>6s}" for k in loops))
+        for n in res["bare"]:
+            row = f"{n:>7s} {res['bare'][n]:14,.0f}"
+            for k in loops:
+                row += f" {res['closed_loop'][k].get(n, float('nan')):20,.0f} {res['ratio'][k].get(n, float('nan')):6.2f}"
+            print(row)
+        print(f"MuJoCo C ({res['cpu_threads']} threads): {res['cpu_mujoco_steps_per_s']:,.0f} steps/s; "
+              f"memory/env {res['mem_per_env_bytes']:,} bytes ({res['mem_per_env_source']})")
+        for part, pr in res.get("profile", {}).items():
+            if isinstance(pr, dict) and "top" in pr:
+                print(f"profile {part} ({res['profile']['envs']} envs, {pr['plane']}): {pr['device_us_per_step']:.1f} us "
+                      f"device time and {pr['kernels_per_step']:.0f} kernels per physics step "
+                      f"(mean {pr['mean_kernel_us']:.1f} us); top: "
+                      + ", ".join(f"{t['op']} {100 * t['share']:.0f}%" for t in pr["top"][:5]))
+            elif isinstance(pr, dict):
+                print(f"profile {part}: {pr.get('error')}")
+    t2 = res.get("table2_wall_s")
+    if isinstance(t2, dict) and "cold" in t2:
+        print(f"Table II protocol ({t2['trials_per_method']} trials per method, 5 methods): cold {t2['cold']:.1f} s, "
+              f"warm {t2['warm']:.1f} s, cached {t2['cached'] if t2['cached'] is None else round(t2['cached'], 1)} s")
+    elif t2 is not None:
+        print(f"Table II protocol: {t2.get('error')}")
+    if "intent_train_s" in res:
+        print(f"intent data + default training: {res['intent_train_s']} s")
     print(f"wrote {out / 'benchmark.json'}")
     return 0
 

@@ -59,6 +59,9 @@ def main(argv=None) -> int:
     ap.add_argument("--horizon-s", type=float, default=None,
                     help="simulate at most this long (default: the longest time limit; shorter: a smoke run)")
     args = ap.parse_args(argv)
+    from uasc_jax import sharding
+
+    sharding.init_distributed()  # UASC_DISTRIBUTED=1: one of several processes (before any JAX array exists)
 
     from uasc_jax.control import shared as sh
     from uasc_jax.evaluation import scenarios as sc
@@ -100,6 +103,8 @@ def main(argv=None) -> int:
     bar.close()
     info = meta(["eval.evaluate"] + argv, seed=args.seed, wall_s=time.time() - t0, operators=args.operators,
                 scenarios=scenarios, trials_per_scenario=args.trials_per_scenario, tuned_params=tuned)
+    if not sharding.is_writer():  # a multi-process run: process 0 writes the results
+        return 0
     summary = write_outputs(args.out, res, methods, variants, info)
     print(_console_table(summary), file=sys.stdout)
     print(f"report: {os.path.join(args.out, 'report.md')} ({info['wall_s']:.0f} s)", file=sys.stderr)

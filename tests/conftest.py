@@ -4,6 +4,7 @@ built once per session (module/session-scoped fixtures)."""
 import os
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering (test_evaluation's video), before mujoco is imported
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -46,7 +47,7 @@ def trace_results():
     with a 45 N lateral pull at 4 s, through the evaluation's own protocol runner; every tick's
     Algorithm 1 inputs are recorded too (the deployment runtime's replay, test_deploy). In the same
     batch, "probe": Ours with PROBE_WEIGHTS as its risk weights (a params_fn entry: weight vectors as a
-    batch axis, as eval/sensitivity.py runs them)."""
+    batch axis, as eval/sensitivity.py runs them). Records carry qpos (the video test, eval/render.py)."""
     import jax.numpy as jnp
 
     from uasc_jax.control import shared as sh
@@ -56,6 +57,6 @@ def trace_results():
     probe = ("probe", "Ours", None,
              lambda p: p.replace(auth=p.auth.replace(risk_weights=jnp.asarray(PROBE_WEIGHTS, jnp.float32))))
     res = protocol.run_configs(list(sh.METHODS) + list(TRACE_VARIANTS) + [probe], list(sc.SCENARIOS), 1, "heldout",
-                               seed=3, horizon_s=TRACE_S, env_overrides=TRACE_PULL, record_inputs=True)
+                               seed=3, horizon_s=TRACE_S, env_overrides=dict(TRACE_PULL, record_qpos=True), record_inputs=True)
     probe_res = res.pop("probe")
     return {"res": res, "probe": probe_res, "methods": sh.METHODS, "variants": TRACE_VARIANTS}

@@ -167,3 +167,57 @@ def test_authority_pattern_by_hand():
     assert pat["section_lower"] == 1 and pat["obstacle_lower"] == 1 and pat["recovers"] == 1
     assert pat["mean_section_minus_asphalt"] == pytest.approx(-0.15)
     assert pat["mean_after_minus_low"] == pytest.approx(0.15)
+
+
+def test_render_draws_a_trace_trial_with_its_force_and_authority(trace_results, tmp_path):
+    """eval/render.py on Ours' forward trial of the shared trace (records carry qpos): the frames follow
+    the robot, the 45 N pull's arrow and the authority bar change the picture, and the MP4 reads back
+    with every frame; bad arguments are refused before anything is simulated."""
+    from eval import render
+    from uasc_jax.envs.go2_model import HANDLE_GRIP
+    from uasc_jax.evaluation import scenarios as sc
+
+    with pytest.raises(SystemExit):
+        render.main(["--out", str(tmp_path / "x.mp4"), "--scenario", "sideways"])
+    with pytest.raises(SystemExit):
+        render.main(["--out", str(tmp_path / "x.mp4"), "--fps", "7"])
+    with pytest.raises(SystemExit):
+        render.main(["--out", str(tmp_path / "x.gif")])
+    r = trace_results["res"]["Ours"]
+    i = list(r.trials.scenarios).index("forward")
+    import jax
+
+    rec = jax.tree_util.tree_map(lambda x: np.asarray(x)[i], r.rec)
+    np.testing.assert_allclose(rec.qpos[:, :3], rec.base_pos, atol=1e-6)  # the recorded qpos is the robot's
+    env = sc.course_env(1.0)
+    m_b, axes = sc.course_model(env, r.trials.take([i]))
+    m = render.course_mj_model(env, m_b, axes)
+    assert not np.array_equal(m.hfield_data, env.mj_model.hfield_data)  # the trial's own course
+    k = int(4.2 * HZ)  # inside the 45 N pull (TRACE_PULL: 4.0-4.4 s)
+    assert np.linalg.norm(rec.wrench[k, :3]) > 30.0
+    sl = slice(k - 100, k + 1)
+    alpha, crit = r.crec["alpha_eff"][i][sl], r.crec["critical"][i][sl]
+    try:
+        fr = list(render.frames(m, rec.qpos[sl], rec.wrench[sl], alpha, crit, rec.waist[sl], HANDLE_GRIP, 160, 120, 20))
+    except Exception as e:  # noqa: BLE001 - a machine without any OpenGL platform
+        if "OpenGL" in repr(e) or "EGL" in repr(e) or "gl" in type(e).__name__.lower():
+            pytest.skip(f"no offscreen OpenGL context here: {e!r}")
+        raise
+    assert len(fr) == 6 and fr[0].shape == (120, 160, 3) and fr[0].dtype == np.uint8
+    assert np.abs(fr[-1].astype(int) - fr[0]).mean() > 1.0  # 2 s of walking: the picture moves
+    one = (rec.qpos[[k]], rec.waist[[k]])
+
+    def single(wrench, a):
+        return next(render.frames(m, one[0], wrench, np.asarray([a]), np.asarray([False]), one[1], HANDLE_GRIP, 160, 120))
+
+    base = single(np.zeros((1, 6)), 0.5).astype(int)
+    assert np.abs(single(rec.wrench[[k]], 0.5) - base).sum() > 200 * 3  # the force arrow is drawn
+    assert np.abs(single(np.zeros((1, 6)), 1.0) - base).sum() > 100 * 3  # the bar shows alpha~
+    with pytest.raises(ValueError, match="wrench has shape"):
+        next(render.frames(m, one[0], np.zeros((2, 6)), np.zeros(1), np.zeros(1, bool), one[1], HANDLE_GRIP))
+    path = str(tmp_path / "trial.mp4")
+    assert render.write_mp4(path, iter(fr), 25) == 6
+    import imageio_ffmpeg
+
+    g = imageio_ffmpeg.read_frames(path)
+    assert next(g)["size"] == (160, 120) and sum(1 for _ in g) == 6

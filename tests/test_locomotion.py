@@ -240,7 +240,11 @@ def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys):
         shares = [t["share"] for t in pr[part]["top"]]
         assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 1.0 + 1e-9
     assert res["ls_iterations"] == TerrainConfig().ls_iterations and res["terrain_set"] == []
-    # a bad scene override is named before anything is compiled
+    assert res["commands"] == {"physics": res["command"]} and "table2_wall_s" not in res  # --quick: physics only
+    # a bad part, a bad scene override are named before anything is compiled
+    with pytest.raises(SystemExit):
+        benchmark.main(["--quick", "--parts", "physics,speed", "--out", str(tmp_path / "bad")])
+    assert "--parts ['speed'] not allowed" in capsys.readouterr().err
     for bad, msg in ((["--set", "cone=round"], "terrain.cone='round'"), (["--set", "bogus=1"], "unknown field")):
         with pytest.raises(SystemExit):
             benchmark.main(["--quick", *bad, "--out", str(tmp_path / "bad")])

@@ -86,6 +86,7 @@ def main(argv=None) -> int:
     import orbax.checkpoint as ocp
 
     from uasc_jax import cache
+    from uasc_jax import sharding as shd
     from uasc_jax import tuning as tn
     from uasc_jax.cli import Progress, meta, write_json
     from uasc_jax.config import TerrainConfig
@@ -129,6 +130,8 @@ def main(argv=None) -> int:
     m_g, axes_g = sc.course_model(env_g, ts)
     m_b, m_g = cast(m_b), cast(m_g)
     init, chunk = protocol.make_chunk_fns(env, ctrl, axes, ticks)
+    # several devices: the env axis of every batched call over them (uasc_jax.sharding)
+    init, chunk = shd.sharded(init, (0, axes, 0, 0, 0, 0)), shd.sharded(chunk, (0, axes, 0, 0))
     params_nom = sh.stack_params([p0] * n_es)
     n_pool_chunks = int(round(cfg["pool_s"] / H))
     print(f"tune: pool of start states ({n_es} trials x {cfg['pool_s']:g} s, forward; compiles first) ...",
@@ -162,7 +165,7 @@ def main(argv=None) -> int:
         _, _, (rec, crec) = rollout(env_g, ctrl_g, p, m, es, ticks, cs=cs)
         return tn.segment_objective(rec, crec)
 
-    vg = jax.jit(jax.vmap(jax.value_and_grad(env_objective), in_axes=(0, axes_g, 0, 0)))
+    vg = shd.sharded(jax.jit(jax.vmap(jax.value_and_grad(env_objective), in_axes=(0, axes_g, 0, 0))), (0, axes_g, 0, 0))
     nE = cfg["envs"]
     # 3. (first) the gradient check on the first pool state, the same function (reverse-mode settings)
     print("tune: gradient check (central differences of the same function) ...", file=sys.stderr, flush=True)

@@ -211,6 +211,7 @@ class EnvConfig:
     pull_start_s: float = 2.0
     pull_s: float = 0.5
     pull_dir: str = "lateral"
+    record_qpos: bool = False  # StepRecord.qpos: every 50 Hz record carries the full qpos (eval/render.py)
     rates: RatesConfig = dataclasses.field(default_factory=RatesConfig)
     terrain: TerrainConfig = dataclasses.field(default_factory=TerrainConfig)
     sensors: SensorConfig = dataclasses.field(default_factory=SensorConfig)

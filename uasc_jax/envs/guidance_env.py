@@ -65,6 +65,7 @@ class StepRecord:
     fallen: jax.Array
     collided: jax.Array
     diverged: jax.Array
+    qpos: jax.Array | None = None  # [nq] with EnvConfig.record_qpos (rendering), else None
 
 
 @struct.dataclass
@@ -313,6 +314,7 @@ class GuidanceEnv:
             fallen=s.fallen,
             collided=s.collided,
             diverged=s.diverged,
+            qpos=d.qpos if self.cfg.record_qpos else None,
         )
 
 

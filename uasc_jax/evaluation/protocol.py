@@ -3,7 +3,8 @@
 Every configuration (a Table II method or a Table III variant) runs the same trials: the five
 scenarios x N trials, paired by seed (same operator, course, slick patches, obstacles and random
 streams). All configurations that share an intent-network structure run as *one* batch (the
-configuration is a batch axis of the controller's parameters); a batch runs in time chunks of
+configuration is a batch axis of the controller's parameters, the trial axis sharded over all devices by
+`uasc_jax.sharding` where there are several); a batch runs in time chunks of
 CHUNK_S (one compiled chunk function, called repeatedly: a progress bar over chunks, records moved
 to the host per chunk). The horizon is the longest time limit of the chosen scenarios; each trial
 is judged up to its own limit.
@@ -17,6 +18,7 @@ import math
 import jax
 import numpy as np
 
+from uasc_jax import sharding as shd
 from uasc_jax.config import ConfigError
 from uasc_jax.control import shared as sh
 from uasc_jax.envs.population import OOD_OPERATORS
@@ -141,22 +143,29 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
     total = n_chunks * len(groups)
     done = 0
     out = {}
+    mesh = shd.env_mesh()
     for variant, group in groups.items():
         model = models.get(variant) or ck.load_default(variant)
         n = len(ts)
         names = [e[0] for e in group]
-        big = ts.take(np.tile(np.arange(n), len(names)))
-        params = sh.stack_params([p for _, name, bp, fn in group
-                                  for p in [_entry_params(name, model, bp or baseline, fn)] * n])
+        # every configuration's trials, padded to a multiple of the device count (the padding is dropped below)
+        idx = shd.pad_index(n * len(names), mesh.size)
+        big = ts.take(np.tile(np.arange(n), len(names))[idx])
+        plist = [p for _, name, bp, fn in group for p in [_entry_params(name, model, bp or baseline, fn)] * n]
+        params = sh.stack_params([plist[i] for i in idx])
         m_b, axes = sc.course_model(env, big)
+        inputs = sc.trial_inputs(big)
+        if mesh.size > 1:  # the trial axis over the devices (uasc_jax.sharding)
+            params, m_b, inputs = (shd.shard_batch(params, mesh), shd.shard_batch(m_b, mesh, axes),
+                                   shd.shard_batch(inputs, mesh))
         ctrl = sh.SharedController(env, variant, record_inputs=record_inputs)
         init, chunk = make_chunk_fns(env, ctrl, axes, chunk_ticks)
         t0 = time.time()
-        es, cs = init(params, m_b, *sc.trial_inputs(big))
+        es, cs = init(params, m_b, *inputs)
         recs = []
         for _ in range(n_chunks):
             es, cs, r = chunk(params, m_b, es, cs)
-            recs.append(jax.tree_util.tree_map(np.asarray, r))
+            recs.append(jax.tree_util.tree_map(lambda x: x[:n * len(names)], shd.to_host(r)))
             done += 1
             if progress is not None:
                 progress(done, total, "+".join(names))
