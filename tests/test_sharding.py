@@ -113,7 +113,7 @@ def test_two_processes_share_one_mesh_through_jax_distributed():
         procs.append(subprocess.Popen([sys.executable, "-c", _PROCESS], cwd=root, env=env, stdout=subprocess.PIPE,
                                       stderr=subprocess.PIPE, text=True))
     outs = [p.communicate(timeout=300) for p in procs]
-    for p, (o, e) in zip(procs, outs):
+    for p, (_, e) in zip(procs, outs):
         assert p.returncode == 0, e[-3000:]
     rs = sorted((json.loads(o.strip().splitlines()[-1]) for o, _ in outs), key=lambda r: r["process"])
     assert [r["process"] for r in rs] == [0, 1] and all(r["count"] == 2 and r["devices"] == 2 and r["local"] == 1
