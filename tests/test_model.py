@@ -124,7 +124,8 @@ def test_stands_3s_in_mujoco_c_and_mjx_and_trajectories_agree():
 
     mx = mjx.put_model(m)
     dx = mjx.make_data(mx).replace(qpos=jnp.asarray(ids.home_qpos, dtype=jnp.float32))
-    dx = mjx.forward(mx, dx)
+    fwd = jax.jit(mjx.forward)  # compiled once for both calls (eager: each small op dispatched alone)
+    dx = fwd(mx, dx)
     lim = jnp.asarray(ids.torque_limits, dtype=jnp.float32)
     qa, va = jnp.asarray(ids.qpos_joints), jnp.asarray(ids.qvel_joints)
 
@@ -140,9 +141,10 @@ def test_stands_3s_in_mujoco_c_and_mjx_and_trajectories_agree():
     dx_end, (x_z, x_q) = run(dx)
     x_z, x_q = np.asarray(x_z), np.asarray(x_q)
     # robot.foot_contact: all four standing feet touch; lifted 5 cm, none does
-    assert np.asarray(robot.foot_contact(dx_end, ids)).all()
-    lifted = mjx.forward(mx, dx_end.replace(qpos=dx_end.qpos.at[2].add(0.05)))
-    assert not np.asarray(robot.foot_contact(lifted, ids)).any()
+    contact = jax.jit(lambda d_: robot.foot_contact(d_, ids))
+    assert np.asarray(contact(dx_end)).all()
+    lifted = fwd(mx, dx_end.replace(qpos=dx_end.qpos.at[2].add(0.05)))
+    assert not np.asarray(contact(lifted)).any()
     # both stand: final height close to the home height, pose close to home
     for z, q in ((c_z, c_q), (x_z, x_q)):
         assert 0.22 < z[-1] < 0.30
