@@ -60,3 +60,71 @@ def trace_results():
                                seed=3, horizon_s=TRACE_S, env_overrides=dict(TRACE_PULL, record_qpos=True), record_inputs=True)
     probe_res = res.pop("probe")
     return {"res": res, "probe": probe_res, "methods": sh.METHODS, "variants": TRACE_VARIANTS}
+
+
+# ---- background jobs ------------------------------------------------------------------------------
+# Subprocess tests that compile their own functions start when the session's tests are collected, so
+# their (mostly single-threaded) XLA compiles run on the core the main process leaves idle while it
+# compiles; each test then waits for its job and asserts on what it printed or wrote.
+_ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
+_BG_TMP = None
+_BG = {}
+
+
+def _bg_jobs():
+    import sys
+
+    return {
+        "two_devices": ("test_two_host_devices_shard_a_rollout_and_agree_with_one",
+                        [sys.executable, os.path.join(_ROOT, "tests", "two_devices_script.py")], {"XLA_FLAGS": None}),
+        "benchmark_quick": ("test_benchmark_quick_runs_and_writes_json",
+                            [sys.executable, "-m", "eval.benchmark", "--quick", "--profile", "--out", "{out}"], {}),
+    }
+
+
+def _start(name):
+    import subprocess
+    import tempfile
+
+    global _BG_TMP
+    if _BG_TMP is None:
+        _BG_TMP = tempfile.TemporaryDirectory(prefix="uasc_bg_")
+    _, argv, env_over = _bg_jobs()[name]
+    out = os.path.join(_BG_TMP.name, name)
+    os.makedirs(out, exist_ok=True)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    for k, v in env_over.items():
+        if v is None:
+            env.pop(k, None)
+        else:
+            env[k] = v
+    log_out, log_err = open(os.path.join(out, "stdout"), "w+"), open(os.path.join(out, "stderr"), "w+")
+    p = subprocess.Popen([a.replace("{out}", out) for a in argv], cwd=_ROOT, env=env, stdout=log_out, stderr=log_err)
+    _BG[name] = (p, out, log_out, log_err)
+
+
+def pytest_collection_finish(session):
+    selected = {item.name for item in session.items}
+    for name, (test_name, _, _) in _bg_jobs().items():
+        if test_name in selected and name not in _BG:
+            _start(name)
+
+
+def background(name: str, timeout_s: float = 1800.0):
+    """(returncode, stdout, stderr, output directory) of background job `name`, waiting for it
+    (started now if the session did not start it)."""
+    if name not in _BG:
+        _start(name)
+    p, out, lo, le = _BG[name]
+    p.wait(timeout=timeout_s)
+    lo.seek(0)
+    le.seek(0)
+    return p.returncode, lo.read(), le.read(), out
+
+
+def pytest_sessionfinish(session, exitstatus):
+    for p, _, lo, le in _BG.values():
+        if p.poll() is None:
+            p.kill()
+        lo.close()
+        le.close()

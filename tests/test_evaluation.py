@@ -171,8 +171,8 @@ def test_authority_pattern_by_hand():
 
 def test_render_draws_a_trace_trial_with_its_force_and_authority(trace_results, tmp_path):
     """eval/render.py on Ours' forward trial of the shared trace (records carry qpos): the frames follow
-    the robot, the 45 N pull's arrow and the authority bar change the picture, and the MP4 reads back
-    with every frame; bad arguments are refused before anything is simulated."""
+    the robot, a force's arrow and the authority bar change the picture, and the MP4 reads back with
+    every frame; bad arguments are refused before anything is simulated."""
     from eval import render
     from uasc_jax.envs.go2_model import HANDLE_GRIP
     from uasc_jax.evaluation import scenarios as sc
@@ -193,8 +193,7 @@ def test_render_draws_a_trace_trial_with_its_force_and_authority(trace_results, 
     m_b, axes = sc.course_model(env, r.trials.take([i]))
     m = render.course_mj_model(env, m_b, axes)
     assert not np.array_equal(m.hfield_data, env.mj_model.hfield_data)  # the trial's own course
-    k = int(4.2 * HZ)  # inside the 45 N pull (TRACE_PULL: 4.0-4.4 s)
-    assert np.linalg.norm(rec.wrench[k, :3]) > 30.0
+    k = int(4.2 * HZ)  # inside the 45 N pull (TRACE_PULL: 4.0-4.4 s; the person may hold against it)
     sl = slice(k - 100, k + 1)
     alpha, crit = r.crec["alpha_eff"][i][sl], r.crec["critical"][i][sl]
     try:
@@ -211,7 +210,9 @@ def test_render_draws_a_trace_trial_with_its_force_and_authority(trace_results, 
         return next(render.frames(m, one[0], wrench, np.asarray([a]), np.asarray([False]), one[1], HANDLE_GRIP, 160, 120))
 
     base = single(np.zeros((1, 6)), 0.5).astype(int)
-    assert np.abs(single(rec.wrench[[k]], 0.5) - base).sum() > 200 * 3  # the force arrow is drawn
+    pull = np.zeros((1, 6))
+    pull[0, 1] = 40.0  # 40 N sideways: an 0.8 m arrow from the grip
+    assert np.abs(single(pull, 0.5) - base).sum() > 200 * 3  # the force arrow is drawn
     assert np.abs(single(np.zeros((1, 6)), 1.0) - base).sum() > 100 * 3  # the bar shows alpha~
     with pytest.raises(ValueError, match="wrench has shape"):
         next(render.frames(m, one[0], np.zeros((2, 6)), np.zeros(1), np.zeros(1, bool), one[1], HANDLE_GRIP))
