@@ -1,6 +1,5 @@
 """Pieces of the locomotion layer (hand-derived properties) and a short closed-loop run."""
 
-import os
 
 import jax
 import jax.numpy as jnp
@@ -221,19 +220,14 @@ def test_stability_margin_by_hand():
 
 
 def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys):
-    """`python -m eval.benchmark --quick --profile` (started in the background when the session begins,
-    conftest.background), then its refusals of bad arguments in-process."""
     import json
-
-    from conftest import background
 
     from eval import benchmark
     from uasc_jax.config import TerrainConfig
 
-    rc, stdout, err, out_dir = background("benchmark_quick")
-    assert rc == 0, err[-3000:]
-    assert "bare steps/s" in stdout and "wrote" in stdout
-    res = json.loads(open(os.path.join(out_dir, "benchmark.json")).read())
+    assert benchmark.main(["--quick", "--profile", "--out", str(tmp_path)]) == 0
+    assert "bare steps/s" in capsys.readouterr().out
+    res = json.loads((tmp_path / "benchmark.json").read_text())
     for k in ("device", "bare", "closed_loop", "ratio", "mem_per_env_bytes", "cpu_mujoco_steps_per_s", "cpu_threads"):
         assert k in res
     assert set(res["bare"]) == {"8"} and set(res["closed_loop"]) == {"Locomotion", "Ours", "FOG"}

@@ -21,22 +21,25 @@ def test_pad_index_repeats_the_last_entry():
 
 
 
-def test_two_host_devices_shard_a_rollout_and_agree_with_one():
-    """tests/two_devices_script.py, started in the background when the session begins (conftest)."""
-    from conftest import background
-
-    rc, out, err, _ = background("two_devices")
-    assert rc == 0, err[-3000:]
+def test_two_host_devices_shard_env_steps_and_agree_with_one():
+    """tests/two_devices_script.py in a process of its own (the device count is fixed at JAX's start)."""
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    p = subprocess.run([sys.executable, os.path.join(os.path.dirname(__file__), "two_devices_script.py")],
+                       cwd=os.path.join(os.path.dirname(__file__), ".."), env=env, capture_output=True, text=True,
+                       timeout=1200)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = p.stdout
     import json
 
     r = json.loads(out.strip().splitlines()[-1])
     assert r["devices_of_output"] == 2 and r["placed_devices"] == 2 and "envs" in r["spec"]
     assert r["n_leaves"] > 20
     # the environments never talk to each other: the same numbers up to float32 rounding (not bitwise:
-    # XLA compiles the partitioned program with other fusions; measured 2026-12-17 on this 2-core CPU:
-    # qpos within 9.5e-7 m, the largest difference 0.32 % of a leaf's magnitude (the solver's
-    # accelerations), 130 of 197 leaves bitwise equal, over 0.2 s)
-    assert r["qpos_max_abs_diff"] <= 1e-5 and r["max_rel_diff"] <= 1e-2, r
+    # XLA compiles the partitioned program with other fusions; measured 2026-12-17 on this 2-core CPU over
+    # 50 physics steps: qpos within 6e-8 m, the largest difference 3.4e-6 of a leaf's magnitude, 137 of
+    # 180 leaves bitwise equal)
+    assert r["qpos_max_abs_diff"] <= 1e-6 and r["max_rel_diff"] <= 1e-4, r
     assert r["identical_leaves"] >= r["n_leaves"] // 2, r
 
 

@@ -1,5 +1,5 @@
-"""Run by test_sharding (in the background, `conftest.background`): a stance rollout on two forced CPU
-host devices, sharded (uasc_jax.sharding) and unsharded; prints one JSON line."""
+"""Run by test_sharding in a process of its own: 0.1 s of the environment (operator
+coupling + MJX, 50 physics steps) on two forced CPU host devices, sharded (uasc_jax.sharding) and unsharded; prints one JSON line."""
 
 import json
 import os
@@ -15,38 +15,57 @@ import conftest  # noqa: F401, E402  (the suite's compilation cache; keeps the f
 
 from uasc_jax import sharding as shd
 from uasc_jax.config import env_config
-from uasc_jax.control.stance import StanceController, stance_params
+from uasc_jax.control.stance import StanceController
 from uasc_jax.envs.guidance_env import GuidanceEnv
-from uasc_jax.rollout import make_batch_rollout
 
 assert len(jax.devices()) == 2, jax.devices()
 env = GuidanceEnv(env_config(episode_s=0.4, with_obstacles=False))
 m_b, axes, _ = env.batch_model(["asphalt", "grass", "rough"], seed=0)  # 3 envs: padded to 4 over 2 devices
-run = make_batch_rollout(env, StanceController(env.ids), axes, 2)
-args = (stance_params(), m_b, jax.random.split(jax.random.PRNGKey(0), 3), jnp.arange(3), jnp.zeros(3, jnp.int32))
+keys, man, ops = jax.random.split(jax.random.PRNGKey(0), 3), jnp.arange(3), jnp.zeros(3, jnp.int32)
+es = jax.vmap(env.reset, in_axes=(axes, 0, 0, 0))(m_b, keys, man, ops)
+
+
+def steps(m, s):  # 0.1 s of the environment (operator coupling + MJX) under a home-pose PD
+    ctrl = StanceController(env.ids)
+
+    def f(s, _):
+        d = s.data
+        tau = 60.0 * (ctrl.q_home - d.qpos[7:]) - 3.0 * d.qvel[6:]
+        return env.physics_step(m, s, tau), None
+
+    return jax.lax.scan(f, s, None, 50)[0]
+
+
+run = jax.jit(jax.vmap(steps, in_axes=(axes, 0)))
+args = (m_b, es)
 mesh = shd.env_mesh()
 idx = shd.pad_index(3, 2)  # [0, 1, 2, 2]
-out = shd.sharded(run, (None, axes, 0, 0, 0), mesh)(*args)  # padded to 4: two envs per device
-# the reference: the same two-env program per device, unsharded: envs (0, 1) and (2, 2) on device 0
+out = shd.sharded(run, (axes, 0), mesh)(*args)  # padded to 4: two envs per device
+
+
 def take(tree, ax, i):
+    if ax == 0:
+        return jax.tree_util.tree_map(lambda x: x[i], tree)
     return jax.tree_util.tree_map(lambda a, x: x if a is None else x[i], ax, tree, is_leaf=lambda a: a is None)
 
 
-halves = [run(args[0], take(m_b, axes, np.asarray(i)), *[a[np.asarray(i)] for a in args[2:]]) for i in ([0, 1], [2, 2])]
+# the reference: the same two-env program per device, unsharded: envs (0, 1) and (2, 2) on device 0
+halves = [run(take(m_b, axes, np.asarray(i)), take(es, 0, np.asarray(i))) for i in ([0, 1], [2, 2])]
 ref = jax.tree_util.tree_map(lambda a, b: np.concatenate([np.asarray(a), np.asarray(b)])[:3], *halves)
+
+
 def f64(x):
     return np.asarray(x, np.float64)
 
 
 rel = max(float(np.max(np.abs(f64(a) - f64(b))) / (1.0 + np.max(np.abs(f64(a))))) if np.size(a) else 0.0
           for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(out)))
-dq = float(np.max(np.abs(f64(ref[0].data.qpos) - f64(out[0].data.qpos))))
+dq = float(np.max(np.abs(f64(ref.data.qpos) - f64(out.data.qpos))))
 same = sum(int(np.array_equal(f64(a), f64(b))) for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(out)))
 # the compiled call itself ran partitioned: its output's env axis lives on both devices
-pad = [a[idx] for a in args[2:]]
-placed = shd.shard_batch(pad[0], mesh)
-raw = run(args[0], shd.shard_batch(take(m_b, axes, idx), mesh, axes), *[shd.shard_batch(a, mesh) for a in pad])
-qpos = raw[0].data.qpos
+placed = shd.shard_batch(take(es, 0, idx), mesh)
+raw = run(shd.shard_batch(take(m_b, axes, idx), mesh, axes), placed)
+qpos = raw.data.qpos
 print(json.dumps({"max_rel_diff": rel, "qpos_max_abs_diff": dq, "identical_leaves": same, "n_leaves": len(jax.tree_util.tree_leaves(out)),
                   "devices_of_output": len(qpos.sharding.device_set), "spec": str(qpos.sharding.spec),
-                  "placed_devices": len(placed.sharding.device_set)}))
+                  "placed_devices": len(placed.data.qpos.sharding.device_set)}))
