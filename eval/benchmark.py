@@ -94,16 +94,6 @@ def _traced(fn, args, trace_dir: str, n_steps: int) -> dict:
         return {"error": f"profiling failed: {e!r}"}
 
 
-def _commit() -> str | None:
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=os.path.dirname(os.path.abspath(__file__)), timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
 def _tree_bytes(tree) -> int:
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "dtype")))
 
@@ -362,7 +352,9 @@ def main(argv=None) -> int:
     res["commands"] = commands
     res["date"] = datetime.date.today().isoformat()
     res["command"] = command
-    res["commit"] = _commit()
+    from uasc_jax.cli import commit
+
+    res["commit"] = commit()
     out.mkdir(parents=True, exist_ok=True)
     from uasc_jax.cli import write_json
 

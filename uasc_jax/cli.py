@@ -49,22 +49,28 @@ def write_json(path: str, obj) -> None:
     os.replace(tmp, path)
 
 
+def commit() -> str | None:
+    """The checkout's short commit hash, or None outside a git checkout."""
+    import os
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=os.path.dirname(os.path.abspath(__file__)), timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
 def meta(argv, seed=None, wall_s=None, **extra) -> dict:
     """Run metadata for every output JSON: command, seed, commit, date, machine, wall time (s)."""
     import datetime
     import os
     import platform
-    import subprocess
 
     import jax
 
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                cwd=os.path.dirname(os.path.abspath(__file__)), timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        commit = None
     dev = jax.devices()[0]
-    return {"command": "python -m " + " ".join(argv), "seed": seed, "commit": commit,
+    return {"command": "python -m " + " ".join(argv), "seed": seed, "commit": commit(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "machine": {"host": platform.node(), "cpu_count": os.cpu_count(), "platform": platform.platform(),
                         "jax_device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__},
