@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+
+
+def real():
+    """The floating dtype that new values take: float32, or float64 under jax_enable_x64 (the
+    tuning's float64 gradient check). Traced code casts to this, never to a literal float32, so that a
+    float64 rollout has no float32 rounding inside (scripts/x64_leaks.py lists what is left)."""
+    return jax.dtypes.canonicalize_dtype(jnp.float64)
 
 
 def safe_norm(x, axis=-1, keepdims: bool = False, eps: float = 1e-12):

@@ -13,13 +13,15 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from uasc_jax.control.locomotion import LocomotionController, LocoState
 from uasc_jax.envs import operator as opm
 from uasc_jax.numerics import safe_norm
 
-COMMAND_LIMITS = jnp.asarray(opm.VELOCITY_LIMITS, dtype=jnp.float32)  # |vx|, |vy|, |wz|
+# |vx|, |vy|, |wz|; a NumPy constant, so that it takes the dtype of what it clips (float64 under x64)
+COMMAND_LIMITS = np.asarray(opm.VELOCITY_LIMITS, dtype=np.float32)
 
 
 @struct.dataclass

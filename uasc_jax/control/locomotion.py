@@ -17,7 +17,7 @@ from uasc_jax.constants import Go2Ids
 from uasc_jax.control import foothold as fh
 from uasc_jax.control import gait, wbc
 from uasc_jax.envs import robot, terrain
-from uasc_jax.numerics import safe_norm
+from uasc_jax.numerics import real, safe_norm
 
 SLIP_SPEED_MS = 0.12  # a stance foot moving faster than this is slipping
 SLIP_DIST_M = 0.02  # a support phase with more slip travel than this counts as slipped
@@ -95,12 +95,12 @@ class LocomotionController:
         self.terrain_aware = terrain_aware
         self.smooth = smooth
         ids = self.ids
-        self.limits = jnp.asarray(ids.torque_limits, dtype=jnp.float32)
+        self.limits = jnp.asarray(ids.torque_limits, dtype=real())
         self.mass = float(ids.total_mass)
         hip = env.mj_model.body_pos[ids.hip_bodies]  # [4, 3] in the base frame
         thigh = env.mj_model.body_pos[ids.thigh_bodies]
-        self.hip_body = jnp.asarray(hip[:, :2], dtype=jnp.float32)
-        self.r_ref = jnp.asarray(thigh[:, :2] * jnp.array([0.0, 1.0]), dtype=jnp.float32)
+        self.hip_body = jnp.asarray(hip[:, :2], dtype=real())
+        self.r_ref = jnp.asarray(thigh[:, :2] * jnp.array([0.0, 1.0]), dtype=real())
         self.dofs = jnp.asarray(ids.qvel_joints.reshape(4, 3))
         self.grip_body = env.grip_body
 
@@ -122,7 +122,7 @@ class LocomotionController:
         )
 
     def command(self, cs: LocoState, u) -> LocoState:
-        return cs.replace(command=jnp.asarray(u, dtype=jnp.float32))
+        return cs.replace(command=jnp.asarray(u, dtype=real()))
 
     def set_authority_inputs(self, cs: LocoState, gamma, eta) -> LocoState:
         return cs.replace(gamma=gamma, eta=eta)
@@ -252,7 +252,7 @@ class LocomotionController:
         b = p.ki_v * v_int
         v_des_w = v_des_w + jnp.array([c * b[0] - sn * b[1], sn * b[0] + c * b[1], 0.0])
         wz_des = u[2] + p.ki_w * v_int[2]
-        chi_f = chi.astype(jnp.float32)
+        chi_f = chi.astype(real())
         n_st = jnp.maximum(jnp.sum(chi_f), 1.0)
         ground = jnp.sum(chi_f * (feet[:, 2] - self.ids.foot_radius)) / n_st
         z_err = ground + p.height_m - robot.base_pos(d)[2]

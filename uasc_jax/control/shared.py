@@ -53,7 +53,7 @@ from uasc_jax.envs import robot
 from uasc_jax.envs.sensors import OBS_DIM, NormStats, normalize
 from uasc_jax.models.baselines import axis_class
 from uasc_jax.models.intent import WINDOW, IntentNet, ensemble_apply, variant_modalities
-from uasc_jax.numerics import safe_norm
+from uasc_jax.numerics import real, safe_norm
 
 BASELINE_PARAMS_JSON = os.path.join(os.path.dirname(__file__), "baseline_params.json")
 SAFE_SPEED_MS = 0.5  # |v| cap of the conservative safe command (m/s): the rough-terrain speed limit
@@ -158,7 +158,7 @@ def shared_params(name: str, model, baseline: dict | None = None, **method_overr
         ff = ff.replace(k_f=ff.k_f * g, k_tau=ff.k_tau * g)
     lp = loco_params()
     return SharedParams(
-        loco=lp.replace(terrain_aware=jnp.asarray(tfa, jnp.float32)), intent=model.params, norm=model.norm,
+        loco=lp.replace(terrain_aware=jnp.asarray(tfa, real())), intent=model.params, norm=model.norm,
         conf=confidence_params(), auth=au.authority_params(), human=au.human_command_params(),
         safe=rs.robot_safe_params(), force=ff, method=method_params(**mkw))
 
@@ -232,7 +232,7 @@ def plan_inputs(view, d_stab) -> PlanInputs:
     cells = jnp.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
     mp = view.tmap
     return PlanInputs(obs=view.obs, ft=view.ft, x_r=view.x_r, map_h=mp.h, map_slope=mp.s, map_rho=mp.rho,
-                      map_occupancy=mp.o, map_xy=cells, d_stab=jnp.asarray(d_stab, jnp.float32))
+                      map_occupancy=mp.o, map_xy=cells, d_stab=jnp.asarray(d_stab, real()))
 
 
 def map_risk_inputs(inp: PlanInputs) -> jax.Array:

@@ -7,6 +7,7 @@ from flax import struct
 
 from uasc_jax.constants import Go2Ids
 from uasc_jax.envs import robot
+from uasc_jax.numerics import real
 
 
 @struct.dataclass
@@ -29,8 +30,8 @@ class StanceController:
 
     def __init__(self, ids: Go2Ids):
         self.ids = ids
-        self.q_home = jnp.asarray(ids.home_qpos[ids.qpos_joints], dtype=jnp.float32)
-        self.limits = jnp.asarray(ids.torque_limits, dtype=jnp.float32)
+        self.q_home = jnp.asarray(ids.home_qpos[ids.qpos_joints], dtype=real())
+        self.limits = jnp.asarray(ids.torque_limits, dtype=real())
 
     def init(self, params, m, view, rng=None):
         return jnp.zeros(())

@@ -22,6 +22,7 @@ from uasc_jax.envs import operator as opm
 from uasc_jax.envs import robot, sensors, terrain
 from uasc_jax.envs.go2_model import HANDLE_GRIP
 from uasc_jax.envs.scene import compile_scene
+from uasc_jax.numerics import real
 
 FALL_HEIGHT_M = 0.14  # base below this height above the terrain = fall
 FALL_UP_Z = 0.5  # base tilted more than 60 deg = fall
@@ -99,7 +100,7 @@ class GuidanceEnv:
         self.mx: mjx.Model = mjx.put_model(self.mj_model)
         self.tg = terrain.TerrainGeometry.from_config(cfg.terrain, self.ids)
         self.pool = opm.operator_pool(cfg.population_scale)
-        self.grip_body = jnp.asarray(HANDLE_GRIP, dtype=jnp.float32)
+        self.grip_body = jnp.asarray(HANDLE_GRIP, dtype=real())
         self.grip_home_z = float(self.ids.home_qpos[2] + HANDLE_GRIP[2])
         self._maneuver_ids = jnp.asarray([MANEUVERS.index(n) for n in cfg.maneuvers])
         self._operator_ids = jnp.asarray(cfg.operators)
@@ -137,8 +138,8 @@ class GuidanceEnv:
         if operator is None:
             operator = jax.random.choice(k_op, self._operator_ids)
         rand_yaw = jax.random.uniform(k_yaw, (), minval=-0.2, maxval=0.2)
-        yaw0 = rand_yaw if yaw0 is None else jnp.asarray(yaw0, jnp.float32)
-        qpos = jnp.asarray(self.ids.home_qpos, dtype=jnp.float32)
+        yaw0 = rand_yaw if yaw0 is None else jnp.asarray(yaw0, real())
+        qpos = jnp.asarray(self.ids.home_qpos, dtype=real())
         z0 = terrain.height(m, self.tg, jnp.zeros(2))
         qpos = qpos.at[2].add(z0)
         qpos = qpos.at[3:7].set(jnp.array([jnp.cos(yaw0 / 2), 0.0, 0.0, jnp.sin(yaw0 / 2)]))
@@ -165,14 +166,14 @@ class GuidanceEnv:
             diverged=jnp.zeros((), bool),
             rng=k_next,
             pull_angle=self._pull_angle(rng),
-            pull_n=jnp.asarray(self.cfg.pull_n, jnp.float32),
+            pull_n=jnp.asarray(self.cfg.pull_n, real()),
         )
         return self.observe(m, s)
 
     def _pull_angle(self, rng):
         if self.cfg.pull_dir == "random":  # its own stream: the episode's other keys stay as they were
             return jax.random.uniform(jax.random.fold_in(rng, 99), (), minval=-jnp.pi, maxval=jnp.pi)
-        return jnp.asarray(PULL_ANGLES[self.cfg.pull_dir], jnp.float32)
+        return jnp.asarray(PULL_ANGLES[self.cfg.pull_dir], real())
 
     def sensor_view(self, s: EnvState) -> SensorView:
         """The controller's view of `s` (see SensorView): sensor readings only."""
@@ -202,7 +203,7 @@ class GuidanceEnv:
         com = d.xipos[self.ids.base_body]
         torque = wrench[3:] + jnp.cross(grip - com, wrench[:3])
         xfrc = jnp.zeros((m.nbody, 6)).at[self.ids.base_body].set(jnp.concatenate([wrench[:3], torque]))
-        lim = jnp.asarray(self.ids.torque_limits, dtype=jnp.float32)
+        lim = jnp.asarray(self.ids.torque_limits, dtype=real())
         d_in = d.replace(ctrl=jnp.clip(tau, -lim, lim), xfrc_applied=xfrc)
         # the ground friction under each foot (slick patches), from the foot positions of the last step
         m_f = terrain.with_foot_friction(m, self.tg, self.ids.foot_geoms, d.geom_xpos[self.ids.foot_geoms][:, :2])

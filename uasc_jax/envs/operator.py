@@ -41,7 +41,7 @@ from flax import struct
 
 from uasc_jax.config import MANEUVERS
 from uasc_jax.envs import population as popm
-from uasc_jax.numerics import safe_norm
+from uasc_jax.numerics import real, safe_norm
 
 N_OPERATORS = popm.N_OPERATORS
 N_POOL = popm.N_POOL
@@ -310,12 +310,12 @@ def maneuver_velocity(p: OperatorParams, man, tau) -> jax.Array:
     """Route-frame velocity [vx, vy, wz] of maneuver `man` (STAND: zero) `tau` s into its segment,
     inside VELOCITY_LIMITS."""
     mi = jnp.maximum(man, 0)
-    d = jnp.asarray(_ROUTE_DIR, dtype=jnp.float32)[mi]
-    bend = jnp.asarray(_ROUTE_BEND, dtype=jnp.float32)[mi]
+    d = jnp.asarray(_ROUTE_DIR, dtype=real())[mi]
+    bend = jnp.asarray(_ROUTE_BEND, dtype=real())[mi]
     # the S-bend's yaw rate is a cosine: the heading weaves about the segment's start heading (zero
     # mean), so an S-bend course runs along its start axis
     v = jnp.stack([d[0] * p.v_pref, d[1] * p.v_lat, bend * p.w_bend * jnp.cos(2 * jnp.pi * tau / p.bend_period_s)])
-    lim = jnp.asarray(VELOCITY_LIMITS, dtype=jnp.float32)
+    lim = jnp.asarray(VELOCITY_LIMITS, dtype=real())
     return jnp.where(man >= 0, jnp.clip(v, -lim, lim), 0.0)
 
 

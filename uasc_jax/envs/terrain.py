@@ -32,6 +32,7 @@ from uasc_jax.envs.scene import (
     check_contact_timeconst,
     obstacle_slots,
 )
+from uasc_jax.numerics import real
 
 
 @dataclasses.dataclass(frozen=True)
@@ -454,7 +455,7 @@ def obstacle_clearance(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
 
 def occupancy(m, tg: TerrainGeometry, xy: jax.Array) -> jax.Array:
     """o(x, y) of eq. (33): 1 inside an obstacle footprint, else 0."""
-    return (obstacle_clearance(m, tg, xy) < 0.0).astype(jnp.float32)
+    return (obstacle_clearance(m, tg, xy) < 0.0).astype(real())
 
 
 @jax.tree_util.register_dataclass
