@@ -10,7 +10,12 @@ Two more parts (`--parts`, default all three on a GPU; `--quick` runs `physics` 
 scenario, metrics included) in a child process with an empty compilation cache (`cold`: compile
 included), its second run in that process (`warm`: compile excluded) and a new process on the cache the
 first one filled (`cached`); `intent`: `python -m train.train_intent` (data generation + the default
-recipe) in a child process, `intent_train_s`. An existing DIR/benchmark.json is updated part by part (a
+recipe) in a child process, `intent_train_s`. A fourth, `scaling` (never by default; the multi-GPU run):
+bare MJX and the closed loop of Ours at `--scaling-envs` environments per device on one device and
+sharded over every device (`uasc_jax.sharding`, the evaluation's own path) at N x that batch, in one run;
+`scaling.efficiency` (and the top-level `efficiency`) = throughput on N devices / (N x throughput on one).
+The `table2` part runs the protocol over every device of the machine (the protocol shards its batch).
+An existing DIR/benchmark.json is updated part by part (a
 GPU call of 10 minutes can make one part), each part's command under `commands`."""
 
 from __future__ import annotations
@@ -210,6 +215,76 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
     return res
 
 
+def time_scaling(build, loops, per_device: int, steps_per_env: int, devices=None) -> dict:
+    """Scaling over devices, in one run: for the first device alone and then all of `devices` (default:
+    every device), `build(n_envs, mesh)` -> {loop: (jitted fn, args placed on the mesh)} at per_device
+    envs per device; each loop's steps/s = n_envs x steps_per_env / its best time, and its efficiency =
+    steps/s on N devices / (N x steps/s on one)."""
+    from uasc_jax import sharding as shd
+
+    devs = list(jax.devices() if devices is None else devices)
+    n_dev = len(devs)
+    out = {"n_devices": n_dev, "devices": [str(d) for d in devs], "per_device_envs": per_device,
+           "physics_steps_per_env": steps_per_env, "one_device": {}, "all_devices": {}, "efficiency": {}}
+    for label, mesh_devs in (("one_device", devs[:1]), ("all_devices", devs)):
+        B = per_device * len(mesh_devs)
+        fns = build(B, shd.env_mesh(mesh_devs))
+        for k in loops:
+            fn, fn_args = fns[k]
+            out[label][k] = B * steps_per_env / _time(fn, *fn_args)
+        print(f"  scaling {label} ({len(mesh_devs)} device(s), {B} envs): "
+              + ", ".join(f"{k} {out[label][k]:,.0f} steps/s" for k in loops), file=sys.stderr)
+    for k in loops:
+        out["efficiency"][k] = out["all_devices"][k] / (n_dev * out["one_device"][k])
+    return out
+
+
+def scaling(per_device: int, seconds: float, tc: TerrainConfig = _TC, loops=("bare", "Ours"), devices=None) -> dict:
+    """`time_scaling` of bare MJX and the closed loop of Ours on the evaluation's scene (the physics
+    part's): per_device environments on one device, len(devices) x per_device sharded over `devices`
+    (`uasc_jax.sharding`: the evaluation's own path)."""
+    from mujoco import mjx
+
+    from uasc_jax import sharding as shd
+    from uasc_jax.control import shared as sh
+    from uasc_jax.evaluation import scenarios as sc
+    from uasc_jax.models.checkpoint import load_default
+    from uasc_jax.rollout import rollout
+
+    bad = sorted(set(loops) - {"bare", "Ours"})
+    if bad:
+        raise ValueError(f"scaling loops {bad} not allowed: expected 'bare' and/or 'Ours'")
+    env = sc.course_env(seconds, terrain=tc)
+    cfg = env.cfg
+    shared = sh.SharedController(env)
+    p_ours = sh.shared_params("Ours", load_default("full"))
+    n_phys = cfg.n_map_ticks * cfg.rates.control_per_map * cfg.rates.sensor_per_control * cfg.rates.physics_per_sensor
+
+    def build(B, mesh):
+        ts = sc.trial_set(["forward"], B, range(8), seed=0)
+        m_b, axes = sc.course_model(env, ts, distinct=64)
+        keys, man, ops, sch = sc.trial_inputs(ts)
+        reset = jax.jit(jax.vmap(lambda m, k, a, o, s_: env.reset(m, k, a, o, schedule=s_, yaw0=0.0),
+                                 in_axes=(axes, 0, 0, 0, 0)))
+        m_s = shd.shard_batch(m_b, mesh, axes)
+        es0 = reset(m_s, *shd.shard_batch((keys, man, ops, sch), mesh, 0))
+
+        def bare_one(m, d):
+            def f(d, _):
+                return mjx.step(m, d), None
+            return jax.lax.scan(f, d, None, n_phys)[0].qpos
+
+        def ours_one(p, m, es):
+            es, cs, _ = rollout(env, shared, p, m, es, cfg.n_map_ticks)
+            return es.data.qpos, cs.u_prev
+
+        return {"bare": (jax.jit(jax.vmap(bare_one, in_axes=(axes, 0))), (m_s, es0.data)),
+                "Ours": (jax.jit(jax.vmap(ours_one, in_axes=(None, axes, 0))),
+                         (shd.shard_batch(p_ours, mesh, None), m_s, es0))}
+
+    return time_scaling(build, loops, per_device, n_phys, devices)
+
+
 def _table2_child(trials: int, cache_dir: str, runs: int) -> dict:
     """In this (fresh) process: the Table II protocol `runs` times on the compilation cache cache_dir."""
     from uasc_jax.control import shared as sh
@@ -274,7 +349,8 @@ def intent_train_wall(timeout_s: float = 3000.0) -> dict:
     return {"intent_train_s": wall, "intent_train_command": "python -m train.train_intent --out TMP"}
 
 
-PARTS = ("physics", "table2", "intent")
+PARTS = ("physics", "table2", "intent", "scaling")
+DEFAULT_PARTS = ("physics", "table2", "intent")
 
 
 def main(argv=None) -> int:
@@ -299,7 +375,11 @@ def main(argv=None) -> int:
                     help="trace one call of each at the largest size (jax.profiler, DIR/trace) and summarise "
                          "device time per physics step and the top ops into benchmark.json")
     ap.add_argument("--parts", default=None,
-                    help=f"comma-separated parts of {list(PARTS)} (default: all; --quick: physics)")
+                    help=f"comma-separated parts of {list(PARTS)} (default: {','.join(DEFAULT_PARTS)}; --quick: physics)")
+    ap.add_argument("--scaling-envs", type=int, default=16384,
+                    help="environments per device of the scaling part (default 16384; --quick 8)")
+    ap.add_argument("--scaling-loops", default="bare,Ours",
+                    help="what the scaling part times: bare and/or Ours (default: both)")
     ap.add_argument("--table2-trials", type=int, default=30,
                     help="trials per scenario of the timed Table II protocol (default 30: 150 per method)")
     ap.add_argument("--table2-child", type=int, default=None, help=argparse.SUPPRESS)
@@ -309,10 +389,15 @@ def main(argv=None) -> int:
     if args.table2_child is not None:  # the timed child process of the table2 part
         print(json.dumps(_table2_child(args.table2_child, args.cache_dir, args.runs)))
         return 0
-    parts = ["physics"] if args.quick and args.parts is None else (args.parts or ",".join(PARTS)).split(",")
+    parts = ["physics"] if args.quick and args.parts is None else (args.parts or ",".join(DEFAULT_PARTS)).split(",")
     bad = [x for x in parts if x not in PARTS]
     if bad or not parts:
         ap.error(f"--parts {bad or parts} not allowed: expected names from {list(PARTS)}")
+    if args.scaling_envs <= 0:
+        ap.error(f"--scaling-envs must be positive, got {args.scaling_envs}")
+    scaling_loops = tuple(x for x in args.scaling_loops.split(",") if x)
+    if not scaling_loops or set(scaling_loops) - {"bare", "Ours"}:
+        ap.error(f"--scaling-loops {args.scaling_loops!r}: expected bare and/or Ours")
     if args.table2_trials <= 0:
         ap.error(f"--table2-trials must be positive, got {args.table2_trials}")
     enable_compilation_cache()
@@ -331,13 +416,20 @@ def main(argv=None) -> int:
         ap.error(f"--set: {e}")
     out = Path(args.out)
     prev = out / "benchmark.json"
-    res = json.loads(prev.read_text()) if prev.exists() and set(parts) != set(PARTS) else {}
+    res = json.loads(prev.read_text()) if prev.exists() and set(parts) != set(DEFAULT_PARTS) else {}
     command = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
     commands = res.get("commands", {})
     if "physics" in parts:
         res.update(bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, tc=tc, bare_only=args.bare_only,
                          profile_dir=str(Path(args.out) / "trace") if args.profile else None,
                          terrain_set=tuple(args.set)))
+    if "scaling" in parts:
+        n_dev = len(jax.devices())
+        per = 8 if args.quick else args.scaling_envs
+        print(f"scaling: {', '.join(scaling_loops)} at {per} envs per device, 1 and {n_dev} devices ...",
+              file=sys.stderr, flush=True)
+        res["scaling"] = scaling(per, seconds, tc=tc, loops=scaling_loops)
+        res["efficiency"] = res["scaling"]["efficiency"]
     if "table2" in parts:
         print(f"table2: the Table II protocol ({args.table2_trials} trials per scenario x 5 methods) cold, warm and "
               "cached, in child processes ...", file=sys.stderr, flush=True)
@@ -379,6 +471,11 @@ def main(argv=None) -> int:
                       + ", ".join(f"{t['op']} {100 * t['share']:.0f}%" for t in pr["top"][:5]))
             elif isinstance(pr, dict):
                 print(f"profile {part}: {pr.get('error')}")
+    sc_ = res.get("scaling")
+    if isinstance(sc_, dict) and "efficiency" in sc_:
+        print(f"scaling over {sc_['n_devices']} devices at {sc_['per_device_envs']} envs each: "
+              + ", ".join(f"{k} {sc_['one_device'][k]:,.0f} -> {sc_['all_devices'][k]:,.0f} steps/s, efficiency "
+                          f"{100 * e:.1f} %" for k, e in sc_["efficiency"].items()))
     t2 = res.get("table2_wall_s")
     if isinstance(t2, dict) and "cold" in t2:
         print(f"Table II protocol ({t2['trials_per_method']} trials per method, 5 methods): cold {t2['cold']:.1f} s, "

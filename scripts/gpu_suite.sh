@@ -5,6 +5,10 @@
 #   bash scripts/gpu_suite.sh wall OUT    the Table II protocol's wall time (cold, warm, cached; 150 trials per
 #                                         method) and the intent data + training wall time, added to
 #                                         OUT/bench/benchmark.json
+#   bash scripts/gpu_suite.sh multigpu OUT  on a machine of several GPUs: bare MJX and Ours at ${ENVS:-16384} envs
+#                                         per GPU on one GPU and sharded over all (scaling efficiency), and the
+#                                         Table II protocol over all GPUs; OUT/multigpu/benchmark.json (commit it
+#                                         as eval/results/multigpu_<card>x<N>.json)
 #   bash scripts/gpu_suite.sh variants OUT  bare-physics attribution variants of the solver at 16384
 #   bash scripts/gpu_suite.sh eval OUT    the baselines' sweep on tuning seeds (exported to
 #                                         uasc_jax/control/baseline_params.json, copied to OUT), then the
@@ -17,8 +21,8 @@
 #                                         3.5 s after the pull, as in eval/results/)
 # Needs mujoco, mujoco-mjx, jax[cuda] importable (on the lent machine: the carried .whl/ wheels).
 set -euo pipefail
-part=${1:?usage: gpu_suite.sh bench|wall|variants|eval|push|loco OUT}
-out=${2:?usage: gpu_suite.sh bench|wall|variants|eval|push|loco OUT}
+part=${1:?usage: gpu_suite.sh bench|wall|multigpu|variants|eval|push|loco OUT}
+out=${2:?usage: gpu_suite.sh bench|wall|multigpu|variants|eval|push|loco OUT}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 case "$part" in
@@ -27,6 +31,10 @@ case "$part" in
       --seconds 1.0 --profile 2>&1 | grep -v Deprec ;;
   wall)
     python -m eval.benchmark --out "$out/bench" --parts "${PARTS:-table2,intent}" 2>&1 | grep -v Deprec ;;
+  multigpu)
+    nvidia-smi -L
+    python -m eval.benchmark --out "$out/multigpu" --parts "${PARTS:-scaling,table2}" --scaling-envs "${ENVS:-16384}" \
+      --seconds 1.0 2>&1 | grep -v Deprec ;;
   variants)
     for v in "--solver-iterations 4" "--solver-iterations 1" "--ls-iterations 4 --set implicit_damping=true" \
              "--set implicit_damping=true" "--ls-iterations 1" "--set cone=elliptic"; do
@@ -43,5 +51,5 @@ case "$part" in
   loco)
     python -m eval.locomotion --envs 64 --seconds 20 --out "$out/loco" 2>&1 | grep -v Deprec
     python -m eval.locomotion --terrain asphalt --pull 25 --envs 64 --seconds 6 --out "$out/pull" 2>&1 | grep -v Deprec ;;
-  *) echo "unknown part $part: expected bench, wall, variants, eval, push or loco" >&2; exit 2 ;;
+  *) echo "unknown part $part: expected bench, wall, multigpu, variants, eval, push or loco" >&2; exit 2 ;;
 esac

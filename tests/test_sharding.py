@@ -21,7 +21,7 @@ def test_pad_index_repeats_the_last_entry():
 
 
 
-def test_two_host_devices_shard_env_steps_and_agree_with_one():
+def test_two_host_devices_shard_env_steps_agree_with_one_and_time_the_scaling():
     """tests/two_devices_script.py in a process of its own (the device count is fixed at JAX's start)."""
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
@@ -41,6 +41,12 @@ def test_two_host_devices_shard_env_steps_and_agree_with_one():
     # 180 leaves bitwise equal)
     assert r["qpos_max_abs_diff"] <= 1e-6 and r["max_rel_diff"] <= 1e-4, r
     assert r["identical_leaves"] >= r["n_leaves"] // 2, r
+    # the benchmark's scaling timer (the multi-GPU run's code path): one device, then both, same run
+    sc = r["scaling"]
+    assert sc["n_devices"] == 2 and sc["per_device_envs"] == 2 and len(set(sc["devices"])) == 2
+    one, both = sc["one_device"]["env_steps"], sc["all_devices"]["env_steps"]
+    assert one > 0 and both > 0
+    assert sc["efficiency"]["env_steps"] == pytest.approx(both / (2 * one), rel=1e-9)
 
 
 _PROCESS = r'''

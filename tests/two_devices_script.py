@@ -1,5 +1,6 @@
 """Run by test_sharding in a process of its own: 0.1 s of the environment (operator
-coupling + MJX, 50 physics steps) on two forced CPU host devices, sharded (uasc_jax.sharding) and unsharded; prints one JSON line."""
+coupling + MJX, 50 physics steps) on two forced CPU host devices, sharded (uasc_jax.sharding) and unsharded,
+and the benchmark's scaling timer (these env steps on one device and sharded over both); prints one JSON line."""
 
 import json
 import os
@@ -11,8 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository (eval/)
 import conftest  # noqa: F401, E402  (the suite's compilation cache; keeps the forced device count)
 
+from eval import benchmark  # noqa: E402
 from uasc_jax import sharding as shd
 from uasc_jax.config import env_config
 from uasc_jax.control.stance import StanceController
@@ -66,6 +69,16 @@ same = sum(int(np.array_equal(f64(a), f64(b))) for a, b in zip(jax.tree_util.tre
 placed = shd.shard_batch(take(es, 0, idx), mesh)
 raw = run(shd.shard_batch(take(m_b, axes, idx), mesh, axes), placed)
 qpos = raw.data.qpos
-print(json.dumps({"max_rel_diff": rel, "qpos_max_abs_diff": dq, "identical_leaves": same, "n_leaves": len(jax.tree_util.tree_leaves(out)),
+
+
+def build(n, mesh):  # the benchmark's scaling timer on this script's (already compiled) env steps
+    i = np.arange(n) % 3
+    args = (take(m_b, axes, i), take(es, 0, i))  # on one device as placed by default, like `halves` above
+    return {"env_steps": (run, args if mesh.size == 1 else (shd.shard_batch(args[0], mesh, axes),
+                                                           shd.shard_batch(args[1], mesh)))}
+
+
+scal = benchmark.time_scaling(build, ("env_steps",), 2, 50)
+print(json.dumps({"scaling": scal, "max_rel_diff": rel, "qpos_max_abs_diff": dq, "identical_leaves": same, "n_leaves": len(jax.tree_util.tree_leaves(out)),
                   "devices_of_output": len(qpos.sharding.device_set), "spec": str(qpos.sharding.spec),
                   "placed_devices": len(placed.data.qpos.sharding.device_set)}))
