@@ -107,8 +107,10 @@ _TC = TerrainConfig()
 
 
 def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_only: bool = False,
-          profile_dir: str | None = None, terrain_set: tuple[str, ...] = ()) -> dict:
-    """Times bare MJX and the closed loop on the scene of `tc`; `terrain_set` is recorded as given."""
+          profile_dir: str | None = None, terrain_set: tuple[str, ...] = (), fast_compile: bool = False) -> dict:
+    """Times bare MJX and the closed loop on the scene of `tc`; `terrain_set` is recorded as given.
+    fast_compile (`--quick`, the tests): compiled with `cache.FAST_COMPILE` (the numbers then time
+    unoptimised code: a check that everything runs, not a throughput)."""
     from mujoco import mjx
 
     from uasc_jax.control import shared as sh
@@ -129,7 +131,7 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
            "physics_steps_per_env": n_phys, "solver_iterations": tc.solver_iterations,
            "ls_iterations": tc.ls_iterations, "max_contact_points": tc.max_contact_points,
            "cone": tc.cone, "implicit_damping": tc.implicit_damping, "terrain_set": list(terrain_set),
-           "contacts": int(mjx.make_data(env.mx)._impl.ncon)}
+           "contacts": int(mjx.make_data(env.mx)._impl.ncon), "fast_compile": fast_compile}
     params = loco_params()
     for B in sizes:
         ts = sc.trial_set(["forward"], B, range(8), seed=0)
@@ -159,6 +161,12 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
 
         loop = jax.jit(jax.vmap(loop_one, in_axes=(axes, 0)))
         shared_loop = jax.jit(jax.vmap(shared_one, in_axes=(None, axes, 0)))
+        if fast_compile:
+            from uasc_jax.cache import compile_fast
+
+            bare = compile_fast(bare, m_b, d0, tau)
+            loop = compile_fast(loop, m_b, es0)
+            shared_loop = compile_fast(shared_loop, sh.shared_params("Ours", model), m_b, es0)  # FOG's too
         runs = {"Locomotion": (loop, (m_b, es0)),
                 "Ours": (shared_loop, (sh.shared_params("Ours", model), m_b, es0)),
                 "FOG": (shared_loop, (sh.shared_params("FOG", model), m_b, es0))}
@@ -357,7 +365,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval.benchmark", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     ap.add_argument("--out", default="out/benchmark", help="output directory (default: %(default)s)")
-    ap.add_argument("--quick", action="store_true", help="small sizes on the CPU (for tests)")
+    ap.add_argument("--quick", action="store_true",
+                    help="8 envs x 0.1 s on the CPU, compiled without XLA's backend optimisation (for tests: "
+                         "a check that everything runs, not a throughput)")
     ap.add_argument("--sizes", default="1024,4096,16384", help="comma-separated batch sizes")
     ap.add_argument("--seconds", type=float, default=1.0, help="simulated seconds per timing")
     ap.add_argument("--solver-iterations", type=int, default=_TC.solver_iterations,
@@ -422,7 +432,7 @@ def main(argv=None) -> int:
     if "physics" in parts:
         res.update(bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, tc=tc, bare_only=args.bare_only,
                          profile_dir=str(Path(args.out) / "trace") if args.profile else None,
-                         terrain_set=tuple(args.set)))
+                         terrain_set=tuple(args.set), fast_compile=args.quick))
     if "scaling" in parts:
         n_dev = len(jax.devices())
         per = 8 if args.quick else args.scaling_envs

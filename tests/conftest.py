@@ -15,15 +15,7 @@ jax.config.update("jax_compilation_cache_dir", os.path.join(os.path.dirname(__fi
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
-# XLA options for functions that run for a fraction of a second after a compile of minutes (the
-# reverse-mode tests): no backend optimisation, no expensive LLVM passes (20 % less compile time,
-# measured on the stance-controller gradient: 86 s -> 63 s)
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-
-
-def compile_fast(fn, *args):
-    """fn jitted and compiled for `args` with FAST_COMPILE."""
-    return jax.jit(fn).lower(*args).compile(compiler_options=FAST_COMPILE)
+from uasc_jax.cache import FAST_COMPILE, compile_fast  # noqa: E402, F401  (the tests' fast-compile helper)
 
 
 @pytest.fixture(scope="session")

@@ -242,6 +242,7 @@ def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys):
         shares = [t["share"] for t in pr[part]["top"]]
         assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 1.0 + 1e-9
     assert res["ls_iterations"] == TerrainConfig().ls_iterations and res["terrain_set"] == []
+    assert res["fast_compile"] is True  # --quick: unoptimised code, a check that it runs
     assert res["commands"] == {"physics": res["command"]} and "table2_wall_s" not in res  # --quick: physics only
     # a bad part, a bad scene override are named before anything is compiled
     with pytest.raises(SystemExit):
