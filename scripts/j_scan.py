@@ -89,6 +89,10 @@ def main(argv=None) -> int:
             for k, name, d in rows[:25]:
                 print(f"  first differs at tick {k if k < 10**9 else '-'}: {name}  max diff by tick "
                       + " ".join(f"{v:.1e}" for v in d[:min(len(d), 12)]))
+            cues = np.asarray(rec[1]["cues"], np.float64)  # [lanes, T, 5]: eq. (20)'s m_k
+            for j, name in enumerate(("dh", "slope", "rho", "d_obs", "d_stab")):
+                d = np.abs(cues[args.points // 2, :, j] - cues[-1, :, j])
+                print(f"  cue {name:6s} lane difference by tick " + " ".join(f"{v:.1e}" for v in d[:12]))
             continue
         j = np.asarray(J(thetas, e1, c1))
         j0 = j[-1]
