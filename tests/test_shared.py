@@ -182,3 +182,17 @@ def test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains
     for k in ("w", "l_d", "beta", "l_h", "l_s", "k_a"):
         assert np.abs(np.asarray(g[k])).sum() > 0, k
     assert abs(float(g["wbc"].kv_xy)) + abs(float(g["wbc"].kp_z)) + abs(float(g["wbc"].kp_rot)) > 0
+
+
+@pytest.mark.xfail(strict=True, reason="known gap (README, tuning): RISK_AHEAD_M = 0.45 m sits exactly on the "
+                   "map column 0.25 + 2 x 0.1 m, so that column's share of the terrain cues flips on rounding")
+def test_risk_window_edge_is_not_on_a_map_column():
+    """The terrain cues of eq. (20) average the map cells with x <= RISK_AHEAD_M (robot frame). At every
+    map tick the columns sit at map_ahead_m + k map_res_m in that frame; a column on the edge is counted or
+    not by rounding (the first discontinuity of the closed loop that scripts/j_scan.py --diverge found)."""
+    from uasc_jax.config import TerrainConfig
+
+    tc = TerrainConfig()
+    k = (tc.map_cells - 1) // 2
+    cols = (np.arange(tc.map_cells) - k) * tc.map_res_m + tc.map_ahead_m
+    assert np.min(np.abs(cols - sh.RISK_AHEAD_M)) > 0.25 * tc.map_res_m
