@@ -63,7 +63,8 @@ def controller_parameters(p: sh.SharedParams) -> dict:
         "method": _group(p.method),
         "safe_command": {"k_yield": sh.K_YIELD, "safe_speed": sh.SAFE_SPEED_MS},  # eq. (28)'s command
         "command_limits": _f(COMMAND_LIMITS),
-        "risk_ahead_m": sh.RISK_AHEAD_M,
+        "risk_ahead_m": sh.RISK_AHEAD_M,  # the terrain cues' window (shared.risk_window)
+        "risk_ramp_m": sh.RISK_RAMP_M,
         # the locomotion layer's gains of the same law (eq. 40 K_a = k_a gamma (1 - eta)); the Go2's
         # sport-mode velocity interface takes the command only, its own controller realises it
         "locomotion": {"k_a": _f(p.loco.k_a), "d_a": _f(p.loco.d_a)},

@@ -57,7 +57,8 @@ def test_manifest_describes_everything_the_runtime_needs(artifact):
     from uasc_jax.deploy.runtime import sha256
 
     man = json.load(open(os.path.join(artifact, "manifest.json")))
-    assert man["schema_version"] == 1 and man["control_hz"] == 50 and man["window"] == 16
+    assert man["schema_version"] == 2 and man["control_hz"] == 50 and man["window"] == 16
+    assert (man["parameters"]["risk_ahead_m"], man["parameters"]["risk_ramp_m"]) == pytest.approx((0.45, 0.1))
     assert man["maneuvers"] == ["forward", "backward", "leftward", "rightward", "s_bend"]
     assert man["created"] and "git_commit" in man
     np.testing.assert_allclose(man["parameters"]["authority"]["risk_weights"], au.RISK_WEIGHTS, atol=1e-7)

@@ -184,15 +184,40 @@ def test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains
     assert abs(float(g["wbc"].kv_xy)) + abs(float(g["wbc"].kp_z)) + abs(float(g["wbc"].kp_rot)) > 0
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (README, tuning): RISK_AHEAD_M = 0.45 m sits exactly on the "
-                   "map column 0.25 + 2 x 0.1 m, so that column's share of the terrain cues flips on rounding")
-def test_risk_window_edge_is_not_on_a_map_column():
-    """The terrain cues of eq. (20) average the map cells with x <= RISK_AHEAD_M (robot frame). At every
-    map tick the columns sit at map_ahead_m + k map_res_m in that frame; a column on the edge is counted or
-    not by rounding (the first discontinuity of the closed loop that scripts/j_scan.py --diverge found)."""
+def test_terrain_cues_are_continuous_in_the_base_pose():
+    """The terrain cues of eq. (20) weigh the map cells by risk_window (1 up to 0.40 m ahead, 0.5 on
+    RISK_AHEAD_M, 0 from 0.50 m). At every map tick a column sits on RISK_AHEAD_M (0.25 + 2 x 0.1 m):
+    moving the base by 1e-6 m must move the cues by about 1e-6 / 0.1 of a column's share, not by the
+    column (the first discontinuity of the closed loop that scripts/j_scan.py --diverge found)."""
     from uasc_jax.config import TerrainConfig
 
     tc = TerrainConfig()
-    k = (tc.map_cells - 1) // 2
-    cols = (np.arange(tc.map_cells) - k) * tc.map_res_m + tc.map_ahead_m
-    assert np.min(np.abs(cols - sh.RISK_AHEAD_M)) > 0.25 * tc.map_res_m
+    c = tc.map_cells
+    k = (c - 1) // 2
+    cols = (np.arange(c) - k) * tc.map_res_m + tc.map_ahead_m
+    assert np.min(np.abs(cols - sh.RISK_AHEAD_M)) < 1e-9  # the case the ramp is for
+    np.testing.assert_allclose(np.asarray(sh.risk_window(jnp.asarray([0.3, 0.4, 0.45, 0.5, 0.6, jnp.nan]))),
+                               [1.0, 1.0, 0.5, 0.0, 0.0, 0.0], atol=1e-6)
+    gx, gy = np.meshgrid(cols, (np.arange(c) - k) * tc.map_res_m, indexing="ij")
+    xy = np.stack([gx, gy], -1).astype(np.float32)
+    h = np.where(gx >= sh.RISK_AHEAD_M - 1e-6, 0.12, 0.0).astype(np.float32)  # a 12 cm step from that column on
+    slope = np.where(gx >= sh.RISK_AHEAD_M - 1e-6, 0.3, 0.0).astype(np.float32)
+
+    def cues(dx):
+        inp = sh.PlanInputs(obs=jnp.zeros(1), ft=jnp.zeros(6), x_r=jnp.zeros(5), map_h=jnp.asarray(h),
+                            map_slope=jnp.asarray(slope), map_rho=jnp.ones((c, c)), map_occupancy=jnp.zeros((c, c)),
+                            map_xy=jnp.asarray(xy - np.array([dx, 0.0], np.float32)), d_stab=jnp.asarray(0.1))
+        return np.asarray(sh.map_risk_inputs(inp), np.float64)
+
+    m0 = cues(0.0)
+    # by hand: the step column's weight is 0.5, so the relief is 0.5 x 0.12 m and the mean slope
+    # 0.5 x 0.3 c / (c x (number of full columns) + 0.5 c)
+    n_full = int(np.sum(cols < sh.RISK_AHEAD_M - 1e-6 - 0.05 + 1e-9))
+    np.testing.assert_allclose(m0[0], 0.06, atol=1e-6)
+    np.testing.assert_allclose(m0[1], 0.5 * 0.3 / (n_full + 0.5), rtol=1e-5)
+    for dx in (-1e-4, 1e-4):
+        d = np.abs(cues(dx) - m0)
+        # one column's weight moves by |dx| / 0.1: relief 0.12 |dx| / 0.1, the mean slope less
+        assert d[0] <= 1.3 * 0.12 * abs(dx) / sh.RISK_RAMP_M + 1e-6, (dx, d)
+        assert d[1] <= 0.3 * abs(dx) / sh.RISK_RAMP_M + 1e-6, (dx, d)
+        assert d[0] > 0.5 * 0.12 * abs(dx) / sh.RISK_RAMP_M, (dx, d)  # the ramp moves it, not a frozen value

@@ -204,7 +204,18 @@ def safe_command(ft: jax.Array) -> jax.Array:
     return jnp.concatenate([v, jnp.zeros(1)])
 
 
-RISK_AHEAD_M = 0.45  # the terrain risk cues read the map up to this far ahead of the base (m)
+RISK_AHEAD_M = 0.45  # the terrain risk cues read the map up to about this far ahead of the base (m)
+RISK_RAMP_M = 0.1  # ... with a weight that falls from 1 to 0 over this width around RISK_AHEAD_M (one map cell)
+
+
+def risk_window(x: jax.Array) -> jax.Array:
+    """The share in [0, 1] of a map cell at x ahead of the base (robot yaw frame, m) in the terrain cues
+    of eq. (20): 1 up to RISK_AHEAD_M - RISK_RAMP_M / 2, 0 from RISK_AHEAD_M + RISK_RAMP_M / 2, linear
+    between (0.5 on the edge). A hard edge would sit on a map column at every map tick and count it or
+    not by rounding, a step in the closed loop's cost at no scale of the parameters; the ramp makes the
+    cues continuous in the base pose. A non-finite x (a corrupt map) gets 0."""
+    w = jnp.clip((RISK_AHEAD_M + 0.5 * RISK_RAMP_M - x) / RISK_RAMP_M, 0.0, 1.0)
+    return jnp.where(jnp.isfinite(x), w, 0.0)
 
 
 @struct.dataclass
@@ -237,18 +248,20 @@ def plan_inputs(view, d_stab) -> PlanInputs:
 
 def map_risk_inputs(inp: PlanInputs) -> jax.Array:
     """m_k (eq. 20) from the local map and the robot state. The terrain terms describe the ground the
-    robot stands on and its next steps, the map cells at most RISK_AHEAD_M ahead of the base (robot yaw
-    frame; the map reaches 0.75 m ahead, so a rough patch counts from about one stride before the
-    feet reach it): relief max(h) - min(h) (m), the mean slope (rad), the mean traversability. Then
-    the clearance from the base to the nearest occupied cell of the whole map (m; 1 m when none is
-    mapped), and the support margin d_stab (m)."""
-    near = inp.map_xy[..., 0] <= RISK_AHEAD_M
-    n = jnp.maximum(jnp.sum(near), 1)
-    dh = jnp.max(jnp.where(near, inp.map_h, -jnp.inf)) - jnp.min(jnp.where(near, inp.map_h, jnp.inf))
+    robot stands on and its next steps, the map cells up to about RISK_AHEAD_M ahead of the base (robot
+    yaw frame, weighted by `risk_window`; the map reaches 0.75 m ahead, so a rough patch counts from
+    about one stride before the feet reach it): relief max(w h) - min(w h) (m; h is relative to the
+    ground under the base), the w-weighted mean slope (rad) and traversability. Then the clearance from
+    the base to the nearest occupied cell of the whole map (m; 1 m when none is mapped), and the
+    support margin d_stab (m)."""
+    w = risk_window(inp.map_xy[..., 0])
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    wh = jnp.where(w > 0, w * inp.map_h, 0.0)
+    dh = jnp.max(wh) - jnp.min(wh)
     dist = safe_norm(inp.map_xy, axis=-1)
     d_obs = jnp.min(jnp.where(inp.map_occupancy > 0.5, dist, 1.0))
-    return au.risk_descriptor(dh, jnp.sum(jnp.where(near, inp.map_slope, 0.0)) / n,
-                              jnp.sum(jnp.where(near, inp.map_rho, 0.0)) / n, d_obs, inp.d_stab)
+    return au.risk_descriptor(dh, jnp.sum(jnp.where(w > 0, w * inp.map_slope, 0.0)) / n,
+                              jnp.sum(jnp.where(w > 0, w * inp.map_rho, 0.0)) / n, d_obs, inp.d_stab)
 
 
 def safe_inputs(inp: PlanInputs, ft, x_r, u_prev) -> rs.SafeInputs:

@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the terrain cues weigh the map by risk_window (parameters.risk_ramp_m)
 F = np.float32
 
 
@@ -310,16 +310,25 @@ def robot_safe_command(c, inp):  # eq. (18)
 
 # ---- risk and authority (eqs. 20-28) ------------------------------------------------------------
 
-def risk_descriptor(inp, near, n_near, dist, d_stab):  # eq. (20)
-    """m_k = [relief, mean slope, mean traversability] of the cells at most RISK_AHEAD_M ahead of the
-    base (`near`, n_near of them), [clearance to the nearest occupied cell (1 m when none; `dist` the
-    cells' distances), d_stab] (shared.map_risk_inputs)."""
-    h = inp["map_h"]
-    # as shared.map_risk_inputs: no near cell (a corrupt map) gives -inf, a relief cue of 0
-    dh = float(np.where(near, h, -np.inf).max() - np.where(near, h, np.inf).min())
+def risk_window(x, ahead, ramp):
+    """A map cell's share in the terrain cues (shared.risk_window): 1 up to ahead - ramp / 2, 0 from
+    ahead + ramp / 2, linear between; 0 for a non-finite x."""
+    with np.errstate(invalid="ignore"):
+        w = np.clip((F(ahead) + F(0.5) * F(ramp) - x) / F(ramp), F(0.0), F(1.0))
+    return np.where(np.isfinite(x), w, F(0.0)).astype(F)
+
+
+def risk_descriptor(inp, w, dist, d_stab):  # eq. (20)
+    """m_k = [relief max(w h) - min(w h), w-weighted mean slope and traversability] of the cells up to
+    about RISK_AHEAD_M ahead of the base (`w` their risk_window weights), [clearance to the nearest
+    occupied cell (1 m when none; `dist` the cells' distances), d_stab] (shared.map_risk_inputs)."""
+    n = max(float(w.sum()), 1.0)
+    with np.errstate(invalid="ignore"):
+        wh = np.where(w > 0, w * inp["map_h"], F(0.0))
+        ws = np.where(w > 0, w * inp["map_slope"], F(0.0))
+        wr = np.where(w > 0, w * inp["map_rho"], F(0.0))
     d_obs = float(np.where(inp["map_occupancy"] > 0.5, dist, 1.0).min())
-    return [dh, float(inp["map_slope"][near].sum()) / n_near,
-            float(inp["map_rho"][near].sum()) / n_near, d_obs, d_stab]
+    return [float(wh.max() - wh.min()), float(ws.sum()) / n, float(wr.sum()) / n, d_obs, d_stab]
 
 
 def risk_cues(ap, m_k, f_norm):  # eq. (21)'s normalised cues
@@ -447,6 +456,7 @@ class SharedControlRuntime:
                 if not isinstance(p[group], dict):
                     raise TypeError(f"parameters.{group} is not a mapping")
             self.risk_ahead_m = F(p["risk_ahead_m"])
+            self.risk_ramp_m = F(p["risk_ramp_m"])
             self.inputs = man["inputs"]
             self._specs = {n: (tuple(sp["shape"]), *(np.asarray(b, F) for b in sp["range"])) for n, sp in self.inputs.items()}
             self._lo = np.concatenate([np.broadcast_to(lo, sh).reshape(-1) for sh, lo, _ in self._specs.values()])
@@ -554,9 +564,9 @@ class SharedControlRuntime:
         fv, fw, fmu = force_intent(ft, u_f, self.n_classes)
         d_stab = float(inp["d_stab"])
         xy = inp["map_xy"]
-        near = xy[..., 0] <= self.risk_ahead_m
+        w = risk_window(xy[..., 0], self.risk_ahead_m, self.risk_ramp_m)
         dist = np.sqrt((xy * xy).sum(-1) + F(1e-12))
-        m_k = risk_descriptor(inp, near, max(int(near.sum()), 1), dist, d_stab)
+        m_k = risk_descriptor(inp, w, dist, d_stab)
         f_norm = math.sqrt(ft[0] ** 2 + ft[1] ** 2 + ft[2] ** 2 + 1e-12)
         cues = risk_cues(ap, m_k, f_norm)
         eta = _clip(sum(wi * c for wi, c in zip(ap["risk_weights"], cues)), 0.0, 1.0)  # eq. (21)
