@@ -106,6 +106,53 @@ def _tree_bytes(tree) -> int:
 _TC = TerrainConfig()
 
 
+def _physics_steps(cfg) -> int:
+    """Physics steps of one env over the horizon of `cfg`."""
+    return cfg.n_map_ticks * cfg.rates.control_per_map * cfg.rates.sensor_per_control * cfg.rates.physics_per_sensor
+
+
+def _scene(env, B: int, mesh=None):
+    """The benchmark's scene at B envs: forward-course trials (8 operators, 64 distinct courses) and
+    their jitted reset; batch arrays sharded over `mesh` when one is given. -> (model, its vmap axes,
+    the reset state)."""
+    from uasc_jax import sharding as shd
+    from uasc_jax.evaluation import scenarios as sc
+
+    ts = sc.trial_set(["forward"], B, range(8), seed=0)
+    m_b, axes = sc.course_model(env, ts, distinct=64)
+    inputs = sc.trial_inputs(ts)
+    if mesh is not None:
+        m_b, inputs = shd.shard_batch(m_b, mesh, axes), shd.shard_batch(inputs, mesh, 0)
+    reset = jax.jit(jax.vmap(lambda m, k, a, o, s_: env.reset(m, k, a, o, schedule=s_, yaw0=0.0),
+                             in_axes=(axes, 0, 0, 0, 0)))
+    return m_b, axes, reset(m_b, *inputs)
+
+
+def _bare_fn(axes, n_phys: int):
+    """Bare MJX: n_phys physics steps at zero actuation from each env's reset data -> qpos."""
+    from mujoco import mjx
+
+    def bare_one(m, d):
+        def f(d, _):
+            return mjx.step(m, d), None
+
+        return jax.lax.scan(f, d.replace(ctrl=jnp.zeros_like(d.ctrl)), None, n_phys)[0].qpos
+
+    return jax.jit(jax.vmap(bare_one, in_axes=(axes, 0)))
+
+
+def _shared_fn(env, shared, axes):
+    """The shared controller's closed loop over the horizon; the parameters are an argument (Ours and
+    FOG share one compile) -> (qpos, the last command)."""
+    from uasc_jax.rollout import rollout
+
+    def shared_one(p, m, es):
+        es, cs, _ = rollout(env, shared, p, m, es, env.cfg.n_map_ticks)
+        return es.data.qpos, cs.u_prev
+
+    return jax.jit(jax.vmap(shared_one, in_axes=(None, axes, 0)))
+
+
 def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_only: bool = False,
           profile_dir: str | None = None, terrain_set: tuple[str, ...] = (), fast_compile: bool = False) -> dict:
     """Times bare MJX and the closed loop on the scene of `tc`; `terrain_set` is recorded as given.
@@ -125,7 +172,7 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
     shared = sh.SharedController(env)
     model = load_default("full")
     loops = ("Locomotion", "Ours", "FOG")
-    n_phys = cfg.n_map_ticks * cfg.rates.control_per_map * cfg.rates.sensor_per_control * cfg.rates.physics_per_sensor
+    n_phys = _physics_steps(cfg)
     res = {"device": str(jax.devices()[0].device_kind), "bare": {}, "closed_loop": {k: {} for k in loops},
            "ratio": {k: {} for k in loops}, "scene": "forward course (asphalt, rough/blocks + slick patches, obstacles)",
            "physics_steps_per_env": n_phys, "solver_iterations": tc.solver_iterations,
@@ -134,43 +181,26 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
            "contacts": int(mjx.make_data(env.mx)._impl.ncon), "fast_compile": fast_compile}
     params = loco_params()
     for B in sizes:
-        ts = sc.trial_set(["forward"], B, range(8), seed=0)
-        m_b, axes = sc.course_model(env, ts, distinct=64)
-        keys, man, ops, sch = sc.trial_inputs(ts)
-        es0 = jax.jit(jax.vmap(lambda m, k, a, o, s: env.reset(m, k, a, o, schedule=s, yaw0=0.0),
-                               in_axes=(axes, 0, 0, 0, 0)))(m_b, keys, man, ops, sch)
-        d0 = es0.data
-        tau = jnp.zeros((B, 12))
-
-        def bare_one(m, d, u):
-            def f(d, _):
-                return mjx.step(m, d.replace(ctrl=u)), None
-
-            return jax.lax.scan(f, d, None, n_phys)[0]
-
-        bare = jax.jit(jax.vmap(bare_one, in_axes=(axes, 0, 0)), donate_argnums=())
+        m_b, axes, es0 = _scene(env, B)
+        bare = _bare_fn(axes, n_phys)
 
         def loop_one(m, es):
             cs = ctrl.command(init_controller(env, ctrl, params, m, es), jnp.array([0.4, 0.0, 0.0]))
             es, cs, _ = rollout(env, ctrl, params, m, es, cfg.n_map_ticks, cs)
             return es.data.qpos, cs.phase
 
-        def shared_one(p, m, es):  # the parameters are an argument: Ours and FOG share one compile
-            es, cs, _ = rollout(env, shared, p, m, es, cfg.n_map_ticks)
-            return es.data.qpos, cs.u_prev
-
         loop = jax.jit(jax.vmap(loop_one, in_axes=(axes, 0)))
-        shared_loop = jax.jit(jax.vmap(shared_one, in_axes=(None, axes, 0)))
+        shared_loop = _shared_fn(env, shared, axes)
         if fast_compile:
             from uasc_jax.cache import compile_fast
 
-            bare = compile_fast(bare, m_b, d0, tau)
+            bare = compile_fast(bare, m_b, es0.data)
             loop = compile_fast(loop, m_b, es0)
             shared_loop = compile_fast(shared_loop, sh.shared_params("Ours", model), m_b, es0)  # FOG's too
         runs = {"Locomotion": (loop, (m_b, es0)),
                 "Ours": (shared_loop, (sh.shared_params("Ours", model), m_b, es0)),
                 "FOG": (shared_loop, (sh.shared_params("FOG", model), m_b, es0))}
-        tb = _time(bare, m_b, d0, tau)
+        tb = _time(bare, m_b, es0.data)
         res["bare"][str(B)] = B * n_phys / tb
         line = f"  B={B}: bare {B * n_phys / tb:,.0f} steps/s"
         if not bare_only:
@@ -183,7 +213,7 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
         print(line, file=sys.stderr)
         Bmax = B
         if profile_dir is not None and B == max(sizes):  # one traced call of each at the largest batch
-            res["profile"] = {"envs": B, "bare": _traced(bare, (m_b, d0, tau), f"{profile_dir}/bare", n_phys)}
+            res["profile"] = {"envs": B, "bare": _traced(bare, (m_b, es0.data), f"{profile_dir}/bare", n_phys)}
             if not bare_only:
                 for k in loops:
                     res["profile"][k] = _traced(runs[k][0], runs[k][1], f"{profile_dir}/{k}", n_phys)
@@ -251,44 +281,24 @@ def scaling(per_device: int, seconds: float, tc: TerrainConfig = _TC, loops=("ba
     """`time_scaling` of bare MJX and the closed loop of Ours on the evaluation's scene (the physics
     part's): per_device environments on one device, len(devices) x per_device sharded over `devices`
     (`uasc_jax.sharding`: the evaluation's own path)."""
-    from mujoco import mjx
 
     from uasc_jax import sharding as shd
     from uasc_jax.control import shared as sh
     from uasc_jax.evaluation import scenarios as sc
     from uasc_jax.models.checkpoint import load_default
-    from uasc_jax.rollout import rollout
 
     bad = sorted(set(loops) - {"bare", "Ours"})
     if bad:
         raise ValueError(f"scaling loops {bad} not allowed: expected 'bare' and/or 'Ours'")
     env = sc.course_env(seconds, terrain=tc)
-    cfg = env.cfg
     shared = sh.SharedController(env)
     p_ours = sh.shared_params("Ours", load_default("full"))
-    n_phys = cfg.n_map_ticks * cfg.rates.control_per_map * cfg.rates.sensor_per_control * cfg.rates.physics_per_sensor
+    n_phys = _physics_steps(env.cfg)
 
     def build(B, mesh):
-        ts = sc.trial_set(["forward"], B, range(8), seed=0)
-        m_b, axes = sc.course_model(env, ts, distinct=64)
-        keys, man, ops, sch = sc.trial_inputs(ts)
-        reset = jax.jit(jax.vmap(lambda m, k, a, o, s_: env.reset(m, k, a, o, schedule=s_, yaw0=0.0),
-                                 in_axes=(axes, 0, 0, 0, 0)))
-        m_s = shd.shard_batch(m_b, mesh, axes)
-        es0 = reset(m_s, *shd.shard_batch((keys, man, ops, sch), mesh, 0))
-
-        def bare_one(m, d):
-            def f(d, _):
-                return mjx.step(m, d), None
-            return jax.lax.scan(f, d, None, n_phys)[0].qpos
-
-        def ours_one(p, m, es):
-            es, cs, _ = rollout(env, shared, p, m, es, cfg.n_map_ticks)
-            return es.data.qpos, cs.u_prev
-
-        return {"bare": (jax.jit(jax.vmap(bare_one, in_axes=(axes, 0))), (m_s, es0.data)),
-                "Ours": (jax.jit(jax.vmap(ours_one, in_axes=(None, axes, 0))),
-                         (shd.shard_batch(p_ours, mesh, None), m_s, es0))}
+        m_s, axes, es0 = _scene(env, B, mesh)
+        return {"bare": (_bare_fn(axes, n_phys), (m_s, es0.data)),
+                "Ours": (_shared_fn(env, shared, axes), (shd.shard_batch(p_ours, mesh, None), m_s, es0))}
 
     return time_scaling(build, loops, per_device, n_phys, devices)
 
