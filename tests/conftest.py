@@ -53,3 +53,14 @@ def trace_results():
     probe_res = res.pop("probe")
     return {"res": res, "probe": probe_res, "methods": sh.METHODS, "variants": TRACE_VARIANTS}
 
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist's own hook reads the marks
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (scripts/test.sh runs `-n 2 --dist loadgroup`), each worker compiles its own
+    functions, so tests that share a compiled fixture must share a worker: every test that uses the
+    session's closed-loop trace (trace_results) is one group, every other test is grouped by its module
+    (its module-scoped fixtures are built once)."""
+    for item in items:
+        group = "trace" if "trace_results" in getattr(item, "fixturenames", ()) else item.module.__name__
+        item.add_marker(pytest.mark.xdist_group(group))
