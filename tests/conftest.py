@@ -55,12 +55,36 @@ def trace_results():
 
 
 
+# Seconds each test group took in a fresh clone under two workers (2026-12-17, commit e6964f8): groups are
+# handed out longest first (longest-processing-time scheduling keeps the two workers' ends close). Tests
+# here by name compile alone (no compiled fixture shared with another test) and form their own group.
+SOLO_S = {
+    "test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains_is_finite": 503,
+    "test_benchmark_quick_runs_and_writes_json": 356,
+    "test_rollout_gradient_wrt_controller_params_is_finite": 177,
+    "test_locomotion_eval_short_run_forward_walks": 172,
+    "test_batched_and_unbatched_steps_agree_and_nan_is_flagged_per_env": 155,
+    "test_brax_wrappers_apply": 138,
+}
+GROUP_S = {"trace": 450, "test_intent": 420, "test_sharding": 140, "test_env": 120, "test_model": 100,
+           "test_shared": 80, "test_terrain_sensors": 60, "test_operator": 45, "test_authority": 40}
+
+
+def _group(item) -> str:
+    if "trace_results" in getattr(item, "fixturenames", ()):
+        return "trace"
+    name = getattr(item, "originalname", item.name)
+    return name if name in SOLO_S else item.module.__name__.rsplit(".", 1)[-1]
+
+
 @pytest.hookimpl(tryfirst=True)  # before xdist's own hook reads the marks
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist (scripts/test.sh runs `-n 2 --dist loadgroup`), each worker compiles its own
-    functions, so tests that share a compiled fixture must share a worker: every test that uses the
-    session's closed-loop trace (trace_results) is one group, every other test is grouped by its module
-    (its module-scoped fixtures are built once)."""
+    """Under pytest-xdist (scripts/test.sh runs `-n 2 --dist loadgroup --no-loadscope-reorder`), each
+    worker compiles its own functions, so tests that share a compiled fixture must share a worker: every
+    test that uses the session's closed-loop trace (trace_results) is one group, the SOLO_S tests are
+    groups of one, every other test is grouped by its module (its module-scoped fixtures are built once).
+    Groups run longest first (stable: a group's tests keep their order)."""
+    cost = {**GROUP_S, **SOLO_S}
+    items.sort(key=lambda it: -cost.get(_group(it), 0))
     for item in items:
-        group = "trace" if "trace_results" in getattr(item, "fixturenames", ()) else item.module.__name__
-        item.add_marker(pytest.mark.xdist_group(group))
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
