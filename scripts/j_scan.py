@@ -85,14 +85,24 @@ def main(argv=None) -> int:
                 d = np.max(np.abs(x[args.points // 2] - x[-1]), -1)  # [T]
                 k = np.argmax(d > 1e-12) if np.any(d > 1e-12) else -1
                 rows.append((k if k >= 0 else 10**9, jax.tree_util.keystr(path), d))
-            rows.sort(key=lambda r: r[0])
+            # the records that jump first (above 1e-8) lead, then those that merely differ first
+            rows.sort(key=lambda r: (np.argmax(r[2] > 1e-8) if np.any(r[2] > 1e-8) else 10**9, r[0]))
+            print(f"start {s:g} s: the records of two lanes with the same theta, {rows[0][2].size} ticks; "
+                  "max diff over ticks 0-11, then the largest over the horizon and the first tick above 1e-8 "
+                  "(a jump: rounding differences alone stay near 1e-12)")
+
+            def _tail(d):
+                big = np.flatnonzero(d > 1e-8)
+                return f" | max {d.max():.1e} at tick {int(d.argmax())}; > 1e-8 from tick {big[0] if big.size else '-'}"
+
             for k, name, d in rows[:25]:
                 print(f"  first differs at tick {k if k < 10**9 else '-'}: {name}  max diff by tick "
-                      + " ".join(f"{v:.1e}" for v in d[:min(len(d), 12)]))
+                      + " ".join(f"{v:.1e}" for v in d[:min(len(d), 12)]) + _tail(d))
             cues = np.asarray(rec[1]["cues"], np.float64)  # [lanes, T, 5]: eq. (20)'s m_k
             for j, name in enumerate(("dh", "slope", "rho", "d_obs", "d_stab")):
                 d = np.abs(cues[args.points // 2, :, j] - cues[-1, :, j])
-                print(f"  cue {name:6s} lane difference by tick " + " ".join(f"{v:.1e}" for v in d[:12]))
+                print(f"  cue {name:6s} lane difference by tick " + " ".join(f"{v:.1e}" for v in d[:12]) + _tail(d))
+            sys.stdout.flush()
             continue
         j = np.asarray(J(thetas, e1, c1))
         j0 = j[-1]
