@@ -106,11 +106,6 @@ def _tree_bytes(tree) -> int:
 _TC = TerrainConfig()
 
 
-def _physics_steps(cfg) -> int:
-    """Physics steps of one env over the horizon of `cfg`."""
-    return cfg.n_map_ticks * cfg.rates.control_per_map * cfg.rates.sensor_per_control * cfg.rates.physics_per_sensor
-
-
 def _scene(env, B: int, mesh=None):
     """The benchmark's scene at B envs: forward-course trials (8 operators, 64 distinct courses) and
     their jitted reset; batch arrays sharded over `mesh` when one is given. -> (model, its vmap axes,
@@ -172,7 +167,7 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
     shared = sh.SharedController(env)
     model = load_default("full")
     loops = ("Locomotion", "Ours", "FOG")
-    n_phys = _physics_steps(cfg)
+    n_phys = cfg.n_map_ticks * cfg.rates.physics_per_map
     res = {"device": str(jax.devices()[0].device_kind), "bare": {}, "closed_loop": {k: {} for k in loops},
            "ratio": {k: {} for k in loops}, "scene": "forward course (asphalt, rough/blocks + slick patches, obstacles)",
            "physics_steps_per_env": n_phys, "solver_iterations": tc.solver_iterations,
@@ -281,7 +276,6 @@ def scaling(per_device: int, seconds: float, tc: TerrainConfig = _TC, loops=("ba
     """`time_scaling` of bare MJX and the closed loop of Ours on the evaluation's scene (the physics
     part's): per_device environments on one device, len(devices) x per_device sharded over `devices`
     (`uasc_jax.sharding`: the evaluation's own path)."""
-
     from uasc_jax import sharding as shd
     from uasc_jax.control import shared as sh
     from uasc_jax.evaluation import scenarios as sc
@@ -293,7 +287,7 @@ def scaling(per_device: int, seconds: float, tc: TerrainConfig = _TC, loops=("ba
     env = sc.course_env(seconds, terrain=tc)
     shared = sh.SharedController(env)
     p_ours = sh.shared_params("Ours", load_default("full"))
-    n_phys = _physics_steps(env.cfg)
+    n_phys = env.cfg.n_map_ticks * env.cfg.rates.physics_per_map
 
     def build(B, mesh):
         m_s, axes, es0 = _scene(env, B, mesh)

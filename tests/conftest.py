@@ -54,10 +54,10 @@ def trace_results():
     return {"res": res, "probe": probe_res, "methods": sh.METHODS, "variants": TRACE_VARIANTS}
 
 
-
-# Seconds each test group took in a fresh clone under two workers (2026-12-17, commit e6964f8): groups are
-# handed out longest first (longest-processing-time scheduling keeps the two workers' ends close). Tests
-# here by name compile alone (no compiled fixture shared with another test) and form their own group.
+# Approximate seconds of each test group in a fresh clone under two workers (2026-12-17, commit e6964f8:
+# the SOLO_S tests' own durations, the groups' sums of their slowest tests, rounded): groups are handed out
+# longest first (longest-processing-time scheduling keeps the two workers' ends close). Tests here by name
+# compile alone (no compiled fixture shared with another test) and form their own group.
 SOLO_S = {
     "test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains_is_finite": 503,
     "test_benchmark_quick_runs_and_writes_json": 356,
@@ -85,6 +85,7 @@ def pytest_collection_modifyitems(config, items):
     groups of one, every other test is grouped by its module (its module-scoped fixtures are built once).
     Groups run longest first (stable: a group's tests keep their order)."""
     cost = {**GROUP_S, **SOLO_S}
-    items.sort(key=lambda it: -cost.get(_group(it), 0))
+    group = {id(it): _group(it) for it in items}
+    items.sort(key=lambda it: -cost.get(group[id(it)], 0))
     for item in items:
-        item.add_marker(pytest.mark.xdist_group(_group(item)))
+        item.add_marker(pytest.mark.xdist_group(group[id(item)]))

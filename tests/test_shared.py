@@ -187,7 +187,7 @@ def test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains
 def test_terrain_cues_are_continuous_in_the_base_pose():
     """The terrain cues of eq. (20) weigh the map cells by risk_window (1 up to 0.40 m ahead, 0.5 on
     RISK_AHEAD_M, 0 from 0.50 m). At every map tick a column sits on RISK_AHEAD_M (0.25 + 2 x 0.1 m):
-    moving the base by 1e-6 m must move the cues by about 1e-6 / 0.1 of a column's share, not by the
+    moving the base by 1e-4 m must move the cues by about 1e-4 / 0.1 of a column's share, not by the
     column (the first discontinuity of the closed loop that scripts/j_scan.py --diverge found)."""
     from uasc_jax.config import TerrainConfig
 

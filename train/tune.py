@@ -119,8 +119,7 @@ def main(argv=None) -> int:
     env_g = sc.course_env(H, terrain=TerrainConfig(solver_iterations=tn.GRAD_SOLVER_ITERATIONS))
     ctrl = sh.SharedController(env)
     ctrl_g = sh.SharedController(env_g, smooth=True)
-    physics_per_segment = ticks * env.cfg.rates.control_per_map * env.cfg.rates.sensor_per_control * \
-        env.cfg.rates.physics_per_sensor
+    physics_per_segment = ticks * env.cfg.rates.physics_per_map
 
     # 1. pool of start states (forward, nominal, training operators, tuning seed): n_es trials
     scen = list(sc.SCENARIOS)

@@ -73,6 +73,10 @@ class RatesConfig:
     def control_per_map(self) -> int:
         return self.control_hz // self.map_hz
 
+    @property
+    def physics_per_map(self) -> int:
+        return self.physics_hz // self.map_hz
+
 
 @dataclasses.dataclass(frozen=True)
 class TerrainConfig:
