@@ -21,6 +21,8 @@ def setup():
     m_b, axes, _ = env.batch_model(["asphalt"] * B, seed=0)
     ctrl = StanceController(env.ids)
     run = make_batch_rollout(env, ctrl, axes, env.cfg.n_map_ticks)
+    keys = jax.random.split(jax.random.PRNGKey(0), B)
+    run = compile_fast(run, stance_params(), m_b, keys, jnp.arange(B), jnp.zeros(B, jnp.int32))
     return env, m_b, axes, ctrl, run
 
 
@@ -65,15 +67,15 @@ def test_batched_and_unbatched_steps_agree_and_nan_is_flagged_per_env(setup):
     env, m_b, axes, ctrl, _ = setup
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     m2 = jax.tree_util.tree_map(lambda x, a: x[:2] if a == 0 else x, m_b, axes)
-    reset_b = jax.jit(jax.vmap(env.reset, in_axes=(axes, 0)))
-    step_b = jax.jit(jax.vmap(env.physics_step, in_axes=(axes, 0, 0)))
-    step_1 = jax.jit(env.physics_step)
-    es = reset_b(m2, keys)
+    es = compile_fast(jax.vmap(env.reset, in_axes=(axes, 0)), m2, keys)(m2, keys)
     tau = jnp.stack([jnp.full(12, 1.0), jnp.full(12, -1.0)])
+    step_b = compile_fast(jax.vmap(env.physics_step, in_axes=(axes, 0, 0)), m2, es, tau)
     out_b = step_b(m2, es, tau)
+    one = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
+    m_of = lambda i: jax.tree_util.tree_map(lambda x, a: x[i] if a == 0 else x, m2, axes)  # noqa: E731
+    step_1 = compile_fast(env.physics_step, m_of(0), one(es, 0), tau[0])
     for i in range(2):
-        mi = jax.tree_util.tree_map(lambda x, a: x[i] if a == 0 else x, m2, axes)
-        esi = jax.tree_util.tree_map(lambda x: x[i], es)
+        mi, esi = m_of(i), one(es, i)
         out_1 = step_1(mi, esi, tau[i])
         np.testing.assert_allclose(np.asarray(out_b.data.qpos[i]), np.asarray(out_1.data.qpos), atol=1e-6)
         np.testing.assert_allclose(np.asarray(out_b.wrench[i]), np.asarray(out_1.wrench), atol=1e-5)
@@ -115,10 +117,9 @@ def test_brax_wrappers_apply(setup):
     benv = BraxGuidanceEnv(env, ctrl, stance_params())
     tb = make_terrain_batch(["asphalt", "grass"], env.cfg.terrain, seed=1, with_obstacles=False)
     wrapped = training.wrap(benv, episode_length=10, randomization_fn=terrain_randomization(env, tb))
-    reset = jax.jit(wrapped.reset)
-    step = jax.jit(wrapped.step)
-    st = reset(jax.random.split(jax.random.PRNGKey(0), 2))
-    st = step(st, jnp.zeros((2, 3)))
+    rng = jax.random.split(jax.random.PRNGKey(0), 2)
+    st = compile_fast(wrapped.reset, rng)(rng)
+    st = compile_fast(wrapped.step, st, jnp.zeros((2, 3)))(st, jnp.zeros((2, 3)))
     assert st.obs.shape == (2, OBS_DIM) and st.reward.shape == (2,)
     assert np.all(np.isfinite(np.asarray(st.obs)))
     mu = np.asarray(wrapped._sys_v.geom_friction[:, env.ids.terrain_geom, 0])
