@@ -15,15 +15,22 @@ categories), fig4.png (forward base velocity per method), fig5.png + trace_fig5.
 risk and authority over Ours' first forward trial, rough and obstacle intervals shaded), fig6.png
 (ablation trend), fig7.png (box plots over trials). The paper's protocol is 30 trials per scenario
 (`--trials-per-scenario 30`, a GPU run); the default is CPU-sized.
+
+`--params DIR` (a train/tune.py output): Ours with DIR/tune.json's tuned values (risk weights, lambda
+gains, beta, k_a) runs as one more Table II row, "Ours (tuned)", on the same paired trials beside the
+nominal methods; table2.json's `tuned_vs_nominal` and the report say on which metrics it is better or
+worse than nominal Ours (Wilcoxon paired by trial).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
 
 DEFAULT_TRIALS = 2
+TUNED = "Ours (tuned)"  # the Table II row of `--params DIR`
 
 
 def _names(s, allowed, what):
@@ -54,8 +61,8 @@ def main(argv=None) -> int:
                     help="held-out pool operators (8, 9) or the out-of-distribution set (10-19)")
     ap.add_argument("--chunk-s", type=float, default=2.0, help="simulated seconds per compiled chunk (default 2)")
     ap.add_argument("--params", default=None, metavar="DIR",
-                    help="train/tune.py output directory: its tune.json 'tuned' values (risk weights, lambda gains, "
-                         "beta, k_a) replace the nominal ones in every configuration")
+                    help="train/tune.py output directory: Ours with its tune.json 'tuned' values (risk weights, "
+                         "lambda gains, beta, k_a) runs as one more Table II row, 'Ours (tuned)', against nominal Ours")
     ap.add_argument("--horizon-s", type=float, default=None,
                     help="simulate at most this long (default: the longest time limit; shorter: a smoke run)")
     args = ap.parse_args(argv)
@@ -87,8 +94,11 @@ def main(argv=None) -> int:
     if args.params is not None:
         from uasc_jax import tuning
 
+        if "Ours" not in methods:
+            raise ValueError("--params compares tuned Ours with nominal Ours: --methods must include Ours")
         tuned = tuning.load_tuned(args.params)
-        configs = [(c, c, None, lambda p: tuning.apply_tuned(p, args.params)[0]) for c in configs]
+        configs = configs + [(TUNED, "Ours", None, lambda p: tuning.apply_tuned(p, args.params)[0])]
+        methods = methods + [TUNED]
     cache.enable_compilation_cache()
     t0 = time.time()
     n_trials = args.trials_per_scenario * len(scenarios)
@@ -157,6 +167,29 @@ def table2(per, methods, n_trials, info) -> dict:
            "paper": {m: {k: ({"mean": v[0], "std": v[1]} if v[1] is not None else v[0]) for k, v in d.items()}
                      for m, d in mt.PAPER_TABLE2.items()},
            "meta": info}
+    if TUNED in methods and "Ours" in methods:
+        out["tuned_vs_nominal"] = tuned_vs_nominal(out["methods"]["Ours"], out["methods"][TUNED],
+                                                   out["p_values"][TUNED])
+    return out
+
+
+def tuned_vs_nominal(nominal: dict, tuned: dict, p: dict) -> dict:
+    """Per Table II metric: {nominal, tuned, delta (tuned - nominal), p (Wilcoxon, paired by trial),
+    verdict}: "better" or "worse" by the metric's direction (`metrics.LOWER_IS_BETTER`), "equal" when the
+    means agree; `significant` is p < 0.05. A metric without a value on either side: verdict None."""
+    from uasc_jax.evaluation import metrics as mt
+
+    out = {}
+    for k in mt.METRICS:
+        a, b = _value(nominal[k]), _value(tuned[k])
+        if a is None or b is None:
+            out[k] = {"nominal": a, "tuned": b, "delta": None, "p": p.get(k), "verdict": None, "significant": False}
+            continue
+        d = float(b) - float(a)
+        gain = -d if k in mt.LOWER_IS_BETTER else d
+        verdict = "equal" if abs(d) <= 1e-9 * max(1.0, abs(a)) else ("better" if gain > 0 else "worse")
+        out[k] = {"nominal": a, "tuned": b, "delta": d, "p": p.get(k), "verdict": verdict,
+                  "significant": p.get(k) is not None and p[k] < 0.05}
     return out
 
 
@@ -319,7 +352,7 @@ def claims(t2, t3) -> list:
 
     out = []
     if t2 is not None and "Ours" in t2["methods"]:
-        ms = t2["methods"]
+        ms = {m: d for m, d in t2["methods"].items() if m != TUNED}  # the paper's five methods
         for k in ("e_v", "e_omega", "acc_mu", "f_peak", "m_stab", "r_succ"):
             vals = {m: _value(d[k]) for m, d in ms.items() if _value(d[k]) is not None}
             if len(vals) < 2 or "Ours" not in vals:
@@ -360,6 +393,17 @@ def _write_report(out_dir, summary, per, fig5, info):
                       "|---|" + "---|" * len(next(iter(t["failures"].values())))]
             lines += [f"| {m} | " + " | ".join(str(v) for v in f.values()) + " |" for m, f in t["failures"].items()]
             lines.append("")
+    tvn = (t2 or {}).get("tuned_vs_nominal")
+    if tvn is not None:
+        lines += [f"## Tuned parameters against nominal ({TUNED} vs Ours, paired trials)", "",
+                  f"tuned values: `{json.dumps(info.get('tuned_params'))}`", ""]
+        for verdict in ("better", "worse", "equal"):
+            ks = [k for k, d in tvn.items() if d["verdict"] == verdict]
+            sig = [k for k in ks if tvn[k]["significant"]]
+            lines.append(f"- {verdict}: " + (", ".join(
+                f"{k} {_fmt(tvn[k]['nominal'], k)} -> {_fmt(tvn[k]['tuned'], k)}" for k in ks) or "none") +
+                (f" (p < 0.05: {', '.join(sig)})" if sig else ""))
+        lines.append("")
     cl = claims(t2, t3)
     if cl:
         lines += ["## The paper's claims on this run", ""]

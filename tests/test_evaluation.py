@@ -95,6 +95,8 @@ def test_evaluate_rejects_bad_arguments(capsys):
         evaluate.main(["--out", "/tmp/x", "--methods", "Theirs,Ours"])
     with pytest.raises(ValueError, match="must include Ours"):
         evaluate.main(["--out", "/tmp/x", "--methods", "FOG"])
+    with pytest.raises(ValueError, match="--params compares tuned Ours with nominal Ours"):
+        evaluate.main(["--out", "/tmp/x", "--methods", "none", "--params", "/tmp/nowhere"])
     with pytest.raises(ValueError, match="scenarios \\['sideways'\\]"):
         evaluate.main(["--out", "/tmp/x", "--scenarios", "sideways"])
     from uasc_jax.config import ConfigError
@@ -125,8 +127,18 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
     assert len(set(seeds.values())) == 1  # every configuration ran the same trials
     info = {"command": "test", "commit": None, "date": "", "machine": {"jax_device": "cpu"}, "wall_s": 0.0}
     methods, variants = list(trace_results["methods"]), ["force_motion_context", "uncertainty_adaptation", "full"]
-    evaluate.write_outputs(str(tmp_path), res, methods, variants, info)
+    # `--params`: a tuned row beside the five (here MSC-w/o-UA's trials stand in for a tuned Ours)
+    res = dict(res, **{evaluate.TUNED: res["MSC-w/o-UA"]})
+    evaluate.write_outputs(str(tmp_path), res, methods + [evaluate.TUNED], variants, dict(info, tuned_params={"k_a": 1}))
     t2 = json.load(open(tmp_path / "table2.json"))
+    tvn = t2.pop("tuned_vs_nominal")
+    assert tvn["f_peak"]["p"] == t2["p_values"]["MSC-w/o-UA"]["f_peak"]  # the same trials, the same test
+    for k, d in tvn.items():
+        a, b = (evaluate._value(t2["methods"][m][k]) for m in ("Ours", evaluate.TUNED))
+        if a is not None and b is not None and a != b:
+            assert d["verdict"] == ("better" if (b < a) == (k in mt.LOWER_IS_BETTER) else "worse"), k
+    t2["methods"].pop(evaluate.TUNED)
+    t2["p_values"].pop(evaluate.TUNED)
     assert set(t2["methods"]) == set(mt.PAPER_TABLE2)
     for m in t2["methods"].values():
         assert set(m) == set(mt.METRICS)
@@ -150,7 +162,28 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
         assert os.path.getsize(tmp_path / f"fig{i}.png") > 5000, i
     rep = open(tmp_path / "report.md").read()
     assert "Table II" in rep and "The paper's claims on this run" in rep
+    assert "## Tuned parameters against nominal" in rep and '{"k_a": 1}' in rep
+    claims = rep.split("## The paper's claims on this run")[1].split("##")[0]
+    assert "MSC-w/o-UA" in claims and evaluate.TUNED not in claims  # the claims are about the paper's five
     assert open(tmp_path / "table2.csv").readline().startswith("method,metric,unit,mean,std,paper_mean")
+
+
+def test_tuned_vs_nominal_by_hand():
+    from eval.evaluate import tuned_vs_nominal
+
+    nom = {k: {"mean": 1.0, "std": 0.1} for k in mt.METRICS}
+    tun = {k: {"mean": 1.0, "std": 0.1} for k in mt.METRICS}
+    nom["r_succ"], tun["r_succ"] = 80.0, 90.0  # higher is better
+    tun["f_peak"] = {"mean": 1.5, "std": 0.1}  # lower is better: worse
+    tun["e_v"] = {"mean": 0.5, "std": 0.1}  # better
+    tun["t_complete"] = {"mean": None, "std": None}  # no successful trial
+    p = {k: 0.5 for k in mt.METRICS}
+    p["e_v"] = 0.01
+    out = tuned_vs_nominal(nom, tun, p)
+    assert out["r_succ"]["verdict"] == "better" and out["r_succ"]["delta"] == pytest.approx(10.0)
+    assert out["f_peak"]["verdict"] == "worse" and not out["f_peak"]["significant"]
+    assert out["e_v"]["verdict"] == "better" and out["e_v"]["significant"]
+    assert out["m_stab"]["verdict"] == "equal" and out["t_complete"]["verdict"] is None
 
 
 def test_authority_pattern_by_hand():

@@ -2,7 +2,7 @@
 evolution-strategies run at the same simulation budget as the gradient-free reference.
 
     python -m train.tune --out DIR [--quick] [--iters N] [--envs N] [--horizon-s H] [--lr LR]
-                         [--es-pairs K] [--sigma S] [--heldout-trials N] [--heldout-s T] [--x64]
+                         [--es-pairs K] [--sigma S] [--heldout-trials N] [--heldout-s T] [--x64] [--diagnose]
 
 Tuned (`uasc_jax.tuning`): the five risk weights of eq. (21) (a softmax keeps them on the simplex),
 lambda_H and lambda_sigma (eq. 16), lambda_delta (eq. 26), the filter beta (eq. 24) and the
@@ -25,6 +25,11 @@ rules, over H-second closed-loop segments.
    foothold settings, at the same number of simulated physics steps as the gradient run.
 5. Selection on tuning data: the snapshots of each run (nominal start, 1/4, 1/2, 3/4, end) on three fixed
    pool states with the evaluation's settings; the lowest mean J is that run's result (`selection`).
+   `--diagnose` adds what the selection does not use: the same snapshots and states with the reverse-mode
+   settings (`selection.validation_objective_reverse_mode`), and line scans from theta0 along the first
+   iteration's -gradient (unit length) and -sign(gradient) (Adam's first step) at s = 0.01-0.3: the paired
+   change of J on every pool state (evaluation settings) and on the validation states (reverse-mode
+   settings) beside the first-order prediction s g.d (`diagnostics`; their simulation in `sim_steps.diagnostic`).
 6. Held-out: nominal, gradient-tuned and ES-tuned parameters run `--heldout-s` seconds from the course
    start on held-out operators (8, 9) and seed 778 (not tuning trials), evaluation settings; J over the
    walk (after the standing start) for each.
@@ -67,6 +72,9 @@ def main(argv=None) -> int:
     ap.add_argument("--x64", action="store_true", help="float64 throughout (the gradient check's precision)")
     ap.add_argument("--check-only", action="store_true",
                     help="only the gradient check (DIR/grad_check.json): with --x64, the float64 check")
+    ap.add_argument("--diagnose", action="store_true",
+                    help="also: the snapshots' J on the reverse-mode settings, and J along the first step's "
+                         "directions on every pool state against the gradient's prediction (`diagnostics`)")
     args = ap.parse_args(argv)
     base = QUICK if args.quick else FULL
     cfg = {k: (getattr(args, k) if getattr(args, k, None) is not None else v) for k, v in base.items()}
@@ -217,6 +225,8 @@ def main(argv=None) -> int:
         finite.append(ok)
         grad_steps += nE * physics_per_segment
         gm = jnp.asarray(np.asarray(g)[ok].mean(0) if ok.any() else np.zeros(P), fdt)
+        if it == 0:
+            g_first = np.asarray(gm)
         upd, st = opt.update(gm, st, theta)
         theta = optax.apply_updates(theta, upd)
         trace.append(float(np.asarray(j)[ok].mean()) if ok.any() else None)
@@ -276,8 +286,71 @@ def main(argv=None) -> int:
         per = {k: float(np.mean([j for (kk, _), j in zip(slots, js) if kk == k])) for k, _ in items}
         best = min(per, key=per.get)
         n_calls = int(np.ceil(len(slots) / n_es))
-        return snaps[best], {"validation_objective": {str(k): v for k, v in per.items()}, "chosen_iteration": best}, \
+        return snaps[best], {"validation_objective": {str(k): v for k, v in per.items()}, "chosen_iteration": best,
+                             "snapshots": {str(k): tn.tuned_values(v) for k, v in snaps.items()},
+                             **({"validation_objective_reverse_mode": reverse_mode_validation(snaps)}
+                                if args.diagnose else {})}, \
             n_calls * n_es * physics_per_segment
+
+    diag_steps = [0]
+
+    def reverse_mode_validation(snaps):
+        """The same snapshots on the same validation states with the reverse-mode settings (the function the
+        gradient run descends): a diagnostic beside the selection, not used by it. If J falls here over the
+        iterations but not on the evaluation settings, the steps are right and do not transfer."""
+        slots = [(k, v) for k in snaps for v in val]
+        js = []
+        for s0 in range(0, len(slots), nE):
+            part = slots[s0:s0 + nE]
+            part_full = part + [part[-1]] * (nE - len(part))
+            es_r, cs_r, m_r = gather([v for _, v in part_full], m_g, axes_g)
+            j, _ = vg(jnp.stack([snaps[k] for k, _ in part_full]), m_r, es_r, cs_r)
+            js.extend(np.asarray(j)[:len(part)].tolist())
+            diag_steps[0] += nE * physics_per_segment
+        return {str(k): float(np.mean([j for (kk, _), j in zip(slots, js) if kk == k])) for k in snaps}
+
+    def line_scan(direction, steps):
+        """Paired changes of J along theta0 + s d on every pool state, evaluation settings (forward) and on
+        the validation states with the reverse-mode settings, beside the first-order prediction s g.d."""
+        pts = [(s_, i) for s_ in steps for i in range(n_pool)]
+        js = []
+        for s0 in range(0, len(pts), n_es):
+            part = pts[s0:s0 + n_es]
+            part_full = part + [part[-1]] * (n_es - len(part))
+            es_r, cs_r, m_r = gather([i for _, i in part_full], m_b, axes)
+            th = jnp.stack([theta0 + s_ * direction for s_, _ in part_full]).astype(fdt)
+            pb = jax.vmap(tn.to_params, in_axes=(0, None))(th, p0)
+            _, _, (rec, crec) = chunk(pb, m_r, es_r, cs_r)
+            js.extend(np.asarray(tn.batch_objective(rec, crec))[:len(part)].tolist())
+        J = np.asarray(js).reshape(len(steps), n_pool)
+        d_eval = J - J[0]
+        pts_g = [(s_, v) for s_ in steps for v in val]
+        jg = []
+        for s0 in range(0, len(pts_g), nE):
+            part = pts_g[s0:s0 + nE]
+            part_full = part + [part[-1]] * (nE - len(part))
+            es_r, cs_r, m_r = gather([v for _, v in part_full], m_g, axes_g)
+            j, _ = vg(jnp.stack([theta0 + s_ * direction for s_, _ in part_full]).astype(fdt), m_r, es_r, cs_r)
+            jg.extend(np.asarray(j)[:len(part)].tolist())
+            diag_steps[0] += nE * physics_per_segment
+        diag_steps[0] += int(np.ceil(len(pts) / n_es)) * n_es * physics_per_segment
+        Jg = np.asarray(jg).reshape(len(steps), len(val))
+        slope = float(np.dot(g_first, np.asarray(direction)))
+        return {"steps": list(map(float, steps)), "predicted_delta": [s_ * slope for s_ in steps],
+                "delta_eval_mean": d_eval.mean(1).tolist(),
+                "delta_eval_sem": (d_eval.std(1, ddof=1) / np.sqrt(n_pool)).tolist(),
+                "delta_eval_fraction_up": (d_eval > 0).mean(1).tolist(),
+                "delta_reverse_mode_mean": (Jg - Jg[0]).mean(1).tolist(), "pool_states": n_pool,
+                "reverse_mode_states": len(val)}
+
+    diagnostics = None
+    if args.diagnose:
+        print("tune: line scans along the first step's directions (--diagnose) ...", file=sys.stderr, flush=True)
+        steps = np.asarray([0.0, 0.01, 0.03, 0.1, 0.3])
+        gn = g_first / (np.linalg.norm(g_first) + 1e-30)
+        diagnostics = {"gradient_first": g_first.tolist(),
+                       "along_minus_gradient": line_scan(-jnp.asarray(gn, fdt), steps),  # unit length
+                       "along_minus_sign": line_scan(-jnp.asarray(np.sign(g_first), fdt), steps)}  # Adam's first step
 
     print("tune: selecting among snapshots on tuning validation states ...", file=sys.stderr, flush=True)
     theta_g, sel_g, steps_sel_g = select(snaps_g)
@@ -340,7 +413,8 @@ def main(argv=None) -> int:
         "es": {"objective_trace": es_trace, "tuned": nat(theta_es), "iterations": es_iters, "pairs": cfg["es_pairs"],
                "sigma": args.sigma, "objective_tuned_heldout": mean(obj_h["es"]), "selection": sel_es,
                "objective_nominal_heldout": mean(obj_h["nominal"])},
-        "sim_steps": {"gradient": int(grad_steps), "es": int(es_steps)},
+        "sim_steps": {"gradient": int(grad_steps), "es": int(es_steps), "diagnostic": int(diag_steps[0])},
+        **({"diagnostics": diagnostics} if diagnostics is not None else {}),
         "settings": {"horizon_s": H, "iters": cfg["iters"], "envs": nE, "lr": args.lr, "pool_states": n_pool,
                      "grad_solver_iterations": tn.GRAD_SOLVER_ITERATIONS, "eval_solver_iterations":
                      int(env.cfg.terrain.solver_iterations), "heldout_trials": nh, "heldout_s": cfg["heldout_s"],
