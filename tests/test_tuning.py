@@ -126,6 +126,19 @@ def test_es_and_central_differences_recover_a_known_gradient():
     assert float(jnp.dot(g, g_true) / (jnp.linalg.norm(g) * jnp.linalg.norm(g_true))) > 0.95
 
 
+def test_nominal_values_written_exactly_apply_bit_for_bit(tmp_path, p0):
+    """tn.params_values(p0) written as tune.json's `tuned` gives back p0 itself through apply_tuned (the
+    theta mapping does not: softmax(log w) and exp(log k_a) are one float32 ulp off)."""
+    d = tmp_path / "t"
+    d.mkdir()
+    (d / "tune.json").write_text(json.dumps({"tuned": tn.params_values(p0)}))
+    p, _ = tn.apply_tuned(p0, str(d))
+    for a, b in zip(jax.tree_util.tree_leaves(p0), jax.tree_util.tree_leaves(p)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    via_theta = tn.tuned_values(tn.nominal_theta(p0))
+    assert np.allclose(via_theta["risk_weights"], tn.params_values(p0)["risk_weights"], rtol=1e-6)
+
+
 def test_tuned_values_file_is_checked(tmp_path, p0):
     d = tmp_path / "t"
     d.mkdir()

@@ -397,7 +397,10 @@ def main(argv=None) -> int:
                 obj_h[name].append(float(j[q]))
     bar.close()
     mean = lambda v: float(np.mean(v))  # noqa: E731
-    nat = tn.tuned_values
+    p_nom = sh.shared_params("Ours", model)  # as stored (float32): the values written for the nominal start
+
+    def nat(th):  # the nominal start exactly (tn.params_values), any other theta through its mapping
+        return tn.params_values(p_nom) if th is theta0 else tn.tuned_values(th)
     finite_all = np.concatenate(finite)
     res = {
         "objective_trace": trace,

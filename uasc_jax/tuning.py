@@ -51,6 +51,16 @@ def nominal_theta(p) -> jax.Array:
         jnp.log(p.auth.beta / (1.0 - p.auth.beta)), jnp.log(p.loco.k_a)])]).astype(jnp.float32)
 
 
+def params_values(p) -> dict:
+    """tune.json's `tuned` mapping read from SharedParams p itself (the nominal values exactly: through
+    theta, softmax(log w) and exp(log k_a) come back one float32 ulp off, and the closed loop is chaotic
+    enough that a one-ulp change of a parameter changes a trial's peak force by tenths of a newton)."""
+    f = lambda x: float(np.asarray(x))  # noqa: E731
+    return {"risk_weights": [float(x) for x in np.asarray(p.auth.risk_weights)], "lambda_h": f(p.conf.lambda_h),
+            "lambda_sigma": f(p.conf.lambda_sigma), "lambda_delta": f(p.auth.lambda_delta), "beta": f(p.auth.beta),
+            "k_a": f(p.loco.k_a)}
+
+
 def natural(theta) -> dict:
     """theta -> {name: value} in the parameters' own units (TUNED order; risk weights on the simplex)."""
     theta = jnp.asarray(theta)
