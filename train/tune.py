@@ -16,15 +16,19 @@ rules, over H-second closed-loop segments.
 2. Gradient tuning (optax Adam): each iteration differentiates J over H seconds from `--envs` pool
    states (MJX reverse mode with one solver iteration and the smooth foothold choice; per-environment
    gradients, the non-finite ones dropped and counted), an orbax checkpoint of theta and the
-   optimiser state every iteration (DIR/checkpoints).
+   optimiser state every iteration (DIR/checkpoints). `--grad-sigma S`: each environment's gradient at
+   theta + S N(0, I), the first-order estimate of the gradient of the Gaussian-smoothed objective.
 3. The gradient check (run first): on one pool state, the autodiff gradient of J against central
    finite differences of the same function (step `--fd-step` in theta), relative error per parameter
    (|g_auto - g_fd| / max(|g_fd|, 1e-3 max|g_fd|)). `--x64 --check-only` runs it alone in float64
    (DIR/grad_check.json); float32 differences of a 1 s contact-rich rollout are noise-limited.
 4. ES (antithetic, `tuning.es_step`) with Adam on its estimate, on the evaluation's own physics and
    foothold settings, at the same number of simulated physics steps as the gradient run.
-5. Selection on tuning data: the snapshots of each run (nominal start, 1/4, 1/2, 3/4, end) on three fixed
-   pool states with the evaluation's settings; the lowest mean J is that run's result (`selection`).
+5. Selection on tuning data: the snapshots of each run (nominal start, 1/4, 1/2, 3/4, end) on nine fixed
+   pool states with the evaluation's settings; a snapshot can replace the nominal start only if its mean
+   paired change of J is below zero by more than SELECT_Z = 2 standard errors (the closed loop is chaotic:
+   a small change of theta moves one state's J by ~0.02 either way), and the lowest mean J among those is
+   that run's result, else the nominal start (`selection`).
    `--diagnose` adds what the selection does not use: the same snapshots and states with the reverse-mode
    settings (`selection.validation_objective_reverse_mode`), and line scans from theta0 along the first
    iteration's -gradient (unit length) and -sign(gradient) (Adam's first step) at s = 0.01-0.3: the paired
@@ -42,6 +46,7 @@ and `eval/export.py --tuned DIR` take the tuned values. `--quick`: a CPU run of 
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -50,7 +55,8 @@ QUICK = dict(iters=10, envs=3, es_pairs=4, heldout_trials=3, heldout_s=4.0, pool
 FULL = dict(iters=30, envs=3, es_pairs=4, heldout_trials=6, heldout_s=8.0, pool_s=8.0)
 TUNE_SEED = 777
 HELDOUT_SEED = 778
-VAL_STATES = 3  # pool states of the snapshot selection
+VAL_STATES = 9  # pool states of the snapshot selection
+SELECT_Z = 2.0  # a snapshot replaces the nominal start only if its paired gain exceeds SELECT_Z standard errors
 
 
 def main(argv=None) -> int:
@@ -72,6 +78,9 @@ def main(argv=None) -> int:
     ap.add_argument("--x64", action="store_true", help="float64 throughout (the gradient check's precision)")
     ap.add_argument("--check-only", action="store_true",
                     help="only the gradient check (DIR/grad_check.json): with --x64, the float64 check")
+    ap.add_argument("--grad-sigma", type=float, default=0.0,
+                    help="gradient run: each environment's gradient at theta + grad_sigma x N(0, I) (the first-order "
+                         "estimate of the Gaussian-smoothed objective's gradient; default 0: at theta)")
     ap.add_argument("--diagnose", action="store_true",
                     help="also: the snapshots' J on the reverse-mode settings, and J along the first step's "
                          "directions on every pool state against the gradient's prediction (`diagnostics`)")
@@ -84,6 +93,8 @@ def main(argv=None) -> int:
     H = float(args.horizon_s)
     if H <= 0 or abs(H * 10 - round(H * 10)) > 1e-9:
         raise ValueError(f"--horizon-s {H}: expected a positive multiple of the 0.1 s map period")
+    if not (args.grad_sigma >= 0 and math.isfinite(args.grad_sigma)):
+        raise ValueError(f"--grad-sigma {args.grad_sigma} must be a finite number >= 0")
     if cfg["pool_s"] < 1.0 + 2 * H:
         cfg["pool_s"] = 1.0 + 2 * H
 
@@ -220,7 +231,10 @@ def main(argv=None) -> int:
     for it in range(cfg["iters"]):
         idx = rng.choice(n_pool, nE, replace=nE > n_pool)
         es_i, cs_i, m_i = gather(idx, m_g, axes_g)
-        j, g = vg(jnp.broadcast_to(theta, (nE, P)), m_i, es_i, cs_i)
+        th_i = jnp.broadcast_to(theta, (nE, P))
+        if args.grad_sigma > 0:
+            th_i = th_i + jnp.asarray(args.grad_sigma * rng.standard_normal((nE, P)), fdt)
+        j, g = vg(th_i, m_i, es_i, cs_i)
         ok = np.all(np.isfinite(np.asarray(g)), axis=1) & np.isfinite(np.asarray(j))
         finite.append(ok)
         grad_steps += nE * physics_per_segment
@@ -268,8 +282,9 @@ def main(argv=None) -> int:
     bar.close()
 
     # model selection on tuning data: every snapshot (the nominal start among them) on VAL_STATES fixed
-    # pool states with the evaluation settings; the lowest mean J is the result (so a run whose steps
-    # do not help returns the nominal values). Its simulation is counted in both methods' budgets.
+    # pool states with the evaluation settings; a snapshot must beat the nominal start by SELECT_Z paired
+    # standard errors (so a run whose steps do not help returns the nominal values). Its simulation is
+    # counted in both methods' budgets.
     val = [int(v) for v in np.linspace(0, n_pool - 1, VAL_STATES)]
 
     def select(snaps):
@@ -283,10 +298,20 @@ def main(argv=None) -> int:
             pb = jax.vmap(tn.to_params, in_axes=(0, None))(jnp.stack([snaps[k] for k, _ in part_full]), p0)
             _, _, (rec, crec) = chunk(pb, m_r, es_r, cs_r)
             js.extend(np.asarray(tn.batch_objective(rec, crec))[:len(part)].tolist())
-        per = {k: float(np.mean([j for (kk, _), j in zip(slots, js) if kk == k])) for k, _ in items}
-        best = min(per, key=per.get)
+        per_state = {k: np.asarray([j for (kk, _), j in zip(slots, js) if kk == k]) for k, _ in items}
+        per = {k: float(v.mean()) for k, v in per_state.items()}
+        # paired against the nominal start on the same states: mean change of J and its standard error
+        d = {k: per_state[k] - per_state[0] for k in per_state if k != 0}
+        se = {k: float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("inf") for k, v in d.items()}
+        gain_ok = {k: per[k] - per[0] + SELECT_Z * se[k] < 0.0 for k in d}
+        cands = [k for k in d if gain_ok[k]]
+        best = min(cands, key=per.get) if cands else 0
         n_calls = int(np.ceil(len(slots) / n_es))
         return snaps[best], {"validation_objective": {str(k): v for k, v in per.items()}, "chosen_iteration": best,
+                             "validation_se_vs_nominal": {str(k): v for k, v in se.items()},
+                             "rule": f"the lowest mean J among the snapshots whose mean paired change against the "
+                                     f"nominal start, plus {SELECT_Z:g} standard errors over the {len(val)} states, is "
+                                     "below 0; else the nominal start",
                              "snapshots": {str(k): tn.tuned_values(v) for k, v in snaps.items()},
                              **({"validation_objective_reverse_mode": reverse_mode_validation(snaps)}
                                 if args.diagnose else {})}, \
@@ -419,6 +444,7 @@ def main(argv=None) -> int:
         "sim_steps": {"gradient": int(grad_steps), "es": int(es_steps), "diagnostic": int(diag_steps[0])},
         **({"diagnostics": diagnostics} if diagnostics is not None else {}),
         "settings": {"horizon_s": H, "iters": cfg["iters"], "envs": nE, "lr": args.lr, "pool_states": n_pool,
+                     "grad_sigma": args.grad_sigma,
                      "grad_solver_iterations": tn.GRAD_SOLVER_ITERATIONS, "eval_solver_iterations":
                      int(env.cfg.terrain.solver_iterations), "heldout_trials": nh, "heldout_s": cfg["heldout_s"],
                      "objective_weights": tn.OBJECTIVE_WEIGHTS, "tune_seed": TUNE_SEED, "heldout_seed": HELDOUT_SEED},
