@@ -287,79 +287,68 @@ def main(argv=None) -> int:
     # counted in both methods' budgets.
     val = [int(v) for v in np.linspace(0, n_pool - 1, VAL_STATES)]
 
-    def select(snaps):
-        items = list(snaps.items())
-        slots = [(k, v) for k, _ in items for v in val]
+    diag_steps = [0]
+
+    def j_eval(thetas, idx):
+        """J of each (theta, pool state) pair, evaluation settings (forward), n_es lanes a call."""
         js = []
-        for s0 in range(0, len(slots), n_es):
-            part = slots[s0:s0 + n_es]
-            part_full = part + [part[-1]] * (n_es - len(part))
-            es_r, cs_r, m_r = gather([v for _, v in part_full], m_b, axes)
-            pb = jax.vmap(tn.to_params, in_axes=(0, None))(jnp.stack([snaps[k] for k, _ in part_full]), p0)
+        for s0 in range(0, len(idx), n_es):
+            th, ix = list(thetas[s0:s0 + n_es]), list(idx[s0:s0 + n_es])
+            n = len(ix)
+            th, ix = th + [th[-1]] * (n_es - n), ix + [ix[-1]] * (n_es - n)
+            es_r, cs_r, m_r = gather(ix, m_b, axes)
+            pb = jax.vmap(tn.to_params, in_axes=(0, None))(jnp.stack(th).astype(fdt), p0)
             _, _, (rec, crec) = chunk(pb, m_r, es_r, cs_r)
-            js.extend(np.asarray(tn.batch_objective(rec, crec))[:len(part)].tolist())
-        per_state = {k: np.asarray([j for (kk, _), j in zip(slots, js) if kk == k]) for k, _ in items}
+            js.extend(np.asarray(tn.batch_objective(rec, crec))[:n].tolist())
+        return np.asarray(js), int(np.ceil(len(idx) / n_es)) * n_es * physics_per_segment
+
+    def j_reverse(thetas, idx):
+        """The same with the reverse-mode settings (the function the gradient run descends), nE lanes a call;
+        a diagnostic (its simulation counted in sim_steps.diagnostic)."""
+        js = []
+        for s0 in range(0, len(idx), nE):
+            th, ix = list(thetas[s0:s0 + nE]), list(idx[s0:s0 + nE])
+            n = len(ix)
+            th, ix = th + [th[-1]] * (nE - n), ix + [ix[-1]] * (nE - n)
+            es_r, cs_r, m_r = gather(ix, m_g, axes_g)
+            j, _ = vg(jnp.stack(th).astype(fdt), m_r, es_r, cs_r)
+            js.extend(np.asarray(j)[:n].tolist())
+            diag_steps[0] += nE * physics_per_segment
+        return np.asarray(js)
+
+    def select(snaps):
+        keys = list(snaps)
+        slots = [(k, v) for k in keys for v in val]
+        js, steps = j_eval([snaps[k] for k, _ in slots], [v for _, v in slots])
+        per_state = {k: js[i * len(val):(i + 1) * len(val)] for i, k in enumerate(keys)}
         per = {k: float(v.mean()) for k, v in per_state.items()}
         # paired against the nominal start on the same states: mean change of J and its standard error
         d = {k: per_state[k] - per_state[0] for k in per_state if k != 0}
         se = {k: float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("inf") for k, v in d.items()}
-        gain_ok = {k: per[k] - per[0] + SELECT_Z * se[k] < 0.0 for k in d}
-        cands = [k for k in d if gain_ok[k]]
+        cands = [k for k in d if per[k] - per[0] + SELECT_Z * se[k] < 0.0]
         best = min(cands, key=per.get) if cands else 0
-        n_calls = int(np.ceil(len(slots) / n_es))
-        return snaps[best], {"validation_objective": {str(k): v for k, v in per.items()}, "chosen_iteration": best,
-                             "validation_se_vs_nominal": {str(k): v for k, v in se.items()},
-                             "rule": f"the lowest mean J among the snapshots whose mean paired change against the "
-                                     f"nominal start, plus {SELECT_Z:g} standard errors over the {len(val)} states, is "
-                                     "below 0; else the nominal start",
-                             "snapshots": {str(k): tn.tuned_values(v) for k, v in snaps.items()},
-                             **({"validation_objective_reverse_mode": reverse_mode_validation(snaps)}
-                                if args.diagnose else {})}, \
-            n_calls * n_es * physics_per_segment
-
-    diag_steps = [0]
-
-    def reverse_mode_validation(snaps):
-        """The same snapshots on the same validation states with the reverse-mode settings (the function the
-        gradient run descends): a diagnostic beside the selection, not used by it. If J falls here over the
-        iterations but not on the evaluation settings, the steps are right and do not transfer."""
-        slots = [(k, v) for k in snaps for v in val]
-        js = []
-        for s0 in range(0, len(slots), nE):
-            part = slots[s0:s0 + nE]
-            part_full = part + [part[-1]] * (nE - len(part))
-            es_r, cs_r, m_r = gather([v for _, v in part_full], m_g, axes_g)
-            j, _ = vg(jnp.stack([snaps[k] for k, _ in part_full]), m_r, es_r, cs_r)
-            js.extend(np.asarray(j)[:len(part)].tolist())
-            diag_steps[0] += nE * physics_per_segment
-        return {str(k): float(np.mean([j for (kk, _), j in zip(slots, js) if kk == k])) for k in snaps}
+        sel = {"validation_objective": {str(k): v for k, v in per.items()}, "chosen_iteration": best,
+               "validation_se_vs_nominal": {str(k): v for k, v in se.items()},
+               "rule": f"the lowest mean J among the snapshots whose mean paired change against the nominal start, "
+                       f"plus {SELECT_Z:g} standard errors over the {len(val)} states, is below 0; else the nominal start",
+               "snapshots": {str(k): tn.tuned_values(v) for k, v in snaps.items()}}
+        if args.diagnose:  # if J fell here but not above, the steps would be right and not transfer
+            jr = j_reverse([snaps[k] for k, _ in slots], [v for _, v in slots])
+            sel["validation_objective_reverse_mode"] = {
+                str(k): float(jr[i * len(val):(i + 1) * len(val)].mean()) for i, k in enumerate(keys)}
+        return snaps[best], sel, steps
 
     def line_scan(direction, steps):
         """Paired changes of J along theta0 + s d on every pool state, evaluation settings (forward) and on
         the validation states with the reverse-mode settings, beside the first-order prediction s g.d."""
         pts = [(s_, i) for s_ in steps for i in range(n_pool)]
-        js = []
-        for s0 in range(0, len(pts), n_es):
-            part = pts[s0:s0 + n_es]
-            part_full = part + [part[-1]] * (n_es - len(part))
-            es_r, cs_r, m_r = gather([i for _, i in part_full], m_b, axes)
-            th = jnp.stack([theta0 + s_ * direction for s_, _ in part_full]).astype(fdt)
-            pb = jax.vmap(tn.to_params, in_axes=(0, None))(th, p0)
-            _, _, (rec, crec) = chunk(pb, m_r, es_r, cs_r)
-            js.extend(np.asarray(tn.batch_objective(rec, crec))[:len(part)].tolist())
-        J = np.asarray(js).reshape(len(steps), n_pool)
-        d_eval = J - J[0]
+        js, n_steps = j_eval([theta0 + s_ * direction for s_, _ in pts], [i for _, i in pts])
+        diag_steps[0] += n_steps
         pts_g = [(s_, v) for s_ in steps for v in val]
-        jg = []
-        for s0 in range(0, len(pts_g), nE):
-            part = pts_g[s0:s0 + nE]
-            part_full = part + [part[-1]] * (nE - len(part))
-            es_r, cs_r, m_r = gather([v for _, v in part_full], m_g, axes_g)
-            j, _ = vg(jnp.stack([theta0 + s_ * direction for s_, _ in part_full]).astype(fdt), m_r, es_r, cs_r)
-            jg.extend(np.asarray(j)[:len(part)].tolist())
-            diag_steps[0] += nE * physics_per_segment
-        diag_steps[0] += int(np.ceil(len(pts) / n_es)) * n_es * physics_per_segment
-        Jg = np.asarray(jg).reshape(len(steps), len(val))
+        jg = j_reverse([theta0 + s_ * direction for s_, _ in pts_g], [v for _, v in pts_g])
+        J = js.reshape(len(steps), n_pool)
+        d_eval = J - J[0]
+        Jg = jg.reshape(len(steps), len(val))
         slope = float(np.dot(g_first, np.asarray(direction)))
         return {"steps": list(map(float, steps)), "predicted_delta": [s_ * slope for s_ in steps],
                 "delta_eval_mean": d_eval.mean(1).tolist(),
