@@ -289,13 +289,17 @@ def main(argv=None) -> int:
 
     diag_steps = [0]
 
+    def batches(thetas, idx, lanes):
+        """(n real, thetas, pool indices) per call of `lanes` lanes, the last padded with repeats."""
+        for s0 in range(0, len(idx), lanes):
+            th, ix = list(thetas[s0:s0 + lanes]), list(idx[s0:s0 + lanes])
+            n = len(ix)
+            yield n, th + [th[-1]] * (lanes - n), ix + [ix[-1]] * (lanes - n)
+
     def j_eval(thetas, idx):
         """J of each (theta, pool state) pair, evaluation settings (forward), n_es lanes a call."""
         js = []
-        for s0 in range(0, len(idx), n_es):
-            th, ix = list(thetas[s0:s0 + n_es]), list(idx[s0:s0 + n_es])
-            n = len(ix)
-            th, ix = th + [th[-1]] * (n_es - n), ix + [ix[-1]] * (n_es - n)
+        for n, th, ix in batches(thetas, idx, n_es):
             es_r, cs_r, m_r = gather(ix, m_b, axes)
             pb = jax.vmap(tn.to_params, in_axes=(0, None))(jnp.stack(th).astype(fdt), p0)
             _, _, (rec, crec) = chunk(pb, m_r, es_r, cs_r)
@@ -306,10 +310,7 @@ def main(argv=None) -> int:
         """The same with the reverse-mode settings (the function the gradient run descends), nE lanes a call;
         a diagnostic (its simulation counted in sim_steps.diagnostic)."""
         js = []
-        for s0 in range(0, len(idx), nE):
-            th, ix = list(thetas[s0:s0 + nE]), list(idx[s0:s0 + nE])
-            n = len(ix)
-            th, ix = th + [th[-1]] * (nE - n), ix + [ix[-1]] * (nE - n)
+        for n, th, ix in batches(thetas, idx, nE):
             es_r, cs_r, m_r = gather(ix, m_g, axes_g)
             j, _ = vg(jnp.stack(th).astype(fdt), m_r, es_r, cs_r)
             js.extend(np.asarray(j)[:n].tolist())
