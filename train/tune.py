@@ -259,34 +259,6 @@ def main(argv=None) -> int:
     st = opt.init(theta)
     es_trace, es_steps = [], 0
 
-    def fitness(cands, i):
-        es_r, cs_r, m_r = gather([i] * n_es, m_b, axes)
-        pb = jax.vmap(tn.to_params, in_axes=(0, None))(cands, p0)
-        _, _, (rec, crec) = chunk(pb, m_r, es_r, cs_r)
-        return np.asarray(tn.batch_objective(rec, crec))
-
-    bar = Progress(es_iters, "ES", unit="iter")
-    snaps_es = {0: theta0}
-    keep_es = {max(1, round(es_iters * q)) for q in (0.25, 0.5, 0.75, 1.0)}
-    for it in range(es_iters):
-        key, k1 = jax.random.split(key)
-        i = int(rng.integers(n_pool))
-        gest, _, jv = tn.es_step(k1, theta, args.sigma, lambda c: fitness(c, i), cfg["es_pairs"])
-        es_steps += n_es * physics_per_segment
-        upd, st = opt.update(gest.astype(fdt), st, theta)
-        theta = optax.apply_updates(theta, upd)
-        es_trace.append(float(np.asarray(jv)[-1]))
-        bar.update(it + 1, f"J {es_trace[-1]:.4f}")
-        if it + 1 in keep_es:
-            snaps_es[it + 1] = theta
-    bar.close()
-
-    # model selection on tuning data: every snapshot (the nominal start among them) on VAL_STATES fixed
-    # pool states with the evaluation settings; a snapshot must beat the nominal start by SELECT_Z paired
-    # standard errors (so a run whose steps do not help returns the nominal values). Its simulation is
-    # counted in both methods' budgets.
-    val = [int(v) for v in np.linspace(0, n_pool - 1, VAL_STATES)]
-
     diag_steps = [0]
 
     def batches(thetas, idx, lanes):
@@ -316,6 +288,31 @@ def main(argv=None) -> int:
             js.extend(np.asarray(j)[:n].tolist())
             diag_steps[0] += nE * physics_per_segment
         return np.asarray(js)
+
+    def fitness(cands, i):  # the n_es ES members on pool state i
+        return j_eval(list(cands), [i] * n_es)[0]
+
+    bar = Progress(es_iters, "ES", unit="iter")
+    snaps_es = {0: theta0}
+    keep_es = {max(1, round(es_iters * q)) for q in (0.25, 0.5, 0.75, 1.0)}
+    for it in range(es_iters):
+        key, k1 = jax.random.split(key)
+        i = int(rng.integers(n_pool))
+        gest, _, jv = tn.es_step(k1, theta, args.sigma, lambda c: fitness(c, i), cfg["es_pairs"])
+        es_steps += n_es * physics_per_segment
+        upd, st = opt.update(gest.astype(fdt), st, theta)
+        theta = optax.apply_updates(theta, upd)
+        es_trace.append(float(np.asarray(jv)[-1]))
+        bar.update(it + 1, f"J {es_trace[-1]:.4f}")
+        if it + 1 in keep_es:
+            snaps_es[it + 1] = theta
+    bar.close()
+
+    # model selection on tuning data: every snapshot (the nominal start among them) on VAL_STATES fixed
+    # pool states with the evaluation settings; a snapshot must beat the nominal start by SELECT_Z paired
+    # standard errors (so a run whose steps do not help returns the nominal values). Its simulation is
+    # counted in both methods' budgets.
+    val = [int(v) for v in np.linspace(0, n_pool - 1, VAL_STATES)]
 
     def select(snaps):
         keys = list(snaps)
