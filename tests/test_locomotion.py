@@ -106,6 +106,26 @@ def test_late_swing_holds_its_foothold():
     np.testing.assert_array_equal(out[3], -np.ones(3))  # past the latch: held
 
 
+def test_push_holds_footholds_later_and_steps_faster_by_hand():
+    """Under a push the latch moves from latch_s towards latch_push_s and the gait frequency rises by
+    k_f_push, bounded by f_max_hz unpushed and by f_push_max_hz at push level 1."""
+    fp, gp = fh.foothold_params(), gait.gait_params()
+    assert float(fh.push_latch(fp, 0.0)) == pytest.approx(float(fp.latch_s))
+    assert float(fh.push_latch(fp, 1.0)) == pytest.approx(float(fp.latch_push_s))
+    assert float(fh.push_latch(fp, 0.5)) == pytest.approx(0.5 * float(fp.latch_s + fp.latch_push_s))
+    # a foot at 80 % of its swing: held unpushed (latch 0.5), still following its target when pushed
+    new, prev = jnp.ones((4, 3)), jnp.zeros((4, 3))
+    swing, s = jnp.zeros(4, bool), jnp.full(4, 0.8)
+    assert np.allclose(fh.hold_late_swing(new, prev, swing, s, fh.push_latch(fp, 0.0)), 0.0)
+    assert np.allclose(fh.hold_late_swing(new, prev, swing, s, fh.push_latch(fp, 1.0)), 1.0)
+    f_max, f_push = float(gp.f_max_hz), float(gp.f_push_max_hz)
+    assert float(gait.push_frequency(gp, 2.4, 0.0)) == pytest.approx(2.4)
+    assert float(gait.push_frequency(gp, 2.4, 1.0)) == pytest.approx(min(2.4 + float(gp.k_f_push), f_push))
+    assert float(gait.push_frequency(gp, f_max, 0.0)) == pytest.approx(f_max)  # unpushed bound kept
+    assert float(gait.push_frequency(gp, f_max, 1.0)) == pytest.approx(min(f_max + float(gp.k_f_push), f_push))
+    assert f_push > f_max
+
+
 def test_nominal_foothold_eq34_by_hand():
     hip = jnp.array([[0.2, 0.1]] * 4)
     r_ref = jnp.array([[0.0, 0.05]] * 4)

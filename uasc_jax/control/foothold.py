@@ -34,6 +34,7 @@ class FootholdParams:
     cp_span_m: jnp.ndarray  # ... and 1 this much further out
     k_cp: jnp.ndarray  # fraction of the capture-point gain reached at push level 1
     widen_push_m: jnp.ndarray
+    latch_push_s: jnp.ndarray  # latch_s at push level 1 (1: a pushed swing foot follows its target to touchdown)
 
 
 def foothold_params() -> FootholdParams:
@@ -46,7 +47,7 @@ def foothold_params() -> FootholdParams:
         k_fb=a(0.08), k_int=a(0.003), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(1.0e5),
         lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.12), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8), latch_s=a(0.5), k_slick=a(3.0),
-        cp_margin_m=a(0.02), cp_span_m=a(0.05), k_cp=a(1.0), widen_push_m=a(0.0),
+        cp_margin_m=a(0.02), cp_span_m=a(0.05), k_cp=a(1.0), widen_push_m=a(0.08), latch_push_s=a(1.0),
     )
 
 
@@ -137,6 +138,14 @@ def select_foothold(costs, candidates, smooth: bool, temperature):  # eq. (36)
         w = jax.nn.softmax(-costs / temperature)
         return w @ candidates
     return candidates[jnp.argmin(costs)]
+
+
+def push_latch(fp: FootholdParams, push):
+    """The swing progress after which a foothold is held, at push level `push`: latch_s unpushed,
+    latch_push_s at push level 1. A pushed robot's capture point keeps moving during the swing, and
+    a foot that lands where the capture point was at mid-swing lands behind it (50 N lateral pulls,
+    asphalt, nominal footholds, 64 envs: 13 falls with latch_s 0.5, 6 with 0.9, 5 with 1.0)."""
+    return fp.latch_s + push * (fp.latch_push_s - fp.latch_s)
 
 
 def hold_late_swing(target, prev, stance, s, latch_s):

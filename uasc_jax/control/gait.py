@@ -23,9 +23,11 @@ class GaitParams:
     zeta_max: jnp.ndarray
     f_max_n: jnp.ndarray  # interaction-force normaliser (N)
     # push recovery (`locomotion`, capture-point stepping): at push level 1 the steps come
-    # k_f_push Hz faster (an early, shortened catching step) and the stance is k_zeta_push longer
+    # k_f_push Hz faster (an early, shortened catching step), up to f_push_max_hz instead of
+    # f_max_hz, and the stance is k_zeta_push longer
     k_f_push: jnp.ndarray
     k_zeta_push: jnp.ndarray
+    f_push_max_hz: jnp.ndarray
 
 
 def gait_params() -> GaitParams:
@@ -34,7 +36,7 @@ def gait_params() -> GaitParams:
         f0_hz=a(2.4), k_fu=a(0.5), k_feta=a(0.6), f_min_hz=a(1.6), f_max_hz=a(3.0),
         zeta0=a(0.62), k_zeta_eta=a(0.2), k_zeta_f=a(0.1), k_zeta_lat=a(0.0), zeta_min=a(0.5),
         zeta_max=a(0.75),
-        f_max_n=a(38.0), k_f_push=a(0.4), k_zeta_push=a(0.0),
+        f_max_n=a(38.0), k_f_push=a(1.0), k_zeta_push=a(0.0), f_push_max_hz=a(3.5),
     )
 
 
@@ -49,6 +51,12 @@ def duty_factor(p: GaitParams, eta, f_int_norm, f_lat=0.0):  # eq. (31)
     of a sideways pull on the handle, four feet can."""
     load = p.k_zeta_f * f_int_norm / p.f_max_n + p.k_zeta_lat * jnp.abs(f_lat) / p.f_max_n
     return jnp.clip(p.zeta0 + p.k_zeta_eta * eta + load, p.zeta_min, p.zeta_max)
+
+
+def push_frequency(p: GaitParams, f_g, push):
+    """The gait frequency at push level `push` in [0, 1]: k_f_push Hz more, at most f_max_hz
+    blended towards f_push_max_hz (the unpushed gait keeps its own bound)."""
+    return jnp.minimum(f_g + p.k_f_push * push, p.f_max_hz + push * (p.f_push_max_hz - p.f_max_hz))
 
 
 def swing_duration(f_g, zeta):  # eq. (32)

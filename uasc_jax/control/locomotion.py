@@ -151,8 +151,7 @@ class LocomotionController:
         # last touched down, from the foot-contact switches); it also sets the push level
         d_contact = wbc.polygon_margin(cs.last_contact[wbc.CCW, :2], icp)
         push = fh.push_level(params.foothold, d_contact)
-        fg = gait.gait_frequency(params.gait, safe_norm(u), cs.eta) + params.gait.k_f_push * push
-        fg = jnp.minimum(fg, params.gait.f_max_hz)
+        fg = gait.push_frequency(params.gait, gait.gait_frequency(params.gait, safe_norm(u), cs.eta), push)
         zeta = gait.duty_factor(params.gait, cs.eta, safe_norm(f_w), view.ft[1]) + params.gait.k_zeta_push * push
         zeta = jnp.minimum(zeta, params.gait.zeta_max)
         t_stance = zeta / fg
@@ -195,7 +194,7 @@ class LocomotionController:
             p_xy = p_nom
         p_z = samp(mp.h, p_xy) + z0 + self.ids.foot_radius
         target = fh.hold_late_swing(jnp.concatenate([p_xy, p_z[:, None]], -1), cs.target, chi, s_now,
-                                    params.foothold.latch_s)
+                                    fh.push_latch(params.foothold, push))
         rough = jnp.clip(mp.h.max() - mp.h.min(), 0.0, 0.08)
         apex = params.foothold.clearance_m + params.foothold.k_clear * rough * (1.0 - 0.5 * cs.eta)
         poly = jnp.where(chi[:, None], feet[:, :2], target[:, :2])

@@ -48,9 +48,11 @@ class WbcParams:
     f_brace_n: jnp.ndarray
     brace_release_s: jnp.ndarray
     k_passive: jnp.ndarray  # fraction of the model's passive joint forces (damping) fed forward on stance legs
-    # bound of the planar velocity feedback's acceleration demand (m/s^2): after a push the base
-    # is brought back to the command no harder than this (a trot on its diagonal tips over at about
-    # g x half-width / COM height ~ 3 m/s^2 sideways)
+    # bound of the planar velocity feedback's acceleration demand (m/s^2): during and after a push
+    # the base is brought back to the command no harder than this (a trot on its diagonal tips over
+    # at about g x half-width / COM height ~ 3 m/s^2 sideways, and the braking ground force adds
+    # to the handle pull's roll moment; 50 N lateral pulls, asphalt, 64 envs, falls terrain-aware /
+    # nominal: 12 / 9 at 4, 8 / 5 at 3, 3 / 3 at 2)
     a_max_xy: jnp.ndarray
 
 
@@ -62,7 +64,7 @@ def wbc_params() -> WbcParams:
         kp_swing=a(800.0), kd_swing=a(12.0), height_m=a(0.30), k_ff_int=a(1.0),
         ki_v=a(0.8), ki_w=a(1.5), i_max=a([0.15, 0.15, 0.2]), w_moment=a(2.0),
         kp_rot_load=a(800.0), kd_rot_load=a(25.0), w_moment_load=a(40.0), f_brace_n=a(20.0),
-        brace_release_s=a(2.0), k_passive=a(0.5), a_max_xy=a(4.0),
+        brace_release_s=a(2.0), k_passive=a(0.5), a_max_xy=a(2.0),
     )
 
 
