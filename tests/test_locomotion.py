@@ -216,14 +216,14 @@ def test_slip_is_contact_point_sliding_not_rolling():
 
 
 def test_push_level_and_capture_offset_by_hand():
-    """Capture-point stepping: the push level rises from 0 (capture point 2 cm inside the feet's contacts)
-    to 1 (3 cm outside); the offset adds the capture point's velocity feedback beyond Raibert's and the
+    """Capture-point stepping: the push level rises from 0 (capture point 5 cm inside the feet's contacts)
+    to 1 (2 cm inside); the offset adds the capture point's velocity feedback beyond Raibert's and the
     support shift f h_grip / (m g) that balances a sustained pull at the grip."""
     from uasc_jax.control import foothold as fh
 
     fp = fh.foothold_params()
-    lv = [float(fh.push_level(fp, jnp.asarray(m))) for m in (0.05, 0.02, -0.005, -0.03, -0.2)]
-    assert lv == pytest.approx([0.0, 0.0, 0.5, 1.0, 1.0])
+    lv = [float(fh.push_level(fp, jnp.asarray(m))) for m in (0.10, 0.05, 0.035, 0.02, -0.2)]
+    assert lv == pytest.approx([0.0, 0.0, 0.5, 1.0, 1.0], abs=1e-6)
     v_err, f_ext, h, mass, lever = jnp.array([0.0, 0.4]), jnp.array([0.0, 38.0]), 0.3, 15.0, 0.6
     off = np.asarray(fh.capture_offset(fp, 1.0, v_err, h, fp.k_fb, f_ext, mass, lever))
     t_cp = np.sqrt(h / 9.81)

@@ -30,8 +30,12 @@ class FootholdParams:
     k_slick: jnp.ndarray  # J_terr per unit friction deficit of the map (unsafe_terrain)
     # push recovery (capture-point stepping, `push_level`): the Raibert gain k_fb rises towards the
     # capture-point time constant sqrt(h / g) at push level 1, and the stance widens by widen_push_m
-    cp_margin_m: jnp.ndarray  # push level 0 while the capture point is this far inside the contacts
-    cp_span_m: jnp.ndarray  # ... and 1 this much further out
+    # push level 0 while the capture point is cp_margin_m inside the contacts, 1 once cp_span_m further
+    # out: at 5 / 3 cm the push is met while the capture point is still 2 cm inside (50 N lateral
+    # pulls, rough, 64 envs, falls terrain-aware / nominal: 17 / 15 at 2 / 5 cm, 4 / 4 at 5 / 3 cm;
+    # without pulls, asphalt and rough: 0 / 64 falls in both, slip and tracking within 0.002)
+    cp_margin_m: jnp.ndarray
+    cp_span_m: jnp.ndarray
     k_cp: jnp.ndarray  # fraction of the capture-point gain reached at push level 1
     widen_push_m: jnp.ndarray
     latch_push_s: jnp.ndarray  # latch_s at push level 1 (1: a pushed swing foot follows its target to touchdown)
@@ -47,7 +51,7 @@ def foothold_params() -> FootholdParams:
         k_fb=a(0.08), k_int=a(0.003), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(1.0e5),
         lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.12), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8), latch_s=a(0.5), k_slick=a(3.0),
-        cp_margin_m=a(0.02), cp_span_m=a(0.05), k_cp=a(1.0), widen_push_m=a(0.08), latch_push_s=a(1.0),
+        cp_margin_m=a(0.05), cp_span_m=a(0.03), k_cp=a(1.0), widen_push_m=a(0.08), latch_push_s=a(1.0),
     )
 
 
