@@ -64,6 +64,7 @@ SOLO_S = {
     "test_benchmark_quick_runs_and_writes_json": 356,
     "test_rollout_gradient_wrt_controller_params_is_finite": 120,
     "test_locomotion_eval_short_run_forward_walks": 172,
+    "test_stays_up_under_50n_lateral_handle_pulls_and_steps_with_them": 100,
 }
 GROUP_S = {"trace": 450, "test_intent": 420, "test_sharding": 140, "test_env": 250, "test_model": 100,
            "test_shared": 80, "test_terrain_sensors": 60, "test_operator": 45, "test_authority": 40}

@@ -294,6 +294,30 @@ def test_locomotion_eval_short_run_forward_walks(tmp_path):
         assert r["slip_rate"] <= 0.05 and r["m_stab_cm"] > 5.0
 
 
+def test_stays_up_under_50n_lateral_handle_pulls_and_steps_with_them():
+    """End-to-end push recovery: 8 envs on asphalt (nominal footholds, the locomotion benchmark's random
+    commands), a 50 N lateral pull at the grip for 0.5 s from 2 s; none falls, each is carried towards the
+    pull (it steps with it rather than standing against it), and 1.5 s after the pull its lateral velocity is
+    back near the command (the forward one lags by up to 0.26 m/s then: the bracing releases over 2 s). With
+    the previous push defaults (latch 0.5, 0.4 Hz, no widening, a_max_xy 4, push level from 2 / 5 cm) 3 of
+    these 8 envs fall."""
+    from uasc_jax import loco_eval as le
+    from uasc_jax.control.locomotion import loco_params
+
+    envs, seconds, force = 8, 4.0, 50.0
+    run = le.make_runner(seconds, False, pull_n=force, pull_dir="lateral")
+    cmds = le.sample_commands("asphalt", envs, np.random.default_rng(77))
+    m_b, _, _ = run.env.batch_model(["asphalt"] * envs, seed=77)
+    out = run.fn(m_b, jax.random.split(jax.random.PRNGKey(77), envs), jnp.asarray(cmds), loco_params())
+    assert not np.asarray(out["fallen"]).any()  # no env fell (or diverged)
+    vel = np.asarray(out["vel"])  # [B, T, 3] heading frame, 50 Hz
+    t0 = int(le.pull_start(seconds) * 50)
+    drift = (vel[:, t0:t0 + 35, 1] - cmds[:, None, 1]).sum(1) / 50.0  # lateral travel beyond the command, 0.7 s
+    assert (drift > 0.05).all(), drift  # every robot went some way with the pull (+y: the pull's side)
+    late = vel[:, -25:, 1].mean(1)  # the last 0.5 s
+    assert np.abs(late - cmds[:, 1]).max() < 0.15  # the sideways drift has stopped: back at its lateral command
+
+
 # The reverse-mode test of the locomotion layer (its gains, smooth footholds, WBC, MJX) is part of
 # tests/test_shared.py::test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains_is_finite.
 
