@@ -1,11 +1,12 @@
 """Push-recovery parameter sweep of the locomotion layer (issue: push recovery under 35-50 N pulls).
 
-    python scripts/push_sweep.py PULL_N TERRAIN ENVS MODES SPECS [PULL_DIR]
+    python scripts/push_sweep.py PULL_N TERRAIN ENVS MODES SPECS [PULL_DIR [SEED]]
     e.g. python scripts/push_sweep.py 35 asphalt 64 nominal,aware ";foothold.k_cp=1;foothold.k_cp=1,wbc.a_max_xy=4"
 
 One compile per foothold mode; every ';'-separated spec (comma-separated group.field=value overrides of
 `loco_params()`, groups gait/foothold/wbc/loco; empty = the defaults) runs on the same envs, commands
-and seeds as `eval.locomotion` (6 s, the pull from 2 s for 0.5 s) and prints falls, tracking, slip, margin.
+and seeds as `eval.locomotion` (6 s, the pull from 2 s for 0.5 s; SEED default 77, the tables' own: choose
+values on another one) and prints falls, tracking, slip, margin.
 """
 
 import sys
@@ -34,12 +35,13 @@ def setting(spec: str):
 def main(argv):
     pull, terrain, envs, modes, specs = float(argv[0]), argv[1], int(argv[2]), argv[3].split(","), argv[4].split(";")
     pull_dir = argv[5] if len(argv) > 5 else "lateral"
+    seed = int(argv[6]) if len(argv) > 6 else 77
     cache.enable_compilation_cache()
-    cmds = le.sample_commands(terrain, envs, np.random.default_rng(77))
-    keys = jax.random.split(jax.random.PRNGKey(77), envs)
+    cmds = le.sample_commands(terrain, envs, np.random.default_rng(seed))
+    keys = jax.random.split(jax.random.PRNGKey(seed), envs)
     for mode in modes:
         run = le.make_runner(6.0, mode == "aware", pull, pull_dir)
-        m_b, _, _ = run.env.batch_model([terrain] * envs, seed=77)
+        m_b, _, _ = run.env.batch_model([terrain] * envs, seed=seed)
         for spec in specs:
             t0 = time.time()
             out = jax.tree_util.tree_map(np.asarray, run.fn(m_b, keys, jnp.asarray(cmds), setting(spec)))

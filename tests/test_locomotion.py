@@ -126,6 +126,47 @@ def test_push_holds_footholds_later_and_steps_faster_by_hand():
     assert f_push > f_max
 
 
+def test_pull_level_holds_and_lowers_the_acceleration_bound_by_hand():
+    """The handle force's pull level is 0 up to f_pull_n, 1 from f_pull_n + f_pull_span_n along the
+    base's x axis, scaled by the force's fore-aft share (0 for a sideways pull), decays linearly over
+    pull_release_s after the pull, and moves the WBC's planar acceleration bound from a_max_xy to
+    a_max_pull_xy."""
+    p = wbc.wbc_params()
+    f0, span, dt = float(p.f_pull_n), float(p.f_pull_span_n), 0.002
+    assert float(wbc.pull_hold(p, jnp.array([f0 - 1.0, 0.0]), 0.0, dt)) == 0.0
+    assert float(wbc.pull_hold(p, jnp.array([-(f0 + span), 0.0]), 0.0, dt)) == pytest.approx(1.0)
+    assert float(wbc.pull_hold(p, jnp.array([0.0, -(f0 + span)]), 0.0, dt)) == pytest.approx(0.0, abs=1e-6)
+    diag = (f0 + span) * jnp.array([np.sqrt(0.5), np.sqrt(0.5)])  # 45 deg: half the force's square fore-aft
+    assert float(wbc.pull_hold(p, diag, 0.0, dt)) == pytest.approx(0.5, abs=1e-5)
+    back = jnp.array([-(f0 + 0.5 * span), 0.0])  # a backward pull halfway up the span
+    assert float(wbc.pull_hold(p, back, 0.0, dt)) == pytest.approx(0.5, abs=1e-5)
+    lvl = 1.0
+    for _ in range(int(0.5 * float(p.pull_release_s) / dt)):
+        lvl = float(wbc.pull_hold(p, jnp.zeros(2), lvl, dt))
+    assert lvl == pytest.approx(0.5, abs=1e-3)
+    assert float(wbc.pull_accel_bound(p, 0.0).a_max_xy) == pytest.approx(float(p.a_max_xy))
+    assert float(wbc.pull_accel_bound(p, 1.0).a_max_xy) == pytest.approx(float(p.a_max_pull_xy))
+    assert float(p.a_max_pull_xy) < float(p.a_max_xy)
+    # the bound acts on the velocity loop's planar force: a 1 m/s error asks kv_xy m/s^2, gets a_max
+    q = wbc.pull_accel_bound(p, 1.0)
+    W = wbc.desired_wrench(q, 15.0, jnp.eye(3), jnp.zeros(3), jnp.zeros(3), 0.0, jnp.array([1.0, 0.0, 0.0]), 0.0)
+    assert float(W[0]) == pytest.approx(15.0 * float(p.a_max_pull_xy), rel=1e-4)
+
+
+def test_push_widening_is_wider_on_the_side_of_a_sideways_pull_by_hand():
+    """Pushed feet step out by widen_push_m on both sides and by widen_pull_m more on the side that a
+    sideways handle pull goes to; nothing unpushed, no extra for a fore-aft pull."""
+    fp = fh.foothold_params()
+    side = jnp.array([1.0, -1.0, 1.0, -1.0])  # FL, FR, RL, RR
+    w0, wp = float(fp.widen_push_m), float(fp.widen_pull_m)
+    left = np.asarray(fh.push_widening(fp, 1.0, side, jnp.array([0.0, 50.0])))  # pulled to the left (+y)
+    np.testing.assert_allclose(left, [w0 + wp, w0, w0 + wp, w0], atol=1e-6)
+    np.testing.assert_allclose(fh.push_widening(fp, 1.0, side, jnp.array([-50.0, 0.0])), w0, atol=1e-6)
+    np.testing.assert_allclose(fh.push_widening(fp, 0.0, side, jnp.array([0.0, 50.0])), 0.0, atol=1e-9)
+    half = np.asarray(fh.push_widening(fp, 0.5, side, jnp.array([0.0, -30.0])))  # to the right, half pushed
+    np.testing.assert_allclose(half, 0.5 * np.array([w0, w0 + wp, w0, w0 + wp]), atol=1e-6)
+
+
 def test_nominal_foothold_eq34_by_hand():
     hip = jnp.array([[0.2, 0.1]] * 4)
     r_ref = jnp.array([[0.0, 0.05]] * 4)

@@ -37,7 +37,14 @@ class FootholdParams:
     cp_margin_m: jnp.ndarray
     cp_span_m: jnp.ndarray
     k_cp: jnp.ndarray  # fraction of the capture-point gain reached at push level 1
+    # widen_push_m: each foot this much further out sideways at push level 1, widen_pull_m more on the
+    # side a sideways handle pull goes to (`push_widening`). 50 N lateral pulls, rough, 192 envs, seed 5,
+    # falls terrain-aware / nominal (both sides alike): 19 / 14 at 0.08, 15 / 10 at 0.12, 9 / 8 at 0.16,
+    # 5 / 7 at 0.20, 8 / 4 at 0.28; 0.12 + 0.08: 10 / 8. Both sides at 0.2 tips the robot under the
+    # sustained 38 N, 2 s pull (terrain-aware, 64 envs: 2 falls on seed 77, 5 on seed 5 with 0.16 +
+    # 0.06; 0.12 + 0.08: 0 and 0, as the previous 0.08 + 0)
     widen_push_m: jnp.ndarray
+    widen_pull_m: jnp.ndarray  # more, on the side of a sideways handle pull (`push_widening`)
     latch_push_s: jnp.ndarray  # latch_s at push level 1 (1: a pushed swing foot follows its target to touchdown)
 
 
@@ -51,7 +58,8 @@ def foothold_params() -> FootholdParams:
         k_fb=a(0.08), k_int=a(0.003), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(1.0e5),
         lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.12), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8), latch_s=a(0.5), k_slick=a(3.0),
-        cp_margin_m=a(0.05), cp_span_m=a(0.03), k_cp=a(1.0), widen_push_m=a(0.08), latch_push_s=a(1.0),
+        cp_margin_m=a(0.05), cp_span_m=a(0.03), k_cp=a(1.0), widen_push_m=a(0.12), widen_pull_m=a(0.08),
+        latch_push_s=a(1.0),
     )
 
 
@@ -142,6 +150,14 @@ def select_foothold(costs, candidates, smooth: bool, temperature):  # eq. (36)
         w = jax.nn.softmax(-costs / temperature)
         return w @ candidates
     return candidates[jnp.argmin(costs)]
+
+
+def push_widening(fp: FootholdParams, push, side, f_xy):
+    """Outward lateral offset [4] of each foot's reference at push level `push`: widen_push_m on both
+    sides, plus widen_pull_m times the sideways share of the handle force f_xy (base frame) on the
+    side it pulls towards. `side` [4] is +1 for the left feet, -1 for the right."""
+    share = jnp.maximum(side * f_xy[1], 0.0) / jnp.maximum(safe_norm(f_xy), 1e-3)
+    return push * (fp.widen_push_m + fp.widen_pull_m * share)
 
 
 def push_latch(fp: FootholdParams, push):

@@ -80,6 +80,7 @@ class LocoState:
     wbc_residual: jax.Array  # force residual (N) of the last contact-force distribution
     v_int: jax.Array  # [3] integral of the (vx, vy, wz) tracking error, heading frame (PI tracking)
     brace: jax.Array  # bracing level in [0, 1] (wbc.brace_level)
+    pull: jax.Array  # held pull level in [0, 1] (wbc.pull_hold)
 
 
 class LocomotionController:
@@ -119,6 +120,7 @@ class LocomotionController:
             support_phases=jnp.zeros(4, jnp.int32), slip_phases=jnp.zeros(4, jnp.int32),
             slip_run=jnp.zeros(4, jnp.int32), max_slip_run=jnp.zeros((), jnp.int32),
             d_stab=margin, d_stab_contact=margin, last_contact=feet, max_tau=z, wbc_residual=z, v_int=jnp.zeros(3), brace=z,
+            pull=z,
         )
 
     def command(self, cs: LocoState, u) -> LocoState:
@@ -162,7 +164,9 @@ class LocomotionController:
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         v_cmd_w = jnp.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
         v_err = robot.lin_vel_world(d)[:2] - v_cmd_w
-        r_ref = self.r_ref + jnp.stack([jnp.zeros(4), jnp.sign(self.r_ref[:, 1]) * params.foothold.widen_push_m * push], -1)
+        side = jnp.sign(self.r_ref[:, 1])
+        widen = fh.push_widening(params.foothold, push, side, view.ft[:2])
+        r_ref = self.r_ref + jnp.stack([jnp.zeros(4), side * widen], -1)
         p_nom = fh.nominal_foothold(hip_xy, yaw, r_ref, u, t_step, params.foothold.k_fb, v_err, self.hip_body)
         lever_h = robot.point_world(d, self.grip_body)[2] - z0  # the handle's grip above the ground
         p_nom = p_nom + fh.capture_offset(params.foothold, push, v_err, com_h, params.foothold.k_fb, f_w[:2], self.mass,
@@ -231,6 +235,8 @@ class LocomotionController:
         fdot_w = R @ view.ft_dot[:3]
         brace = wbc.brace_level(p, view.ft[1], cs.brace, self.dt)
         p = wbc.brace(p, brace)
+        pull = wbc.pull_hold(p, view.ft[:2], cs.pull, self.dt)
+        p = wbc.pull_accel_bound(p, pull)
         dv = wbc.admittance(f_w[:2], fdot_w[:2], cs.gamma, cs.eta, params.k_a, params.d_a)  # eq. (40)
         v_des_w = jnp.array([c * u[0] - sn * u[1] + dv[0], sn * u[0] + c * u[1] + dv[1], 0.0])
         # PI tracking: the integral of the heading-frame error removes the steady under-tracking that
@@ -288,6 +294,7 @@ class LocomotionController:
             wbc_residual=resid,
             v_int=v_int,
             brace=brace,
+            pull=pull,
         )
         return tau, cs
 
