@@ -66,10 +66,11 @@ def test_closed_loop_runs_every_method_without_nan(trace):
     # FOG at 4.6 m after 13.8 s). The WBC's torque demand saturates in moments (the 45 N pull, block
     # edges) and is clipped to the limits as the motor drivers do. Since the capture-point stepping
     # (push recovery) the demand reaches 5.6 x a limit in one of the 40 trials (2.5 x before): the swing
-    # legs' PD asks for the longer catching steps; it stays within 6 x
+    # legs' PD asks for the longer catching steps; since the wider pushed steps of 7796a83 9.8 x in one
+    # FASC trial, the other 39 at most 4.3 x; it stays within 10 x
     ts = trace["ts"]
     oc = outcome.outcomes(rec, crec, ts.directions, np.full(len(ts), TRACE_S))
-    assert not oc["fall"].any() and (crec["max_tau"][:, -1] < 6.0).all()
+    assert not oc["fall"].any() and (crec["max_tau"][:, -1] < 10.0).all()
     assert not rec.fallen[outcome.progress(rec, ts.directions) < 4.0].any()  # on the terrain, no fall at all
     ours = [i for i, m in enumerate(trace["methods"]) if m == "Ours"]
     assert (crec["alpha"][ours] >= 0.2 - 1e-6).all() and (crec["alpha"][ours] <= 0.9 + 1e-6).all()
