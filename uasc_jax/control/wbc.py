@@ -68,17 +68,21 @@ def wbc_params() -> WbcParams:
         kp_swing=a(800.0), kd_swing=a(12.0), height_m=a(0.30), k_ff_int=a(1.0),
         ki_v=a(0.8), ki_w=a(1.5), i_max=a([0.15, 0.15, 0.2]), w_moment=a(2.0),
         kp_rot_load=a(800.0), kd_rot_load=a(25.0), w_moment_load=a(40.0), f_brace_n=a(20.0),
-        brace_release_s=a(2.0), k_passive=a(0.5), a_max_xy=a(2.0), a_max_pull_xy=a(1.0), f_pull_n=a(30.0), f_pull_span_n=a(10.0),
-        pull_release_s=a(2.0),
+        brace_release_s=a(2.0), k_passive=a(0.5), a_max_xy=a(2.0),
+        a_max_pull_xy=a(1.0), f_pull_n=a(30.0), f_pull_span_n=a(10.0), pull_release_s=a(2.0),
     )
+
+
+def held_level(level, prev, dt, release_s):
+    """A level in [0, 1] that follows a rise at once and decays linearly over release_s after it."""
+    return jnp.maximum(level, prev - dt / release_s)
 
 
 def brace_level(p: WbcParams, f_lat, prev, dt):
     """Bracing level in [0, 1]: rises at once with the sideways handle load |f_lat| (base frame;
     full at f_brace_n) and decays over brace_release_s after it, so the robot does not brake hard
     out of the drift that a pull left it with. Fore-aft guiding forces do not brace."""
-    s = jnp.clip(jnp.abs(f_lat) / p.f_brace_n, 0.0, 1.0)
-    return jnp.maximum(s, prev - dt / p.brace_release_s)
+    return held_level(jnp.clip(jnp.abs(f_lat) / p.f_brace_n, 0.0, 1.0), prev, dt, p.brace_release_s)
 
 
 def pull_hold(p: WbcParams, f_xy, prev, dt):
@@ -88,11 +92,11 @@ def pull_hold(p: WbcParams, f_xy, prev, dt):
     base is not braked hard while it still moves with a pull's momentum. Sideways pulls are met by
     wider steps instead (`foothold.FootholdParams.widen_push_m`): under a sustained 38 N lateral pull
     a gentler velocity loop lets the robot drift faster than its steps catch it (2 s, asphalt,
-    standing, 64 envs, terrain-aware: 12 falls, 1.87 m side-step, against 2 and 1.21 m)."""
+    standing, 64 envs, terrain-aware, pushed steps 20 cm wider on both sides: 12 falls and a 1.87 m
+    side-step with the bound lowered for sideways pulls too, against 2 and 1.21 m)."""
     f = safe_norm(f_xy)
     share = f_xy[0] ** 2 / jnp.maximum(f**2, 1e-6)
-    s = jnp.clip((f - p.f_pull_n) / p.f_pull_span_n, 0.0, 1.0) * share
-    return jnp.maximum(s, prev - dt / p.pull_release_s)
+    return held_level(jnp.clip((f - p.f_pull_n) / p.f_pull_span_n, 0.0, 1.0) * share, prev, dt, p.pull_release_s)
 
 
 def pull_accel_bound(p: WbcParams, level) -> WbcParams:
@@ -100,7 +104,8 @@ def pull_accel_bound(p: WbcParams, level) -> WbcParams:
     (`pull_hold`): a robot pulled hard lets the pull carry it and is brought back to the command more
     gently than it tracks the command, so the ground's braking force does not add to the pull's
     tipping moment (50 N backward pulls, rough, 192 envs, seed 5, pushed steps 20 cm wider on both
-    sides, falls terrain-aware / nominal: 8 / 6 at 2 m/s^2, 1 / 2 at 1 m/s^2 held 2 s). Triggered by the
+    sides, falls terrain-aware / nominal: 8 / 6 at 2 m/s^2; 1 m/s^2 held 2 s after a pull: 1 / 1 from
+    any planar force, 2 / 2 from its fore-aft share as here, 1 / 2 from the capture point). Triggered by the
     measured force rather than the capture point, which also nears the contacts' edge when the robot
     accelerates to its command (asphalt without pulls: velocity error 0.010 -> 0.048 m/s)."""
     return p.replace(a_max_xy=p.a_max_xy + level * (p.a_max_pull_xy - p.a_max_xy))
