@@ -3,13 +3,15 @@ terrain x foothold mode, and a sustained pull at the critical force.
 
     python -m eval.push_recovery --out DIR [--envs 64] [--forces 25,35,50,70]
                                  [--directions lateral,forward,backward] [--terrains asphalt,rough]
+                                 [--sustained-envs 256]
 
 Every cell runs `--envs` environments for 6 s under the commands of `eval.locomotion` (random
 velocities on asphalt, |v| <= 0.5 m/s on rough ground) with a 0.5 s pull at the handle's grip from 2 s;
 one compile per terrain set and foothold mode covers all forces and directions (the pull is a state of
 each environment). Then the sustained test: a 2 s lateral pull of 38 N (f_crit of Table I) from 2 s,
-8 s in all, on asphalt. Writes DIR/push_recovery.json (`falls`[force][direction][terrain][mode] as
-counts of `envs`, `fall_rate`, `torque_saturated` (envs whose demanded torque reached a limit, which is
+8 s in all, on asphalt, over `--sustained-envs` environments (256 by default: its falls are rare, about
+one in a hundred, and 64 envs do not tell 0 from 1 %). Writes DIR/push_recovery.json
+(`falls`[force][direction][terrain][mode] as counts of `envs`, `fall_rate`, `torque_saturated` (envs whose demanded torque reached a limit, which is
 then clipped), `sustained`) and prints the table.
 """
 
@@ -89,6 +91,8 @@ def main(argv=None):
     ap.add_argument("--terrains", default="asphalt,rough")
     ap.add_argument("--seed", type=int, default=77)
     ap.add_argument("--no-sustained", action="store_true", help="skip the 2 s / 38 N sustained pull")
+    ap.add_argument("--sustained-envs", type=int, default=256,
+                    help="environments of the sustained pull (default: %(default)s)")
     args = ap.parse_args(argv)
     from uasc_jax.config import TERRAINS, check_names
 
@@ -99,8 +103,8 @@ def main(argv=None):
         raise ValueError(f"direction {bad} is not allowed: expected names from {list(PULL_ANGLES)}")
     if not forces or min(forces) <= 0:
         raise ValueError(f"--forces {args.forces!r}: expected positive newtons")
-    if args.envs < 1:
-        raise ValueError("--envs must be >= 1")
+    if args.envs < 1 or args.sustained_envs < 1:
+        raise ValueError(f"--envs {args.envs} / --sustained-envs {args.sustained_envs}: expected >= 1")
     terrains = check_names("terrain", [t for t in args.terrains.split(",") if t], TERRAINS)
     from uasc_jax import cache
 
@@ -112,7 +116,7 @@ def main(argv=None):
     tab["fall_rate"] = {f: {d: {t: {m: n / args.envs for m, n in v3.items()} for t, v3 in v2.items()}
                             for d, v2 in v1.items()} for f, v1 in tab["falls"].items()}
     if not args.no_sustained:
-        tab["sustained"] = dict(SUSTAINED, **sustained_pull(args.envs, args.seed))
+        tab["sustained"] = dict(SUSTAINED, **sustained_pull(args.sustained_envs, args.seed))
     tab.update(envs=args.envs, seconds=SECONDS, pull_s=0.5, pull_start_s=2.0,
                meta=meta(["eval.push_recovery"] + list(sys.argv[1:] if argv is None else argv), seed=args.seed,
                          wall_s=time.time() - t0))
@@ -125,8 +129,9 @@ def main(argv=None):
         print(f"{f:5.0f}  " + "  ".join(f"{r:>20s}" for r in row))
     if "sustained" in tab:
         s = tab["sustained"]
+        n = s["terrain_aware"]["envs"]
         print(f"sustained {s['force_n']:.0f} N lateral for {s['pull_s']:.0f} s: falls "
-              f"{s['terrain_aware']['falls']}/{args.envs} aware, {s['nominal']['falls']}/{args.envs} nominal; "
+              f"{s['terrain_aware']['falls']}/{n} aware, {s['nominal']['falls']}/{n} nominal; "
               f"side-step {s['terrain_aware']['lateral_travel_m_mean']:.2f} / {s['nominal']['lateral_travel_m_mean']:.2f} m")
     return 0
 

@@ -167,6 +167,21 @@ def test_push_widening_is_wider_on_the_side_of_a_sideways_pull_by_hand():
     np.testing.assert_allclose(half, 0.5 * np.array([w0, w0 + wp, w0, w0 + wp]), atol=1e-6)
 
 
+def test_no_crossing_keeps_each_foothold_on_its_own_side_by_hand():
+    """A foothold planned across the base's sagittal plane (or nearer it than min_m) moves sideways in
+    the heading frame to min_m on its own side; the others and every fore-aft coordinate stay."""
+    side = jnp.array([1.0, -1.0, 1.0, -1.0])  # FL, FR, RL, RR
+    base, yaw = jnp.array([1.0, 2.0]), jnp.pi / 2  # heading along world +y: heading-frame left is world -x
+    rel_h = np.array([[0.2, 0.15], [0.2, -0.15], [-0.2, 0.02], [-0.2, 0.10]])  # RL too near, RR across
+    c, s = np.cos(np.pi / 2), np.sin(np.pi / 2)
+    to_w = lambda r: np.asarray(base) + r @ np.array([[c, s], [-s, c]])  # noqa: E731
+    out = np.asarray(fh.no_crossing(jnp.asarray(to_w(rel_h)), base, yaw, side, 0.06))
+    want = rel_h.copy()
+    want[2, 1], want[3, 1] = 0.06, -0.06
+    np.testing.assert_allclose(out, to_w(want), atol=1e-6)
+    np.testing.assert_allclose(fh.no_crossing(jnp.asarray(to_w(rel_h)), base, yaw, side, -1.0), to_w(rel_h), atol=1e-6)
+
+
 def test_nominal_foothold_eq34_by_hand():
     hip = jnp.array([[0.2, 0.1]] * 4)
     r_ref = jnp.array([[0.0, 0.05]] * 4)

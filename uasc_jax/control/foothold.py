@@ -46,6 +46,11 @@ class FootholdParams:
     widen_push_m: jnp.ndarray
     widen_pull_m: jnp.ndarray  # more, on the side of a sideways handle pull (`push_widening`)
     latch_push_s: jnp.ndarray  # latch_s at push level 1 (1: a pushed swing foot follows its target to touchdown)
+    # cross_min_m: a foothold stays this far on its own side of the base's sagittal plane (`no_crossing`).
+    # Seed 5, falls terrain-aware / nominal, unguarded -> 6 cm: sustained 38 N / 2 s lateral pull, 256 envs,
+    # 6 / 1 -> 4 / 0; 50 N lateral pulls, rough, 192 envs, 10 / 10 -> 6 / 7; 50 N backward, rough, 3 / 3 -> 3 / 4.
+    # With it, the swing PD at kp_swing 600 (fewer torque-limit hits) gave 2 / 0, 3 / 4 but 12 aware backward
+    cross_min_m: jnp.ndarray
 
 
 def foothold_params() -> FootholdParams:
@@ -59,7 +64,7 @@ def foothold_params() -> FootholdParams:
         lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.12), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8), latch_s=a(0.5), k_slick=a(3.0),
         cp_margin_m=a(0.05), cp_span_m=a(0.03), k_cp=a(1.0), widen_push_m=a(0.12), widen_pull_m=a(0.08),
-        latch_push_s=a(1.0),
+        latch_push_s=a(1.0), cross_min_m=a(0.06),
     )
 
 
@@ -158,6 +163,18 @@ def push_widening(fp: FootholdParams, push, side, f_xy):
     side it pulls towards. `side` [4] is +1 for the left feet, -1 for the right."""
     share = jnp.maximum(side * f_xy[1], 0.0) / jnp.maximum(safe_norm(f_xy), 1e-3)
     return push * (fp.widen_push_m + fp.widen_pull_m * share)
+
+
+def no_crossing(p_xy, base_xy, yaw, side, min_m):
+    """Footholds [4, 2] moved sideways (heading frame) so that each lies at least min_m on its own
+    side of the base's sagittal plane (`side` [4]: +1 left feet, -1 right): a right foot never lands
+    left of a left one. The capture-point offset and the Raibert feedback shift every foot towards a
+    sideways push, and under a sustained pull the far-side rear foot was planned across the midline."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    rel = p_xy - base_xy
+    y = -s * rel[:, 0] + c * rel[:, 1]
+    dy = side * jnp.maximum(side * y, min_m) - y
+    return p_xy + dy[:, None] * jnp.stack([-s, c])
 
 
 def push_latch(fp: FootholdParams, push):

@@ -196,6 +196,7 @@ class LocomotionController:
             p_xy = jnp.where(params.terrain_aware > 0.5, p_opt, p_nom)
         else:
             p_xy = p_nom
+        p_xy = fh.no_crossing(p_xy, base_xy, yaw, side, params.foothold.cross_min_m)
         p_z = samp(mp.h, p_xy) + z0 + self.ids.foot_radius
         target = fh.hold_late_swing(jnp.concatenate([p_xy, p_z[:, None]], -1), cs.target, chi, s_now,
                                     fh.push_latch(params.foothold, push))
