@@ -12,7 +12,9 @@ each environment). Then the sustained test: a 2 s lateral pull of 38 N (f_crit o
 8 s in all, on asphalt, over `--sustained-envs` environments (256 by default: its falls are rare, about
 one in a hundred, and 64 envs do not tell 0 from 1 %). Writes DIR/push_recovery.json
 (`falls`[force][direction][terrain][mode] as counts of `envs`, `fall_rate`, `torque_saturated` (envs whose demanded torque reached a limit, which is
-then clipped), `sustained`) and prints the table.
+then clipped), `joint_speed_exceeded` (envs whose joint speed passed the motors' no-load speed of
+30.1 rad/s, which MuJoCo's motors do not limit), `max_joint_speed_ratio` (the largest |qdot| / that
+speed per cell), `sustained`) and prints the table.
 """
 
 from __future__ import annotations
@@ -35,13 +37,15 @@ MODES = (("terrain_aware", True), ("nominal", False))
 
 
 def pull_table(forces, directions, terrains, envs: int, seed: int = 77, progress=None) -> dict:
-    """{"falls": {force: {dir: {terrain: {mode: n}}}}, "torque_saturated": same} over `envs` each."""
+    """{"falls": {force: {dir: {terrain: {mode: n}}}}, "torque_saturated", "joint_speed_exceeded": counts
+    alike, "max_joint_speed_ratio": same layout} over `envs` each."""
     from uasc_jax import loco_eval as le
     from uasc_jax.control.locomotion import loco_params
 
     combos = [(f, d) for f in forces for d in directions]
     falls = {str(f): {d: {t: {} for t in terrains} for d in directions} for f in forces}
-    sat = {str(f): {d: {t: {} for t in terrains} for d in directions} for f in forces}
+    cell = lambda: {str(f): {d: {t: {} for t in terrains} for d in directions} for f in forces}  # noqa: E731
+    sat, fast, qdot_max = cell(), cell(), cell()
     for mode, aware in MODES:
         runner = le.make_runner(SECONDS, aware, pull_n=1.0, per_env_pull=True)
         for terrain in terrains:
@@ -54,12 +58,15 @@ def pull_table(forces, directions, terrains, envs: int, seed: int = 77, progress
             out = runner.fn(m_b, keys, jnp.asarray(cmds_b), loco_params(), jnp.asarray(pull), jnp.asarray(angle))
             fallen = np.asarray(out["fallen"]).reshape(len(combos), envs)
             tau = np.asarray(out["max_tau"]).reshape(len(combos), envs)
+            qdot = np.asarray(out["max_qdot"]).reshape(len(combos), envs)
             for i, (f, d) in enumerate(combos):
                 falls[str(f)][d][terrain][mode] = int(fallen[i].sum())
                 sat[str(f)][d][terrain][mode] = int((tau[i] >= 1.0).sum())
+                fast[str(f)][d][terrain][mode] = int((qdot[i] > 1.0).sum())
+                qdot_max[str(f)][d][terrain][mode] = float(qdot[i].max())
             if progress is not None:
                 progress(f"{mode} {terrain}")
-    return {"falls": falls, "torque_saturated": sat}
+    return {"falls": falls, "torque_saturated": sat, "joint_speed_exceeded": fast, "max_joint_speed_ratio": qdot_max}
 
 
 def sustained_pull(envs: int, seed: int = 77) -> dict:
@@ -76,8 +83,10 @@ def sustained_pull(envs: int, seed: int = 77) -> dict:
         res = runner.fn(m_b, keys, jnp.asarray(cmds), loco_params())
         vel = np.asarray(res["vel"])  # [B, T, 3] heading frame, 50 Hz
         side = vel[:, :, 1].sum(1) / 50.0  # lateral travel (m)
+        qdot = np.asarray(res["max_qdot"])
         out[mode] = {"falls": int(np.asarray(res["fallen"]).sum()), "envs": envs,
-                     "lateral_travel_m_mean": float(side.mean()), "lateral_travel_m_min": float(side.min())}
+                     "lateral_travel_m_mean": float(side.mean()), "lateral_travel_m_min": float(side.min()),
+                     "joint_speed_exceeded": int((qdot > 1.0).sum()), "max_joint_speed_ratio": float(qdot.max())}
     return out
 
 

@@ -289,6 +289,28 @@ def test_push_level_and_capture_offset_by_hand():
     assert np.allclose(fh.capture_offset(fp, 0.0, v_err, h, fp.k_fb, f_ext, mass, lever), 0.0)
 
 
+def test_push_recovery_names_a_bad_direction_or_size():
+    from eval import push_recovery
+
+    with pytest.raises(ValueError, match="sideways"):
+        push_recovery.main(["--directions", "lateral,sideways"])
+    with pytest.raises(ValueError, match="sustained-envs 0"):
+        push_recovery.main(["--sustained-envs", "0"])
+
+
+def test_heading_frame_rotation_by_hand():
+    from uasc_jax.numerics import from_heading, to_heading
+
+    # a robot facing +y (yaw 90 deg): world +y is its forward, world +x its right
+    yaw = jnp.float32(np.pi / 2)
+    np.testing.assert_allclose(to_heading(jnp.array([0.0, 2.0]), yaw), [2.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(to_heading(jnp.array([1.0, 0.0]), yaw), [0.0, -1.0], atol=1e-6)
+    v = jnp.array([[0.3, -0.4], [1.0, 2.0]])
+    for a in (-2.5, 0.0, 0.7):
+        np.testing.assert_allclose(from_heading(to_heading(v, a), a), v, atol=1e-6)
+        np.testing.assert_allclose(jnp.linalg.norm(to_heading(v, a), axis=-1), jnp.linalg.norm(v, axis=-1), rtol=1e-6)
+
+
 def test_stability_margin_by_hand():
     feet = jnp.array([[0.2, 0.1], [0.2, -0.1], [-0.2, 0.1], [-0.2, -0.1]])
     assert float(wbc.stability_margin(feet, jnp.zeros(2), jnp.zeros(2), 0.27)) == pytest.approx(0.1)
@@ -343,10 +365,12 @@ def test_locomotion_eval_short_run_forward_walks(tmp_path):
     res = json.loads((tmp_path / "locomotion.json").read_text())["asphalt"]
     for mode in ("terrain_aware", "nominal"):
         r = res[mode]
-        assert set(r) == {"envs", "falls", "v_err", "w_err", "slip_rate", "m_stab_cm", "max_tau_ratio"}
+        assert set(r) == {"envs", "falls", "v_err", "w_err", "slip_rate", "m_stab_cm", "max_tau_ratio",
+                          "max_joint_speed_ratio"}
         assert r["envs"] == 3 and r["falls"] == 0
         assert r["v_err"] < 0.15 and r["w_err"] < 0.2  # tracks the commanded velocity (m/s, rad/s)
         assert r["max_tau_ratio"] < 1.0  # no joint asked for more than its torque limit
+        assert r["max_joint_speed_ratio"] < 1.0  # nor moved faster than the motors' 30.1 rad/s
         assert r["slip_rate"] <= 0.05 and r["m_stab_cm"] > 5.0
 
 

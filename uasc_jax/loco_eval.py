@@ -55,9 +55,10 @@ def pull_start(seconds: float) -> float:
 
 
 def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0, pull_dir: str = "lateral",
-                pull_s: float = 0.5, per_env_pull: bool = False) -> LocoRun:
+                pull_s: float = 0.5, per_env_pull: bool = False, fall_time: bool = False) -> LocoRun:
     """per_env_pull: fn takes two more batched arguments, each env's pull magnitude (N) and base-frame
-    direction (rad), so one compile covers a table of forces and directions."""
+    direction (rad), so one compile covers a table of forces and directions. fall_time: the outputs also
+    hold `t_fall`, the time (s) of the first control tick at which the env had fallen (inf if never)."""
     cfg = env_config(episode_s=seconds, with_operator=False, with_obstacles=False, pull_n=pull_n,
                      pull_start_s=pull_start(seconds), pull_s=pull_s, pull_dir=pull_dir, terrain=terrain_for(seconds))
     env = GuidanceEnv(cfg)
@@ -70,8 +71,14 @@ def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0, pull_d
             es = es.replace(pull_n=pull, pull_angle=angle)
         cs = ctrl.command(init_controller(env, ctrl, p, m, es), u)
         es, cs, (rec, crec) = rollout(env, ctrl, p, m, es, cfg.n_map_ticks, cs)
-        return {"vel": rec.vel, "fallen": rec.fallen[-1] | rec.diverged[-1], "d_stab": crec["d_stab"],
-                "slip": crec["slip_phases"], "support": crec["support_phases"], "max_tau": crec["max_tau"][-1]}
+        res = {"vel": rec.vel, "fallen": rec.fallen[-1] | rec.diverged[-1], "d_stab": crec["d_stab"],
+               "slip": crec["slip_phases"], "support": crec["support_phases"], "max_tau": crec["max_tau"][-1],
+               "max_qdot": crec["max_qdot"][-1]}
+        if fall_time:
+            down = rec.fallen | rec.diverged
+            ticks = jnp.arange(down.shape[0], dtype=jnp.float32)
+            res["t_fall"] = (jnp.min(jnp.where(down, ticks, jnp.inf)) + 1.0) / cfg.rates.control_hz
+        return res
 
     in_axes = (axes, 0, 0, None) + ((0, 0) if per_env_pull else ())
     fn = jax.jit(jax.vmap(one, in_axes=in_axes))
@@ -105,6 +112,7 @@ def metrics(out: dict, cmds: np.ndarray, control_hz: int) -> dict:
         "m_stab_cm": float(100 * np.asarray(out["d_stab"])[sel][:, int(SETTLE_S * control_hz):].mean()),
         # the largest demanded |tau| / limit of any joint and env (the applied torque is clipped at 1)
         "max_tau_ratio": float(np.asarray(out["max_tau"]).max()),
+        "max_joint_speed_ratio": float(np.asarray(out["max_qdot"]).max()),
     }
 
 

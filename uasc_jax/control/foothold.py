@@ -9,7 +9,7 @@ from flax import struct
 
 from uasc_jax.control.geometry import CCW, polygon_margin
 from uasc_jax.envs.terrain import TerrainMap
-from uasc_jax.numerics import safe_norm
+from uasc_jax.numerics import blend, from_heading, safe_norm, to_heading
 
 
 @struct.dataclass
@@ -80,12 +80,10 @@ def nominal_foothold(hip_xy, yaw, r_ref, u, t_step, k_fb, v_err_xy, hip_body):  
     current position: the remaining swing time plus half the stance (the hip then passes over the
     foot at mid-stance). A Raibert velocity feedback k_fb (v - v_cmd) is added.
     """
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    R = jnp.array([[c, -s], [s, c]])
     v_hip_body = jnp.stack([u[0] - u[2] * hip_body[:, 1], u[1] + u[2] * hip_body[:, 0]], -1)  # [4, 2]
-    v_hip = v_hip_body @ R.T
+    v_hip = from_heading(v_hip_body, yaw)
     t_step = jnp.broadcast_to(jnp.asarray(t_step), (hip_xy.shape[0],))
-    return hip_xy + r_ref @ R.T + v_hip * t_step[:, None] + k_fb * v_err_xy
+    return hip_xy + from_heading(r_ref, yaw) + v_hip * t_step[:, None] + k_fb * v_err_xy
 
 
 def push_level(fp: FootholdParams, margin_contact):
@@ -114,10 +112,8 @@ def biased_foothold(p_nom, f_int_xy, grad_eta, k_int, k_eta):  # eq. (35)
 
 def map_sample(tmap: TerrainMap, field: jax.Array, xy: jax.Array, yaw, base_xy, res, ahead, n):
     """Bilinear sample of a map field [C, C] at world xy [..., 2] (clamped to the map)."""
-    d = xy - base_xy
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    lx = c * d[..., 0] + s * d[..., 1] - ahead
-    ly = -s * d[..., 0] + c * d[..., 1]
+    local = to_heading(xy - base_xy, yaw)
+    lx, ly = local[..., 0] - ahead, local[..., 1]
     k = (n - 1) / 2
     i = jnp.clip(lx / res + k, 0.0, n - 1.000001)
     j = jnp.clip(ly / res + k, 0.0, n - 1.000001)
@@ -170,11 +166,9 @@ def no_crossing(p_xy, base_xy, yaw, side, min_m):
     side of the base's sagittal plane (`side` [4]: +1 left feet, -1 right): a right foot never lands
     left of a left one. The capture-point offset and the Raibert feedback shift every foot towards a
     sideways push, and under a sustained pull the far-side rear foot was planned across the midline."""
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    rel = p_xy - base_xy
-    y = -s * rel[:, 0] + c * rel[:, 1]
+    y = to_heading(p_xy - base_xy, yaw)[:, 1]
     dy = side * jnp.maximum(side * y, min_m) - y
-    return p_xy + dy[:, None] * jnp.stack([-s, c])
+    return p_xy + from_heading(jnp.stack([jnp.zeros_like(dy), dy], -1), yaw)
 
 
 def push_latch(fp: FootholdParams, push):
@@ -182,7 +176,7 @@ def push_latch(fp: FootholdParams, push):
     latch_push_s at push level 1. A pushed robot's capture point keeps moving during the swing, and
     a foot that lands where the capture point was at mid-swing lands behind it (50 N lateral pulls,
     asphalt, nominal footholds, 64 envs: 13 falls with latch_s 0.5, 6 with 0.9, 5 with 1.0)."""
-    return fp.latch_s + push * (fp.latch_push_s - fp.latch_s)
+    return blend(fp.latch_s, fp.latch_push_s, push)
 
 
 def hold_late_swing(target, prev, stance, s, latch_s):

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from uasc_jax.constants import TROT_OFFSETS
+from uasc_jax.numerics import blend
 
 
 @struct.dataclass
@@ -24,7 +25,13 @@ class GaitParams:
     f_max_n: jnp.ndarray  # interaction-force normaliser (N)
     # push recovery (`locomotion`, capture-point stepping): at push level 1 the steps come
     # k_f_push Hz faster (an early, shortened catching step), up to f_push_max_hz instead of
-    # f_max_hz, and the stance is k_zeta_push longer
+    # f_max_hz, and the stance is k_zeta_push longer. 1 Hz / 3.5 Hz -> 2 Hz / 4.5 Hz (seed 5, falls
+    # terrain-aware / nominal): 50 N lateral pulls, rough, 192 envs, 7 / 7 -> 0 / 1; 50 N backward,
+    # rough, 2 / 5 -> 2 / 5; the sustained 38 N / 2 s lateral pull, 256 envs, 0 / 0 (4 / 0 at 1 / 3.5 Hz
+    # before the geometry refactor; on seed 77 1 -> 0 of 256 terrain-aware): the runaway envs, carried
+    # sideways at 1.5-2 m/s with every foot under the body, are caught by the faster steps. A longer
+    # stance under a sideways load does the opposite (`k_zeta_lat` 0.1: 138 of 256 falls, 0.25: 147;
+    # -0.1: 2, -0.2: 16, with K_int 0.006)
     k_f_push: jnp.ndarray
     k_zeta_push: jnp.ndarray
     f_push_max_hz: jnp.ndarray
@@ -36,7 +43,7 @@ def gait_params() -> GaitParams:
         f0_hz=a(2.4), k_fu=a(0.5), k_feta=a(0.6), f_min_hz=a(1.6), f_max_hz=a(3.0),
         zeta0=a(0.62), k_zeta_eta=a(0.2), k_zeta_f=a(0.1), k_zeta_lat=a(0.0), zeta_min=a(0.5),
         zeta_max=a(0.75),
-        f_max_n=a(38.0), k_f_push=a(1.0), k_zeta_push=a(0.0), f_push_max_hz=a(3.5),
+        f_max_n=a(38.0), k_f_push=a(2.0), k_zeta_push=a(0.0), f_push_max_hz=a(4.5),
     )
 
 
@@ -56,7 +63,7 @@ def duty_factor(p: GaitParams, eta, f_int_norm, f_lat=0.0):  # eq. (31)
 def push_frequency(p: GaitParams, f_g, push):
     """The gait frequency at push level `push` in [0, 1]: k_f_push Hz more, at most f_max_hz
     blended towards f_push_max_hz (the unpushed gait keeps its own bound)."""
-    return jnp.minimum(f_g + p.k_f_push * push, p.f_max_hz + push * (p.f_push_max_hz - p.f_max_hz))
+    return jnp.minimum(f_g + p.k_f_push * push, blend(p.f_max_hz, p.f_push_max_hz, push))
 
 
 def swing_duration(f_g, zeta):  # eq. (32)

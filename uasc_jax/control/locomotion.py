@@ -17,7 +17,8 @@ from uasc_jax.constants import Go2Ids
 from uasc_jax.control import foothold as fh
 from uasc_jax.control import gait, wbc
 from uasc_jax.envs import robot, terrain
-from uasc_jax.numerics import real, safe_norm
+from uasc_jax.envs.go2_model import max_joint_speed
+from uasc_jax.numerics import from_heading, real, safe_norm, to_heading
 
 SLIP_SPEED_MS = 0.12  # a stance foot moving faster than this is slipping
 SLIP_DIST_M = 0.02  # a support phase with more slip travel than this counts as slipped
@@ -77,6 +78,7 @@ class LocoState:
     d_stab_contact: jax.Array  # latest margin (m) on the polygon of the feet's actual contacts
     last_contact: jax.Array  # [4, 3] where each foot last touched the ground (foot-contact switch)
     max_tau: jax.Array  # largest |tau| / limit so far
+    max_qdot: jax.Array  # largest |joint speed| / the motors' max_joint_speed so far
     wbc_residual: jax.Array  # force residual (N) of the last contact-force distribution
     v_int: jax.Array  # [3] integral of the (vx, vy, wz) tracking error, heading frame (PI tracking)
     brace: jax.Array  # bracing level in [0, 1] (wbc.brace_level)
@@ -97,6 +99,7 @@ class LocomotionController:
         self.smooth = smooth
         ids = self.ids
         self.limits = jnp.asarray(ids.torque_limits, dtype=real())
+        self.max_joint_speed = max_joint_speed()
         self.mass = float(ids.total_mass)
         hip = env.mj_model.body_pos[ids.hip_bodies]  # [4, 3] in the base frame
         thigh = env.mj_model.body_pos[ids.thigh_bodies]
@@ -119,7 +122,7 @@ class LocomotionController:
             n_infeasible=jnp.zeros((), jnp.int32), slip_acc=jnp.zeros(4),
             support_phases=jnp.zeros(4, jnp.int32), slip_phases=jnp.zeros(4, jnp.int32),
             slip_run=jnp.zeros(4, jnp.int32), max_slip_run=jnp.zeros((), jnp.int32),
-            d_stab=margin, d_stab_contact=margin, last_contact=feet, max_tau=z, wbc_residual=z, v_int=jnp.zeros(3), brace=z,
+            d_stab=margin, d_stab_contact=margin, last_contact=feet, max_tau=z, max_qdot=z, wbc_residual=z, v_int=jnp.zeros(3), brace=z,
             pull=z,
         )
 
@@ -161,8 +164,7 @@ class LocomotionController:
         t_step = (1.0 - s_sw) * gait.swing_duration(fg, zeta) + 0.5 * t_stance
         yaw = robot.yaw(d)
         hip_xy = d.xpos[self.ids.hip_bodies][:, :2]
-        c, s = jnp.cos(yaw), jnp.sin(yaw)
-        v_cmd_w = jnp.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
+        v_cmd_w = from_heading(u[:2], yaw)
         v_err = robot.lin_vel_world(d)[:2] - v_cmd_w
         side = jnp.sign(self.r_ref[:, 1])
         widen = fh.push_widening(params.foothold, push, side, view.ft[:2])
@@ -231,7 +233,6 @@ class LocomotionController:
         omega = robot.ang_vel_world(d)
         u = self.effective_command(cs)
         yaw = robot.yaw(d)
-        c, sn = jnp.cos(yaw), jnp.sin(yaw)
         f_w = R @ view.ft[:3]
         fdot_w = R @ view.ft_dot[:3]
         brace = wbc.brace_level(p, view.ft[1], cs.brace, self.dt)
@@ -239,11 +240,10 @@ class LocomotionController:
         pull = wbc.pull_hold(p, view.ft[:2], cs.pull, self.dt)
         p = wbc.pull_accel_bound(p, pull)
         dv = wbc.admittance(f_w[:2], fdot_w[:2], cs.gamma, cs.eta, params.k_a, params.d_a)  # eq. (40)
-        v_des_w = jnp.array([c * u[0] - sn * u[1] + dv[0], sn * u[0] + c * u[1] + dv[1], 0.0])
+        v_des_xy = from_heading(u[:2], yaw) + dv
         # PI tracking: the integral of the heading-frame error removes the steady under-tracking that
         # a pure velocity PD leaves after the damping feed-forward (wbc.joint_torques): touchdown losses
-        e_w = v_des_w[:2] - v_w[:2]
-        e_h = jnp.array([c * e_w[0] + sn * e_w[1], -sn * e_w[0] + c * e_w[1], u[2] - omega[2]])
+        e_h = jnp.concatenate([to_heading(v_des_xy - v_w[:2], yaw), (u[2] - omega[2])[None]])
         # slip-aware anti-windup: while a stance foot slips the deficit is lost traction, and pushing
         # harder (a growing integral) only makes the feet slide further, so the integral holds
         spd = safe_norm(contact_point_velocity(foot_vel, d.cvel[self.ids.foot_bodies, :3], self.ids.foot_radius),
@@ -256,7 +256,7 @@ class LocomotionController:
         hold = jnp.where(jnp.any(slipping), 0.0, 1.0)
         v_int = jnp.clip(cs.v_int + hold * self.dt * e_h, -p.i_max, p.i_max)
         b = p.ki_v * v_int
-        v_des_w = v_des_w + jnp.array([c * b[0] - sn * b[1], sn * b[0] + c * b[1], 0.0])
+        v_des_w = jnp.concatenate([v_des_xy + from_heading(b[:2], yaw), jnp.zeros(1)])
         wz_des = u[2] + p.ki_w * v_int[2]
         chi_f = chi.astype(real())
         n_st = jnp.maximum(jnp.sum(chi_f), 1.0)
@@ -292,6 +292,7 @@ class LocomotionController:
             slip_run=slip_run,
             max_slip_run=jnp.maximum(cs.max_slip_run, jnp.max(slip_run)),
             max_tau=jnp.maximum(cs.max_tau, ratio),
+            max_qdot=jnp.maximum(cs.max_qdot, jnp.max(jnp.abs(d.qvel[j])) / self.max_joint_speed),
             wbc_residual=resid,
             v_int=v_int,
             brace=brace,
@@ -304,4 +305,5 @@ class LocomotionController:
                 "zeta": cs.zeta,
                 "f_g": cs.f_g, "wbc_residual": cs.wbc_residual,
                 "slip_phases": cs.slip_phases.sum(), "support_phases": cs.support_phases.sum(),
-                "max_slip_run": cs.max_slip_run, "max_tau": cs.max_tau}
+                "max_slip_run": cs.max_slip_run, "max_tau": cs.max_tau,
+                "max_qdot": cs.max_qdot}

@@ -53,7 +53,7 @@ from uasc_jax.envs import robot
 from uasc_jax.envs.sensors import OBS_DIM, NormStats, normalize
 from uasc_jax.models.baselines import axis_class
 from uasc_jax.models.intent import WINDOW, IntentNet, ensemble_apply, variant_modalities
-from uasc_jax.numerics import real, safe_norm
+from uasc_jax.numerics import real, safe_norm, to_heading
 
 BASELINE_PARAMS_JSON = os.path.join(os.path.dirname(__file__), "baseline_params.json")
 SAFE_SPEED_MS = 0.5  # |v| cap of the conservative safe command (m/s): the rough-terrain speed limit
@@ -238,9 +238,7 @@ def plan_inputs(view, d_stab) -> PlanInputs:
     """The tick's PlanInputs from a SensorView: the map cells moved into the robot yaw frame."""
     d = view.robot
     yaw = robot.yaw(d)
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    rel = view.tmap.xy - robot.base_pos(d)[:2]
-    cells = jnp.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
+    cells = to_heading(view.tmap.xy - robot.base_pos(d)[:2], yaw)
     mp = view.tmap
     return PlanInputs(obs=view.obs, ft=view.ft, x_r=view.x_r, map_h=mp.h, map_slope=mp.s, map_rho=mp.rho,
                       map_occupancy=mp.o, map_xy=cells, d_stab=jnp.asarray(d_stab, real()))

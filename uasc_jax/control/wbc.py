@@ -15,7 +15,7 @@ from flax import struct
 from mujoco import mjx
 
 from uasc_jax.control.geometry import CCW, polygon_margin
-from uasc_jax.numerics import safe_norm
+from uasc_jax.numerics import blend, safe_norm
 
 GRAVITY = 9.81
 
@@ -108,16 +108,15 @@ def pull_accel_bound(p: WbcParams, level) -> WbcParams:
     any planar force, 2 / 2 from its fore-aft share as here, 1 / 2 from the capture point). Triggered by the
     measured force rather than the capture point, which also nears the contacts' edge when the robot
     accelerates to its command (asphalt without pulls: velocity error 0.010 -> 0.048 m/s)."""
-    return p.replace(a_max_xy=p.a_max_xy + level * (p.a_max_pull_xy - p.a_max_xy))
+    return p.replace(a_max_xy=blend(p.a_max_xy, p.a_max_pull_xy, level))
 
 
 def brace(p: WbcParams, level) -> WbcParams:
     """Attitude-first gains under a handle load: a sideways pull at the handle height rolls the
     trunk about the diagonal support line of the trot, which only the moment rows (and stiffer
     attitude feedback) resist. Blends linearly to the *_load values as `level` goes to 1."""
-    mix = lambda a, b: a + level * (b - a)  # noqa: E731
-    return p.replace(kp_rot=mix(p.kp_rot, p.kp_rot_load), kd_rot=mix(p.kd_rot, p.kd_rot_load),
-                     w_moment=mix(p.w_moment, p.w_moment_load))
+    return p.replace(kp_rot=blend(p.kp_rot, p.kp_rot_load, level), kd_rot=blend(p.kd_rot, p.kd_rot_load, level),
+                     w_moment=blend(p.w_moment, p.w_moment_load, level))
 
 
 def skew(v):

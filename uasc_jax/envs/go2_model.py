@@ -36,6 +36,12 @@ def load_params(path: Path | str = PARAMS_PATH) -> dict:
         return json.load(f)
 
 
+def max_joint_speed(path: Path | str = PARAMS_PATH) -> float:
+    """The motors' no-load joint speed (rad/s) of the parameter sheet. MuJoCo's motors do not model it
+    (their torque is flat up to any speed), so the controllers report the largest |qdot| / this seen."""
+    return float(load_params(path)["motors"]["max_joint_speed_rad_s"])
+
+
 def _v(x) -> str:
     return " ".join(f"{float(a):.9g}" for a in x)
 

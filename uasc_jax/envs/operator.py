@@ -41,7 +41,7 @@ from flax import struct
 
 from uasc_jax.config import MANEUVERS
 from uasc_jax.envs import population as popm
-from uasc_jax.numerics import real, safe_norm
+from uasc_jax.numerics import from_heading, real, safe_norm
 
 N_OPERATORS = popm.N_OPERATORS
 N_POOL = popm.N_POOL
@@ -319,18 +319,13 @@ def maneuver_velocity(p: OperatorParams, man, tau) -> jax.Array:
     return jnp.where(man >= 0, jnp.clip(v, -lim, lim), 0.0)
 
 
-def _rot2(psi):
-    c, s = jnp.cos(psi), jnp.sin(psi)
-    return jnp.array([[c, -s], [s, c]])
-
-
 def wrap_angle(a):
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
 def grip_home(p: OperatorParams, waist, heading) -> jax.Array:
     """[2] the person's comfortable grip place: reach ahead of the waist, grip side offset."""
-    return waist + _rot2(heading) @ jnp.stack([p.reach_m, p.grip_side_m])
+    return waist + from_heading(jnp.stack([p.reach_m, p.grip_side_m]), heading)
 
 
 def arm_stiffness(p: OperatorParams, heading) -> jax.Array:
@@ -341,7 +336,7 @@ def arm_stiffness(p: OperatorParams, heading) -> jax.Array:
     that depends on the person's handedness and build, not on the maneuver)."""
     side = jnp.where(p.grip_side_m >= 0, 1.0, -1.0)
     arm = jnp.stack([p.reach_m, p.grip_side_m - side * SHOULDER_PER_HEIGHT * p.height_m])
-    a = _rot2(heading) @ (arm / safe_norm(arm))
+    a = from_heading(arm / safe_norm(arm), heading)
     r = jnp.sqrt(p.arm_aniso)
     aa = jnp.outer(a, a)
     return p.k_arm * (r * aa + (jnp.eye(2) - aa) / r)
@@ -351,7 +346,7 @@ def init_operator(params: OperatorParams, schedule: Schedule, base_pose: jax.Arr
                   rng) -> OperatorState:
     """Operator standing at its comfortable reach behind the handle of a robot at base_pose."""
     psi = base_pose[2]
-    waist = grip_world[:2] - _rot2(psi) @ jnp.stack([params.reach_m, params.grip_side_m])
+    waist = grip_world[:2] - from_heading(jnp.stack([params.reach_m, params.grip_side_m]), psi)
     z = jnp.zeros(())
     k_tremor, k_dir, k_mag = jax.random.split(rng, 3)
     pdir = jax.random.normal(k_dir, (2,)) * jnp.array([0.4, 1.0])
@@ -478,10 +473,9 @@ def operator_step(
     u_seg = maneuver_velocity(p, man, tau) * jnp.where(hes, 0.0, 1.0 - ROUGH_SLOW * g)
     u_int = op.u_int + dt / p.trans_tau_s * (u_seg - op.u_int)
     psi_int = op.psi_int + dt * u_int[2]
-    v_int_w = _rot2(psi_int) @ u_int[:2]
+    v_int_w = from_heading(u_int[:2], psi_int)
 
     # body: walk at the intended velocity, wait for a lagging robot, follow a displaced handle
-    R_h = _rot2(op.heading)
     e = grip_pos[:2] - grip_home(p, op.waist, op.heading)  # grip ahead (+) of the comfortable place
     sp = safe_norm(v_int_w)
     dir_w = v_int_w / (sp + 1e-6)
@@ -504,14 +498,14 @@ def operator_step(
     # + leading a stray robot back toward where the person means it to be (`ref`, which itself waits
     # for a lagging robot through `rate`): a robot that drifts, overshoots or runs the wrong way is
     # pulled back, so the handle force measures the cooperation
-    base_xy = grip_pos[:2] - _rot2(robot_yaw) @ grip_body_xy
+    base_xy = grip_pos[:2] - from_heading(grip_body_xy, robot_yaw)
     guide = K_GUIDE * guide_error(op.ref[:2] - base_xy, dir_w, sp > 0.02)
     guide = guide * jnp.minimum(1.0, GUIDE_MAX_M / (safe_norm(guide) + 1e-9))
-    steer = R_h @ jnp.array([0.0, STEER_ARM_M * u_int[2]])
+    steer = from_heading(jnp.array([0.0, STEER_ARM_M * u_int[2]]), op.heading)
     lead = p.lead_s * (v_int_w + steer) * jnp.where(conflict, -1.5, 1.0)
     # the shoulders ride on the thorax, which counter-rotates against the pelvis while walking
     thorax = heading - THORAX_COUNTER * walking * p.pelvis_rot_rad * jnp.sin(0.5 * gait_phase)
-    aim_xy = grip_home(p, waist, thorax) + lead + guide + R_h @ (op.posture + op.drift)
+    aim_xy = grip_home(p, waist, thorax) + lead + guide + from_heading(op.posture + op.drift, op.heading)
     tp = op.tremor_phase + 2 * jnp.pi * p.tremor_hz * dt
     tremor = p.tremor_m * jnp.array([jnp.sin(tp[0]), jnp.sin(tp[1]), 0.5 * jnp.sin(tp[0] + tp[1])])
     aim = jnp.concatenate([aim_xy, jnp.array([grip_home_z])])

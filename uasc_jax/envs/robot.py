@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from uasc_jax.constants import Go2Ids
+from uasc_jax.numerics import to_heading
 
 
 def base_pos(d) -> jnp.ndarray:
@@ -50,8 +51,7 @@ def ang_vel_world(d) -> jnp.ndarray:
 def yaw_frame_velocity(d) -> jnp.ndarray:
     """[vx, vy, wz] of the base in its heading frame."""
     v = lin_vel_world(d)
-    c, s = jnp.cos(yaw(d)), jnp.sin(yaw(d))
-    return jnp.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], ang_vel_world(d)[2]])
+    return jnp.concatenate([to_heading(v[:2], yaw(d)), ang_vel_world(d)[2:3]])
 
 
 def point_world(d, body_offset) -> jnp.ndarray:

@@ -11,7 +11,7 @@ import numpy as np
 from flax import struct
 
 from uasc_jax.config import SensorConfig
-from uasc_jax.numerics import safe_norm
+from uasc_jax.numerics import safe_norm, to_heading
 
 # Layout of o_k (eq. 5): force branch (eq. 7), motion branch (eq. 8), context branch (eq. 9).
 OBS_FIELDS = (
@@ -131,11 +131,6 @@ def init_sensors(x_r0: jax.Array | None = None) -> SensorState:
     )
 
 
-def _yaw_rot_t(yaw):
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    return jnp.array([[c, s], [-s, c]])  # world -> yaw frame
-
-
 def ft_sensor(ss: SensorState, sc: SensorConfig, fs_hz: float, wrench_world, base_rot, rng):
     """F/T at the handle: the transmitted wrench in the sensor (base) frame + noise, 8 Hz 2nd-order
     Butterworth low-pass (Table I), and its finite-difference rate. Returns (ft_z, ft, ft_dot)."""
@@ -174,7 +169,7 @@ def waist_imu(ss: SensorState, sc: SensorConfig, fs_hz: float, person: PersonSig
     dt = 1.0 / fs_hz
     v_true = person.waist_vel
     a_w = (v_true - ss.v_true_prev) * fs_hz
-    a_xy = _yaw_rot_t(person.heading) @ a_w[:2]
+    a_xy = to_heading(a_w[:2], person.heading)
     c = dt / sc.imu_tilt_tau_s
     tilt = (1 - c) * ss.tilt + jnp.sqrt(2 * c) * person.tilt_std * jax.random.normal(k[0], (2,))
     acc_bias = ss.acc_bias + sc.imu_acc_bias_walk * jnp.sqrt(dt) * jax.random.normal(k[1], (3,))
@@ -196,9 +191,8 @@ def waist_imu(ss: SensorState, sc: SensorConfig, fs_hz: float, person: PersonSig
 
 def relative_state(waist_xy, waist_vel, heading, base_xy, base_vel_xy, robot_yaw) -> jax.Array:  # eq. (4)
     """x_r = [r, r_dot, Delta psi] (eq. 4): waist relative to the base, in the robot yaw frame (true)."""
-    R = _yaw_rot_t(robot_yaw)
-    r = R @ (waist_xy - base_xy)
-    r_dot = R @ (waist_vel - base_vel_xy)
+    r = to_heading(waist_xy - base_xy, robot_yaw)
+    r_dot = to_heading(waist_vel - base_vel_xy, robot_yaw)
     dpsi = (heading - robot_yaw + jnp.pi) % (2 * jnp.pi) - jnp.pi
     return jnp.concatenate([r, r_dot, dpsi[None]])
 

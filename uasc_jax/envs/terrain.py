@@ -32,7 +32,7 @@ from uasc_jax.envs.scene import (
     check_contact_timeconst,
     obstacle_slots,
 )
-from uasc_jax.numerics import real
+from uasc_jax.numerics import from_heading, real
 
 
 @dataclasses.dataclass(frozen=True)
@@ -480,10 +480,7 @@ def map_grid(tc: TerrainConfig, base_xy: jax.Array, yaw: jax.Array) -> jax.Array
     k = (tc.map_cells - 1) // 2
     offs = (jnp.arange(tc.map_cells) - k) * tc.map_res_m
     gx, gy = jnp.meshgrid(offs + tc.map_ahead_m, offs, indexing="ij")
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    wx = base_xy[0] + c * gx - s * gy
-    wy = base_xy[1] + s * gx + c * gy
-    return jnp.stack([wx, wy], axis=-1)
+    return base_xy + from_heading(jnp.stack([gx, gy], -1), yaw)
 
 
 def segmented_friction(m, tg: TerrainGeometry, xy, rng, seg_error: float) -> jax.Array:
