@@ -267,3 +267,38 @@ def test_uneven_ground_slows_the_person_and_makes_more_balance_corrections():
     # x(1 + ROUGH_EVENTS[0]) = x2 the rate, but a correction (0.3-0.6 s) must end before the next starts:
     # onsets per second lambda / (1 + lambda D), ~1.7x more at the pool's 0.45/s
     assert onsets(b_rough) > 1.3 * onsets(b_flat) > 0
+
+
+def test_stumbles_reach_35_50_n_at_the_rate_the_population_implies():
+    """The operator's own disturbances meet the push-recovery forces: each stumble adds a jerk of the
+    operator's stumble_n (33-50 N in the population) to the handle force at once, and stumbles start at
+    the operator's stumble_rate (Poisson; 16 operators x 90 s, a robot that keeps to the person's path)."""
+    ops = jnp.arange(16) % N_POOL
+    sch = _sched(("stand", 0.5), ("forward", 95.0))
+    seconds = 90.0
+
+    @jax.jit
+    @jax.vmap
+    def run(i):
+        p = opm.select_operator(POOL, i)
+        op0 = opm.init_operator(p, sch, jnp.zeros(3), jnp.array([GRIP_BODY[0], 0.0, GRIP_Z]), jax.random.PRNGKey(i))
+
+        def step(op, k):
+            grip = jnp.concatenate([op.ref[:2] + GRIP_BODY[:2], jnp.array([GRIP_Z])])
+            op, w = opm.operator_step(op, grip, jnp.zeros(3), GRIP_Z, GRIP_BODY[:2], 0.0, 0.0, k, DT)
+            return op, (op.stumble_left > 0, w[:2])
+        keys = jax.random.split(jax.random.PRNGKey(100 + i), int(seconds / DT))
+        return jax.lax.scan(step, op0, keys)[1], p.stumble_rate, p.stumble_n
+
+    (on, f), rate, f_n = jax.tree_util.tree_map(np.asarray, run(ops))
+    assert (f_n >= 33.0).all() and (f_n <= 50.0).all()
+    onsets = on[:, 1:] & ~on[:, :-1]
+    n = int(onsets.sum())
+    expect = float(np.sum(rate * (seconds - 1.0)))  # none in the first second ("moving")
+    assert expect > 10 and abs(n - expect) < 3.5 * np.sqrt(expect), (n, expect)
+    # the handle force jumps by the stumble's force at its onset (unless the person's 80 N clips it)
+    e, t = np.nonzero(onsets)
+    jump = np.linalg.norm(f[e, t + 1] - f[e, t], axis=-1)
+    clipped = np.linalg.norm(f[e, t + 1], axis=-1) > opm.F_MAX_N - 0.5
+    assert (~clipped).sum() >= 8
+    np.testing.assert_allclose(jump[~clipped], f_n[e][~clipped], rtol=0.1)
