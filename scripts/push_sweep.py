@@ -38,6 +38,9 @@ def setting(spec: str):
 
 
 def main(argv):
+    if not argv[:1] or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        return
     sustained = argv[0] == "sustained"
     pull = SUSTAINED["force_n"] if sustained else float(argv[0])
     terrain, envs, modes, specs = argv[1], int(argv[2]), argv[3].split(","), argv[4].split(";")
