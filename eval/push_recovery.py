@@ -43,9 +43,11 @@ def pull_table(forces, directions, terrains, envs: int, seed: int = 77, progress
     from uasc_jax.control.locomotion import loco_params
 
     combos = [(f, d) for f in forces for d in directions]
-    falls = {str(f): {d: {t: {} for t in terrains} for d in directions} for f in forces}
-    cell = lambda: {str(f): {d: {t: {} for t in terrains} for d in directions} for f in forces}  # noqa: E731
-    sat, fast, qdot_max = cell(), cell(), cell()
+
+    def cell():  # {force: {direction: {terrain: {}}}}, filled per mode below
+        return {str(f): {d: {t: {} for t in terrains} for d in directions} for f in forces}
+
+    falls, sat, fast, qdot_max = cell(), cell(), cell(), cell()
     for mode, aware in MODES:
         runner = le.make_runner(SECONDS, aware, pull_n=1.0, per_env_pull=True)
         for terrain in terrains:

@@ -15,5 +15,3 @@ def polygon_margin(poly_xy, point_xy):
     e = b - a
     n = jnp.stack([-e[:, 1], e[:, 0]], -1) / (jnp.linalg.norm(e, axis=-1, keepdims=True) + 1e-9)
     return jnp.min(jnp.sum((point_xy - a) * n, -1))
-
-

@@ -165,7 +165,7 @@ class LocomotionController:
         yaw = robot.yaw(d)
         hip_xy = d.xpos[self.ids.hip_bodies][:, :2]
         v_cmd_w = from_heading(u[:2], yaw)
-        v_err = robot.lin_vel_world(d)[:2] - v_cmd_w
+        v_err = v[:2] - v_cmd_w
         side = jnp.sign(self.r_ref[:, 1])
         widen = fh.push_widening(params.foothold, push, side, view.ft[:2])
         r_ref = self.r_ref + jnp.stack([jnp.zeros(4), side * widen], -1)
