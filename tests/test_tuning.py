@@ -4,6 +4,7 @@ protocol runner, the parametrisation, the objective by hand, the ES and finite-d
 the tuned-values file."""
 
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -180,3 +181,27 @@ def test_evaluate_and_export_refuse_a_tuned_directory_without_tune_json(tmp_path
     with pytest.raises(ConfigError, match="no tune.json"):
         export.main(["--out", str(tmp_path / "o"), "--tuned", str(tmp_path / "none")])
     assert not (tmp_path / "o").exists()
+
+
+def test_baseline_sweep_keeps_the_best_success_then_the_lower_peak_force():
+    """train.tune_baselines' rule by hand (highest success rate; ties: lower mean f_peak), and the
+    shipped baseline_params.json is that rule's choice on the committed sweep it came from."""
+    from train.tune_baselines import choose
+
+    rows = [{"baseline": b, "value": v, "success_rate": s, "f_peak": f}
+            for b, v, s, f in [("FOG", 0.5, 0.9, 30.0), ("FOG", 1.0, 0.95, 40.0), ("FOG", 2.0, 0.95, 35.0),
+                               ("FASC", 0.2, 0.8, 20.0), ("FASC", 0.9, 0.8, 19.0),
+                               ("MSC-w/o-UA", 0.4, 0.7, 25.0), ("MSC-w/o-UA", 0.9, 0.6, 10.0)]]
+    assert choose(rows) == {"FOG": 2.0, "FASC": 0.9, "MSC-w/o-UA": 0.4}
+    with pytest.raises(ValueError, match="FASC"):
+        choose([r for r in rows if r["baseline"] != "FASC"])
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with open(os.path.join(root, "eval", "results", "tune_baselines_cpu", "sweep.json")) as f:
+        sweep = json.load(f)
+    with open(sh.BASELINE_PARAMS_JSON) as f:
+        shipped = json.load(f)
+    chosen = choose(sweep["candidates"])
+    assert sweep["chosen"] == chosen
+    assert shipped["fog_gain"] == chosen["FOG"]
+    assert shipped["alpha_const"] == {"FASC": chosen["FASC"], "MSC-w/o-UA": chosen["MSC-w/o-UA"]}
+    assert shipped["success_rates"] == {f"{r['baseline']}={r['value']}": r["success_rate"] for r in sweep["candidates"]}

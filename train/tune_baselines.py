@@ -8,7 +8,8 @@ constant authority: every candidate of each runs the five scenarios on the train
 (`evaluation.protocol.run_configs`: paired trials, 2 s chunks of one compiled function, a progress
 bar; the candidates are a batch axis of the controller's parameters), judged by the evaluation's
 failure rules. Each baseline keeps the value with
-its own highest success rate (ties: the lower mean peak force). Writes DIR/sweep.json (every
+its own highest success rate (ties: the lower mean peak force, Table II's f_peak: over each trial's
+walk, `evaluation.metrics`). Writes DIR/sweep.json (every
 candidate's success rate, peak force, slip and completion) and DIR/sweep.png; --export also writes
 the chosen values to uasc_jax/control/baseline_params.json, which `control.shared` loads.
 """
@@ -20,8 +21,6 @@ import json
 import os
 import sys
 import time
-
-import numpy as np
 
 TUNE_SEED = 777  # the evaluation refuses this seed: tuning trials are never evaluation trials
 FOG_GAINS = (0.5, 0.75, 1.0, 1.5, 2.0)
@@ -36,6 +35,18 @@ def candidates():
     return out
 
 
+def choose(rows) -> dict:
+    """{baseline: value} of the candidate rows: each baseline's highest success rate, ties broken by the
+    lower mean peak force (then the first candidate listed)."""
+    chosen = {}
+    for name in ("FOG", "FASC", "MSC-w/o-UA"):
+        r = [x for x in rows if x["baseline"] == name]
+        if not r:
+            raise ValueError(f"no candidate rows for {name}")
+        chosen[name] = max(r, key=lambda x: (x["success_rate"], -x["f_peak"]))["value"]
+    return chosen
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -48,7 +59,7 @@ def main(argv=None) -> int:
     from uasc_jax import cache
     from uasc_jax.cli import Progress, meta, write_json
     from uasc_jax.control import shared as sh
-    from uasc_jax.evaluation import outcome, protocol
+    from uasc_jax.evaluation import metrics, outcome, protocol
     from uasc_jax.evaluation import scenarios as sc
 
     if args.trials_per_scenario < 1:
@@ -74,23 +85,19 @@ def main(argv=None) -> int:
     rows = []
     for (label, _, _), (name, val, _) in zip(entries, cands):
         r = res[label]
-        oc = outcome.outcomes(r.rec, r.crec, r.trials.directions, r.time_limits)
-        f_peak = np.linalg.norm(r.rec.ft[..., :3], axis=-1).max(1)
-        sup = r.crec["support_phases"][:, -1].sum()
-        rows.append({"baseline": name, "value": val, "success_rate": float(oc["success"].mean()),
-                     "f_peak": float(f_peak.mean()),
-                     "r_slip": float(r.crec["slip_phases"][:, -1].sum() / max(sup, 1)),
-                     "failures": {k: int(oc[k].sum()) for k in outcome.FAILURE_RULES}})
-    chosen = {}
-    for name in ("FOG", "FASC", "MSC-w/o-UA"):
-        r = [x for x in rows if x["baseline"] == name]
-        best = max(r, key=lambda x: (x["success_rate"], -x["f_peak"]))
-        chosen[name] = best["value"]
+        # the evaluation's own per-trial metrics: peak force and slip over each trial's walk (standing
+        # start and the time after completion excluded), as in Table II
+        per = metrics.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits)
+        agg = metrics.aggregate(per, ("f_peak", "r_slip", "r_succ"))
+        rows.append({"baseline": name, "value": val, "success_rate": float(per["success"].mean()),
+                     "f_peak": agg["f_peak"]["mean"], "r_slip": agg["r_slip"] / 100.0,
+                     "failures": {k: int(per[k].sum()) for k in outcome.FAILURE_RULES}})
+    chosen = choose(rows)
     result = {"tune_seed": TUNE_SEED, "operators": list(range(8)), "scenarios": scen,
               "trials_per_candidate": n, "horizon_s": horizon, "wall_s": round(wall, 1), "candidates": rows,
               "chosen": chosen, "quick": bool(args.quick),
-              "units": {"success_rate": "fraction of trials", "f_peak": "N (mean over trials)",
-                        "r_slip": "slipped / support phases"},
+              "units": {"success_rate": "fraction of trials", "f_peak": "N (mean over trials of the peak over the walk)",
+                        "r_slip": "slipped / support phases over the walks"},
               "meta": meta(["train.tune_baselines"] + list(sys.argv[1:] if argv is None else argv), seed=TUNE_SEED,
                            wall_s=wall)}
     write_json(os.path.join(args.out, "sweep.json"), result)
