@@ -131,8 +131,11 @@ def write_outputs(out_dir, res, methods, variants, info) -> dict:
     per = {name: mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits) for name, r in res.items()}
     n_trials = len(next(iter(res.values())).trials)
     summary = {}
+    trials = next(iter(res.values())).trials  # the same paired trials for every configuration
     if methods:
         t2 = table2(per, methods, n_trials, info)
+        t2["by_course"] = {m: {"scenario": breakdown(per[m], trials.scenarios),
+                               "section": breakdown(per[m], trials.sections)} for m in methods}
         write_json(os.path.join(out_dir, "table2.json"), t2)
         _write_table2_text(t2, out_dir)
         summary["table2"] = t2
@@ -173,6 +176,25 @@ def table2(per, methods, n_trials, info) -> dict:
     return out
 
 
+def breakdown(per_trial: dict, labels) -> dict:
+    """Success and failures of one configuration's trials grouped by a per-trial label (the scenario,
+    or the course's section rough / blocks): {label: {"trials", "r_succ" (%), "failures" {rule: n}}},
+    labels in first-seen order."""
+    import numpy as np
+
+    from uasc_jax.evaluation import outcome
+
+    labels = np.asarray(labels)
+    if len(labels) != len(per_trial["success"]):
+        raise ValueError(f"{len(labels)} labels for {len(per_trial['success'])} trials")
+    out = {}
+    for lab in dict.fromkeys(labels.tolist()):
+        sel = labels == lab
+        out[str(lab)] = {"trials": int(sel.sum()), "r_succ": float(100.0 * np.mean(per_trial["success"][sel])),
+                         "failures": {k: int(np.sum(per_trial[k][sel])) for k in outcome.FAILURE_RULES}}
+    return out
+
+
 def tuned_vs_nominal(nominal: dict, tuned: dict, p: dict) -> dict:
     """Per Table II metric: {nominal, tuned, delta (tuned - nominal), p (Wilcoxon, paired by trial),
     verdict}: "better" or "worse" by the metric's direction (`metrics.LOWER_IS_BETTER`), "equal" when the
@@ -201,6 +223,10 @@ def table3(per, variants, n_trials, info) -> dict:
             "trials_per_variant": n_trials, "units": {k: mt.METRIC_UNITS[k] for k in mt.TABLE3_METRICS},
             "failures": {v: {k: int(per[v][k].sum()) for k in outcome.FAILURE_RULES} for v in variants},
             "paper": mt.PAPER_TABLE3, "meta": info}
+
+
+def _f3(x):
+    return "-" if x is None else f"{x:+.3f}"
 
 
 def _value(x):
@@ -393,6 +419,15 @@ def _write_report(out_dir, summary, per, fig5, info):
                       "|---|" + "---|" * len(next(iter(t["failures"].values())))]
             lines += [f"| {m} | " + " | ".join(str(v) for v in f.values()) + " |" for m, f in t["failures"].items()]
             lines.append("")
+    if t2 is not None and "by_course" in t2:
+        bc = t2["by_course"]
+        for key, what in (("scenario", "scenario"), ("section", "course section")):
+            cols = list(next(iter(bc.values()))[key])
+            lines += [f"Success rate (%) by {what}, Table II methods (trials per column: "
+                      + ", ".join(f"{c} {next(iter(bc.values()))[key][c]['trials']}" for c in cols) + "):", "",
+                      "| | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+            lines += [f"| {m} | " + " | ".join(f"{b[key][c]['r_succ']:.1f}" for c in cols) + " |" for m, b in bc.items()]
+            lines.append("")
     tvn = (t2 or {}).get("tuned_vs_nominal")
     if tvn is not None:
         lines += [f"## Tuned parameters against nominal ({TUNED} vs Ours, paired trials)", "",
@@ -420,8 +455,8 @@ def _write_report(out_dir, summary, per, fig5, info):
         lines += ["", f"Over all {ot['n_trials']} trials of Ours ({ot['n']} reach past the obstacle zone within the "
                   f"horizon): alpha lower in the section than on the asphalt before it in {ot['section_lower']}, lower in "
                   f"the obstacle zone in {ot['obstacle_lower']}, higher after than the lower of the two in "
-                  f"{ot['recovers']}; mean differences {ot['mean_section_minus_asphalt']}, "
-                  f"{ot['mean_obstacle_minus_asphalt']}, {ot['mean_after_minus_low']}."]
+                  f"{ot['recovers']}; mean differences {_f3(ot['mean_section_minus_asphalt'])}, "
+                  f"{_f3(ot['mean_obstacle_minus_asphalt'])}, {_f3(ot['mean_after_minus_low'])}."]
         lines.append("")
     lines += ["Figures: " + ", ".join(f"[fig{i}](fig{i}.png)" for i in range(2, 8)), ""]
     with open(os.path.join(out_dir, "report.md"), "w") as f:

@@ -147,6 +147,14 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
     assert set(t2["p_values"]) == set(mt.PAPER_TABLE2) - {"Ours"}
     assert t2["trials_per_method"] == len(res["Ours"].trials) and t2["meta"]["command"] == "test"
     assert t2["paper"]["Ours"]["r_succ"] == 96.7 and t2["units"]["m_stab"] == "cm"
+    # per scenario and section: the trials of each group add up to the method's, its rate to r_succ
+    bc = t2["by_course"]["Ours"]
+    assert list(bc["scenario"]) == list(dict.fromkeys(res["Ours"].trials.scenarios))
+    for key in ("scenario", "section"):
+        assert sum(b["trials"] for b in bc[key].values()) == len(res["Ours"].trials)
+        assert sum(b["r_succ"] * b["trials"] for b in bc[key].values()) / len(res["Ours"].trials) == pytest.approx(
+            t2["methods"]["Ours"]["r_succ"])
+        assert {r: sum(b["failures"][r] for b in bc[key].values()) for r in t2["failures"]["Ours"]} == t2["failures"]["Ours"]
     t3 = json.load(open(tmp_path / "table3.json"))
     assert list(t3["variants"]) == variants and set(t3["variants"]["full"]) == set(mt.TABLE3_METRICS)
     # the table's numbers are its configurations' own trials
@@ -184,6 +192,19 @@ def test_tuned_vs_nominal_by_hand():
     assert out["f_peak"]["verdict"] == "worse" and not out["f_peak"]["significant"]
     assert out["e_v"]["verdict"] == "better" and out["e_v"]["significant"]
     assert out["m_stab"]["verdict"] == "equal" and out["t_complete"]["verdict"] is None
+
+
+def test_breakdown_by_course_by_hand():
+    from eval.evaluate import breakdown
+
+    per = {"success": np.array([True, False, True, True]), **{k: np.zeros(4, bool) for k in outcome.FAILURE_RULES}}
+    per["slip"][1] = True
+    out = breakdown(per, ["forward", "s_bend", "forward", "s_bend"])
+    assert list(out) == ["forward", "s_bend"]
+    assert out["forward"] == {"trials": 2, "r_succ": 100.0, "failures": dict.fromkeys(outcome.FAILURE_RULES, 0)}
+    assert out["s_bend"]["r_succ"] == 50.0 and out["s_bend"]["failures"]["slip"] == 1
+    with pytest.raises(ValueError, match="3 labels for 4 trials"):
+        breakdown(per, ["forward"] * 3)
 
 
 def test_authority_pattern_by_hand():
