@@ -14,7 +14,9 @@ fig2.png (per scenario: handle force, base velocity, right-front toe), fig3.png 
 categories), fig4.png (forward base velocity per method), fig5.png + trace_fig5.json (confidence,
 risk and authority over Ours' first forward trial, rough and obstacle intervals shaded), fig6.png
 (ablation trend), fig7.png (box plots over trials). The paper's protocol is 30 trials per scenario
-(`--trials-per-scenario 30`, a GPU run); the default is CPU-sized.
+(`--trials-per-scenario 30`: 64 minutes on a 2-core CPU, measured 2026-12-18); the default is CPU-sized
+(2 per scenario, about 9 minutes there, compile included). table2.json's `by_course` has each Table II
+method's success and failures per scenario and per course section.
 
 `--params DIR` (a train/tune.py output): Ours with DIR/tune.json's tuned values (risk weights, lambda
 gains, beta, k_a) runs as one more Table II row, "Ours (tuned)", on the same paired trials beside the
@@ -348,7 +350,9 @@ def authority_pattern(alpha, progress, sections, min_samples: int = 11) -> dict:
     """Fig. 5's claim over trials [N, T]: among the trials with samples in every course part (asphalt,
     the section, the obstacle zone, after), how many have a lower mean alpha in the section and in the
     obstacle zone than on the asphalt before them, and a higher one after than the lower of the two;
-    and the mean differences over those trials."""
+    and the mean differences over those trials. Every part runs to the end of the series: `after`
+    includes the time past completion (the person walks on beyond the end region, then stands, where
+    alpha falls to alpha_min with the confidence), unlike the metrics, which stop at completion."""
     import numpy as np
 
     from uasc_jax.evaluation import scenarios as sc
