@@ -131,9 +131,9 @@ def write_outputs(out_dir, res, methods, variants, info) -> dict:
 
     os.makedirs(out_dir, exist_ok=True)
     per = {name: mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits) for name, r in res.items()}
-    n_trials = len(next(iter(res.values())).trials)
-    summary = {}
     trials = next(iter(res.values())).trials  # the same paired trials for every configuration
+    n_trials = len(trials)
+    summary = {}
     if methods:
         t2 = table2(per, methods, n_trials, info)
         t2["by_course"] = {m: {"scenario": breakdown(per[m], trials.scenarios),
@@ -163,12 +163,11 @@ def write_outputs(out_dir, res, methods, variants, info) -> dict:
 
 def table2(per, methods, n_trials, info) -> dict:
     from uasc_jax.evaluation import metrics as mt
-    from uasc_jax.evaluation import outcome
 
     out = {"methods": {m: mt.aggregate(per[m]) for m in methods},
            "p_values": mt.p_values({m: per[m] for m in methods}) if len(methods) > 1 else {},
            "trials_per_method": n_trials, "units": mt.METRIC_UNITS,
-           "failures": {m: {k: int(per[m][k].sum()) for k in outcome.FAILURE_RULES} for m in methods},
+           "failures": {m: mt.failure_counts(per[m]) for m in methods},
            "paper": {m: {k: ({"mean": v[0], "std": v[1]} if v[1] is not None else v[0]) for k, v in d.items()}
                      for m, d in mt.PAPER_TABLE2.items()},
            "meta": info}
@@ -184,7 +183,7 @@ def breakdown(per_trial: dict, labels) -> dict:
     labels in first-seen order."""
     import numpy as np
 
-    from uasc_jax.evaluation import outcome
+    from uasc_jax.evaluation import metrics as mt
 
     labels = np.asarray(labels)
     if len(labels) != len(per_trial["success"]):
@@ -193,7 +192,7 @@ def breakdown(per_trial: dict, labels) -> dict:
     for lab in dict.fromkeys(labels.tolist()):
         sel = labels == lab
         out[str(lab)] = {"trials": int(sel.sum()), "r_succ": float(100.0 * np.mean(per_trial["success"][sel])),
-                         "failures": {k: int(np.sum(per_trial[k][sel])) for k in outcome.FAILURE_RULES}}
+                         "failures": mt.failure_counts(per_trial, sel)}
     return out
 
 
@@ -219,11 +218,10 @@ def tuned_vs_nominal(nominal: dict, tuned: dict, p: dict) -> dict:
 
 def table3(per, variants, n_trials, info) -> dict:
     from uasc_jax.evaluation import metrics as mt
-    from uasc_jax.evaluation import outcome
 
     return {"variants": {v: mt.aggregate(per[v], mt.TABLE3_METRICS) for v in variants},
             "trials_per_variant": n_trials, "units": {k: mt.METRIC_UNITS[k] for k in mt.TABLE3_METRICS},
-            "failures": {v: {k: int(per[v][k].sum()) for k in outcome.FAILURE_RULES} for v in variants},
+            "failures": {v: mt.failure_counts(per[v]) for v in variants},
             "paper": mt.PAPER_TABLE3, "meta": info}
 
 
@@ -426,9 +424,10 @@ def _write_report(out_dir, summary, per, fig5, info):
     if t2 is not None and "by_course" in t2:
         bc = t2["by_course"]
         for key, what in (("scenario", "scenario"), ("section", "course section")):
-            cols = list(next(iter(bc.values()))[key])
+            first = next(iter(bc.values()))[key]  # every method has the same trials
+            cols = list(first)
             lines += [f"Success rate (%) by {what}, Table II methods (trials per column: "
-                      + ", ".join(f"{c} {next(iter(bc.values()))[key][c]['trials']}" for c in cols) + "):", "",
+                      + ", ".join(f"{c} {first[c]['trials']}" for c in cols) + "):", "",
                       "| | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
             lines += [f"| {m} | " + " | ".join(f"{b[key][c]['r_succ']:.1f}" for c in cols) + " |" for m, b in bc.items()]
             lines.append("")

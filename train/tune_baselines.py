@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     from uasc_jax import cache
     from uasc_jax.cli import Progress, meta, write_json
     from uasc_jax.control import shared as sh
-    from uasc_jax.evaluation import metrics, outcome, protocol
+    from uasc_jax.evaluation import metrics, protocol
     from uasc_jax.evaluation import scenarios as sc
 
     if args.trials_per_scenario < 1:
@@ -88,10 +88,10 @@ def main(argv=None) -> int:
         # the evaluation's own per-trial metrics: peak force and slip over each trial's walk (standing
         # start and the time after completion excluded), as in Table II
         per = metrics.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits)
-        agg = metrics.aggregate(per, ("f_peak", "r_slip", "r_succ"))
+        agg = metrics.aggregate(per, ("f_peak", "r_slip"))
         rows.append({"baseline": name, "value": val, "success_rate": float(per["success"].mean()),
                      "f_peak": agg["f_peak"]["mean"], "r_slip": agg["r_slip"] / 100.0,
-                     "failures": {k: int(per[k].sum()) for k in outcome.FAILURE_RULES}})
+                     "failures": metrics.failure_counts(per)})
     chosen = choose(rows)
     result = {"tune_seed": TUNE_SEED, "operators": list(range(8)), "scenarios": scen,
               "trials_per_candidate": n, "horizon_s": horizon, "wall_s": round(wall, 1), "candidates": rows,

@@ -119,6 +119,13 @@ def evaluate_trials(rec, crec, directions, time_limits, control_hz: int = 50) ->
     return res
 
 
+def failure_counts(per_trial: dict, select=None) -> dict:
+    """{rule: number of trials it failed} over `outcome.FAILURE_RULES` (a trial can break several), of
+    all trials or of those where the boolean mask `select` [B] holds."""
+    sel = slice(None) if select is None else np.asarray(select)
+    return {k: int(np.sum(np.asarray(per_trial[k])[sel])) for k in outcome.FAILURE_RULES}
+
+
 def aggregate(per_trial: dict, metrics=METRICS) -> dict:
     """Over a method's trials: {metric: {"mean", "std"}} (continuous), rates as a number (%): r_slip
     pooled over the trials' support phases, r_succ over trials; t_complete over successful trials."""
