@@ -348,9 +348,8 @@ def authority_pattern(alpha, progress, sections, min_samples: int = 11) -> dict:
     """Fig. 5's claim over trials [N, T]: among the trials with samples in every course part (asphalt,
     the section, the obstacle zone, after), how many have a lower mean alpha in the section and in the
     obstacle zone than on the asphalt before them, and a higher one after than the lower of the two;
-    and the mean differences over those trials. Every part runs to the end of the series: `after`
-    includes the time past completion (the person walks on beyond the end region, then stands, where
-    alpha falls to alpha_min with the confidence), unlike the metrics, which stop at completion."""
+    and the mean differences over those trials. The parts are `scenarios.segment_means`': `after` is
+    the asphalt from the obstacle zone to the finish line (3.0-3.8 m), where the person stops leading."""
     import numpy as np
 
     from uasc_jax.evaluation import scenarios as sc

@@ -156,6 +156,30 @@ def test_schedule_labels_per_sample():
     assert np.abs(v_d[(t > 4.3) & (t < 5.0)]).max() < 0.02  # the stop asks for zero speed
 
 
+def test_the_person_stands_once_the_robot_crosses_the_finish_line():
+    """A course's schedule (`make_schedule(..., finish=)`): the person walks rightward until the robot
+    is 0.3 m along -y from its start, then stands for the rest of the trial: the intent and the
+    labels go to standing (the class stays the walked one) and the robot, which follows the person,
+    stops just past the line; without a finish the same person walks on."""
+    right = MANEUVERS.index("rightward")
+    segs = (("stand", 1.0), ("rightward", 1e3))
+    fin = _jit(0, opm.make_schedule(segs, finish=((0.0, -1.0), 0.3)), 7.0, tilt=0.0, perfect=True)
+    free = _jit(0, opm.make_schedule(segs), 7.0, tilt=0.0, perfect=True)
+    t = np.arange(len(fin["pose"])) * DT
+    y = -fin["pose"][:, 1]
+    t_x = t[np.argmax(y >= 0.3)]
+    assert 1.5 < t_x < 5.0 and -free["pose"][-1, 1] > 0.3 + 0.15  # crossed in time; the free walker goes on
+    lab = jax.tree_util.tree_map(np.asarray, fin["lab"])
+    after = t > t_x + DT
+    assert lab.ambiguous[after].all() and (lab.maneuver[after] == right).all()
+    assert not lab.ambiguous[(t > 2.5) & (t < t_x - 0.5)].all()  # walking before it
+    assert np.abs(lab.v_d[t > t_x + 1.0]).max() < 0.02
+    assert np.hypot(*fin["body_vel"][t > t_x + 1.5].T).max() < 0.02  # the person stands ...
+    assert 0.3 <= y[-1] < 0.5  # ... and so does the robot, past the line by its own and the person's lag
+    with pytest.raises(ValueError, match="finish"):
+        opm.make_schedule(segs, finish=((1.0, 1.0), 0.8))
+
+
 def test_random_schedule_starts_standing_and_never_repeats_a_maneuver():
     for seed in range(20):
         sch = opm.random_schedule(jax.random.PRNGKey(seed), 3)

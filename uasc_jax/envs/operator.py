@@ -173,6 +173,10 @@ class Schedule:
 
     man: jax.Array  # [N_SEGMENTS] int32
     end: jax.Array  # [N_SEGMENTS] float, cumulative; the last is +inf
+    # [3] the finish line of a course: route axis (unit, world) and the distance (m) along it from the
+    # robot's start at which the person, who knows the course, stops leading and stands for the rest
+    # of the trial; inf: never (free walking)
+    finish: jax.Array
 
     @property
     def label(self) -> jax.Array:
@@ -186,9 +190,21 @@ class Schedule:
         return jnp.where(lab < 0, jnp.maximum(prev, 0), lab).astype(jnp.int32)
 
 
-def make_schedule(segments) -> Schedule:
-    """A schedule from a list of (name or 'stand', duration s); padded to N_SEGMENTS."""
+NO_FINISH = (1.0, 0.0, np.inf)
+
+
+def make_schedule(segments, finish=None) -> Schedule:
+    """A schedule from a list of (name or 'stand', duration s); padded to N_SEGMENTS. `finish`
+    ((axis x, axis y), distance m): the person stands once the robot is that far along the axis from
+    its start (`Schedule.finish`); None: never."""
     segs = list(segments)
+    if finish is None:
+        fin = NO_FINISH
+    else:
+        axis, dist = np.asarray(finish[0], float), float(finish[1])
+        if axis.shape != (2,) or not np.isclose(np.linalg.norm(axis), 1.0) or not dist > 0:
+            raise ValueError(f"schedule: finish {finish!r}; expected ((x, y) unit route axis, distance > 0 m)")
+        fin = (axis[0], axis[1], dist)
     if not 1 <= len(segs) <= N_SEGMENTS:
         raise ValueError(f"schedule: {len(segs)} segments; expected 1..{N_SEGMENTS}")
     man, end, t = [], [], 0.0
@@ -204,7 +220,8 @@ def make_schedule(segments) -> Schedule:
         man.append(man[-1])
         end.append(end[-1] + 1e3)
     end[-1] = np.inf
-    return Schedule(man=jnp.asarray(man, jnp.int32), end=jnp.asarray(end, jnp.float32))
+    return Schedule(man=jnp.asarray(man, jnp.int32), end=jnp.asarray(end, jnp.float32),
+                    finish=jnp.asarray(fin, jnp.float32))
 
 
 def random_schedule(rng, first) -> Schedule:
@@ -224,7 +241,7 @@ def random_schedule(rng, first) -> Schedule:
         man.append(m_i)
         dur.append(d_i)
     end = jnp.cumsum(jnp.stack(dur)).at[-1].set(jnp.inf)
-    return Schedule(man=jnp.stack(man), end=end)
+    return Schedule(man=jnp.stack(man), end=end, finish=jnp.asarray(NO_FINISH, jnp.float32))
 
 
 @struct.dataclass
@@ -260,6 +277,8 @@ class OperatorState:
     drift: jax.Array  # [2] slow wandering of the hand about the posture (person frame)
     v_label: jax.Array  # smoothed desired speed label
     w_label: jax.Array  # smoothed desired yaw-rate label
+    start_xy: jax.Array  # [2] the robot's start position (world): the origin of Schedule.finish
+    finish_t: jax.Array  # time the robot crossed the schedule's finish line (s; inf before)
 
     @property
     def pelvis_yaw(self):
@@ -359,7 +378,7 @@ def init_operator(params: OperatorParams, schedule: Schedule, base_pose: jax.Arr
         balance_left=z, balance_offset=jnp.zeros(3), disturb_left=z, disturb_force=jnp.zeros(3),
         stumble_left=z, stumble_force=jnp.zeros(3), conflict_left=z,
         tremor_phase=jax.random.uniform(k_tremor, (2,), maxval=2 * jnp.pi), posture=posture,
-        drift=jnp.zeros(2), v_label=z, w_label=z,
+        drift=jnp.zeros(2), v_label=z, w_label=z, start_xy=base_pose[:2], finish_t=jnp.asarray(jnp.inf, z.dtype),
     )
 
 
@@ -465,11 +484,16 @@ def operator_step(
     conflict = op.conflict_left > 0
     t = op.t + dt
 
-    # intent: the segment's velocity, reached with the person's transition time constant
+    # intent: the segment's velocity, reached with the person's transition time constant; past the
+    # course's finish line the person stands (`Schedule.finish`)
     sch = op.schedule
     i = segment_index(sch, t)
-    man = sch.man[i]
-    tau = t - segment_start(sch, i)
+    base_xy = grip_pos[:2] - from_heading(grip_body_xy, robot_yaw)
+    crossed = jnp.dot(base_xy - op.start_xy, sch.finish[:2]) >= sch.finish[2]
+    finish_t = jnp.where(crossed & jnp.isinf(op.finish_t), t, op.finish_t)
+    finished = t >= finish_t
+    man = jnp.where(finished, STAND, sch.man[i])
+    tau = t - jnp.where(finished, finish_t, segment_start(sch, i))
     u_seg = maneuver_velocity(p, man, tau) * jnp.where(hes, 0.0, 1.0 - ROUGH_SLOW * g)
     u_int = op.u_int + dt / p.trans_tau_s * (u_seg - op.u_int)
     psi_int = op.psi_int + dt * u_int[2]
@@ -498,7 +522,6 @@ def operator_step(
     # + leading a stray robot back toward where the person means it to be (`ref`, which itself waits
     # for a lagging robot through `rate`): a robot that drifts, overshoots or runs the wrong way is
     # pulled back, so the handle force measures the cooperation
-    base_xy = grip_pos[:2] - from_heading(grip_body_xy, robot_yaw)
     guide = K_GUIDE * guide_error(op.ref[:2] - base_xy, dir_w, sp > 0.02)
     guide = guide * jnp.minimum(1.0, GUIDE_MAX_M / (safe_norm(guide) + 1e-9))
     steer = from_heading(jnp.array([0.0, STEER_ARM_M * u_int[2]]), op.heading)
@@ -533,7 +556,7 @@ def operator_step(
     op = op.replace(
         t=t, u_int=u_int, psi_int=psi_int, rate=rate, ref=ref, hand=hand, hand_vel=hand_vel, waist=waist,
         body_vel=body_vel, waist_vel=waist_vel, waist_vz=vz, gait_phase=gait_phase, heading=heading,
-        heading_rate=heading_rate, tremor_phase=tp, v_label=v_label, w_label=w_label,
+        heading_rate=heading_rate, tremor_phase=tp, v_label=v_label, w_label=w_label, finish_t=finish_t,
     )
     return op, wrench
 
@@ -542,7 +565,8 @@ def labels(op: OperatorState) -> Labels:
     """Labels of the current sample."""
     sch = op.schedule
     i = segment_index(sch, op.t)
-    standing = sch.man[i] < 0
-    transition = (op.t - segment_start(sch, i)) < TRANSITION_S
+    finished = op.t >= op.finish_t  # stands past the finish line (the class stays the walked one)
+    standing = (sch.man[i] < 0) | finished
+    transition = (op.t - jnp.where(finished, op.finish_t, segment_start(sch, i))) < TRANSITION_S
     amb = standing | transition | (op.hesit_left > 0) | (op.conflict_left > 0) | (op.stumble_left > 0)
     return Labels(v_d=op.v_label, w_d=op.w_label, maneuver=sch.label[i], ambiguous=amb)

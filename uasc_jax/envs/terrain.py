@@ -250,6 +250,11 @@ def batch_model(mx, ids: Go2Ids, tb: TerrainBatch, tc: TerrainConfig):
 COURSE_SECTION_M = (0.8, 2.0)  # along-route extent of the rough/block section (m from the start)
 COURSE_OBSTACLE_M = (2.2, 3.0)  # along-route extent of the obstacle zone
 COURSE_END_M = 3.4  # the end region starts here
+# where the person stops leading and stands (the robot's progress, m): 0.4 m into the end region, so that
+# the course has 0.8 m of asphalt after the obstacle zone (fig. 5's "after") and the robot, which stops
+# about (speed x 0.65 s) past the line, stands inside the terrain's edge (half_extent_m 4.5 m) for the
+# rest of the trial (before, people walked on until the time limit and led the robot off the edge)
+COURSE_FINISH_M = 3.8
 COURSE_RAMP_M = 0.1  # height/friction transitions between sections
 COURSE_CLEARANCE_M = (0.15, 0.3)  # lateral gap between the robot's side and an obstacle on a straight pass
 

@@ -3,8 +3,9 @@
 Every scenario is the same course (`terrain.make_course_batch`) laid along its route axis: a start
 on asphalt, a rough or block section with slick patches (0.8-2.0 m), an obstacle zone with
 obstacles beside the route (2.2-3.0 m), and the end region (from 3.4 m). The operator stands for
-1 s, then walks the scenario's maneuver along that axis until the time limit, waits for a lagging
-robot and leads a stray one back (`operator.operator_step`); the controller is never told the route.
+1 s, then walks the scenario's maneuver along that axis, waits for a lagging robot and leads a stray
+one back (`operator.operator_step`), and stands once the robot is at the finish line 0.4 m into the
+end region (`terrain.COURSE_FINISH_M`) until the time limit; the controller is never told the route.
 Trials are paired across methods by seed: the same operator, course, slick patches, obstacles and
 disturbances for every method.
 """
@@ -59,7 +60,7 @@ def check_scenarios(names) -> tuple:
 
 def scenario_schedule(name: str) -> opm.Schedule:
     sc = SCENARIOS[check_scenarios(name)[0]]
-    return opm.make_schedule([("stand", STAND_S), (sc.maneuver, 1e3)])
+    return opm.make_schedule([("stand", STAND_S), (sc.maneuver, 1e3)], finish=(sc.direction, terrain.COURSE_FINISH_M))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,13 +149,14 @@ def make_trial_rollout(env: GuidanceEnv, ctrl, m_axes, n_map_ticks: int, params_
 def segment_means(values, progress, section: str, control_hz: int = 50, min_samples: int = 1) -> dict:
     """Means of a 50 Hz series of one trial over the course parts, from 1 s after the walk starts:
     `asphalt` before the section, the section (`rough`/`blocks`), `obstacle` (the zone) and `after`
-    (past the obstacle zone); None where the trial has fewer than min_samples such samples."""
+    (past the obstacle zone, up to the finish line, where the person stops leading and stands); None where
+    the trial has fewer than min_samples such samples."""
     v, p = np.asarray(values), np.asarray(progress)
     walking = np.arange(len(p)) / control_hz > STAND_S + 1.0
     parts = {"asphalt": p < terrain.COURSE_SECTION_M[0],
              section: (p >= terrain.COURSE_SECTION_M[0]) & (p < terrain.COURSE_SECTION_M[1]),
              "obstacle": (p >= terrain.COURSE_OBSTACLE_M[0]) & (p < terrain.COURSE_OBSTACLE_M[1]),
-             "after": p >= terrain.COURSE_OBSTACLE_M[1]}
+             "after": (p >= terrain.COURSE_OBSTACLE_M[1]) & (p < terrain.COURSE_FINISH_M)}
     return {k: float(v[walking & m].mean()) if (walking & m).sum() >= min_samples else None for k, m in parts.items()}
 
 
