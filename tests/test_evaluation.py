@@ -213,6 +213,7 @@ def test_authority_pattern_by_hand():
     t = np.arange(1000) / HZ
     prog = np.clip(0.25 * (t - 1.0), 0.0, None)  # 0.25 m/s from 1 s: asphalt, section, obstacles, after
     alpha = np.where((prog >= 0.8) & (prog < 3.0), 0.3, 0.6)  # low through the section and the obstacle zone
+    alpha[prog >= 3.8] = 0.2  # past the finish line (the person stands): not part of "after"
     flat = np.full(1000, 0.5)
     short = prog.copy()
     short[:] = np.minimum(prog, 1.0)  # never reaches the obstacle zone: not counted
