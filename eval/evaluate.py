@@ -12,7 +12,7 @@ the two-sided Wilcoxon signed-rank test of every metric of every method against 
 Writes into DIR: table2.{json,csv,md}, table3.{json,csv,md} (ours beside the paper's), report.md,
 fig2.png (per scenario: handle force, base velocity, right-front toe), fig3.png (normalised
 categories), fig4.png (forward base velocity per method), fig5.png + trace_fig5.json (confidence,
-risk and authority over Ours' first forward trial, rough and obstacle intervals shaded), fig6.png
+risk and authority over Ours' representative trial, rough and obstacle intervals shaded), fig6.png
 (ablation trend), fig7.png (box plots over trials). The paper's protocol is 30 trials per scenario
 (`--trials-per-scenario 30`: 64 minutes on a 2-core CPU, measured 2026-12-18); the default is CPU-sized
 (2 per scenario, about 9 minutes there, compile included). table2.json's `by_course` has each Table II
@@ -316,26 +316,35 @@ def _console_table(summary) -> str:
 
 
 def trace_fig5(r, info) -> dict:
-    """The series of fig5: Ours' first forward trial (else its first trial), 50 Hz, up to the time
-    limit: t, gamma, eta, alpha (eq. 23), alpha_eff (eq. 26), critical, segment, and the segment means."""
+    """The series of fig5: one trial of Ours, the representative one (`representative_trial`: the
+    trial whose authority pattern is nearest the median over all trials; the first forward trial, else
+    the first, when none has samples in every course part), 50 Hz, up to the time limit: t, gamma, eta,
+    alpha (eq. 23), alpha_eff (eq. 26), critical, segment, the segment means and `over_trials`."""
     import numpy as np
 
     from uasc_jax.evaluation import outcome
     from uasc_jax.evaluation import scenarios as sc
 
     ts = r.trials
-    i = ts.scenarios.index("forward") if "forward" in ts.scenarios else 0
+    allp = outcome.progress(r.rec, ts.directions)
+    idx, rows = pattern_rows(r.crec["alpha"], allp, ts.sections)
+    if len(idx):
+        i, how = int(idx[representative_trial(rows)]), ("the trial of Ours whose alpha pattern (section - asphalt, "
+                                                         "obstacle - asphalt, after - lower of the two) is nearest "
+                                                         "the median over the trials")
+    else:
+        i = ts.scenarios.index("forward") if "forward" in ts.scenarios else 0
+        how = "no trial has samples in every course part: the first forward trial of Ours"
     T = min(int(round(r.time_limits[i] * 50)), r.crec["alpha"].shape[1])
-    prog = outcome.progress(r.rec, ts.directions)[i, :T]
+    prog = allp[i, :T]
     seg = sc.segment_names(prog, ts.sections[i])
     out = {"method": "Ours", "scenario": ts.scenarios[i], "section": ts.sections[i], "operator": int(ts.operators[i]),
-           "seed": int(ts.seeds[i]), "units": {"t": "s", "gamma": "1", "eta": "1", "alpha": "1", "alpha_eff": "1",
-                                                "progress": "m"},
+           "seed": int(ts.seeds[i]), "selection": how,
+           "units": {"t": "s", "gamma": "1", "eta": "1", "alpha": "1", "alpha_eff": "1", "progress": "m"},
            "t": (np.arange(T) / 50.0).round(3).tolist()}
     for k in ("gamma", "eta", "alpha", "alpha_eff"):
         out[k] = np.round(r.crec[k][i, :T], 4).tolist()
         out[k + "_segment_means"] = sc.segment_means(r.crec[k][i, :T], prog, ts.sections[i])
-    allp = outcome.progress(r.rec, ts.directions)
     out["over_trials"] = authority_pattern(r.crec["alpha"], allp, ts.sections)
     out["critical"] = r.crec["critical"][i, :T].astype(int).tolist()
     out["segment"] = seg.tolist()
@@ -344,23 +353,41 @@ def trace_fig5(r, info) -> dict:
     return out
 
 
-def authority_pattern(alpha, progress, sections, min_samples: int = 11) -> dict:
-    """Fig. 5's claim over trials [N, T]: among the trials with samples in every course part (asphalt,
-    the section, the obstacle zone, after), how many have a lower mean alpha in the section and in the
-    obstacle zone than on the asphalt before them, and a higher one after than the lower of the two;
-    and the mean differences over those trials. The parts are `scenarios.segment_means`': `after` is
-    the asphalt from the obstacle zone to the finish line (3.0-3.8 m), where the person stops leading."""
+def pattern_rows(alpha, progress, sections, min_samples: int = 11):
+    """(trial indices [n], rows [n, 3]) of the trials [N, T] with samples in every course part: per trial
+    mean alpha in the section - on the asphalt before it, in the obstacle zone - on the asphalt, and after
+    - the lower of section and obstacle zone (`scenarios.segment_means`' parts: `after` is the asphalt from
+    the obstacle zone to the finish line, 3.0-3.8 m, where the person stops leading)."""
     import numpy as np
 
     from uasc_jax.evaluation import scenarios as sc
 
-    rows = []
-    for a, p, sec in zip(alpha, progress, sections):
+    idx, rows = [], []
+    for b, (a, p, sec) in enumerate(zip(alpha, progress, sections)):
         mm = sc.segment_means(a, p, sec, min_samples=min_samples)
         if any(v is None for v in mm.values()):
             continue
+        idx.append(b)
         rows.append((mm[sec] - mm["asphalt"], mm["obstacle"] - mm["asphalt"], mm["after"] - min(mm[sec], mm["obstacle"])))
-    r = np.asarray(rows).reshape(-1, 3)
+    return np.asarray(idx, int), np.asarray(rows, float).reshape(-1, 3)
+
+
+def representative_trial(rows) -> int:
+    """The row [n, 3] nearest the column-wise median (l1): fig. 5's "representative" trial, neither the
+    best nor the worst. The lowest index among ties."""
+    import numpy as np
+
+    rows = np.asarray(rows, float)
+    return int(np.argmin(np.abs(rows - np.median(rows, axis=0)).sum(1)))
+
+
+def authority_pattern(alpha, progress, sections, min_samples: int = 11) -> dict:
+    """Fig. 5's claim over trials [N, T]: among the trials with samples in every course part
+    (`pattern_rows`), how many have a lower mean alpha in the section and in the obstacle zone than on
+    the asphalt before them, and a higher one after than the lower of the two; and the mean
+    differences over those trials."""
+
+    _, r = pattern_rows(alpha, progress, sections, min_samples)
     mean = r.mean(0) if len(r) else [None] * 3
     return {"n": int(len(r)), "n_trials": int(len(alpha)), "section_lower": int((r[:, 0] < 0).sum()),
             "obstacle_lower": int((r[:, 1] < 0).sum()), "recovers": int((r[:, 2] > 0).sum()),
@@ -448,8 +475,8 @@ def _write_report(out_dir, summary, per, fig5, info):
         lines.append("")
     if fig5 is not None:
         lines += ["## Authority over one trial (fig5.png, trace_fig5.json)", "",
-                  f"Ours, {fig5['scenario']} course with a {fig5['section']} section, operator {fig5['operator']}. "
-                  "Segment means (asphalt before the section, the section, the obstacle zone, after):", ""]
+                  f"Ours, {fig5['scenario']} course with a {fig5['section']} section, operator {fig5['operator']} "
+                  f"({fig5['selection']}). Segment means (asphalt before the section, the section, the obstacle zone, after):", ""]
         for k in ("gamma", "eta", "alpha", "alpha_eff"):
             mm = fig5[k + "_segment_means"]
             lines.append(f"- {k}: " + ", ".join(f"{s} {v:.3f}" if v is not None else f"{s} -" for s, v in mm.items()))

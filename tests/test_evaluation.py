@@ -166,6 +166,10 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
     assert len(tr["t"]) == len(tr["alpha"]) == len(tr["segment"]) and set(tr["segment"]) <= {
         "asphalt", "rough", "blocks", "obstacle"}
     assert tr["over_trials"]["n_trials"] == len(res["Ours"].trials)
+    # fig. 5's trial is the representative one of Ours' trials, and the JSON says how it was chosen
+    assert "nearest the median" in tr["selection"] or "first forward" in tr["selection"]
+    i = [k for k in range(len(res["Ours"].trials)) if int(res["Ours"].trials.seeds[k]) == tr["seed"]]
+    assert len(i) == 1 and res["Ours"].trials.scenarios[i[0]] == tr["scenario"]
     for i in (2, 3, 4, 5, 6, 7):
         assert os.path.getsize(tmp_path / f"fig{i}.png") > 5000, i
     rep = open(tmp_path / "report.md").read()
@@ -222,6 +226,42 @@ def test_authority_pattern_by_hand():
     assert pat["section_lower"] == 1 and pat["obstacle_lower"] == 1 and pat["recovers"] == 1
     assert pat["mean_section_minus_asphalt"] == pytest.approx(-0.15)
     assert pat["mean_after_minus_low"] == pytest.approx(0.15)
+
+
+def test_representative_trial_is_the_one_nearest_the_median_pattern():
+    from eval.evaluate import representative_trial
+
+    rows = np.array([[-0.3, -0.3, 0.3], [-0.1, -0.12, 0.05], [0.1, 0.0, -0.2], [-0.12, -0.1, 0.04], [-0.11, -0.11, 0.06]])
+    # medians -0.11, -0.11, 0.05: row 4 is 0 + 0 + 0.01 away, row 1 0.01 + 0.01 + 0, row 3 0.01 + 0.01 + 0.01
+    assert representative_trial(rows) == 4
+    assert representative_trial(rows[:1]) == 0
+    assert representative_trial(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])) == 0  # ties: the lower index
+
+
+def test_people_stand_at_the_finish_line_and_robots_stay_on_the_terrain(trace_results):
+    """In the closed loop (the shared trace: every method, every scenario, 14 s): a robot that crosses
+    the course's finish line (`terrain.COURSE_FINISH_M`) has a person who stands from then on (labels
+    ambiguous 0.5 s later, zero desired speed 1 s later), and it neither falls nor comes within 0.3 m
+    of the terrain's edge for the rest of the trial (before the finish line people walked on and led
+    robots off the edge)."""
+    from uasc_jax.envs import terrain
+
+    edge = 4.5  # TerrainConfig.half_extent_m
+    crossed = 0
+    for name, r in trace_results["res"].items():
+        prog = outcome.progress(r.rec, r.trials.directions)
+        for b in range(prog.shape[0]):
+            over = np.nonzero(prog[b] >= terrain.COURSE_FINISH_M)[0]
+            if len(over) == 0 or r.rec.fallen[b, : over[0]].any():
+                continue
+            crossed += 1
+            k = over[0]
+            assert r.rec.label.ambiguous[b, k + 25:].all(), (name, b)
+            assert np.abs(r.rec.label.v_d[b, k + 50:]).max() < 0.02, (name, b)
+            assert not r.rec.fallen[b, k:].any(), (name, b)
+            xy = np.asarray(r.rec.base_pos)[b, k:, :2]
+            assert np.abs(xy).max() < edge - 0.3, (name, b, np.abs(xy).max())
+    assert crossed >= 5  # forward, backward and S-bend trials of several methods get there within 14 s
 
 
 def test_render_draws_a_trace_trial_with_its_force_and_authority(trace_results, tmp_path):
