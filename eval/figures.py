@@ -9,6 +9,7 @@ import os
 
 import numpy as np
 
+from uasc_jax.envs.terrain import COURSE_FINISH_M
 from uasc_jax.evaluation.metrics import METRIC_UNITS
 
 CONTROL_HZ = 50
@@ -125,9 +126,14 @@ def fig5(plt, path, tr):
     crit = np.asarray(tr["critical"]) > 0
     if crit.any():
         ax.plot(t[crit], np.full(crit.sum(), 1.02), "k|", ms=4, label="critical")
+    prog = np.asarray(tr.get("progress", []))
+    over = np.flatnonzero(prog >= COURSE_FINISH_M)
+    if len(over):  # "after" ends here: the person stops leading and stands
+        ax.axvline(t[over[0]], color="k", ls=":", lw=1, label="finish line")
     ax.set_xlabel("t (s)")
     ax.set_ylim(0, 1.05)
-    ax.set_title(f"Ours, {tr['scenario']} ({tr['section']} section: orange; obstacle zone: red)")
+    ax.set_title(f"Ours, {tr['scenario']} ({tr['section']} section: orange; obstacle zone: red; then asphalt to the "
+                 "finish line, where the person stands)", fontsize=9)
     ax.legend(fontsize=7, ncol=5)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
