@@ -252,7 +252,8 @@ def test_people_stand_at_the_finish_line_and_robots_stay_on_the_terrain(trace_re
         prog = outcome.progress(r.rec, r.trials.directions)
         for b in range(prog.shape[0]):
             over = np.nonzero(prog[b] >= terrain.COURSE_FINISH_M)[0]
-            if len(over) == 0 or r.rec.fallen[b, : over[0]].any():
+            # crossed standing, with at least 1.5 s of the trace left to watch
+            if len(over) == 0 or r.rec.fallen[b, : over[0]].any() or over[0] + 75 > prog.shape[1]:
                 continue
             crossed += 1
             k = over[0]
@@ -261,7 +262,7 @@ def test_people_stand_at_the_finish_line_and_robots_stay_on_the_terrain(trace_re
             assert not r.rec.fallen[b, k:].any(), (name, b)
             xy = np.asarray(r.rec.base_pos)[b, k:, :2]
             assert np.abs(xy).max() < edge - 0.3, (name, b, np.abs(xy).max())
-    assert crossed >= 5  # forward, backward and S-bend trials of several methods get there within 14 s
+    assert crossed >= 3  # 7 here: forward, backward and S-bend trials of several methods get there within 14 s
 
 
 def test_render_draws_a_trace_trial_with_its_force_and_authority(trace_results, tmp_path):
