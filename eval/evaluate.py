@@ -105,8 +105,8 @@ def main(argv=None) -> int:
     t0 = time.time()
     n_trials = args.trials_per_scenario * len(scenarios)
     print(f"evaluating {len(configs)} configurations x {n_trials} paired trials ({len(scenarios)} scenarios x "
-          f"{args.trials_per_scenario}, {args.operators} operators); each intent-network group compiles once "
-          "(about 2 minutes on a 2-core CPU) ...", file=sys.stderr, flush=True)
+          f"{args.trials_per_scenario}, {args.operators} operators) as one batch; "
+          "its rollout chunk compiles once (about 2 minutes on a 2-core CPU) ...", file=sys.stderr, flush=True)
     bar = Progress(1, "rollout", unit="chunk")
 
     res = protocol.run_configs(configs, scenarios, args.trials_per_scenario, args.operators, args.seed,

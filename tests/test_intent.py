@@ -20,7 +20,14 @@ from uasc_jax.control import confidence as cf
 from uasc_jax.envs.sensors import BRANCHES, OBS_DIM
 from uasc_jax.intent_data import DataConfig, IntentData
 from uasc_jax.models import checkpoint as ck
-from uasc_jax.models.intent import WINDOW, IntentNet, count_params, ensemble_apply, init_ensemble
+from uasc_jax.models.intent import (
+    WINDOW,
+    IntentNet,
+    count_params,
+    embed_in_full,
+    ensemble_apply,
+    init_ensemble,
+)
 from uasc_jax.models.training import TrainConfig, evaluate_model, fit
 
 HELDOUT = os.path.join(ck.DEFAULTS_DIR, "heldout.npz")
@@ -67,6 +74,32 @@ def test_ensemble_is_one_vmapped_call_equal_to_members():
     assert not np.allclose(v[0], v[1])  # members differ (independent initialisation)
     with pytest.raises(ValueError, match="features"):
         net.apply({"params": jax.tree_util.tree_map(lambda a: a[0], p)}, jnp.zeros((1, WINDOW, 5)))
+
+
+def test_ablation_networks_embed_exactly_in_the_full_structure():
+    """The Table III variants' ensembles, embedded in the full network's parameter structure (one
+    compiled rollout for every configuration), give the variants' own outputs; the inputs an
+    ablation drops have no effect on the embedded network either."""
+    full = IntentNet()
+    ref = jax.tree_util.tree_structure(init_ensemble(full, jax.random.PRNGKey(0), 5))
+    x = jax.random.normal(jax.random.PRNGKey(3), (6, WINDOW, OBS_DIM))
+    for variant, mods in (("force_only", ("force",)), ("force_motion", ("force", "motion"))):
+        own = init_ensemble(IntentNet(modalities=mods), jax.random.PRNGKey(4), 5)
+        emb = embed_in_full(own, variant)
+        assert jax.tree_util.tree_structure(emb) == ref
+        want = ensemble_apply(IntentNet(modalities=mods), own, x)
+        got = ensemble_apply(full, emb, x)
+        for a, b in zip(want, got):
+            np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-6)
+        # the dropped branches' inputs changed: the embedded outputs are unchanged
+        lo = BRANCHES[mods[-1]][1]
+        x2 = x.at[..., lo:].set(jax.random.normal(jax.random.PRNGKey(5), x[..., lo:].shape) * 10)
+        for a, b in zip(got, ensemble_apply(full, emb, x2)):
+            np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-6)
+    p = init_ensemble(full, jax.random.PRNGKey(6), 2)
+    assert embed_in_full(p, "full") is p
+    with pytest.raises(ConfigError, match="variant"):
+        embed_in_full(p, "force_and_magic")
 
 
 def test_confidence_by_hand():

@@ -2,9 +2,10 @@
 
 Every configuration (a Table II method or a Table III variant) runs the same trials: the five
 scenarios x N trials, paired by seed (same operator, course, slick patches, obstacles and random
-streams). All configurations that share an intent-network structure run as *one* batch (the
-configuration is a batch axis of the controller's parameters, the trial axis sharded over all devices by
-`uasc_jax.sharding` where there are several); a batch runs in time chunks of
+streams). All configurations run as *one* batch (the configuration is a batch axis of the controller's
+parameters; the Table III variants' smaller intent networks are embedded exactly in the full network's
+structure by `intent.embed_in_full`, so one compilation serves them all; the trial axis sharded over all
+devices by `uasc_jax.sharding` where there are several); the batch runs in time chunks of
 CHUNK_S (one compiled chunk function, called repeatedly: a progress bar over chunks, records moved
 to the host per chunk). The horizon is the longest time limit of the chosen scenarios; each trial
 is judged up to its own limit.
@@ -24,6 +25,7 @@ from uasc_jax.control import shared as sh
 from uasc_jax.envs.population import OOD_OPERATORS
 from uasc_jax.evaluation import scenarios as sc
 from uasc_jax.intent_data import TEST_OPERATORS
+from uasc_jax.models.intent import embed_in_full
 from uasc_jax.rollout import init_controller, rollout
 
 CHUNK_S = 2.0  # simulated seconds per compiled chunk
@@ -96,7 +98,9 @@ def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int):
 
 
 def _entry_params(name, model, baseline, fn):
+    """One entry's parameters, its intent network in the full structure (`intent.embed_in_full`)."""
     p = sh.shared_params(name, model, baseline=baseline)
+    p = p.replace(intent=embed_in_full(p.intent, model.variant))
     return p if fn is None else fn(p)
 
 
@@ -110,7 +114,7 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
     Algorithm 1 inputs to crec (`in_*` keys, `shared.PlanInputs`: the deployment replay).
     configs: names, or (label, name, baseline parameters[, params_fn]) entries (results keyed by label;
     params_fn(SharedParams) -> SharedParams changes one entry's parameters, e.g. its risk weights: all
-    entries of one intent-network group still run as one batch).
+    entries still run as one batch).
     tuning: the baselines' sweep (train/tune_baselines.py): `seed` must be a tuning seed and `operators`
     the training operators' indices; otherwise a tuning seed is refused."""
     import time
@@ -136,43 +140,41 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
     env = sc.course_env(chunk_s, **(env_overrides or {}))
     chunk_ticks = int(round(chunk_s * env.cfg.rates.map_hz))
     n_chunks = int(math.ceil(horizon / chunk_s - 1e-9))
-    groups = {}
-    for e in entries:
-        groups.setdefault(sh.configuration(e[1])[0], []).append(e)
     models = dict(models or {})
-    total = n_chunks * len(groups)
-    done = 0
-    out = {}
     mesh = shd.env_mesh()
-    for variant, group in groups.items():
-        model = models.get(variant) or ck.load_default(variant)
-        n = len(ts)
-        names = [e[0] for e in group]
-        # every configuration's trials, padded to a multiple of the device count (the padding is dropped below)
-        idx = shd.pad_index(n * len(names), mesh.size)
-        big = ts.take(np.tile(np.arange(n), len(names))[idx])
-        plist = [p for _, name, bp, fn in group for p in [_entry_params(name, model, bp or baseline, fn)] * n]
-        params = sh.stack_params([plist[i] for i in idx])
-        m_b, axes = sc.course_model(env, big)
-        inputs = sc.trial_inputs(big)
-        if mesh.size > 1:  # the trial axis over the devices (uasc_jax.sharding)
-            params, m_b, inputs = (shd.shard_batch(params, mesh), shd.shard_batch(m_b, mesh, axes),
-                                   shd.shard_batch(inputs, mesh))
-        ctrl = sh.SharedController(env, variant, record_inputs=record_inputs)
-        init, chunk = make_chunk_fns(env, ctrl, axes, chunk_ticks)
-        t0 = time.time()
-        es, cs = init(params, m_b, *inputs)
-        recs = []
-        for _ in range(n_chunks):
-            es, cs, r = chunk(params, m_b, es, cs)
-            recs.append(jax.tree_util.tree_map(lambda x: x[:n * len(names)], shd.to_host(r)))
-            done += 1
-            if progress is not None:
-                progress(done, total, "+".join(names))
-        rec, crec = jax.tree_util.tree_map(lambda *x: np.concatenate(x, axis=1), *recs)
-        wall = time.time() - t0
-        for k, name in enumerate(names):
-            sl = slice(k * n, (k + 1) * n)
-            out[name] = Result(trials=ts, rec=jax.tree_util.tree_map(lambda x: x[sl], rec),
-                               crec={kk: v[sl] for kk, v in crec.items()}, time_limits=limits, wall_s=wall)
+    # one batch: every configuration's trials (its network in the full structure), padded to a multiple
+    # of the device count (the padding is dropped below)
+    n = len(ts)
+    names = [e[0] for e in entries]
+    idx = shd.pad_index(n * len(names), mesh.size)
+    big = ts.take(np.tile(np.arange(n), len(names))[idx])
+    plist = []
+    for _, name, bp, fn in entries:
+        variant = sh.configuration(name)[0]
+        if variant not in models:
+            models[variant] = ck.load_default(variant)
+        plist += [_entry_params(name, models[variant], bp or baseline, fn)] * n
+    params = sh.stack_params([plist[i] for i in idx])
+    m_b, axes = sc.course_model(env, big)
+    inputs = sc.trial_inputs(big)
+    if mesh.size > 1:  # the trial axis over the devices (uasc_jax.sharding)
+        params, m_b, inputs = (shd.shard_batch(params, mesh), shd.shard_batch(m_b, mesh, axes),
+                               shd.shard_batch(inputs, mesh))
+    ctrl = sh.SharedController(env, "full", record_inputs=record_inputs)
+    init, chunk = make_chunk_fns(env, ctrl, axes, chunk_ticks)
+    t0 = time.time()
+    es, cs = init(params, m_b, *inputs)
+    recs = []
+    for done in range(1, n_chunks + 1):
+        es, cs, r = chunk(params, m_b, es, cs)
+        recs.append(jax.tree_util.tree_map(lambda x: x[:n * len(names)], shd.to_host(r)))
+        if progress is not None:
+            progress(done, n_chunks, "+".join(names))
+    rec, crec = jax.tree_util.tree_map(lambda *x: np.concatenate(x, axis=1), *recs)
+    wall = time.time() - t0
+    out = {}
+    for k, name in enumerate(names):
+        sl = slice(k * n, (k + 1) * n)
+        out[name] = Result(trials=ts, rec=jax.tree_util.tree_map(lambda x: x[sl], rec),
+                           crec={kk: v[sl] for kk, v in crec.items()}, time_limits=limits, wall_s=wall)
     return out

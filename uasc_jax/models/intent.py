@@ -83,3 +83,38 @@ def ensemble_apply(net: IntentNet, params, window):
 
 def count_params(params) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))
+
+
+def embed_in_full(params, variant: str):
+    """Ensemble parameters of `variant` -> the same networks in the `full` structure, exactly: the
+    absent encoders get zero weights (their features are tanh(0) = 0) and the GRU's input kernels
+    (eq. 10) get zero rows for those features, so every gate sees the variant's own pre-activations.
+    One compiled rollout then runs every Table III variant beside the full model (one batch, one
+    compilation; `evaluation.protocol.run_configs`)."""
+    mods = variant_modalities(variant)
+    full = VARIANTS["full"]
+    if mods == full:
+        return params
+    out = {k: v for k, v in params.items() if k != "GRUCell_0"}
+    some = params[f"phi_{mods[0][0]}"]
+    lead = some["fc1"]["kernel"].shape[:-2]  # the ensemble axis [E]
+    for name in full:
+        if name not in mods:
+            lo, hi = BRANCHES[name]
+            out[f"phi_{name[0]}"] = {
+                "fc1": {"kernel": jnp.zeros(lead + (hi - lo, ENCODER_UNITS), some["fc1"]["kernel"].dtype),
+                        "bias": jnp.zeros(lead + (ENCODER_UNITS,), some["fc1"]["bias"].dtype)},
+                "fc2": jax.tree_util.tree_map(jnp.zeros_like, some["fc2"])}
+    gru = dict(params["GRUCell_0"])
+    for gate in ("ir", "iz", "in"):
+        k = gru[gate]["kernel"]  # [E, 32 * len(mods), GRU_UNITS], rows in `mods` order
+        rows = []
+        for name in full:
+            if name in mods:
+                i = mods.index(name)
+                rows.append(k[..., i * ENCODER_UNITS:(i + 1) * ENCODER_UNITS, :])
+            else:
+                rows.append(jnp.zeros(k.shape[:-2] + (ENCODER_UNITS, k.shape[-1]), k.dtype))
+        gru[gate] = dict(gru[gate], kernel=jnp.concatenate(rows, axis=-2))
+    out["GRUCell_0"] = gru
+    return out
