@@ -169,7 +169,7 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
         es, cs, r = chunk(params, m_b, es, cs)
         recs.append(jax.tree_util.tree_map(lambda x: x[:n * len(names)], shd.to_host(r)))
         if progress is not None:
-            progress(done, n_chunks, "+".join(names))
+            progress(done, n_chunks, f"{len(names)} configurations x {n} trials")
     rec, crec = jax.tree_util.tree_map(lambda *x: np.concatenate(x, axis=1), *recs)
     wall = time.time() - t0
     out = {}
