@@ -1,0 +1,78 @@
+"""What the intent ensemble reads on each part of the course, in the closed loop of the evaluation.
+
+    python scripts/intent_by_course_part.py [--method Ours] [--scenarios forward,s_bend] [--trials 6] [--seed 0]
+
+Runs the evaluation's own trials (`protocol.run_configs`, held-out operators) and prints, per trial and
+averaged over trials, for each course part of fig. 5 (`scenarios.segment_means`' parts: the asphalt before
+the section from 1 s after the walk starts, the section, the obstacle zone, after it up to the finish line):
+the confidence gamma (eqs. 14-16), the entropy of the maneuver posterior mu (nats), its accuracy against
+the person's labels (unambiguous samples), the share of samples whose top class is a maneuver the person is
+not making, the robot's distance off the route axis and e_rel (cm), and the speed along the route (m/s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from uasc_jax.config import MANEUVERS
+from uasc_jax.evaluation import outcome, protocol
+from uasc_jax.evaluation import scenarios as sc
+
+PARTS = {"asphalt": (None, 0.8), "section": (0.8, 2.0), "obstacle": (2.2, 3.0), "after": (3.0, 3.8)}
+COLS = ("gamma", "entropy", "acc_mu", "wrong_top", "off_route_cm", "e_rel_cm", "speed")
+
+
+def part_stats(r) -> np.ndarray:
+    """[B, parts, COLS] (nan where a trial has fewer than 5 samples in a part)."""
+    prog = outcome.progress(r.rec, r.trials.directions)
+    mu = np.asarray(r.crec["mu"])
+    gamma = np.asarray(r.crec["gamma"])
+    lab = np.asarray(r.rec.label.maneuver)
+    amb = np.asarray(r.rec.label.ambiguous)
+    pos = np.asarray(r.rec.base_pos)[..., :2]
+    d = np.asarray(r.trials.directions)
+    off = np.abs(-pos[..., 0] * d[:, None, 1] + pos[..., 1] * d[:, None, 0])
+    erel = np.linalg.norm(pos - np.asarray(r.rec.ref)[..., :2], axis=-1)
+    t = np.arange(mu.shape[1]) / 50.0
+    speed = np.concatenate([np.diff(prog, axis=1) * 50.0, np.zeros((len(prog), 1))], axis=1)
+    out = np.full((len(prog), len(PARTS), len(COLS)), np.nan)
+    for b in range(len(prog)):
+        for j, (lo, hi) in enumerate(PARTS.values()):
+            m = (t > sc.STAND_S + 1.0) & (prog[b] < hi) & ((prog[b] >= lo) if lo is not None else True)
+            if m.sum() < 5:
+                continue
+            top = mu[b, m].argmax(-1)
+            clear = ~amb[b, m]
+            out[b, j] = (gamma[b, m].mean(), -(mu[b, m] * np.log(mu[b, m] + 1e-9)).sum(-1).mean(),
+                         (top == lab[b, m])[clear].mean() if clear.any() else np.nan,
+                         (top != lab[b, m])[clear].mean() if clear.any() else np.nan,
+                         100 * off[b, m].mean(), 100 * erel[b, m].mean(), speed[b, m].mean())
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--method", default="Ours")
+    ap.add_argument("--scenarios", default="forward,s_bend")
+    ap.add_argument("--trials", type=int, default=6, help="trials per scenario")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    res = protocol.run_configs([args.method], args.scenarios.split(","), args.trials, seed=args.seed)
+    r = res[args.method]
+    st = part_stats(r)
+    print(f"{args.method}, maneuvers {MANEUVERS}; columns per part: " + ", ".join(COLS))
+    for b in range(len(st)):
+        cells = " | ".join(f"{p}: " + " ".join(f"{v:.2f}" for v in st[b, j]) for j, p in enumerate(PARTS))
+        print(f"{r.trials.scenarios[b]:9s} {r.trials.sections[b]:6s} op {r.trials.operators[b]}: {cells}")
+    print(f"\nmean over {len(st)} trials")
+    print(f"{'part':10s}" + "".join(f"{c:>14s}" for c in COLS))
+    for j, p in enumerate(PARTS):
+        print(f"{p:10s}" + "".join(f"{v:14.3f}" for v in np.nanmean(st[:, j], axis=0)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
