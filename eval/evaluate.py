@@ -14,8 +14,8 @@ fig2.png (per scenario: handle force, base velocity, right-front toe), fig3.png 
 categories), fig4.png (forward base velocity per method), fig5.png + trace_fig5.json (confidence,
 risk and authority over Ours' representative trial, rough and obstacle intervals shaded), fig6.png
 (ablation trend), fig7.png (box plots over trials). The paper's protocol is 30 trials per scenario
-(`--trials-per-scenario 30`: 64 minutes on a 2-core CPU, measured 2026-12-18); the default is CPU-sized
-(2 per scenario, about 9 minutes there, compile included). table2.json's `by_course` has each Table II
+(`--trials-per-scenario 30`: 54 minutes on a 2-core CPU, measured 2026-12-18 at bcca9bc); the default is
+CPU-sized (2 per scenario, about 5 minutes there, compile included: 303 s at 52ea4c8). table2.json's `by_course` has each Table II
 method's success and failures per scenario and per course section.
 
 `--params DIR` (a train/tune.py output): Ours with DIR/tune.json's tuned values (risk weights, lambda

@@ -3,8 +3,8 @@
     python scripts/intent_by_course_part.py [--method Ours] [--scenarios forward,s_bend] [--trials 6] [--seed 0]
 
 Runs the evaluation's own trials (`protocol.run_configs`, held-out operators) and prints, per trial and
-averaged over trials, for each course part of fig. 5 (`scenarios.segment_means`' parts: the asphalt before
-the section from 1 s after the walk starts, the section, the obstacle zone, after it up to the finish line):
+averaged over trials, for each course part of fig. 5 (`scenarios.segment_masks`: the asphalt before the
+section from 1 s after the walk starts, the section, the obstacle zone, after it up to the finish line):
 the confidence gamma (eqs. 14-16), the entropy of the maneuver posterior mu (nats), its accuracy against
 the person's labels (unambiguous samples), the share of samples whose top class is a maneuver the person is
 not making, the robot's distance off the route axis and e_rel (cm), and the speed along the route (m/s).
@@ -21,7 +21,7 @@ from uasc_jax.config import MANEUVERS
 from uasc_jax.evaluation import outcome, protocol
 from uasc_jax.evaluation import scenarios as sc
 
-PARTS = {"asphalt": (None, 0.8), "section": (0.8, 2.0), "obstacle": (2.2, 3.0), "after": (3.0, 3.8)}
+PARTS = ("asphalt", "section", "obstacle", "after")  # `scenarios.segment_masks`' order
 COLS = ("gamma", "entropy", "acc_mu", "wrong_top", "off_route_cm", "e_rel_cm", "speed")
 
 
@@ -36,12 +36,10 @@ def part_stats(r) -> np.ndarray:
     d = np.asarray(r.trials.directions)
     off = np.abs(-pos[..., 0] * d[:, None, 1] + pos[..., 1] * d[:, None, 0])
     erel = np.linalg.norm(pos - np.asarray(r.rec.ref)[..., :2], axis=-1)
-    t = np.arange(mu.shape[1]) / 50.0
     speed = np.concatenate([np.diff(prog, axis=1) * 50.0, np.zeros((len(prog), 1))], axis=1)
     out = np.full((len(prog), len(PARTS), len(COLS)), np.nan)
     for b in range(len(prog)):
-        for j, (lo, hi) in enumerate(PARTS.values()):
-            m = (t > sc.STAND_S + 1.0) & (prog[b] < hi) & ((prog[b] >= lo) if lo is not None else True)
+        for j, m in enumerate(sc.segment_masks(prog[b], r.trials.sections[b]).values()):
             if m.sum() < 5:
                 continue
             top = mu[b, m].argmax(-1)

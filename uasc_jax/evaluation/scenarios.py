@@ -146,18 +146,26 @@ def make_trial_rollout(env: GuidanceEnv, ctrl, m_axes, n_map_ticks: int, params_
     return jax.jit(jax.vmap(one, in_axes=(params_axis, m_axes, 0, 0, 0, 0)))
 
 
-def segment_means(values, progress, section: str, control_hz: int = 50, min_samples: int = 1) -> dict:
-    """Means of a 50 Hz series of one trial over the course parts, from 1 s after the walk starts:
-    `asphalt` before the section, the section (`rough`/`blocks`), `obstacle` (the zone) and `after`
-    (past the obstacle zone, up to the finish line, where the person stops leading and stands); None where
-    the trial has fewer than min_samples such samples."""
-    v, p = np.asarray(values), np.asarray(progress)
+def segment_masks(progress, section: str, control_hz: int = 50) -> dict:
+    """Boolean masks [T] of one trial's 50 Hz samples over the course parts, from 1 s after the walk
+    starts: `asphalt` before the section, the section (keyed by its name, `rough`/`blocks`), `obstacle`
+    (the zone) and `after` (past the obstacle zone, up to the finish line, where the person stops leading
+    and stands)."""
+    p = np.asarray(progress)
     walking = np.arange(len(p)) / control_hz > STAND_S + 1.0
     parts = {"asphalt": p < terrain.COURSE_SECTION_M[0],
              section: (p >= terrain.COURSE_SECTION_M[0]) & (p < terrain.COURSE_SECTION_M[1]),
              "obstacle": (p >= terrain.COURSE_OBSTACLE_M[0]) & (p < terrain.COURSE_OBSTACLE_M[1]),
              "after": (p >= terrain.COURSE_OBSTACLE_M[1]) & (p < terrain.COURSE_FINISH_M)}
-    return {k: float(v[walking & m].mean()) if (walking & m).sum() >= min_samples else None for k, m in parts.items()}
+    return {k: walking & m for k, m in parts.items()}
+
+
+def segment_means(values, progress, section: str, control_hz: int = 50, min_samples: int = 1) -> dict:
+    """Means of a 50 Hz series of one trial over the course parts (`segment_masks`); None where the
+    trial has fewer than min_samples such samples."""
+    v = np.asarray(values)
+    return {k: float(v[m].mean()) if m.sum() >= min_samples else None
+            for k, m in segment_masks(progress, section, control_hz).items()}
 
 
 def segment_names(progress: np.ndarray, section: str) -> np.ndarray:
