@@ -26,6 +26,8 @@ from uasc_jax.models.intent import (
     count_params,
     embed_in_full,
     ensemble_apply,
+    ensemble_from_gate_inputs,
+    ensemble_gate_inputs,
     init_ensemble,
 )
 from uasc_jax.models.training import TrainConfig, evaluate_model, fit
@@ -100,6 +102,27 @@ def test_ablation_networks_embed_exactly_in_the_full_structure():
     assert embed_in_full(p, "full") is p
     with pytest.raises(ConfigError, match="variant"):
         embed_in_full(p, "force_and_magic")
+
+
+def test_gate_input_split_equals_the_network():
+    """The controller's split of the network (per-sample encoders and GRU input transforms, buffered;
+    the recurrence and heads per tick) computes IntentNet's function, for the shipped full ensemble
+    and for a variant with its own modalities, jitted as in the closed loop."""
+    x = 2.0 * jax.random.normal(jax.random.PRNGKey(7), (4, WINDOW, OBS_DIM))
+    for variant in ("full", "force_only"):
+        model = ck.load_default(variant)
+        net = model.net
+
+        @jax.jit
+        def split(win):
+            gi = jax.vmap(lambda o: ensemble_gate_inputs(model.params, o, net.modalities))(win)  # [W, E, 3, H]
+            return ensemble_from_gate_inputs(model.params, jnp.moveaxis(gi, 0, 1))
+
+        want = jax.jit(lambda w: ensemble_apply(net, model.params, w))(x)
+        got = jax.vmap(split)(x)  # [B, E] -> compare as [E, B]
+        for a, b in zip(want, got):
+            np.testing.assert_allclose(np.moveaxis(np.asarray(b), 0, 1), a, rtol=1e-5, atol=1e-5)
+        assert float(jnp.max(jnp.abs(want[0]))) > 0.05  # not a trivially zero network
 
 
 def test_confidence_by_hand():

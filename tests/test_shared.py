@@ -152,6 +152,42 @@ def test_controller_sees_only_sensors(model):
     np.testing.assert_allclose(np.asarray(c.u_prev), np.asarray(sh.safe_command(v1.ft)), atol=1e-6)
 
 
+def test_the_controllers_window_is_the_last_16_valid_readings(model):
+    """The controller keeps the window as each sample's buffered gate inputs: after every tick its
+    (v_d, w_d, mu, gamma) are the ensemble's (eqs. 7-16) on the raw window of the last 16 valid o_k
+    (zeros before the first 16); a non-finite reading is not stored and restarts the count that
+    gates gamma."""
+    from uasc_jax.control.confidence import ensemble_intent
+    from uasc_jax.envs.sensors import OBS_DIM, normalize
+    from uasc_jax.models.intent import WINDOW, ensemble_apply
+
+    env = sc.course_env(1.0)
+    ctrl = sh.SharedController(env)
+    es = env.reset(env.mx, jax.random.PRNGKey(2), 0, 8, schedule=sc.scenario_schedule("forward"), yaw0=0.0)
+    view = env.sensor_view(es)
+    p = sh.shared_params("Ours", model)
+    cs = ctrl.init(p, env.mx, view)
+    inp = sh.plan_inputs(view, 0.05)
+    obs = np.asarray(p.norm.mean) + np.asarray(p.norm.std) * np.random.default_rng(3).normal(size=(30, OBS_DIM))
+    obs[5, 2] = np.nan
+    tick = jax.jit(lambda c, o: ctrl.tick(p, c, inp.replace(obs=o)))
+    ref = jax.jit(lambda raw: ensemble_intent(p.conf, *ensemble_apply(ctrl.net, p.intent, normalize(p.norm, raw))))
+    raw, n_valid = np.zeros((WINDOW, OBS_DIM), np.float32), 0
+    for o in obs.astype(np.float32):
+        cs = tick(cs, jnp.asarray(o))
+        if np.isfinite(o).all():
+            raw, n_valid = np.concatenate([raw[1:], o[None]]), min(n_valid + 1, WINDOW)
+        else:
+            n_valid = 0
+            assert bool(cs.fault)
+        v_d, w_d, mu, gamma = ref(jnp.asarray(raw))
+        assert int(cs.n_valid) == n_valid
+        np.testing.assert_allclose([float(cs.v_d), float(cs.w_d)], [float(v_d), float(w_d)], atol=2e-5)
+        np.testing.assert_allclose(np.asarray(cs.mu), np.asarray(mu), atol=2e-5)
+        assert float(cs.gamma) == pytest.approx(float(gamma) if n_valid == WINDOW else 0.0, abs=2e-5)
+    assert n_valid == WINDOW and float(cs.gamma) > 0.0  # the last ticks checked a confidence that is not 0
+
+
 def test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains_is_finite(model):
     """Reverse mode through 1 s of the closed loop of Ours (operator, sensors, intent ensemble, u_r*,
     authority, gait, smooth footholds, WBC, admittance, MJX with one solver iteration) with respect

@@ -3,7 +3,8 @@ and the five methods of Table II and the ablation variants of Table III as value
 
 50 Hz `plan` (one jit-able, vmap-able, differentiable function of `SharedParams`):
 
-  1-2  the intent ensemble over a 16-sample ring buffer of o_k kept in the controller state
+  1-2  the intent ensemble over a 16-sample window of o_k, kept in the controller state as a ring
+       buffer of each sample's GRU gate inputs (encoded once, when the sample arrives)
        (eqs. 7-13); the confidence gamma (eqs. 14-16) is 0 until 16 valid samples exist
   3    gamma (eqs. 14-16)
   4    m_k (eq. 20) from the local map and the robot's state, eta_k (eq. 21)
@@ -52,7 +53,13 @@ from uasc_jax.control.locomotion import LocomotionController, LocoParams, LocoSt
 from uasc_jax.envs import robot
 from uasc_jax.envs.sensors import OBS_DIM, NormStats, normalize
 from uasc_jax.models.baselines import axis_class
-from uasc_jax.models.intent import WINDOW, IntentNet, ensemble_apply, variant_modalities
+from uasc_jax.models.intent import (
+    WINDOW,
+    IntentNet,
+    ensemble_from_gate_inputs,
+    ensemble_gate_inputs,
+    variant_modalities,
+)
 from uasc_jax.numerics import real, safe_norm, to_heading
 
 BASELINE_PARAMS_JSON = os.path.join(os.path.dirname(__file__), "baseline_params.json")
@@ -171,7 +178,7 @@ def stack_params(ps: list) -> SharedParams:
 @struct.dataclass
 class SharedState:
     loco: LocoState
-    buf: jax.Array  # [WINDOW, OBS_DIM] ring buffer of raw o_k (oldest first)
+    xbuf: jax.Array  # [E, WINDOW, 3, GRU_UNITS] ring buffer of the window's GRU gate inputs (oldest first)
     n_valid: jax.Array  # consecutive valid samples in the buffer (<= WINDOW)
     alpha_bar: jax.Array  # eq. (24) filter state
     u_prev: jax.Array  # [3] last command
@@ -293,7 +300,7 @@ class SharedController:
     def init(self, params: SharedParams, m, view, rng=None) -> SharedState:
         z = jnp.zeros(())
         return SharedState(
-            loco=self.loco.init(params.loco, m, view), buf=jnp.zeros((WINDOW, OBS_DIM)),
+            loco=self.loco.init(params.loco, m, view), xbuf=self.empty_window(params),
             n_valid=jnp.zeros((), jnp.int32), alpha_bar=params.auth.alpha_min, u_prev=jnp.zeros(3),
             u_h=jnp.zeros(3), u_r=jnp.zeros(3), gamma=z, eta=z, alpha=z, alpha_eff=z,
             critical=jnp.zeros((), bool), fault=jnp.zeros((), bool), v_d=z, w_d=z,
@@ -301,9 +308,21 @@ class SharedController:
             inputs=plan_inputs(view, jnp.zeros(())) if self.record_inputs else None,
         )
 
-    def intent(self, params: SharedParams, buf):
-        """Steps 1-3: (v_d, w_d, mu, gamma) of the ensemble over the window."""
-        v, w, logits = ensemble_apply(self.net, params.intent, normalize(params.norm, buf))
+    def gate_inputs(self, params: SharedParams, obs):
+        """The per-sample part of the intent network (encoders and GRU input transforms, eqs. 7-10;
+        `intent.member_gate_inputs`) of one raw o_k [OBS_DIM] -> [E, 3, GRU_UNITS]."""
+        return ensemble_gate_inputs(params.intent, normalize(params.norm, obs), self.net.modalities)
+
+    def empty_window(self, params: SharedParams):
+        """The ring buffer before any sample: every slot holds o_k = 0 (as a zero-filled window of raw
+        readings would); gamma is 0 until WINDOW valid samples replace them."""
+        x0 = self.gate_inputs(params, jnp.zeros(OBS_DIM, real()))
+        return jnp.repeat(x0[:, None], WINDOW, axis=1)
+
+    def intent(self, params: SharedParams, xbuf):
+        """Steps 1-3: (v_d, w_d, mu, gamma) of the ensemble over the window, from its buffered gate
+        inputs (the recurrence and heads only; the window's samples were encoded as they came)."""
+        v, w, logits = ensemble_from_gate_inputs(params.intent, xbuf)
         return ensemble_intent(params.conf, v, w, logits)
 
     def plan(self, params: SharedParams, m, cs: SharedState, view) -> SharedState:
@@ -324,11 +343,14 @@ class SharedController:
         ap = params.auth
         # ring buffer; a non-finite reading is not stored, restarts the valid count and is critical
         fault = ~(jnp.all(jnp.isfinite(inp.obs)) & jnp.all(jnp.isfinite(inp.ft)) & jnp.all(jnp.isfinite(inp.x_r)))
-        buf = jnp.where(fault, cs.buf, jnp.concatenate([cs.buf[1:], inp.obs[None]], 0))
+        # (the new sample's gate inputs from finite values only: a NaN in the branch jnp.where drops
+        # would still reach the gradient)
+        x_new = self.gate_inputs(params, jnp.where(fault, 0.0, inp.obs))
+        xbuf = jnp.where(fault, cs.xbuf, jnp.concatenate([cs.xbuf[:, 1:], x_new[:, None]], 1))
         n_valid = jnp.where(fault, 0, jnp.minimum(cs.n_valid + 1, WINDOW))
         ft = jnp.where(jnp.isfinite(inp.ft), inp.ft, 0.0)
         x_r = jnp.where(jnp.isfinite(inp.x_r), inp.x_r, 0.0)
-        v_d, w_d, mu_m, gamma = self.intent(params, buf)  # eqs. (7)-(16)
+        v_d, w_d, mu_m, gamma = self.intent(params, xbuf)  # eqs. (7)-(16)
         gamma = jnp.where(n_valid >= WINDOW, gamma, 0.0)
         # human-oriented command: Phi of the intent (eq. 17) or the force mapping
         u_f = force_following(params.force, ft)
@@ -351,7 +373,7 @@ class SharedController:
         crit = diag["critical"] | fault
         u = jnp.clip(jnp.where(fault, u_safe, u), -COMMAND_LIMITS, COMMAND_LIMITS)
         return cs.replace(
-            buf=buf, n_valid=n_valid, alpha_bar=alpha_bar, u_prev=u, u_h=u_h, u_r=u_r, gamma=gamma, eta=eta,
+            xbuf=xbuf, n_valid=n_valid, alpha_bar=alpha_bar, u_prev=u, u_h=u_h, u_r=u_r, gamma=gamma, eta=eta,
             alpha=diag["alpha"], alpha_eff=diag["alpha_eff"], critical=crit,
             fault=fault, v_d=v_est, w_d=w_est, mu=mu, cues=cues, f_norm=safe_norm(ft[:3]), d_stab=inp.d_stab,
         )

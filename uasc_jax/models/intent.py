@@ -118,3 +118,63 @@ def embed_in_full(params, variant: str):
         gru[gate] = dict(gru[gate], kernel=jnp.concatenate(rows, axis=-2))
     out["GRUCell_0"] = gru
     return out
+
+
+# --- The network split at the GRU's input transforms, for the 50 Hz controller ---------------------
+# Over a sliding window, every part of IntentNet that reads one sample alone -- the modality encoders
+# (eqs. 7-9) and the GRU's input transforms W_i x + b_i of its three gates (eq. 10) -- gives each sample
+# the same values at every tick it spends in the window. `SharedController` computes them once, when
+# the sample arrives (`member_gate_inputs`), and keeps them in a ring buffer; each tick reruns only the
+# recurrence over the 16 buffered inputs and the heads (`member_from_gate_inputs`). The same function as
+# IntentNet's (`test_gate_input_split_equals_the_network`), a third of its multiply-adds per tick.
+
+GATES = ("r", "z", "n")  # flax GRUCell: reset, update, candidate (kernels ir / iz / in, hr / hz / hn)
+
+
+def _dense(p, x):
+    return x @ p["kernel"] + p["bias"]
+
+
+def member_gate_inputs(params, x, modalities=VARIANTS["full"]):
+    """One member's per-sample part: normalised o_k [..., OBS_DIM] -> the GRU's input pre-activations
+    [..., 3, GRU_UNITS] (gates r, z, n; eqs. 7-10), biases included."""
+    feats = []
+    for name in modalities:  # eqs. (7)-(9)
+        lo, hi = BRANCHES[name]
+        enc = params[f"phi_{name[0]}"]
+        feats.append(jnp.tanh(_dense(enc["fc2"], jnp.tanh(_dense(enc["fc1"], x[..., lo:hi])))))
+    f = jnp.concatenate(feats, axis=-1)
+    gru = params["GRUCell_0"]
+    return jnp.stack([_dense(gru[f"i{g}"], f) for g in GATES], axis=-2)
+
+
+def member_from_gate_inputs(params, xi):
+    """One member's recurrence and heads: gate inputs [W, 3, GRU_UNITS] (oldest first) -> (v_d, w_d,
+    logits [5]); the GRU of eq. (10) from a zero state, flax GRUCell's arithmetic (the three recurrent
+    kernels as one matmul, the 16 steps unrolled), then eqs. (11)-(13)."""
+    gru = params["GRUCell_0"]
+    k_h = jnp.concatenate([gru["hr"]["kernel"], gru["hz"]["kernel"], gru["hn"]["kernel"]], axis=-1)
+    b_n = gru["hn"]["bias"]
+    units = xi.shape[-1]
+
+    def step(h, x):
+        g = h @ k_h
+        r = jax.nn.sigmoid(x[0] + g[:units])
+        z = jax.nn.sigmoid(x[1] + g[units:2 * units])
+        n = jnp.tanh(x[2] + r * (g[2 * units:] + b_n))
+        h = (1.0 - z) * n + z * h
+        return h, None
+
+    h, _ = jax.lax.scan(step, jnp.zeros(units, xi.dtype), xi, unroll=True)
+    return _dense(params["head_v"], h)[0], _dense(params["head_w"], h)[0], _dense(params["head_mu"], h)
+
+
+def ensemble_gate_inputs(params, x, modalities=VARIANTS["full"]):
+    """All members: normalised o_k [OBS_DIM] -> [E, 3, GRU_UNITS]."""
+    return jax.vmap(lambda p: member_gate_inputs(p, x, modalities))(params)
+
+
+def ensemble_from_gate_inputs(params, xi):
+    """All members: buffered gate inputs [E, W, 3, GRU_UNITS] -> (v [E], w [E], logits [E, 5]), the
+    values `ensemble_apply` gives on the window those inputs came from."""
+    return jax.vmap(member_from_gate_inputs)(params, xi)
