@@ -15,7 +15,7 @@ categories), fig4.png (forward base velocity per method), fig5.png + trace_fig5.
 risk and authority over Ours' representative trial, rough and obstacle intervals shaded), fig6.png
 (ablation trend), fig7.png (box plots over trials). The paper's protocol is 30 trials per scenario
 (`--trials-per-scenario 30`: 54 minutes on a 2-core CPU, measured 2026-12-18 at bcca9bc); the default is
-CPU-sized (2 per scenario, about 5 minutes there, compile included: 288 s at 52ea4c8). table2.json's `by_course` has each Table II
+CPU-sized (2 per scenario, about 5 minutes there, compile included: 288 s at 87e59ed). table2.json's `by_course` has each Table II
 method's success and failures per scenario and per course section.
 
 `--params DIR` (a train/tune.py output): Ours with DIR/tune.json's tuned values (risk weights, lambda
