@@ -16,13 +16,18 @@
 #   bash scripts/gpu_suite.sh push OUT    the push-recovery table: falls under 25/35/50/70 N handle pulls, lateral,
 #                                         forward, backward, asphalt and rough, both foothold modes, 64 envs each,
 #                                         and the 2 s / 38 N sustained pull (eval/push_recovery.py)
+#   bash scripts/gpu_suite.sh tune OUT    the tuning at GPU size (issue 18): ${ENVS:-256} envs per gradient iteration,
+#                                         ES with ${PAIRS:-256} antithetic pairs at sigma ${SIGMA:-0.5} (the objective's only
+#                                         slope, k_a, shows at steps of 0.5-1: scripts/theta_scan.py), then Ours
+#                                         and Ours (tuned) through the full protocol; OUT/tune.tgz. Not yet run on
+#                                         a GPU: the reverse-mode compile took 7 minutes on the CPU
 #   bash scripts/gpu_suite.sh loco OUT    64 envs x 20 s on every terrain (both foothold modes), and
 #                                         the 25 N / 0.5 s lateral handle pull on asphalt (64 envs x 6 s:
 #                                         3.5 s after the pull, as in eval/results/)
 # Needs mujoco, mujoco-mjx, jax[cuda] importable (on the lent machine: the carried .whl/ wheels).
 set -euo pipefail
-part=${1:?usage: gpu_suite.sh bench|wall|multigpu|variants|eval|push|loco OUT}
-out=${2:?usage: gpu_suite.sh bench|wall|multigpu|variants|eval|push|loco OUT}
+part=${1:?usage: gpu_suite.sh bench|wall|multigpu|variants|eval|tune|push|loco OUT}
+out=${2:?usage: gpu_suite.sh bench|wall|multigpu|variants|eval|tune|push|loco OUT}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 case "$part" in
@@ -46,10 +51,16 @@ case "$part" in
     cp uasc_jax/control/baseline_params.json "$out/baseline_params.json"
     python -m eval.evaluate --out "$out/eval" --trials-per-scenario "${TRIALS:-30}" 2>&1 | grep -v Deprec
     tar czf "$out/eval.tgz" -C "$out" eval tune ;;
+  tune)
+    python -m train.tune --out "$out/tune" --envs "${ENVS:-256}" --es-pairs "${PAIRS:-256}" --sigma "${SIGMA:-0.5}" \
+      2>&1 | grep -v Deprec
+    python -m eval.evaluate --out "$out/eval_tuned" --methods Ours --variants none --params "$out/tune" \
+      --trials-per-scenario "${TRIALS:-30}" 2>&1 | grep -v Deprec
+    tar czf "$out/tune.tgz" -C "$out" tune eval_tuned ;;
   push)
     python -m eval.push_recovery --out "$out/push" --envs 64 2>&1 | grep -v Deprec ;;
   loco)
     python -m eval.locomotion --envs 64 --seconds 20 --out "$out/loco" 2>&1 | grep -v Deprec
     python -m eval.locomotion --terrain asphalt --pull 25 --envs 64 --seconds 6 --out "$out/pull" 2>&1 | grep -v Deprec ;;
-  *) echo "unknown part $part: expected bench, wall, multigpu, variants, eval, push or loco" >&2; exit 2 ;;
+  *) echo "unknown part $part: expected bench, wall, multigpu, variants, eval, tune, push or loco" >&2; exit 2 ;;
 esac
