@@ -46,7 +46,7 @@ def main(argv=None) -> int:
     enc = jax.jit(jax.vmap(jax.vmap(lambda x: it.ensemble_gate_inputs(p, x))))
     xb0 = jnp.moveaxis(enc(jnp.concatenate([win[:, :1], win[:, :-1]], 1)), 2, 1)  # [B, E, W, 3, H]
     a, (b, _) = whole(win), tick(xb0, win[:, -1])
-    diff = max(float(jnp.max(jnp.abs(x - jnp.moveaxis(y, 1, 0)))) for x, y in zip(a, b))
+    diff = max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(a, b))
 
     def timed(fn, *a):
         jax.block_until_ready(fn(*a))
