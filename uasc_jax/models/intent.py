@@ -153,7 +153,7 @@ def member_from_gate_inputs(params, xi):
     logits [5]); the GRU of eq. (10) from a zero state, flax GRUCell's arithmetic (the three recurrent
     kernels as one matmul, the 16 steps unrolled), then eqs. (11)-(13)."""
     gru = params["GRUCell_0"]
-    k_h = jnp.concatenate([gru["hr"]["kernel"], gru["hz"]["kernel"], gru["hn"]["kernel"]], axis=-1)
+    k_h = jnp.concatenate([gru[f"h{g}"]["kernel"] for g in GATES], axis=-1)
     b_n = gru["hn"]["bias"]
     units = xi.shape[-1]
 
