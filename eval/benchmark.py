@@ -136,6 +136,19 @@ def _bare_fn(axes, n_phys: int):
     return jax.jit(jax.vmap(bare_one, in_axes=(axes, 0)))
 
 
+def _loco_fn(env, ctrl, params, axes):
+    """The locomotion layer alone under a fixed 0.4 m/s forward command over the horizon -> (qpos, the
+    gait phase)."""
+    from uasc_jax.rollout import init_controller, rollout
+
+    def loco_one(m, es):
+        cs = ctrl.command(init_controller(env, ctrl, params, m, es), jnp.array([0.4, 0.0, 0.0]))
+        es, cs, _ = rollout(env, ctrl, params, m, es, env.cfg.n_map_ticks, cs)
+        return es.data.qpos, cs.phase
+
+    return jax.jit(jax.vmap(loco_one, in_axes=(axes, 0)))
+
+
 def _shared_fn(env, shared, axes):
     """The shared controller's closed loop over the horizon; the parameters are an argument (Ours and
     FOG share one compile) -> (qpos, the last command)."""
@@ -159,7 +172,6 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
     from uasc_jax.control.locomotion import LocomotionController, loco_params
     from uasc_jax.evaluation import scenarios as sc
     from uasc_jax.models.checkpoint import load_default
-    from uasc_jax.rollout import init_controller, rollout
 
     env = sc.course_env(seconds, terrain=tc)
     cfg = env.cfg
@@ -178,13 +190,7 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
     for B in sizes:
         m_b, axes, es0 = _scene(env, B)
         bare = _bare_fn(axes, n_phys)
-
-        def loop_one(m, es):
-            cs = ctrl.command(init_controller(env, ctrl, params, m, es), jnp.array([0.4, 0.0, 0.0]))
-            es, cs, _ = rollout(env, ctrl, params, m, es, cfg.n_map_ticks, cs)
-            return es.data.qpos, cs.phase
-
-        loop = jax.jit(jax.vmap(loop_one, in_axes=(axes, 0)))
+        loop = _loco_fn(env, ctrl, params, axes)
         shared_loop = _shared_fn(env, shared, axes)
         if fast_compile:
             from uasc_jax.cache import compile_fast

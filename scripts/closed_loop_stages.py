@@ -35,25 +35,17 @@ def main(argv=None) -> int:
     from uasc_jax.control.locomotion import LocomotionController, loco_params
     from uasc_jax.evaluation import scenarios as sc
     from uasc_jax.models.checkpoint import load_default
-    from uasc_jax.rollout import init_controller, rollout
 
     B = args.envs
     env = sc.course_env(args.seconds)
     m_b, axes, es0 = bm._scene(env, B)
     n_phys = env.cfg.n_map_ticks * env.cfg.rates.physics_per_map
     p = sh.shared_params("Ours", load_default("full"))
-    loco, lp = LocomotionController(env), loco_params()
-
-    def loco_one(m, es):
-        cs = loco.command(init_controller(env, loco, lp, m, es), jnp.array([0.4, 0.0, 0.0]))
-        es, cs, _ = rollout(env, loco, lp, m, es, env.cfg.n_map_ticks, cs)
-        return es.data.qpos, cs.phase
-
     const = sh.SharedController(env)
     const.intent = lambda params, xbuf: (jnp.float32(0.3), jnp.float32(0.0), jnp.full(5, 0.2), jnp.float32(0.5))
     fns = {
         "bare MJX": (bm._bare_fn(axes, n_phys), (m_b, es0.data)),
-        "Locomotion": (jax.jit(jax.vmap(loco_one, in_axes=(axes, 0))), (m_b, es0)),
+        "Locomotion": (bm._loco_fn(env, LocomotionController(env), loco_params(), axes), (m_b, es0)),
         "Ours": (bm._shared_fn(env, sh.SharedController(env), axes), (p, m_b, es0)),
         "Ours, no u_r*": (bm._shared_fn(env, sh.SharedController(env), axes),
                           (p.replace(safe=p.safe.replace(iterations=0)), m_b, es0)),
