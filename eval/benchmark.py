@@ -162,10 +162,12 @@ def _shared_fn(env, shared, axes):
 
 
 def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_only: bool = False,
-          profile_dir: str | None = None, terrain_set: tuple[str, ...] = (), fast_compile: bool = False) -> dict:
+          profile_dir: str | None = None, terrain_set: tuple[str, ...] = (), fast_compile: bool = False,
+          on_size=None) -> dict:
     """Times bare MJX and the closed loop on the scene of `tc`; `terrain_set` is recorded as given.
     fast_compile (`--quick`, the tests): compiled with `cache.FAST_COMPILE` (the numbers then time
-    unoptimised code: a check that everything runs, not a throughput)."""
+    unoptimised code: a check that everything runs, not a throughput). on_size(res): called with the
+    results so far after each batch size (main writes them, so a run cut off keeps its finished sizes)."""
     from mujoco import mjx
 
     from uasc_jax.control import shared as sh
@@ -212,6 +214,8 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
                 res["ratio"][k][str(B)] = tb / tl
                 line += f", {k} {B * n_phys / tl:,.0f} ({tb / tl:.2f})"
         print(line, file=sys.stderr)
+        if on_size is not None:
+            on_size(res)
         Bmax = B
         if profile_dir is not None and B == max(sizes):  # one traced call of each at the largest batch
             res["profile"] = {"envs": B, "bare": _traced(bare, (m_b, es0.data), f"{profile_dir}/bare", n_phys)}
@@ -439,38 +443,48 @@ def main(argv=None) -> int:
     res = json.loads(prev.read_text()) if prev.exists() and set(parts) != set(DEFAULT_PARTS) else {}
     command = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
     commands = res.get("commands", {})
+    from uasc_jax.cli import commit, write_json
+
+    finished: set[str] = set()
+
+    def save(partial: dict | None = None, done: tuple[str, ...] = ()) -> None:
+        """Writes benchmark.json: the finished parts, and while a part runs what it has measured so far
+        (`partial` lists the parts not finished), so a run cut off by a time limit loses only its last step."""
+        if partial is not None:
+            res.update(partial)
+        for part in done:
+            commands[part] = command
+        finished.update(done)
+        res["device"] = str(jax.devices()[0].device_kind)
+        res["commands"] = commands
+        res["date"] = datetime.date.today().isoformat()
+        res["command"] = command
+        res["commit"] = commit()
+        res["unfinished_parts"] = [p_ for p_ in parts if p_ not in finished]
+        if not res["unfinished_parts"]:
+            del res["unfinished_parts"]
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(str(out / "benchmark.json"), res)
+
     if "physics" in parts:
-        res.update(bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, tc=tc, bare_only=args.bare_only,
-                         profile_dir=str(Path(args.out) / "trace") if args.profile else None,
-                         terrain_set=tuple(args.set), fast_compile=args.quick))
+        save(bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, tc=tc, bare_only=args.bare_only,
+                   profile_dir=str(Path(args.out) / "trace") if args.profile else None,
+                   terrain_set=tuple(args.set), fast_compile=args.quick, on_size=save), done=("physics",))
     if "scaling" in parts:
         n_dev = len(jax.devices())
         per = 8 if args.quick else args.scaling_envs
         print(f"scaling: {', '.join(scaling_loops)} at {per} envs per device, 1 and {n_dev} devices ...",
               file=sys.stderr, flush=True)
-        res["scaling"] = scaling(per, seconds, tc=tc, loops=scaling_loops)
-        res["efficiency"] = res["scaling"]["efficiency"]
+        sc_res = scaling(per, seconds, tc=tc, loops=scaling_loops)
+        save({"scaling": sc_res, "efficiency": sc_res["efficiency"]}, done=("scaling",))
     if "table2" in parts:
         print(f"table2: the Table II protocol ({args.table2_trials} trials per scenario x 5 methods) cold, warm and "
               "cached, in child processes ...", file=sys.stderr, flush=True)
-        res["table2_wall_s"] = table2_wall(args.table2_trials)
+        save({"table2_wall_s": table2_wall(args.table2_trials)}, done=("table2",))
     if "intent" in parts:
         print("intent: python -m train.train_intent (data + default training) in a child process ...", file=sys.stderr,
               flush=True)
-        res.update(intent_train_wall())
-    for part in parts:
-        commands[part] = command
-    res["device"] = str(jax.devices()[0].device_kind)
-    res["commands"] = commands
-    res["date"] = datetime.date.today().isoformat()
-    res["command"] = command
-    from uasc_jax.cli import commit
-
-    res["commit"] = commit()
-    out.mkdir(parents=True, exist_ok=True)
-    from uasc_jax.cli import write_json
-
-    write_json(str(out / "benchmark.json"), res)
+        save(intent_train_wall(), done=("intent",))
     if "bare" in res:
         print(f"device: {res['device']}; scene contacts {res['contacts']}, solver iterations "
               f"{res['solver_iterations']}, line search {res['ls_iterations']}")

@@ -317,15 +317,22 @@ def test_stability_margin_by_hand():
     assert float(wbc.stability_margin(feet, jnp.array([0.0, 0.15]), jnp.zeros(2), 0.27)) == pytest.approx(-0.05)
 
 
-def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys):
+def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys, monkeypatch):
+    import copy
     import json
 
     from eval import benchmark
+    from uasc_jax import cli
     from uasc_jax.config import TerrainConfig
 
+    written, write_json = [], cli.write_json
+    monkeypatch.setattr(cli, "write_json", lambda path, obj: (written.append(copy.deepcopy(obj)), write_json(path, obj)))
     assert benchmark.main(["--quick", "--profile", "--out", str(tmp_path)]) == 0
     assert "bare steps/s" in capsys.readouterr().out
     res = json.loads((tmp_path / "benchmark.json").read_text())
+    # written after the batch size, before the part ends (a run cut off keeps it), marked unfinished
+    assert len(written) == 2 and written[0]["unfinished_parts"] == ["physics"] and "8" in written[0]["ratio"]["Ours"]
+    assert "unfinished_parts" not in res and "cpu_mujoco_steps_per_s" not in written[0]
     for k in ("device", "bare", "closed_loop", "ratio", "mem_per_env_bytes", "cpu_mujoco_steps_per_s", "cpu_threads"):
         assert k in res
     assert set(res["bare"]) == {"8"} and set(res["closed_loop"]) == {"Locomotion", "Ours", "FOG"}
