@@ -103,6 +103,45 @@ def _tree_bytes(tree) -> int:
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "dtype")))
 
 
+def _compile(fn, args, fast: bool):
+    """fn compiled ahead of time for args (FAST_COMPILE when fast) -> (the executable, seconds)."""
+    from uasc_jax.cache import FAST_COMPILE
+
+    t0 = time.perf_counter()
+    low = fn.lower(*args)
+    exe = low.compile(compiler_options=FAST_COMPILE) if fast else low.compile()
+    return exe, time.perf_counter() - t0
+
+
+def memory_breakdown(m_b, axes, es0, cs0, executables: dict, B: int) -> dict:
+    """Bytes per environment of what the closed loop holds: the batched model fields (the heightfield:
+    heights + the friction map, repeated per env), MJX's data (its contact and constraint arrays apart),
+    the rest of the environment state (operator, sensors, local map, ...), the shared controller's state
+    (the intent window of gate inputs `xbuf` apart) and each compiled loop's XLA temporaries
+    (`memory_analysis`, the scan buffers and intermediates)."""
+    import dataclasses
+
+    per = {}
+    batched = [f.name for f in dataclasses.fields(axes) if type(getattr(axes, f.name)) is int]  # in_axes 0
+    per["model_heightfield"] = _tree_bytes(m_b.hfield_data) / B
+    per["model_other_batched"] = sum(_tree_bytes(getattr(m_b, n)) for n in batched if n != "hfield_data") / B
+    d = es0.data
+    impl = getattr(d, "_impl", None)
+    cons = [f.name for f in dataclasses.fields(impl) if f.name.startswith("efc_") or f.name == "contact"] if impl else []
+    per["mjx_data_contacts_constraints"] = sum(_tree_bytes(getattr(impl, n)) for n in cons) / B
+    per["mjx_data_other"] = _tree_bytes(d) / B - per["mjx_data_contacts_constraints"]
+    per["env_state_other"] = (_tree_bytes(es0) - _tree_bytes(d)) / B
+    per["controller_intent_window"] = _tree_bytes(getattr(cs0, "xbuf", ())) / B
+    per["controller_other"] = _tree_bytes(cs0) / B - per["controller_intent_window"]
+    for name, exe in executables.items():
+        try:
+            per[f"xla_temp_{name}"] = exe.memory_analysis().temp_size_in_bytes / B
+        except Exception as e:  # noqa: BLE001 - not every backend reports it
+            per[f"xla_temp_{name}"] = None
+            per.setdefault("errors", []).append(f"{name}: {e!r}")
+    return {k: (round(v) if isinstance(v, float) else v) for k, v in per.items()}
+
+
 _TC = TerrainConfig()
 
 
@@ -194,12 +233,12 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
         bare = _bare_fn(axes, n_phys)
         loop = _loco_fn(env, ctrl, params, axes)
         shared_loop = _shared_fn(env, shared, axes)
-        if fast_compile:
-            from uasc_jax.cache import compile_fast
-
-            bare = compile_fast(bare, m_b, es0.data)
-            loop = compile_fast(loop, m_b, es0)
-            shared_loop = compile_fast(shared_loop, sh.shared_params("Ours", model), m_b, es0)  # FOG's too
+        comp = {}  # ahead of time: the executables' compile seconds and memory analysis
+        bare, comp["bare"] = _compile(bare, (m_b, es0.data), fast_compile)
+        loop, comp["Locomotion"] = _compile(loop, (m_b, es0), fast_compile)
+        shared_loop, comp["Ours"] = _compile(shared_loop, (sh.shared_params("Ours", model), m_b, es0),
+                                             fast_compile)  # FOG's too (the parameters are an argument)
+        res.setdefault("compile_s", {})[str(B)] = {k: round(v, 2) for k, v in comp.items()}
         runs = {"Locomotion": (loop, (m_b, es0)),
                 "Ours": (shared_loop, (sh.shared_params("Ours", model), m_b, es0)),
                 "FOG": (shared_loop, (sh.shared_params("FOG", model), m_b, es0))}
@@ -223,6 +262,13 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
                 for k in loops:
                     res["profile"][k] = _traced(runs[k][0], runs[k][1], f"{profile_dir}/{k}", n_phys)
         state_bytes = _tree_bytes(es0) + sum(_tree_bytes(getattr(m_b, f)) for f in ("hfield_data", "geom_friction", "geom_pos"))
+        if B == max(sizes):
+            from uasc_jax.rollout import init_controller
+
+            p_ours = sh.shared_params("Ours", model)
+            cs0 = jax.jit(jax.vmap(lambda m, e: init_controller(env, shared, p_ours, m, e), in_axes=(axes, 0)))(m_b, es0)
+            res["mem_breakdown_per_env_bytes"] = {"envs": B, **memory_breakdown(
+                m_b, axes, es0, cs0, {"bare": bare, "Locomotion": loop, "Ours": shared_loop}, B)}
     stats = jax.devices()[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     res["mem_per_env_bytes"] = int(peak / Bmax) if peak else int(state_bytes / Bmax)
@@ -497,6 +543,11 @@ def main(argv=None) -> int:
             print(row)
         print(f"MuJoCo C ({res['cpu_threads']} threads): {res['cpu_mujoco_steps_per_s']:,.0f} steps/s; "
               f"memory/env {res['mem_per_env_bytes']:,} bytes ({res['mem_per_env_source']})")
+        mb = res.get("mem_breakdown_per_env_bytes", {})
+        print("  of which (bytes/env): " + ", ".join(f"{k} {v:,}" for k, v in mb.items()
+                                                    if k != "envs" and isinstance(v, int)))
+        for n, c in res.get("compile_s", {}).items():
+            print(f"  compile at {n} envs: " + ", ".join(f"{k} {v:.1f} s" for k, v in c.items()))
         for part, pr in res.get("profile", {}).items():
             if isinstance(pr, dict) and "top" in pr:
                 print(f"profile {part} ({res['profile']['envs']} envs, {pr['plane']}): {pr['device_us_per_step']:.1f} us "

@@ -324,6 +324,7 @@ def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys, monkeypatch):
     from eval import benchmark
     from uasc_jax import cli
     from uasc_jax.config import TerrainConfig
+    from uasc_jax.models.checkpoint import load_default
 
     written, write_json = [], cli.write_json
     monkeypatch.setattr(cli, "write_json", lambda path, obj: (written.append(copy.deepcopy(obj)), write_json(path, obj)))
@@ -347,6 +348,14 @@ def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys, monkeypatch):
         shares = [t["share"] for t in pr[part]["top"]]
         assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 1.0 + 1e-9
     assert res["ls_iterations"] == TerrainConfig().ls_iterations and res["terrain_set"] == []
+    # what the memory per env is made of, against sizes derived by hand
+    mb, tc = res["mem_breakdown_per_env_bytes"], TerrainConfig()
+    assert mb["envs"] == 8 and mb["model_heightfield"] == 2 * tc.n_grid ** 2 * 4  # heights + friction map, float32
+    n_members = load_default("full").members
+    assert mb["controller_intent_window"] == n_members * 16 * 3 * 64 * 4  # [E, 16, 3 gates, 64] float32
+    assert mb["mjx_data_contacts_constraints"] > 0 and mb["mjx_data_other"] > 0 and mb["env_state_other"] > 0
+    assert all(mb[f"xla_temp_{k}"] > 0 for k in ("bare", "Locomotion", "Ours"))
+    assert set(res["compile_s"]["8"]) == {"bare", "Locomotion", "Ours"} and min(res["compile_s"]["8"].values()) > 0
     assert res["fast_compile"] is True  # --quick: unoptimised code, a check that it runs
     assert res["commands"] == {"physics": res["command"]} and "table2_wall_s" not in res  # --quick: physics only
     # a bad part, a bad scene override are named before anything is compiled
