@@ -202,10 +202,11 @@ def _shared_fn(env, shared, axes):
 
 def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_only: bool = False,
           profile_dir: str | None = None, terrain_set: tuple[str, ...] = (), fast_compile: bool = False,
-          on_size=None) -> dict:
+          on_size=None, profile_envs: int | None = None) -> dict:
     """Times bare MJX and the closed loop on the scene of `tc`; `terrain_set` is recorded as given.
     fast_compile (`--quick`, the tests): compiled with `cache.FAST_COMPILE` (the numbers then time
-    unoptimised code: a check that everything runs, not a throughput). on_size(res): called with the
+    unoptimised code: a check that everything runs, not a throughput). profile_dir: one traced call of
+    each loop at profile_envs (default the largest size). on_size(res): called with the
     results so far after each batch size (main writes them, so a run cut off keeps its finished sizes)."""
     from mujoco import mjx
 
@@ -256,7 +257,7 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
         if on_size is not None:
             on_size(res)
         Bmax = B
-        if profile_dir is not None and B == max(sizes):  # one traced call of each at the largest batch
+        if profile_dir is not None and B == (profile_envs or max(sizes)):  # one traced call of each
             res["profile"] = {"envs": B, "bare": _traced(bare, (m_b, es0.data), f"{profile_dir}/bare", n_phys)}
             if not bare_only:
                 for k in loops:
@@ -444,6 +445,8 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", action="store_true",
                     help="trace one call of each at the largest size (jax.profiler, DIR/trace) and summarise "
                          "device time per physics step and the top ops into benchmark.json")
+    ap.add_argument("--profile-envs", type=int, default=None,
+                    help="the batch size of --profile's traced calls (one of --sizes; default the largest)")
     ap.add_argument("--parts", default=None,
                     help=f"comma-separated parts of {list(PARTS)} (default: {','.join(DEFAULT_PARTS)}; --quick: physics)")
     ap.add_argument("--scaling-envs", type=int, default=16384,
@@ -475,6 +478,8 @@ def main(argv=None) -> int:
     seconds = 0.1 if args.quick else args.seconds
     if any(s <= 0 for s in sizes):
         ap.error(f"--sizes must be positive integers, got {args.sizes!r}")
+    if args.profile_envs is not None and args.profile_envs not in sizes:
+        ap.error(f"--profile-envs {args.profile_envs} is not one of --sizes {sizes}")
     if args.solver_iterations < 1:
         ap.error(f"--solver-iterations must be >= 1, got {args.solver_iterations}")
     if args.ls_iterations < 1 or args.max_contacts == 0 or args.max_contacts < -1:
@@ -515,7 +520,8 @@ def main(argv=None) -> int:
     if "physics" in parts:
         save(bench(sizes, seconds, cpu_steps=100 if args.quick else 2000, tc=tc, bare_only=args.bare_only,
                    profile_dir=str(Path(args.out) / "trace") if args.profile else None,
-                   terrain_set=tuple(args.set), fast_compile=args.quick, on_size=save), done=("physics",))
+                   terrain_set=tuple(args.set), fast_compile=args.quick, on_size=save,
+                   profile_envs=args.profile_envs), done=("physics",))
     if "scaling" in parts:
         n_dev = len(jax.devices())
         per = 8 if args.quick else args.scaling_envs

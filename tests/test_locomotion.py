@@ -364,7 +364,8 @@ def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys, monkeypatch):
     assert "--parts ['speed'] not allowed" in capsys.readouterr().err
     for bad, msg in ((["--set", "cone=round"], "terrain.cone='round'"), (["--set", "bogus=1"], "unknown field"),
                      (["--parts", "scaling", "--scaling-envs", "0"], "--scaling-envs must be positive"),
-                     (["--parts", "scaling", "--scaling-loops", "bare,FOG"], "expected bare and/or Ours")):
+                     (["--parts", "scaling", "--scaling-loops", "bare,FOG"], "expected bare and/or Ours"),
+                     (["--profile", "--profile-envs", "16"], "--profile-envs 16 is not one of --sizes [8]")):
         with pytest.raises(SystemExit):
             benchmark.main(["--quick", *bad, "--out", str(tmp_path / "bad")])
         assert msg in capsys.readouterr().err
