@@ -69,6 +69,28 @@ def test_metrics_by_hand():
     assert agg["e_rel"]["std"] == pytest.approx(0.0, abs=1e-6)
 
 
+def test_results_record_the_commit_of_the_start_not_of_the_end(monkeypatch):
+    """A run's meta names the HEAD its process first read: a commit made during an hour-long run does
+    not relabel the result."""
+    import subprocess
+
+    from uasc_jax import cli
+
+    asked, run = [], subprocess.run
+
+    def fake_run(cmd, *a, **k):  # git's HEAD moves after every question
+        if cmd[:2] != ["git", "rev-parse"]:
+            return run(cmd, *a, **k)
+        asked.append(cmd)
+        return subprocess.CompletedProcess(cmd, 0, f"{len(asked):07d}\n", "")
+
+    monkeypatch.setattr(cli, "_COMMIT", [])
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    assert cli.commit() == "0000001"
+    assert cli.commit() == "0000001" and cli.meta(["eval.evaluate"])["commit"] == "0000001"
+    assert len(asked) == 1  # asked once, at the start
+
+
 def test_force_rule_judged_up_to_completion():
     rec, crec, dirs, limits = _synthetic()
     rec.ft[0, 160:180, 0] = 50.0  # 0.4 s over f_crit, but after trial 0 completed at 3.0 s

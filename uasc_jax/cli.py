@@ -8,6 +8,7 @@ import sys
 def run(main, errors=(ValueError,)) -> None:
     """`sys.exit(main())`, with an error of the given types (ConfigError and CheckpointError are
     ValueErrors) printed as `error: ...` and exit status 2 instead of a traceback."""
+    commit()  # pinned at the start (see commit)
     try:
         sys.exit(main())
     except errors as e:
@@ -49,16 +50,24 @@ def write_json(path: str, obj) -> None:
     os.replace(tmp, path)
 
 
+_COMMIT: list = []  # HEAD as first read by this process
+
+
 def commit() -> str | None:
-    """The checkout's short commit hash, or None outside a git checkout."""
+    """The checkout's short commit hash when this process first asked, or None outside a git checkout.
+    Entry points ask at their start (`run`, `cache.enable_compilation_cache`), so a result written after
+    an hour records the code that ran, not a commit made meanwhile."""
     import os
     import subprocess
 
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=os.path.dirname(os.path.abspath(__file__)), timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
+    if not _COMMIT:
+        try:
+            head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                  cwd=os.path.dirname(os.path.abspath(__file__)), timeout=10).stdout.strip() or None
+        except (OSError, subprocess.SubprocessError):
+            head = None
+        _COMMIT.append(head)
+    return _COMMIT[0]
 
 
 def meta(argv, seed=None, wall_s=None, **extra) -> dict:
