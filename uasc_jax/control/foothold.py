@@ -57,11 +57,19 @@ def foothold_params() -> FootholdParams:
     # lam_s, supp_margin_m: at 3000 / 0.10 the support term never outweighed lam_n's cost of the 4 cm
     # candidate step, so terrain-aware footholds were the nominal ones plus noise (rough, 32 envs x 20 s,
     # mean margin 9.64 cm vs nominal 9.65); 1e5 / 0.12: 10.78 cm, no slip, v/w error 0.008 / 0.014
-    # (0.15: 11.66 cm but 0.011 / 0.015)
+    # (0.15: 11.66 cm but 0.011 / 0.015). Those runs walked forward, before the slick patches. The nominal
+    # stance is 14.2 cm wide on each side of the base (hip 4.65 + thigh 9.55 cm), so 12 cm of margin left
+    # 2.2 cm to a capture point that leads a sideways walk by v sqrt(h / g) (0.13 m/s uses it up); past
+    # that lam_s 1e5 outweighs every other term and the guided sideways walks slipped three support phases
+    # in a row on the slick patches (the full protocol at 5692ee0: 14 slip failures of 150 against 3 with
+    # nominal footholds, all sideways). Chosen on the tuning trials (`python scripts/protocol_variants.py
+    # --tuning Ours Ours:foothold.supp_margin_m=0.10 Ours:foothold.supp_margin_m=0.08`, 150 trials, seed
+    # 777, training operators): success 85.3 / 89.3 / 92.7 % at 0.12 / 0.10 / 0.08, slip rate 2.41 / 1.91
+    # / 1.63 %, margin 8.80 / 8.40 / 8.07 cm.
     a = jnp.asarray
     return FootholdParams(
         k_fb=a(0.08), k_int=a(0.003), k_eta=a(0.002), lam_n=a(1500.0), lam_t=a(10.0), lam_s=a(1.0e5),
-        lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.12), temperature=a(0.05),
+        lam_k=a(2000.0), reach_m=a(0.2), supp_margin_m=a(0.08), temperature=a(0.05),
         clearance_m=a(0.07), k_clear=a(0.8), latch_s=a(0.5), k_slick=a(3.0),
         cp_margin_m=a(0.05), cp_span_m=a(0.03), k_cp=a(1.0), widen_push_m=a(0.12), widen_pull_m=a(0.08),
         latch_push_s=a(1.0), cross_min_m=a(0.06),

@@ -1,0 +1,128 @@
+"""The evaluation protocol (eval.evaluate's trials and rules) for Table II methods with parameter overrides,
+all in one batch on the same paired trials: what a default would change before it is changed.
+
+    python scripts/protocol_variants.py [--trials-per-scenario 30] [--scenarios forward,...] [--seed 0]
+        [--out FILE.json] METHOD[:group.field=value,...] ...
+    e.g. python scripts/protocol_variants.py Ours UASC-w/o-TFA Ours:foothold.supp_margin_m=0.08
+
+Each argument is a Table II method, optionally with comma-separated overrides of its locomotion
+parameters (`loco_params()` groups gait / foothold / wbc / loco, as scripts/push_sweep.py). Prints, per
+configuration: success, slip rate, support margin, peak force, e_v, acc_mu, the failures by rule, success by
+scenario, and the slipped support phases by course part (asphalt before the section, the rough/blocks
+section, the obstacle zone, after); p-values are the two-sided Wilcoxon signed-rank test against the first
+configuration, paired by trial. --out writes the same as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def _override(spec: str):
+    """'foothold.supp_margin_m=0.08,wbc.x=1' -> SharedParams -> SharedParams (the loco groups)."""
+    import jax.numpy as jnp
+
+    edits = []
+    for item in filter(None, spec.split(",")):
+        key, _, value = item.partition("=")
+        group, _, field = key.partition(".")
+        if not value or not field:
+            raise SystemExit(f"override {item!r}: expected group.field=value")
+        edits.append((group, field, float(value)))
+
+    def fn(p):
+        loco = p.loco
+        for group, field, value in edits:
+            if group == "loco":
+                loco = loco.replace(**{field: jnp.asarray(value)})
+            else:
+                sub = getattr(loco, group)
+                if not hasattr(sub, field):
+                    raise SystemExit(f"override {group}.{field}: no such parameter")
+                loco = loco.replace(**{group: sub.replace(**{field: jnp.asarray(value)})})
+        return p.replace(loco=loco)
+
+    return fn
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("configs", nargs="+", help="METHOD[:group.field=value,...]")
+    ap.add_argument("--trials-per-scenario", type=int, default=30)
+    ap.add_argument("--scenarios", default="forward,backward,rightward,leftward,s_bend")
+    ap.add_argument("--seed", type=int, default=None, help="default 0, or the tuning seed with --tuning")
+    ap.add_argument("--tuning", action="store_true",
+                    help="the baselines' tuning trials instead (training operators 0-7, the tuning seed): choose a "
+                         "value here, then see it on the evaluation trials")
+    ap.add_argument("--out", default=None, help="write the results as JSON here")
+    args = ap.parse_args(argv)
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from uasc_jax import cache
+    from uasc_jax.cli import meta
+    from uasc_jax.control.shared import METHODS
+    from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import outcome as oc
+    from uasc_jax.evaluation import protocol
+    from uasc_jax.evaluation import scenarios as sc
+
+    entries = []
+    for c in args.configs:
+        name, _, spec = c.partition(":")
+        if name not in METHODS:
+            ap.error(f"{name!r} is not a Table II method {METHODS}")
+        entries.append((c, name, None, _override(spec)) if spec else c)
+    scenarios = [s for s in args.scenarios.split(",") if s]
+    cache.enable_compilation_cache()
+    t0 = time.time()
+    if args.seed is None:
+        args.seed = protocol.TUNING_SEEDS[0] if args.tuning else 0
+    res = protocol.run_configs(entries, scenarios, args.trials_per_scenario,
+                               range(8) if args.tuning else "heldout", args.seed, tuning=args.tuning,
+                               progress=lambda d, n, _: print(f"chunk {d}/{n}", file=sys.stderr, flush=True))
+    wall = time.time() - t0
+    per = {k: mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits) for k, r in res.items()}
+    first = args.configs[0]
+    p = mt.p_values(per, reference=first)
+    trials = next(iter(res.values())).trials
+    names = np.asarray(trials.scenarios)
+    out = {"meta": meta(["scripts/protocol_variants.py"] + (argv if argv is not None else sys.argv[1:]),
+                        seed=args.seed, wall_s=wall, tuning=args.tuning), "configs": {}}
+    for k, r in res.items():
+        agg = mt.aggregate(per[k])
+        prog = oc.progress(r.rec, r.trials.directions)
+        inc = np.diff(np.asarray(r.crec["slip_phases"]), axis=1, prepend=0)
+        parts = {"asphalt": 0, "section": 0, "obstacle": 0, "after": 0}
+        for b in range(len(prog)):
+            for part, m in sc.segment_masks(prog[b], r.trials.sections[b]).items():
+                parts["section" if part in ("rough", "blocks") else part] += int(inc[b][m].sum())
+        succ = np.asarray(per[k]["success"], bool)
+        out["configs"][k] = {
+            "metrics": agg, "failures": mt.failure_counts(per[k]), "slip_phases_by_part": parts,
+            "r_succ_by_scenario": {s: float(100 * succ[names == s].mean()) for s in scenarios},
+            "p_vs_first": p.get(k)}
+
+    def val(x):
+        return x["mean"] if isinstance(x, dict) else x
+
+    print(f"{len(trials)} paired trials per configuration ({'tuning' if args.tuning else 'evaluation'} trials), seed "
+          f"{args.seed}, {wall:.0f} s; p against {first!r}")
+    for k, o in out["configs"].items():
+        m, pk = o["metrics"], o["p_vs_first"] or {}
+        cols = " ".join(f"{x} {val(m[x]):.3f}{'*' if pk.get(x) is not None and pk[x] < 0.05 else ''}"
+                        for x in ("r_succ", "r_slip", "m_stab", "f_peak", "e_v", "acc_mu"))
+        print(f"{k}\n  {cols}\n  failures {o['failures']}\n  success by scenario {o['r_succ_by_scenario']}\n"
+              f"  slipped support phases by part {o['slip_phases_by_part']}")
+    if args.out:
+        from uasc_jax.cli import write_json
+
+        write_json(args.out, out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
