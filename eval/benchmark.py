@@ -104,12 +104,11 @@ def _tree_bytes(tree) -> int:
 
 
 def _compile(fn, args, fast: bool):
-    """fn compiled ahead of time for args (FAST_COMPILE when fast) -> (the executable, seconds)."""
-    from uasc_jax.cache import FAST_COMPILE
+    """fn compiled ahead of time for args (`cache.compile_fast` when fast) -> (the executable, seconds)."""
+    from uasc_jax.cache import compile_fast
 
     t0 = time.perf_counter()
-    low = fn.lower(*args)
-    exe = low.compile(compiler_options=FAST_COMPILE) if fast else low.compile()
+    exe = compile_fast(fn, *args) if fast else fn.lower(*args).compile()
     return exe, time.perf_counter() - t0
 
 
@@ -229,6 +228,7 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
            "cone": tc.cone, "implicit_damping": tc.implicit_damping, "terrain_set": list(terrain_set),
            "contacts": int(mjx.make_data(env.mx)._impl.ncon), "fast_compile": fast_compile}
     params = loco_params()
+    p_ours, p_fog = sh.shared_params("Ours", model), sh.shared_params("FOG", model)
     for B in sizes:
         m_b, axes, es0 = _scene(env, B)
         bare = _bare_fn(axes, n_phys)
@@ -237,12 +237,11 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
         comp = {}  # ahead of time: the executables' compile seconds and memory analysis
         bare, comp["bare"] = _compile(bare, (m_b, es0.data), fast_compile)
         loop, comp["Locomotion"] = _compile(loop, (m_b, es0), fast_compile)
-        shared_loop, comp["Ours"] = _compile(shared_loop, (sh.shared_params("Ours", model), m_b, es0),
-                                             fast_compile)  # FOG's too (the parameters are an argument)
+        shared_loop, comp["Ours"] = _compile(shared_loop, (p_ours, m_b, es0), fast_compile)  # FOG's too (an argument)
         res.setdefault("compile_s", {})[str(B)] = {k: round(v, 2) for k, v in comp.items()}
         runs = {"Locomotion": (loop, (m_b, es0)),
-                "Ours": (shared_loop, (sh.shared_params("Ours", model), m_b, es0)),
-                "FOG": (shared_loop, (sh.shared_params("FOG", model), m_b, es0))}
+                "Ours": (shared_loop, (p_ours, m_b, es0)),
+                "FOG": (shared_loop, (p_fog, m_b, es0))}
         tb = _time(bare, m_b, es0.data)
         res["bare"][str(B)] = B * n_phys / tb
         line = f"  B={B}: bare {B * n_phys / tb:,.0f} steps/s"
@@ -266,7 +265,6 @@ def bench(sizes, seconds: float, cpu_steps: int, tc: TerrainConfig = _TC, bare_o
         if B == max(sizes):
             from uasc_jax.rollout import init_controller
 
-            p_ours = sh.shared_params("Ours", model)
             cs0 = jax.jit(jax.vmap(lambda m, e: init_controller(env, shared, p_ours, m, e), in_axes=(axes, 0)))(m_b, es0)
             res["mem_breakdown_per_env_bytes"] = {"envs": B, **memory_breakdown(
                 m_b, axes, es0, cs0, {"bare": bare, "Locomotion": loop, "Ours": shared_loop}, B)}
