@@ -24,30 +24,11 @@ import numpy as np
 
 
 def _override(spec: str):
-    """'foothold.supp_margin_m=0.08,wbc.x=1' -> SharedParams -> SharedParams (the loco groups)."""
-    import jax.numpy as jnp
+    """'foothold.supp_margin_m=0.08,wbc.x=1' -> SharedParams -> SharedParams (`override_loco_params`)."""
+    from uasc_jax.control.locomotion import loco_params, override_loco_params
 
-    edits = []
-    for item in filter(None, spec.split(",")):
-        key, _, value = item.partition("=")
-        group, _, field = key.partition(".")
-        if not value or not field:
-            raise SystemExit(f"override {item!r}: expected group.field=value")
-        edits.append((group, field, float(value)))
-
-    def fn(p):
-        loco = p.loco
-        for group, field, value in edits:
-            if group == "loco":
-                loco = loco.replace(**{field: jnp.asarray(value)})
-            else:
-                sub = getattr(loco, group)
-                if not hasattr(sub, field):
-                    raise SystemExit(f"override {group}.{field}: no such parameter")
-                loco = loco.replace(**{group: sub.replace(**{field: jnp.asarray(value)})})
-        return p.replace(loco=loco)
-
-    return fn
+    override_loco_params(loco_params(), spec)  # a bad spec is named before anything is compiled
+    return lambda p: p.replace(loco=override_loco_params(p.loco, spec))
 
 
 def main(argv=None) -> int:
@@ -75,7 +56,10 @@ def main(argv=None) -> int:
         name, _, spec = c.partition(":")
         if name not in METHODS:
             ap.error(f"{name!r} is not a Table II method {METHODS}")
-        entries.append((c, name, None, _override(spec)) if spec else c)
+        try:
+            entries.append((c, name, None, _override(spec)) if spec else c)
+        except ValueError as e:
+            ap.error(str(e))
     scenarios = [s for s in args.scenarios.split(",") if s]
     cache.enable_compilation_cache()
     t0 = time.time()

@@ -23,18 +23,13 @@ import numpy as np
 from eval.push_recovery import SUSTAINED
 from uasc_jax import cache
 from uasc_jax import loco_eval as le
-from uasc_jax.control.locomotion import loco_params
+from uasc_jax.control.locomotion import loco_params, override_loco_params
 
 
 def setting(spec: str):
     """loco_params() with the spec's overrides; every leaf strong float32 (one compile for all specs)."""
     p = jax.tree_util.tree_map(lambda x: jax.lax.convert_element_type(x, jnp.float32), loco_params())
-    for item in filter(None, spec.split(",")):
-        key, value = item.split("=")
-        group, name = key.split(".")
-        v = jnp.float32(float(value))
-        p = p.replace(**{name: v}) if group == "loco" else p.replace(**{group: getattr(p, group).replace(**{name: v})})
-    return p
+    return override_loco_params(p, spec)
 
 
 def main(argv):

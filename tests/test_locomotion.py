@@ -317,6 +317,19 @@ def test_stability_margin_by_hand():
     assert float(wbc.stability_margin(feet, jnp.array([0.0, 0.15]), jnp.zeros(2), 0.27)) == pytest.approx(-0.05)
 
 
+def test_override_loco_params_sets_strong_float32_and_names_bad_specs():
+    from uasc_jax.control.locomotion import loco_params, override_loco_params
+
+    p = override_loco_params(loco_params(), "foothold.supp_margin_m=0.12,loco.k_a=0.001")
+    assert float(p.foothold.supp_margin_m) == pytest.approx(0.12) and float(p.k_a) == pytest.approx(0.001)
+    assert p.foothold.supp_margin_m.dtype == jnp.float32 and not p.foothold.supp_margin_m.weak_type
+    assert float(p.foothold.lam_s) == float(loco_params().foothold.lam_s)  # the rest untouched
+    for bad, msg in (("foothold.bogus=1", "no such locomotion parameter"), ("nogroup.x=1", "no such"),
+                     ("foothold.supp_margin_m", "expected group.field=value")):
+        with pytest.raises(ValueError, match=msg):
+            override_loco_params(loco_params(), bad)
+
+
 def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys, monkeypatch):
     import copy
     import json

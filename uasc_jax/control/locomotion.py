@@ -55,6 +55,22 @@ def loco_params() -> LocoParams:
                       k_a=jnp.asarray(0.004), d_a=jnp.asarray(0.0), terrain_aware=jnp.asarray(1.0))
 
 
+def override_loco_params(p: LocoParams, spec: str) -> LocoParams:
+    """p with the comma-separated `group.field=value` overrides of spec (groups gait / foothold / wbc,
+    or `loco` for LocoParams' own fields), each value a strong float32; an unknown name is a ValueError."""
+    for item in filter(None, spec.split(",")):
+        key, _, value = item.partition("=")
+        group, _, name = key.partition(".")
+        if not value or not name:
+            raise ValueError(f"override {item!r}: expected group.field=value")
+        sub = p if group == "loco" else getattr(p, group, None)
+        if sub is None or not hasattr(sub, name):
+            raise ValueError(f"override {key!r}: no such locomotion parameter")
+        v = jnp.float32(float(value))
+        p = p.replace(**{name: v}) if group == "loco" else p.replace(**{group: sub.replace(**{name: v})})
+    return p
+
+
 @struct.dataclass
 class LocoState:
     command: jax.Array  # [3] u_k (eq. 2), heading frame
