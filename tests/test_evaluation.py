@@ -197,6 +197,14 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
     rep = open(tmp_path / "report.md").read()
     assert "Table II" in rep and "The paper's claims on this run" in rep
     assert "## Tuned parameters against nominal" in rep and '{"k_a": 1}' in rep
+    # "better" / "worse" go by the mean; the report says which differences are significant, or that none is
+    tuned_part = rep.split("## Tuned parameters against nominal")[1].split("##")[0]
+    for verdict in ("better", "worse"):
+        ks = [k for k, d in tvn.items() if d["verdict"] == verdict]
+        sig = [k for k in ks if tvn[k]["p"] is not None and tvn[k]["p"] < 0.05]
+        line = next(ln for ln in tuned_part.splitlines() if ln.startswith(f"- {verdict} by the mean: "))
+        if ks:
+            assert line.endswith(f"(p < 0.05: {', '.join(sig)})" if sig else "(none at p < 0.05)"), line
     claims = rep.split("## The paper's claims on this run")[1].split("##")[0]
     assert "MSC-w/o-UA" in claims and evaluate.TUNED not in claims  # the claims are about the paper's five
     assert open(tmp_path / "table2.csv").readline().startswith("method,metric,unit,mean,std,paper_mean")
