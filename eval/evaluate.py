@@ -464,10 +464,10 @@ def _write_report(out_dir, summary, per, fig5, info):
         for verdict in ("better", "worse", "equal"):
             ks = [k for k, d in tvn.items() if d["verdict"] == verdict]
             sig = [k for k in ks if tvn[k]["significant"]]
-            label = verdict if verdict == "equal" else f"{verdict} by the mean"
-            lines.append(f"- {label}: " + (", ".join(
-                f"{k} {_fmt(tvn[k]['nominal'], k)} -> {_fmt(tvn[k]['tuned'], k)}" for k in ks) or "none") +
-                (f" (p < 0.05: {', '.join(sig)})" if sig else (" (none at p < 0.05)" if ks and verdict != "equal" else "")))
+            by_mean = verdict != "equal"  # better / worse go by the mean; say whether any difference is significant
+            note = f" (p < 0.05: {', '.join(sig)})" if sig else (" (none at p < 0.05)" if ks and by_mean else "")
+            items = ", ".join(f"{k} {_fmt(tvn[k]['nominal'], k)} -> {_fmt(tvn[k]['tuned'], k)}" for k in ks)
+            lines.append(f"- {verdict}{' by the mean' if by_mean else ''}: {items or 'none'}{note}")
         lines.append("")
     cl = claims(t2, t3)
     if cl:
