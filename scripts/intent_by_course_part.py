@@ -7,7 +7,8 @@ averaged over trials, for each course part of fig. 5 (`scenarios.segment_masks`:
 section from 1 s after the walk starts, the section, the obstacle zone, after it up to the finish line):
 the confidence gamma (eqs. 14-16), the entropy of the maneuver posterior mu (nats), its accuracy against
 the person's labels (unambiguous samples), the share of samples whose top class is a maneuver the person is
-not making, the robot's distance off the route axis and e_rel (cm), and the speed along the route (m/s).
+not making, the robot's distance off the route axis and e_rel (cm), and the speed along the route (m/s);
+then, per part, the confusion of the person's maneuver against the posterior's top class.
 """
 
 from __future__ import annotations
@@ -51,6 +52,22 @@ def part_stats(r) -> np.ndarray:
     return out
 
 
+def part_confusion(r) -> np.ndarray:
+    """[parts, label, top class] counts of the unambiguous samples of all trials (labels outside the
+    maneuver classes, e.g. standing, left out)."""
+    prog = outcome.progress(r.rec, r.trials.directions)
+    top = np.asarray(r.crec["mu"]).argmax(-1)
+    lab = np.asarray(r.rec.label.maneuver)
+    amb = np.asarray(r.rec.label.ambiguous)
+    n = len(MANEUVERS)
+    out = np.zeros((len(PARTS), n, n), dtype=int)
+    for b in range(len(prog)):
+        for j, m in enumerate(sc.segment_masks(prog[b], r.trials.sections[b]).values()):
+            keep = m & ~amb[b] & (lab[b] >= 0) & (lab[b] < n)
+            np.add.at(out[j], (lab[b, keep], top[b, keep]), 1)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--method", default="Ours")
@@ -69,6 +86,14 @@ def main(argv=None) -> int:
     print(f"{'part':10s}" + "".join(f"{c:>14s}" for c in COLS))
     for j, p in enumerate(PARTS):
         print(f"{p:10s}" + "".join(f"{v:14.3f}" for v in np.nanmean(st[:, j], axis=0)))
+    conf = part_confusion(r)
+    short = [m[:5] for m in MANEUVERS]
+    for j, p in enumerate(PARTS):
+        print(f"\n{p}: unambiguous samples, rows the person's maneuver, columns the posterior's top class")
+        print(f"{'':10s}" + "".join(f"{c:>8s}" for c in short))
+        for i, m in enumerate(short):
+            if conf[j, i].sum():
+                print(f"{m:10s}" + "".join(f"{v:8d}" for v in conf[j, i]))
     return 0
 
 
