@@ -1,6 +1,7 @@
 """What the intent ensemble reads on each part of the course, in the closed loop of the evaluation.
 
     python scripts/intent_by_course_part.py [--method Ours] [--scenarios forward,s_bend] [--trials 6] [--seed 0]
+                                            [--no-obstacles]
 
 Runs the evaluation's own trials (`protocol.run_configs`, held-out operators) and prints, per trial and
 averaged over trials, for each course part of fig. 5 (`scenarios.segment_masks`: the asphalt before the
@@ -74,8 +75,11 @@ def main(argv=None) -> int:
     ap.add_argument("--scenarios", default="forward,s_bend")
     ap.add_argument("--trials", type=int, default=6, help="trials per scenario")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-obstacles", action="store_true",
+                    help="the same courses without the obstacle zone's obstacles (the zone still a course part)")
     args = ap.parse_args(argv)
-    res = protocol.run_configs([args.method], args.scenarios.split(","), args.trials, seed=args.seed)
+    res = protocol.run_configs([args.method], args.scenarios.split(","), args.trials, seed=args.seed,
+                               env_overrides={"with_obstacles": False} if args.no_obstacles else None)
     r = res[args.method]
     st = part_stats(r)
     print(f"{args.method}, maneuvers {MANEUVERS}; columns per part: " + ", ".join(COLS))
