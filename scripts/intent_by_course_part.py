@@ -8,7 +8,8 @@ averaged over trials, for each course part of fig. 5 (`scenarios.segment_masks`:
 section from 1 s after the walk starts, the section, the obstacle zone, after it up to the finish line):
 the confidence gamma (eqs. 14-16), the entropy of the maneuver posterior mu (nats), its accuracy against
 the person's labels (unambiguous samples), the share of samples whose top class is a maneuver the person is
-not making, the robot's distance off the route axis and e_rel (cm), and the speed along the route (m/s);
+not making, the robot's distance off the route axis and e_rel (cm), the speed along the route (m/s), the
+handle force the sensor reads (filtered, base frame: fx and |fy|, N) and the robot's yaw off the course axis (deg);
 then, per part, the confusion of the person's maneuver against the posterior's top class.
 """
 
@@ -24,7 +25,8 @@ from uasc_jax.evaluation import outcome, protocol
 from uasc_jax.evaluation import scenarios as sc
 
 PARTS = ("asphalt", "section", "obstacle", "after")  # `scenarios.segment_masks`' order
-COLS = ("gamma", "entropy", "acc_mu", "wrong_top", "off_route_cm", "e_rel_cm", "speed")
+COLS = ("gamma", "entropy", "acc_mu", "wrong_top", "off_route_cm", "e_rel_cm", "speed", "fx_N", "fy_abs_N",
+        "yaw_off_deg")
 
 
 def part_stats(r) -> np.ndarray:
@@ -39,6 +41,8 @@ def part_stats(r) -> np.ndarray:
     off = np.abs(-pos[..., 0] * d[:, None, 1] + pos[..., 1] * d[:, None, 0])
     erel = np.linalg.norm(pos - np.asarray(r.rec.ref)[..., :2], axis=-1)
     speed = np.concatenate([np.diff(prog, axis=1) * 50.0, np.zeros((len(prog), 1))], axis=1)
+    ft = np.asarray(r.rec.ft)
+    yaw_off = np.abs(np.angle(np.exp(1j * (np.asarray(r.rec.yaw) - np.arctan2(d[:, 1], d[:, 0])[:, None]))))
     out = np.full((len(prog), len(PARTS), len(COLS)), np.nan)
     for b in range(len(prog)):
         for j, m in enumerate(sc.segment_masks(prog[b], r.trials.sections[b]).values()):
@@ -49,7 +53,8 @@ def part_stats(r) -> np.ndarray:
             out[b, j] = (gamma[b, m].mean(), -(mu[b, m] * np.log(mu[b, m] + 1e-9)).sum(-1).mean(),
                          (top == lab[b, m])[clear].mean() if clear.any() else np.nan,
                          (top != lab[b, m])[clear].mean() if clear.any() else np.nan,
-                         100 * off[b, m].mean(), 100 * erel[b, m].mean(), speed[b, m].mean())
+                         100 * off[b, m].mean(), 100 * erel[b, m].mean(), speed[b, m].mean(),
+                         ft[b, m, 0].mean(), np.abs(ft[b, m, 1]).mean(), np.degrees(yaw_off[b, m]).mean())
     return out
 
 
