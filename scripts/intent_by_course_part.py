@@ -10,7 +10,8 @@ the confidence gamma (eqs. 14-16), the entropy of the maneuver posterior mu (nat
 the person's labels (unambiguous samples), the share of samples whose top class is a maneuver the person is
 not making, the robot's distance off the route axis and e_rel (cm), the speed along the route (m/s), the
 handle force the sensor reads (filtered, base frame: fx and |fy|, N) and the robot's yaw off the course axis (deg);
-then, per part, the confusion of the person's maneuver against the posterior's top class.
+then, per part, the confusion of the person's maneuver against the posterior's top class; and for the forward
+walks the misreadings and gamma by the robot's yaw off the course axis.
 """
 
 from __future__ import annotations
@@ -74,6 +75,33 @@ def part_confusion(r) -> np.ndarray:
     return out
 
 
+YAW_BINS_DEG = (0, 2, 5, 10, 180)
+
+
+def yaw_bins(r) -> list[tuple[int, int, int, float, float]]:
+    """The forward-labelled unambiguous samples on the course parts, binned by the robot's yaw off the
+    course axis: (lo, hi, samples, share whose top class is not forward, mean gamma) per bin."""
+    prog = outcome.progress(r.rec, r.trials.directions)
+    top = np.asarray(r.crec["mu"]).argmax(-1)
+    gamma = np.asarray(r.crec["gamma"])
+    lab = np.asarray(r.rec.label.maneuver)
+    amb = np.asarray(r.rec.label.ambiguous)
+    d = np.asarray(r.trials.directions)
+    yaw = np.degrees(np.abs(np.angle(np.exp(1j * (np.asarray(r.rec.yaw) - np.arctan2(d[:, 1], d[:, 0])[:, None])))))
+    on_course = np.zeros(lab.shape, dtype=bool)
+    for b in range(len(prog)):
+        for m in sc.segment_masks(prog[b], r.trials.sections[b]).values():
+            on_course[b] |= m
+    fwd = MANEUVERS.index("forward")
+    keep = on_course & ~amb & (lab == fwd)
+    rows = []
+    for lo, hi in zip(YAW_BINS_DEG[:-1], YAW_BINS_DEG[1:]):
+        k = keep & (yaw >= lo) & (yaw < hi)
+        if k.any():
+            rows.append((lo, hi, int(k.sum()), float(np.mean(top[k] != fwd)), float(gamma[k].mean())))
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--method", default="Ours")
@@ -103,6 +131,12 @@ def main(argv=None) -> int:
         for i, m in enumerate(short):
             if conf[j, i].sum():
                 print(f"{m:10s}" + "".join(f"{v:8d}" for v in conf[j, i]))
+    rows = yaw_bins(r)
+    if rows:
+        print("\nforward walks, all course parts, by the robot's yaw off the course axis")
+        print(f"{'yaw deg':10s}{'samples':>10s}{'wrong_top':>12s}{'gamma':>10s}")
+        for lo, hi, n, wrong, g in rows:
+            print(f"{f'{lo}-{hi}':10s}{n:10d}{wrong:12.3f}{g:10.3f}")
     return 0
 
 
