@@ -307,14 +307,16 @@ def time_scaling(build, loops, per_device: int, steps_per_env: int, devices=None
     """Scaling over devices, in one run: for the first device alone and then all of `devices` (default:
     every device), `build(n_envs, mesh)` -> {loop: (jitted fn, args placed on the mesh)} at per_device
     envs per device; each loop's steps/s = n_envs x steps_per_env / its best time, and its efficiency =
-    steps/s on N devices / (N x steps/s on one)."""
+    steps/s on N devices / (N x steps/s on one). On a single device the two runs are the same run: it is
+    built and timed once (`all_devices` is `one_device`, efficiency 1), not compiled twice."""
     from uasc_jax import sharding as shd
 
     devs = list(jax.devices() if devices is None else devices)
     n_dev = len(devs)
     out = {"n_devices": n_dev, "devices": [str(d) for d in devs], "per_device_envs": per_device,
            "physics_steps_per_env": steps_per_env, "one_device": {}, "all_devices": {}, "efficiency": {}}
-    for label, mesh_devs in (("one_device", devs[:1]), ("all_devices", devs)):
+    runs = (("one_device", devs[:1]),) if n_dev == 1 else (("one_device", devs[:1]), ("all_devices", devs))
+    for label, mesh_devs in runs:
         B = per_device * len(mesh_devs)
         fns = build(B, shd.env_mesh(mesh_devs))
         for k in loops:
@@ -322,6 +324,8 @@ def time_scaling(build, loops, per_device: int, steps_per_env: int, devices=None
             out[label][k] = B * steps_per_env / _time(fn, *fn_args)
         print(f"  scaling {label} ({len(mesh_devs)} device(s), {B} envs): "
               + ", ".join(f"{k} {out[label][k]:,.0f} steps/s" for k in loops), file=sys.stderr)
+    if n_dev == 1:
+        out["all_devices"] = dict(out["one_device"])
     for k in loops:
         out["efficiency"][k] = out["all_devices"][k] / (n_dev * out["one_device"][k])
     return out

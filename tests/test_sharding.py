@@ -19,6 +19,29 @@ def test_pad_index_repeats_the_last_entry():
         shd.pad_index(0, 2)
 
 
+def test_scaling_timer_on_one_device_builds_and_times_once():
+    """One device: `one_device` and `all_devices` are the same run, so the timer builds (compiles) it once
+    and reports efficiency 1 instead of compiling the same loop twice on the GPU machine."""
+    import jax
+    import jax.numpy as jnp
+
+    from eval import benchmark
+
+    builds, calls = [], []
+
+    def build(n, mesh):
+        builds.append((n, len(mesh.devices.flat)))
+
+        def f(x):
+            calls.append(1)  # traced once per build: the Python body runs at compile time
+            return jnp.cumsum(x) * 2.0
+
+        return {"loop": (jax.jit(f), (jnp.ones(n),))}
+
+    out = benchmark.time_scaling(build, ("loop",), 4, 10, devices=jax.devices()[:1])
+    assert builds == [(4, 1)] and len(calls) == 1
+    assert out["n_devices"] == 1 and out["all_devices"] == out["one_device"]
+    assert out["one_device"]["loop"] > 0 and out["efficiency"]["loop"] == 1.0
 
 
 def test_two_host_devices_shard_env_steps_agree_with_one_and_time_the_scaling():
