@@ -1,0 +1,104 @@
+"""Counterfactual probe: does the intent ensemble misread a forward walk when the robot's body is turned?
+
+    python scripts/intent_heading_offset.py [--trials 12] [--seed 0] [--angles -10,-5,0,5,10] [--max-yaw 2]
+
+Runs Ours on the evaluation's forward trials (`protocol.run_configs`, held-out operators), takes the
+forward-labelled unambiguous ticks on the course where the robot was within --max-yaw deg of the course axis
+(where the ensemble reads the walk best), and re-reads each tick's 16-step window of o_k as the sensors
+would give it with the robot's body turned by theta about the vertical and everything in the world the same:
+every robot-yaw-frame vector of o_k rotated by -theta (handle force f_int and its derivative f_dot in x, y,
+the tracker's r and r_dot, the obstacle bearing, the odometry velocity), the tracker's relative heading
+Delta psi less theta; the waist IMU's own-frame v_h, a_h, the map scalars and the clearance unchanged. Prints,
+per theta, the share of windows whose top class is not forward and the mean confidence gamma; theta = 0 is
+checked against what the controller itself computed in the loop (top-class agreement). Then, for
+comparison, the loop's own misreadings of all forward ticks on the course by the robot's signed yaw off
+the axis (positive: turned to the left, counter-clockwise; theta the same convention).
+
+A probe of the model alone: the person does not react to the turned robot, the legs do not walk it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from uasc_jax.config import MANEUVERS
+from uasc_jax.evaluation import outcome, protocol
+from uasc_jax.evaluation import scenarios as sc
+from uasc_jax.models import checkpoint as ck
+from uasc_jax.models.intent import WINDOW
+
+VEC2 = ((0, 1), (3, 4), (6, 7), (8, 9), (21, 22), (23, 24))  # robot-yaw-frame xy pairs of o_k (sensors.OBS_LAYOUT)
+DELTA_PSI = 10
+
+
+def turn_windows(w: np.ndarray, theta: float) -> np.ndarray:
+    """o_k windows [..., W, OBS_DIM] as read with the robot's body turned by theta (rad)."""
+    c, s = np.cos(theta), np.sin(theta)
+    out = w.copy()
+    for i, j in VEC2:  # R(-theta) [x, y]
+        out[..., i] = c * w[..., i] + s * w[..., j]
+        out[..., j] = -s * w[..., i] + c * w[..., j]
+    out[..., DELTA_PSI] = w[..., DELTA_PSI] - theta
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--trials", type=int, default=12, help="forward trials")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--angles", default="-10,-5,0,5,10", help="body turns theta (deg), comma-separated")
+    ap.add_argument("--max-yaw", type=float, default=2.0, help="ticks with the robot within this of the axis (deg)")
+    args = ap.parse_args(argv)
+    angles = [float(a) for a in args.angles.split(",") if a]
+    r = protocol.run_configs(["Ours"], ["forward"], args.trials, seed=args.seed)["Ours"]
+    obs = np.asarray(r.rec.obs)
+    prog = outcome.progress(r.rec, r.trials.directions)
+    lab = np.asarray(r.rec.label.maneuver)
+    amb = np.asarray(r.rec.label.ambiguous)
+    top_loop = np.asarray(r.crec["mu"]).argmax(-1)
+    d = np.asarray(r.trials.directions)
+    signed = np.degrees(np.angle(np.exp(1j * (np.asarray(r.rec.yaw) - np.arctan2(d[:, 1], d[:, 0])[:, None]))))
+    yaw = np.abs(signed)
+    fwd = MANEUVERS.index("forward")
+    idx, loop_yaw, loop_wrong = [], [], []
+    for b in range(len(prog)):
+        on = np.zeros(len(prog[b]), dtype=bool)
+        for m in sc.segment_masks(prog[b], r.trials.sections[b]).values():
+            on |= m
+        fwd_on = on & ~amb[b] & (lab[b] == fwd)
+        loop_yaw.append(signed[b, fwd_on])
+        loop_wrong.append(top_loop[b, fwd_on] != fwd)
+        keep = fwd_on & (yaw[b] < args.max_yaw)
+        keep[: WINDOW - 1] = False
+        idx += [(b, t) for t in np.flatnonzero(keep)]
+    loop_yaw, loop_wrong = np.concatenate(loop_yaw), np.concatenate(loop_wrong)
+    if not idx:
+        print("no ticks selected", file=sys.stderr)
+        return 1
+    win = np.stack([obs[b, t - WINDOW + 1: t + 1] for b, t in idx])
+    model = ck.load_default("full")
+    print(f"{len(idx)} forward ticks of {args.trials} trials with the robot within {args.max_yaw} deg of the axis")
+    print(f"{'theta deg':>10s}{'wrong_top':>12s}{'gamma':>10s}  top classes")
+    for a in angles:
+        _, _, mu, gamma = model.predict(turn_windows(win, np.radians(a)))
+        top = np.asarray(mu).argmax(-1)
+        counts = np.bincount(top, minlength=len(MANEUVERS))
+        shares = " ".join(f"{m[:5]} {c / len(top):.2f}" for m, c in zip(MANEUVERS, counts) if c)
+        print(f"{a:10.1f}{np.mean(top != fwd):12.3f}{float(np.mean(gamma)):10.3f}  {shares}")
+        if a == 0.0:
+            loop = np.array([top_loop[b, t] for b, t in idx])
+            print(f"{'':10s}(theta 0 against the loop's own posterior: same top class in {np.mean(loop == top):.3f})")
+    print(f"\nin the loop, all {len(loop_yaw)} forward ticks on the course, by the robot's signed yaw off the axis")
+    print(f"{'yaw deg':>12s}{'ticks':>8s}{'wrong_top':>12s}")
+    for lo, hi in ((-180, -5), (-5, -2), (-2, 2), (2, 5), (5, 180)):
+        k = (loop_yaw >= lo) & (loop_yaw < hi)
+        if k.any():
+            print(f"{f'{lo}..{hi}':>12s}{int(k.sum()):8d}{np.mean(loop_wrong[k]):12.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
