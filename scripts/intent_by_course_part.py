@@ -30,8 +30,22 @@ COLS = ("gamma", "entropy", "acc_mu", "wrong_top", "off_route_cm", "e_rel_cm", "
         "yaw_off_deg")
 
 
-def part_stats(r) -> np.ndarray:
-    """[B, parts, COLS] (nan where a trial has fewer than 5 samples in a part)."""
+def course_masks(r) -> np.ndarray:
+    """[B, parts, T] each trial's course parts (`scenarios.segment_masks`, in PARTS order)."""
+    prog = outcome.progress(r.rec, r.trials.directions)
+    return np.stack([np.stack(list(sc.segment_masks(prog[b], r.trials.sections[b]).values()))
+                     for b in range(len(prog))])
+
+
+def yaw_off_axis_deg(r) -> np.ndarray:
+    """[B, T] the robot's yaw off its trial's course axis, wrapped to +-180 deg (positive: turned to the
+    left, counter-clockwise)."""
+    d = np.asarray(r.trials.directions)
+    return np.degrees(np.angle(np.exp(1j * (np.asarray(r.rec.yaw) - np.arctan2(d[:, 1], d[:, 0])[:, None]))))
+
+
+def part_stats(r, masks: np.ndarray) -> np.ndarray:
+    """[B, parts, COLS] (nan where a trial has fewer than 5 samples in a part); masks: `course_masks(r)`."""
     prog = outcome.progress(r.rec, r.trials.directions)
     mu = np.asarray(r.crec["mu"])
     gamma = np.asarray(r.crec["gamma"])
@@ -43,10 +57,10 @@ def part_stats(r) -> np.ndarray:
     erel = np.linalg.norm(pos - np.asarray(r.rec.ref)[..., :2], axis=-1)
     speed = np.concatenate([np.diff(prog, axis=1) * 50.0, np.zeros((len(prog), 1))], axis=1)
     ft = np.asarray(r.rec.ft)
-    yaw_off = np.abs(np.angle(np.exp(1j * (np.asarray(r.rec.yaw) - np.arctan2(d[:, 1], d[:, 0])[:, None]))))
+    yaw_off = np.abs(yaw_off_axis_deg(r))
     out = np.full((len(prog), len(PARTS), len(COLS)), np.nan)
     for b in range(len(prog)):
-        for j, m in enumerate(sc.segment_masks(prog[b], r.trials.sections[b]).values()):
+        for j, m in enumerate(masks[b]):
             if m.sum() < 5:
                 continue
             top = mu[b, m].argmax(-1)
@@ -55,21 +69,20 @@ def part_stats(r) -> np.ndarray:
                          (top == lab[b, m])[clear].mean() if clear.any() else np.nan,
                          (top != lab[b, m])[clear].mean() if clear.any() else np.nan,
                          100 * off[b, m].mean(), 100 * erel[b, m].mean(), speed[b, m].mean(),
-                         ft[b, m, 0].mean(), np.abs(ft[b, m, 1]).mean(), np.degrees(yaw_off[b, m]).mean())
+                         ft[b, m, 0].mean(), np.abs(ft[b, m, 1]).mean(), yaw_off[b, m].mean())
     return out
 
 
-def part_confusion(r) -> np.ndarray:
+def part_confusion(r, masks: np.ndarray) -> np.ndarray:
     """[parts, label, top class] counts of the unambiguous samples of all trials (labels outside the
-    maneuver classes, e.g. standing, left out)."""
-    prog = outcome.progress(r.rec, r.trials.directions)
+    maneuver classes, e.g. standing, left out); masks: `course_masks(r)`."""
     top = np.asarray(r.crec["mu"]).argmax(-1)
     lab = np.asarray(r.rec.label.maneuver)
     amb = np.asarray(r.rec.label.ambiguous)
     n = len(MANEUVERS)
     out = np.zeros((len(PARTS), n, n), dtype=int)
-    for b in range(len(prog)):
-        for j, m in enumerate(sc.segment_masks(prog[b], r.trials.sections[b]).values()):
+    for b in range(len(masks)):
+        for j, m in enumerate(masks[b]):
             keep = m & ~amb[b] & (lab[b] >= 0) & (lab[b] < n)
             np.add.at(out[j], (lab[b, keep], top[b, keep]), 1)
     return out
@@ -78,22 +91,20 @@ def part_confusion(r) -> np.ndarray:
 YAW_BINS_DEG = (0, 2, 5, 10, 180)
 
 
-def yaw_bins(r) -> list[tuple[int, int, int, float, float]]:
+def forward_on_course(r, masks: np.ndarray) -> np.ndarray:
+    """[B, T] the forward-labelled unambiguous samples on any course part; masks: `course_masks(r)`."""
+    lab = np.asarray(r.rec.label.maneuver)
+    return masks.any(axis=1) & ~np.asarray(r.rec.label.ambiguous) & (lab == MANEUVERS.index("forward"))
+
+
+def yaw_bins(r, masks: np.ndarray) -> list[tuple[int, int, int, float, float]]:
     """The forward-labelled unambiguous samples on the course parts, binned by the robot's yaw off the
     course axis: (lo, hi, samples, share whose top class is not forward, mean gamma) per bin."""
-    prog = outcome.progress(r.rec, r.trials.directions)
     top = np.asarray(r.crec["mu"]).argmax(-1)
     gamma = np.asarray(r.crec["gamma"])
-    lab = np.asarray(r.rec.label.maneuver)
-    amb = np.asarray(r.rec.label.ambiguous)
-    d = np.asarray(r.trials.directions)
-    yaw = np.degrees(np.abs(np.angle(np.exp(1j * (np.asarray(r.rec.yaw) - np.arctan2(d[:, 1], d[:, 0])[:, None])))))
-    on_course = np.zeros(lab.shape, dtype=bool)
-    for b in range(len(prog)):
-        for m in sc.segment_masks(prog[b], r.trials.sections[b]).values():
-            on_course[b] |= m
+    yaw = np.abs(yaw_off_axis_deg(r))
     fwd = MANEUVERS.index("forward")
-    keep = on_course & ~amb & (lab == fwd)
+    keep = forward_on_course(r, masks)
     rows = []
     for lo, hi in zip(YAW_BINS_DEG[:-1], YAW_BINS_DEG[1:]):
         k = keep & (yaw >= lo) & (yaw < hi)
@@ -114,7 +125,8 @@ def main(argv=None) -> int:
     res = protocol.run_configs([args.method], args.scenarios.split(","), args.trials, seed=args.seed,
                                env_overrides={"with_obstacles": False} if args.no_obstacles else None)
     r = res[args.method]
-    st = part_stats(r)
+    masks = course_masks(r)
+    st = part_stats(r, masks)
     print(f"{args.method}, maneuvers {MANEUVERS}; columns per part: " + ", ".join(COLS))
     for b in range(len(st)):
         cells = " | ".join(f"{p}: " + " ".join(f"{v:.2f}" for v in st[b, j]) for j, p in enumerate(PARTS))
@@ -123,7 +135,7 @@ def main(argv=None) -> int:
     print(f"{'part':10s}" + "".join(f"{c:>14s}" for c in COLS))
     for j, p in enumerate(PARTS):
         print(f"{p:10s}" + "".join(f"{v:14.3f}" for v in np.nanmean(st[:, j], axis=0)))
-    conf = part_confusion(r)
+    conf = part_confusion(r, masks)
     short = [m[:5] for m in MANEUVERS]
     for j, p in enumerate(PARTS):
         print(f"\n{p}: unambiguous samples, rows the person's maneuver, columns the posterior's top class")
@@ -131,7 +143,7 @@ def main(argv=None) -> int:
         for i, m in enumerate(short):
             if conf[j, i].sum():
                 print(f"{m:10s}" + "".join(f"{v:8d}" for v in conf[j, i]))
-    rows = yaw_bins(r)
+    rows = yaw_bins(r, masks)
     if rows:
         print("\nforward walks, all course parts, by the robot's yaw off the course axis")
         print(f"{'yaw deg':10s}{'samples':>10s}{'wrong_top':>12s}{'gamma':>10s}")

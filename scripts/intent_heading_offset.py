@@ -23,10 +23,14 @@ import argparse
 import sys
 
 import numpy as np
+from intent_by_course_part import (  # scripts/, beside this one
+    course_masks,
+    forward_on_course,
+    yaw_off_axis_deg,
+)
 
 from uasc_jax.config import MANEUVERS
-from uasc_jax.evaluation import outcome, protocol
-from uasc_jax.evaluation import scenarios as sc
+from uasc_jax.evaluation import protocol
 from uasc_jax.models import checkpoint as ck
 from uasc_jax.models.intent import WINDOW
 
@@ -55,26 +59,14 @@ def main(argv=None) -> int:
     angles = [float(a) for a in args.angles.split(",") if a]
     r = protocol.run_configs(["Ours"], ["forward"], args.trials, seed=args.seed)["Ours"]
     obs = np.asarray(r.rec.obs)
-    prog = outcome.progress(r.rec, r.trials.directions)
-    lab = np.asarray(r.rec.label.maneuver)
-    amb = np.asarray(r.rec.label.ambiguous)
     top_loop = np.asarray(r.crec["mu"]).argmax(-1)
-    d = np.asarray(r.trials.directions)
-    signed = np.degrees(np.angle(np.exp(1j * (np.asarray(r.rec.yaw) - np.arctan2(d[:, 1], d[:, 0])[:, None]))))
-    yaw = np.abs(signed)
+    signed = yaw_off_axis_deg(r)
     fwd = MANEUVERS.index("forward")
-    idx, loop_yaw, loop_wrong = [], [], []
-    for b in range(len(prog)):
-        on = np.zeros(len(prog[b]), dtype=bool)
-        for m in sc.segment_masks(prog[b], r.trials.sections[b]).values():
-            on |= m
-        fwd_on = on & ~amb[b] & (lab[b] == fwd)
-        loop_yaw.append(signed[b, fwd_on])
-        loop_wrong.append(top_loop[b, fwd_on] != fwd)
-        keep = fwd_on & (yaw[b] < args.max_yaw)
-        keep[: WINDOW - 1] = False
-        idx += [(b, t) for t in np.flatnonzero(keep)]
-    loop_yaw, loop_wrong = np.concatenate(loop_yaw), np.concatenate(loop_wrong)
+    fwd_on = forward_on_course(r, course_masks(r))
+    loop_yaw, loop_wrong = signed[fwd_on], top_loop[fwd_on] != fwd
+    keep = fwd_on & (np.abs(signed) < args.max_yaw)
+    keep[:, : WINDOW - 1] = False
+    idx = list(zip(*np.nonzero(keep)))
     if not idx:
         print("no ticks selected", file=sys.stderr)
         return 1
