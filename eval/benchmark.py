@@ -496,7 +496,7 @@ def main(argv=None) -> int:
     res = json.loads(prev.read_text()) if prev.exists() and set(parts) != set(DEFAULT_PARTS) else {}
     command = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
     commands = res.get("commands", {})
-    from uasc_jax.cli import commit, write_json
+    from uasc_jax.cli import commit, matmul_precision, write_json
 
     finished: set[str] = set()
 
@@ -509,6 +509,7 @@ def main(argv=None) -> int:
             commands[part] = command
         finished.update(done)
         res["device"] = str(jax.devices()[0].device_kind)
+        res["matmul_precision"] = matmul_precision()
         res["commands"] = commands
         res["date"] = datetime.date.today().isoformat()
         res["command"] = command
@@ -540,7 +541,7 @@ def main(argv=None) -> int:
               flush=True)
         save(intent_train_wall(), done=("intent",))
     if "bare" in res:
-        print(f"device: {res['device']}; scene contacts {res['contacts']}, solver iterations "
+        print(f"device: {res['device']}, matmul precision {res['matmul_precision']}; scene contacts {res['contacts']}, solver iterations "
               f"{res['solver_iterations']}, line search {res['ls_iterations']}")
         loops = list(res["closed_loop"])
         print(f"{'envs':>7s} {'bare steps/s':>14s}" + "".join(f" {k + ' steps/s':>20s} {'ratio':>6s}" for k in loops))

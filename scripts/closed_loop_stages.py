@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     n_phys = env.cfg.n_map_ticks * env.cfg.rates.physics_per_map
     p = sh.shared_params("Ours", load_default("full"))
     const = sh.SharedController(env)
-    const.intent = lambda params, xbuf: (jnp.float32(0.3), jnp.float32(0.0), jnp.full(5, 0.2), jnp.float32(0.5))
+    const.intent = lambda params, xbuf, head: (jnp.float32(0.3), jnp.float32(0.0), jnp.full(5, 0.2), jnp.float32(0.5))
     fns = {
         "bare MJX": (bm._bare_fn(axes, n_phys), (m_b, es0.data)),
         "Locomotion": (bm._loco_fn(env, LocomotionController(env), loco_params(), axes), (m_b, es0)),

@@ -25,6 +25,9 @@
 #   bash scripts/gpu_suite.sh loco OUT    64 envs x 20 s on every terrain (both foothold modes), and
 #                                         the 25 N / 0.5 s lateral handle pull on asphalt (64 envs x 6 s:
 #                                         3.5 s after the pull, as in eval/results/)
+# Every part runs at float32 matmul precision (`import uasc_jax` sets it; README "GPU and CPU disagree");
+# JAX_DEFAULT_MATMUL_PRECISION=default in front of a part runs it at JAX's default (TF32 on an H100), as
+# every GPU run before 2026-12-21 did: e.g. the bench part both ways for the cost of the precision.
 # Needs mujoco, mujoco-mjx, jax[cuda] importable (on the lent machine: the carried .whl/ wheels).
 set -euo pipefail
 part=${1:?usage: gpu_suite.sh bench|wall|multigpu|variants|eval|tune|push|loco OUT}

@@ -41,8 +41,21 @@ def main(argv=None) -> int:
                     help="the baselines' tuning trials instead (training operators 0-7, the tuning seed): choose a "
                          "value here, then see it on the evaluation trials")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
+    ap.add_argument("--emulate-tf32", action="store_true",
+                    help="round every float32 dot's operands to TF32 (scripts/tf32_emulation.py: what an H100 "
+                         "computes at JAX's default matmul precision)")
+    ap.add_argument("--tf32-only", default="",
+                    help="with --emulate-tf32: comma-separated path substrings; only dots from those files are "
+                         "rounded (e.g. mujoco/mjx, uasc_jax/)")
     args = ap.parse_args(argv)
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    if args.tf32_only and not args.emulate_tf32:
+        ap.error("--tf32-only needs --emulate-tf32")
+    if args.emulate_tf32:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        import tf32_emulation
+
+        tf32_emulation.install(tuple(x for x in args.tf32_only.split(",") if x))
     from uasc_jax import cache
     from uasc_jax.cli import meta
     from uasc_jax.control.shared import METHODS
@@ -75,7 +88,9 @@ def main(argv=None) -> int:
     trials = next(iter(res.values())).trials
     names = np.asarray(trials.scenarios)
     out = {"meta": meta(["scripts/protocol_variants.py"] + (argv if argv is not None else sys.argv[1:]),
-                        seed=args.seed, wall_s=wall, tuning=args.tuning), "configs": {}}
+                        seed=args.seed, wall_s=wall, tuning=args.tuning, emulate_tf32=args.emulate_tf32,
+                        tf32_only=args.tf32_only, tf32_dots=tf32_emulation.COUNTS if args.emulate_tf32 else None),
+           "configs": {}}
     for k, r in res.items():
         agg = mt.aggregate(per[k])
         prog = oc.progress(r.rec, r.trials.directions)
@@ -94,7 +109,9 @@ def main(argv=None) -> int:
         return x["mean"] if isinstance(x, dict) else x
 
     print(f"{len(trials)} paired trials per configuration ({'tuning' if args.tuning else 'evaluation'} trials), seed "
-          f"{args.seed}, {wall:.0f} s; p against {first!r}")
+          f"{args.seed}, {wall:.0f} s; p against {first!r}" + (f"; float32 dots rounded to TF32 {tf32_emulation.COUNTS}"
+                                                                  + (f" (only from {args.tf32_only})" if args.tf32_only
+                                                                     else "") if args.emulate_tf32 else ""))
     for k, o in out["configs"].items():
         m, pk = o["metrics"], o["p_vs_first"] or {}
         cols = " ".join(f"{x} {val(m[x]):.3f}{'*' if pk.get(x) is not None and pk[x] < 0.05 else ''}"

@@ -114,14 +114,17 @@ def test_gate_input_split_equals_the_network():
         net = model.net
 
         @jax.jit
-        def split(win):
+        def split(win, start):
             gi = jax.vmap(lambda o: ensemble_gate_inputs(model.params, o, net.modalities))(win)  # [W, E, 3, H]
-            return ensemble_from_gate_inputs(model.params, jnp.moveaxis(gi, 0, 1))
+            xb = jnp.moveaxis(gi, 0, 1)  # [E, W, 3, H], oldest first
+            ring = jnp.roll(xb, start, axis=1)  # the controller's ring buffer: the oldest sample at slot `start`
+            return ensemble_from_gate_inputs(model.params, xb), ensemble_from_gate_inputs(model.params, ring, start)
 
         want = jax.jit(lambda w: ensemble_apply(net, model.params, w))(x)
-        got = jax.vmap(split)(x)  # [B, E] -> compare as [E, B]
-        for a, b in zip(want, got):
+        got, got_ring = jax.vmap(split)(x, jnp.asarray([0, 5, 11, WINDOW - 1]))  # [B, E] -> compare as [E, B]
+        for a, b, c in zip(want, got, got_ring):
             np.testing.assert_allclose(np.moveaxis(np.asarray(b), 0, 1), a, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(np.moveaxis(np.asarray(c), 0, 1), a, rtol=1e-5, atol=1e-5)
         assert float(jnp.max(jnp.abs(want[0]))) > 0.05  # not a trivially zero network
 
 

@@ -9,3 +9,14 @@ import os
 _EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _EIGEN_FLAG).strip()
+
+# Float32 dots at float32 precision on every backend. JAX's default lets an Ampere/Hopper GPU compute
+# them on TF32 tensor cores (10-bit mantissa), and the closed loop is not robust to that: the Table II
+# protocol on an H100 at the default gave Ours 82.7 % success where the CPU gives 96.0 %, and the CPU with
+# every dot's operands rounded to TF32 (scripts/tf32_emulation.py) 74.7 % (README "GPU and CPU
+# disagree"). The CPU computes float32 dots in float32 either way. JAX_DEFAULT_MATMUL_PRECISION in the
+# environment (e.g. `default`, for a speed comparison) is left to JAX.
+import jax as _jax  # noqa: E402  (after the XLA flags above)
+
+if "JAX_DEFAULT_MATMUL_PRECISION" not in os.environ:
+    _jax.config.update("jax_default_matmul_precision", "highest")

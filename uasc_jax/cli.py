@@ -70,6 +70,13 @@ def commit() -> str | None:
     return _COMMIT[0]
 
 
+def matmul_precision() -> str:
+    """JAX's default precision of float32 dots in this process (`uasc_jax` sets `highest`, see its __init__)."""
+    import jax
+
+    return str(jax.config.jax_default_matmul_precision or "default")
+
+
 def meta(argv, seed=None, wall_s=None, **extra) -> dict:
     """Run metadata for every output JSON: command, seed, commit, date, machine, wall time (s)."""
     import datetime
@@ -82,7 +89,8 @@ def meta(argv, seed=None, wall_s=None, **extra) -> dict:
     return {"command": "python -m " + " ".join(argv), "seed": seed, "commit": commit(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "machine": {"host": platform.node(), "cpu_count": os.cpu_count(), "platform": platform.platform(),
-                        "jax_device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__},
+                        "jax_device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__,
+                        "matmul_precision": matmul_precision()},
             "wall_s": None if wall_s is None else round(float(wall_s), 1), **extra}
 
 

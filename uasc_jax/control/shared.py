@@ -178,7 +178,8 @@ def stack_params(ps: list) -> SharedParams:
 @struct.dataclass
 class SharedState:
     loco: LocoState
-    xbuf: jax.Array  # [E, WINDOW, 3, GRU_UNITS] ring buffer of the window's GRU gate inputs (oldest first)
+    xbuf: jax.Array  # [E, WINDOW, 3, GRU_UNITS] ring buffer of the window's GRU gate inputs, oldest at `head`
+    head: jax.Array  # the slot of the oldest sample, where the next one is written (int32)
     n_valid: jax.Array  # consecutive valid samples in the buffer (<= WINDOW)
     alpha_bar: jax.Array  # eq. (24) filter state
     u_prev: jax.Array  # [3] last command
@@ -300,7 +301,7 @@ class SharedController:
     def init(self, params: SharedParams, m, view, rng=None) -> SharedState:
         z = jnp.zeros(())
         return SharedState(
-            loco=self.loco.init(params.loco, m, view), xbuf=self.empty_window(params),
+            loco=self.loco.init(params.loco, m, view), xbuf=self.empty_window(params), head=jnp.zeros((), jnp.int32),
             n_valid=jnp.zeros((), jnp.int32), alpha_bar=params.auth.alpha_min, u_prev=jnp.zeros(3),
             u_h=jnp.zeros(3), u_r=jnp.zeros(3), gamma=z, eta=z, alpha=z, alpha_eff=z,
             critical=jnp.zeros((), bool), fault=jnp.zeros((), bool), v_d=z, w_d=z,
@@ -319,10 +320,11 @@ class SharedController:
         x0 = self.gate_inputs(params, jnp.zeros(OBS_DIM, real()))
         return jnp.repeat(x0[:, None], WINDOW, axis=1)
 
-    def intent(self, params: SharedParams, xbuf):
+    def intent(self, params: SharedParams, xbuf, head):
         """Steps 1-3: (v_d, w_d, mu, gamma) of the ensemble over the window, from its buffered gate
-        inputs (the recurrence and heads only; the window's samples were encoded as they came)."""
-        v, w, logits = ensemble_from_gate_inputs(params.intent, xbuf)
+        inputs (the recurrence and heads only; the window's samples were encoded as they came), read
+        from the ring buffer's slot `head` (the oldest) on."""
+        v, w, logits = ensemble_from_gate_inputs(params.intent, xbuf, start=head)
         return ensemble_intent(params.conf, v, w, logits)
 
     def plan(self, params: SharedParams, m, cs: SharedState, view) -> SharedState:
@@ -346,11 +348,15 @@ class SharedController:
         # (the new sample's gate inputs from finite values only: a NaN in the branch jnp.where drops
         # would still reach the gradient)
         x_new = self.gate_inputs(params, jnp.where(fault, 0.0, inp.obs))
-        xbuf = jnp.where(fault, cs.xbuf, jnp.concatenate([cs.xbuf[:, 1:], x_new[:, None]], 1))
+        # the new sample replaces the oldest in place (one slot written, not the window shifted: at 16 384
+        # envs the shift copied 1 GB a tick on the GPU); a faulty tick writes the slot's own value back
+        slot = jnp.where(fault, jax.lax.dynamic_index_in_dim(cs.xbuf, cs.head, 1, keepdims=False), x_new)
+        xbuf = jax.lax.dynamic_update_index_in_dim(cs.xbuf, slot, cs.head, 1)
+        head = jnp.where(fault, cs.head, (cs.head + 1) % WINDOW)
         n_valid = jnp.where(fault, 0, jnp.minimum(cs.n_valid + 1, WINDOW))
         ft = jnp.where(jnp.isfinite(inp.ft), inp.ft, 0.0)
         x_r = jnp.where(jnp.isfinite(inp.x_r), inp.x_r, 0.0)
-        v_d, w_d, mu_m, gamma = self.intent(params, xbuf)  # eqs. (7)-(16)
+        v_d, w_d, mu_m, gamma = self.intent(params, xbuf, head)  # eqs. (7)-(16)
         gamma = jnp.where(n_valid >= WINDOW, gamma, 0.0)
         # human-oriented command: Phi of the intent (eq. 17) or the force mapping
         u_f = force_following(params.force, ft)
@@ -373,7 +379,7 @@ class SharedController:
         crit = diag["critical"] | fault
         u = jnp.clip(jnp.where(fault, u_safe, u), -COMMAND_LIMITS, COMMAND_LIMITS)
         return cs.replace(
-            xbuf=xbuf, n_valid=n_valid, alpha_bar=alpha_bar, u_prev=u, u_h=u_h, u_r=u_r, gamma=gamma, eta=eta,
+            xbuf=xbuf, head=head, n_valid=n_valid, alpha_bar=alpha_bar, u_prev=u, u_h=u_h, u_r=u_r, gamma=gamma, eta=eta,
             alpha=diag["alpha"], alpha_eff=diag["alpha_eff"], critical=crit,
             fault=fault, v_d=v_est, w_d=w_est, mu=mu, cues=cues, f_norm=safe_norm(ft[:3]), d_stab=inp.d_stab,
         )

@@ -1,0 +1,76 @@
+"""TF32 matmuls emulated on the CPU: what an H100 computes for a float32 dot at JAX's default precision.
+
+On an Ampere/Hopper GPU, JAX's DEFAULT matmul precision for float32 runs dots (`lax.dot_general`: jnp.dot,
+matmul, einsum, flax Dense, MJX's linear algebra) on TF32 tensor cores: both operands rounded to a 10-bit
+mantissa, products accumulated in float32. The CPU computes them in float32. `install()` replaces the CPU
+lowering of `dot_general` by one that rounds float32 operands to TF32 (round to nearest even) before the
+dot. It acts after every transformation, so the dots of derivatives (the robot-safe solver's gradient and
+Hessian-vector products run in the forward pass) are rounded too, each dot as the GPU would execute it.
+It overstates the GPU: XLA:GPU lowers small dots (matrix-vector, 3 x 3) to plain fused loops in float32,
+and only the dots that go to cuBLAS or Triton GEMMs use TF32. Cholesky and triangular solves are not
+touched (no dot_general).
+
+    python scripts/protocol_variants.py --emulate-tf32 Ours FOG
+    python scripts/protocol_variants.py --emulate-tf32 --tf32-only uasc_jax/ Ours   # the controller's dots only
+
+`install(only=...)` rounds only the dots whose innermost frame outside JAX (the line that called jnp.dot,
+`@`, einsum, or the line of the primal op a derivative's dot came from) is in a file whose path contains
+one of the given substrings: `mujoco/mjx` is the physics, `uasc_jax/` the operator, sensors and controller.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax._src import source_info_util
+from jax._src.interpreters import mlir
+from jax._src.lax import lax as _lax
+
+_ORIG_LOWER = _lax._dot_general_lower
+
+
+def round_tf32(x):
+    """float32 x rounded to TF32's 10-bit mantissa (round to nearest, ties to even)."""
+    b = jax.lax.bitcast_convert_type(x, jnp.uint32)
+    b = (b + jnp.uint32(0xFFF) + ((b >> 13) & jnp.uint32(1))) & jnp.uint32(0xFFFFE000)
+    return jax.lax.bitcast_convert_type(b, jnp.float32)
+
+
+def _origin(ctx) -> str:
+    """The file of the innermost frame outside JAX of the op being lowered ('' if unknown)."""
+    frame = source_info_util.user_frame(ctx.traceback) if ctx.traceback is not None else None
+    return "" if frame is None else frame.file_name
+
+
+_ONLY: tuple[str, ...] = ()
+COUNTS = {"rounded": 0, "kept": 0}  # dot_general lowerings seen since install()
+
+
+def _lower_tf32(ctx, lhs, rhs, **params):
+    if _ONLY and not any(s in _origin(ctx) for s in _ONLY):
+        COUNTS["kept"] += 1
+        return _ORIG_LOWER(ctx, lhs, rhs, platform="cpu", **params)
+    COUNTS["rounded"] += 1
+
+    def rnd(x, aval):
+        if aval.dtype != jnp.float32:
+            return x
+        sub = ctx.replace(avals_in=[aval], avals_out=[aval])
+        return mlir.lower_fun(round_tf32, multiple_results=False)(sub, x)[0]
+
+    a_l, a_r = ctx.avals_in
+    return _ORIG_LOWER(ctx, rnd(lhs, a_l), rnd(rhs, a_r), platform="cpu", **params)
+
+
+def install(only: tuple[str, ...] = ()) -> None:
+    """Every dot_general lowered for the CPU after this call (new compilations) rounds float32 operands to TF32
+    (only those from files whose path contains one of `only`, if given)."""
+    global _ONLY
+    _ONLY = tuple(only)
+    # not cacheable: a cached lowering is shared by equal dots of any origin and sees no traceback
+    mlir.register_lowering(_lax.dot_general_p, _lower_tf32, platform="cpu", cacheable=False)
+
+
+def uninstall() -> None:
+    mlir.register_lowering(_lax.dot_general_p, lambda ctx, *a, **p: _ORIG_LOWER(ctx, *a, platform="cpu", **p),
+                           platform="cpu")

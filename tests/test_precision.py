@@ -1,0 +1,56 @@
+"""Float32 dots at float32 precision on every backend (uasc_jax/__init__.py), and the TF32 emulation
+that showed why (scripts/tf32_emulation.py)."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "scripts"))
+
+
+def _precision_after_import(env_value):
+    env = {k: v for k, v in os.environ.items() if k != "JAX_DEFAULT_MATMUL_PRECISION"}
+    if env_value is not None:
+        env["JAX_DEFAULT_MATMUL_PRECISION"] = env_value
+    code = "import jax, uasc_jax; print(jax.config.jax_default_matmul_precision)"
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, check=True)
+    return out.stdout.strip().splitlines()[-1]
+
+
+def test_import_sets_float32_matmul_precision_unless_the_environment_names_one():
+    assert _precision_after_import(None) == "highest"
+    assert _precision_after_import("default") == "default"
+
+
+def test_a_jitted_dot_is_lowered_at_highest_precision():
+    x = jnp.ones((3, 3), jnp.float32)
+    hlo = jax.jit(lambda a: a @ a).lower(x).as_text()
+    assert "HIGHEST" in hlo, hlo
+
+
+def test_tf32_rounding_by_hand_and_in_the_lowered_dot():
+    import tf32_emulation as tf
+
+    one_ulp = 2.0 ** -10  # TF32's mantissa step at 1
+    x = jnp.asarray([1 + 2.0 ** -12, 1 + one_ulp, 1 + one_ulp / 2, 1 + 1.5 * one_ulp, -3.0], jnp.float32)
+    want = [1.0, 1 + one_ulp, 1.0, 1 + 2 * one_ulp, -3.0]  # nearest, ties to the even mantissa
+    np.testing.assert_array_equal(np.asarray(tf.round_tf32(x)), np.asarray(want, np.float32))
+    a = jnp.asarray([1 + 2.0 ** -12, 2.0], jnp.float32)
+    b = jnp.asarray([1.0, 0.5], jnp.float32)
+    try:
+        tf.install(only=("no_such_file",))
+        kept = float(jax.jit(lambda u, v: jnp.dot(u, v) * 1.0)(a, b))
+        tf.install()
+        rounded = float(jax.jit(lambda u, v: jnp.dot(u, v) * 2.0)(a, b)) / 2.0
+        grad = np.asarray(jax.jit(jax.grad(lambda u: jnp.dot(u, u) * 3.0))(a)) / 3.0
+    finally:
+        tf.uninstall()
+    assert kept == np.float32(1 + 2.0 ** -12) + 1.0  # not from a listed file: float32
+    assert rounded == 2.0  # both operands rounded, float32 accumulation
+    np.testing.assert_array_equal(grad, [2.0, 4.0])  # the derivative's dots rounded too
+    assert float(jax.jit(lambda u, v: jnp.dot(u, v) * 4.0)(a, b)) / 4.0 == np.float32(1 + 2.0 ** -12) + 1.0
