@@ -13,18 +13,19 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "scripts"))
 
 
-def _precision_after_import(env_value):
+def _precision_after_import(env_value, order="jax, uasc_jax"):
     env = {k: v for k, v in os.environ.items() if k != "JAX_DEFAULT_MATMUL_PRECISION"}
     if env_value is not None:
         env["JAX_DEFAULT_MATMUL_PRECISION"] = env_value
-    code = "import jax, uasc_jax; print(jax.config.jax_default_matmul_precision)"
+    code = f"import {order}; print(jax.config.jax_default_matmul_precision)"
     out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, check=True)
     return out.stdout.strip().splitlines()[-1]
 
 
 def test_import_sets_float32_matmul_precision_unless_the_environment_names_one():
-    assert _precision_after_import(None) == "highest"
-    assert _precision_after_import("default") == "default"
+    for order in ("jax, uasc_jax", "uasc_jax, jax"):  # JAX imported before uasc_jax, or after it
+        assert _precision_after_import(None, order) == "highest", order
+        assert _precision_after_import("default", order) == "default", order
 
 
 def test_a_jitted_dot_is_lowered_at_highest_precision():

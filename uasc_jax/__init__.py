@@ -15,8 +15,13 @@ if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
 # protocol on an H100 at the default gave Ours 82.7 % success where the CPU gives 96.0 %, and the CPU with
 # every dot's operands rounded to TF32 (scripts/tf32_emulation.py) 74.7 % (README "GPU and CPU
 # disagree"). The CPU computes float32 dots in float32 either way. JAX_DEFAULT_MATMUL_PRECISION in the
-# environment (e.g. `default`, for a speed comparison) is left to JAX.
-import jax as _jax  # noqa: E402  (after the XLA flags above)
+# environment (e.g. `default`, for a speed comparison) is left to JAX. JAX is not imported here: the
+# deployment runtime (uasc_jax.deploy) runs on NumPy alone; before JAX's import the environment variable
+# is set for it (and for child processes), after it the config.
+import sys  # noqa: E402
 
 if "JAX_DEFAULT_MATMUL_PRECISION" not in os.environ:
-    _jax.config.update("jax_default_matmul_precision", "highest")
+    if sys.modules.get("jax") is not None:
+        sys.modules["jax"].config.update("jax_default_matmul_precision", "highest")
+    else:
+        os.environ["JAX_DEFAULT_MATMUL_PRECISION"] = "highest"
