@@ -15,7 +15,8 @@ touched (no dot_general).
 
 `install(only=...)` rounds only the dots whose innermost frame outside JAX (the line that called jnp.dot,
 `@`, einsum, or the line of the primal op a derivative's dot came from) is in a file whose path contains
-one of the given substrings: `mujoco/mjx` is the physics, `uasc_jax/` the operator, sensors and controller.
+one of the given substrings: `mujoco/mjx` is the physics, `uasc_jax/` the operator, sensors and controller; `control/wbc.py:165`
+one line of a file.
 """
 
 from __future__ import annotations
@@ -37,9 +38,16 @@ def round_tf32(x):
 
 
 def _origin(ctx) -> str:
-    """The file of the innermost frame outside JAX of the op being lowered ('' if unknown)."""
+    """'file:line' of the innermost frame outside JAX of the op being lowered ('' if unknown)."""
     frame = source_info_util.user_frame(ctx.traceback) if ctx.traceback is not None else None
-    return "" if frame is None else frame.file_name
+    return "" if frame is None else f"{frame.file_name}:{frame.start_line}"
+
+
+def _selected(origin: str) -> bool:
+    """Whether `only` selects a dot from `origin`: an entry with ':LINE' names that line of a file (its path's
+    tail), one without a part of the file's path."""
+    file = origin.rpartition(":")[0]
+    return any(origin.endswith(s) if ":" in s else s in file for s in _ONLY)
 
 
 _ONLY: tuple[str, ...] = ()
@@ -47,7 +55,7 @@ COUNTS = {"rounded": 0, "kept": 0}  # dot_general lowerings seen since install()
 
 
 def _lower_tf32(ctx, lhs, rhs, **params):
-    if _ONLY and not any(s in _origin(ctx) for s in _ONLY):
+    if _ONLY and not _selected(_origin(ctx)):
         COUNTS["kept"] += 1
         return _ORIG_LOWER(ctx, lhs, rhs, platform="cpu", **params)
     COUNTS["rounded"] += 1

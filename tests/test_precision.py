@@ -55,3 +55,7 @@ def test_tf32_rounding_by_hand_and_in_the_lowered_dot():
     assert rounded == 2.0  # both operands rounded, float32 accumulation
     np.testing.assert_array_equal(grad, [2.0, 4.0])  # the derivative's dots rounded too
     assert float(jax.jit(lambda u, v: jnp.dot(u, v) * 4.0)(a, b)) / 4.0 == np.float32(1 + 2.0 ** -12) + 1.0
+    tf._ONLY = ("control/wbc.py:165", "mujoco/mjx")  # a line of one file, or any line of a path
+    assert tf._selected("/r/uasc_jax/control/wbc.py:165") and not tf._selected("/r/uasc_jax/control/wbc.py:1165")
+    assert not tf._selected("/r/uasc_jax/control/wbc.py:16") and tf._selected("/s/mujoco/mjx/_src/smooth.py:40")
+    tf._ONLY = ()
