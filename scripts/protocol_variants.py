@@ -108,10 +108,13 @@ def main(argv=None) -> int:
     def val(x):
         return x["mean"] if isinstance(x, dict) else x
 
+    tf32 = ""
+    if args.emulate_tf32:
+        tf32 = f"; float32 dots rounded to TF32 {tf32_emulation.COUNTS}"
+        if args.tf32_only:
+            tf32 += f" (only from {args.tf32_only})"
     print(f"{len(trials)} paired trials per configuration ({'tuning' if args.tuning else 'evaluation'} trials), seed "
-          f"{args.seed}, {wall:.0f} s; p against {first!r}" + (f"; float32 dots rounded to TF32 {tf32_emulation.COUNTS}"
-                                                                  + (f" (only from {args.tf32_only})" if args.tf32_only
-                                                                     else "") if args.emulate_tf32 else ""))
+          f"{args.seed}, {wall:.0f} s; p against {first!r}{tf32}")
     for k, o in out["configs"].items():
         m, pk = o["metrics"], o["p_vs_first"] or {}
         cols = " ".join(f"{x} {val(m[x]):.3f}{'*' if pk.get(x) is not None and pk[x] < 0.05 else ''}"

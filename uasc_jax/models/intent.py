@@ -148,9 +148,9 @@ def member_gate_inputs(params, x, modalities=VARIANTS["full"]):
     return jnp.stack([_dense(gru[f"i{g}"], f) for g in GATES], axis=-2)
 
 
-def member_from_gate_inputs(params, xi, start=None):
-    """One member's recurrence and heads: gate inputs [W, 3, GRU_UNITS] (oldest first, or a ring buffer
-    whose oldest sample is at slot `start`) -> (v_d, w_d, logits [5]); the GRU of eq. (10) from a zero
+def member_from_gate_inputs(params, xi, start=0):
+    """One member's recurrence and heads: gate inputs [W, 3, GRU_UNITS] (a ring buffer whose oldest
+    sample is at slot `start`; 0: oldest first) -> (v_d, w_d, logits [5]); the GRU of eq. (10) from a zero
     state, flax GRUCell's arithmetic (the three recurrent kernels as one matmul, the 16 steps unrolled),
     then eqs. (11)-(13)."""
     gru = params["GRUCell_0"]
@@ -163,16 +163,11 @@ def member_from_gate_inputs(params, xi, start=None):
         r = jax.nn.sigmoid(x[0] + g[:units])
         z = jax.nn.sigmoid(x[1] + g[units:2 * units])
         n = jnp.tanh(x[2] + r * (g[2 * units:] + b_n))
-        h = (1.0 - z) * n + z * h
-        return h, None
+        return (1.0 - z) * n + z * h
 
-    h = jnp.zeros(units, xi.dtype)
-    if start is None:
-        h, _ = jax.lax.scan(step, h, xi, unroll=True)
-    else:  # the ring buffer read in place, slot by slot (no reordered copy of the window)
-        n = xi.shape[0]
-        for t in range(n):
-            h, _ = step(h, jax.lax.dynamic_index_in_dim(xi, (start + t) % n, 0, keepdims=False))
+    h, window = jnp.zeros(units, xi.dtype), xi.shape[0]
+    for t in range(window):  # a ring buffer is read in place, slot by slot (no reordered copy of the window)
+        h = step(h, jax.lax.dynamic_index_in_dim(xi, (start + t) % window, 0, keepdims=False))
     return _dense(params["head_v"], h)[0], _dense(params["head_w"], h)[0], _dense(params["head_mu"], h)
 
 
@@ -181,8 +176,8 @@ def ensemble_gate_inputs(params, x, modalities=VARIANTS["full"]):
     return jax.vmap(lambda p: member_gate_inputs(p, x, modalities))(params)
 
 
-def ensemble_from_gate_inputs(params, xi, start=None):
-    """All members: buffered gate inputs [E, W, 3, GRU_UNITS] (oldest first, or from slot `start` of a
-    ring buffer on) -> (v [E], w [E], logits [E, 5]), the values `ensemble_apply` gives on the window
+def ensemble_from_gate_inputs(params, xi, start=0):
+    """All members: buffered gate inputs [E, W, 3, GRU_UNITS] (from slot `start` of a ring buffer
+    on; 0: oldest first) -> (v [E], w [E], logits [E, 5]), the values `ensemble_apply` gives on the window
     those inputs came from."""
     return jax.vmap(lambda p, x: member_from_gate_inputs(p, x, start))(params, xi)
