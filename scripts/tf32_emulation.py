@@ -100,6 +100,7 @@ def install(only: tuple[str, ...] = ()) -> None:
     jax.config.update("jax_default_matmul_precision", "default")
     # not cacheable: a cached lowering is shared by equal dots of any origin and sees no traceback
     mlir.register_lowering(_lax.dot_general_p, _lower_tf32, platform="cpu", cacheable=False)
+    _forget_compiled()
 
 
 def uninstall() -> None:
@@ -112,3 +113,11 @@ def uninstall() -> None:
         jax.config.update("jax_default_matmul_precision", conf)
     mlir.register_lowering(_lax.dot_general_p, lambda ctx, *a, **p: _ORIG_LOWER(ctx, *a, platform="cpu", **p),
                            platform="cpu")
+    _forget_compiled()
+
+
+def _forget_compiled() -> None:
+    """The protocol's in-process memo of compiled chunks (`protocol.compiled_chunk_fns`) does not see the lowering."""
+    from uasc_jax.evaluation import protocol
+
+    protocol.clear_compiled()

@@ -32,6 +32,19 @@ TRACE_VARIANTS = ("force_motion_context", "uncertainty_adaptation", "full")
 PROBE_WEIGHTS = (0.05, 0.05, 0.10, 0.40, 0.40)  # Ours with other risk weights (a params_fn entry of the trace)
 
 
+def trace_arguments():
+    """(args, kwargs) of the trace's `protocol.run_configs` call (also the memo test's, test_evaluation)."""
+    import jax.numpy as jnp
+
+    from uasc_jax.control import shared as sh
+    from uasc_jax.evaluation import scenarios as sc
+
+    probe = ("probe", "Ours", None,
+             lambda p: p.replace(auth=p.auth.replace(risk_weights=jnp.asarray(PROBE_WEIGHTS, jnp.float32))))
+    return ((list(sh.METHODS) + list(TRACE_VARIANTS) + [probe], list(sc.SCENARIOS), 1, "heldout"),
+            dict(seed=3, horizon_s=TRACE_S, env_overrides=dict(TRACE_PULL, record_qpos=True), record_inputs=True))
+
+
 @pytest.fixture(scope="session")
 def trace_results():
     """One compile for test_shared and test_evaluation: every Table II method and the Table III
@@ -40,16 +53,11 @@ def trace_results():
     Algorithm 1 inputs are recorded too (the deployment runtime's replay, test_deploy). In the same
     batch, "probe": Ours with PROBE_WEIGHTS as its risk weights (a params_fn entry: weight vectors as a
     batch axis, as eval/sensitivity.py runs them). Records carry qpos (the video test, eval/render.py)."""
-    import jax.numpy as jnp
-
     from uasc_jax.control import shared as sh
     from uasc_jax.evaluation import protocol
-    from uasc_jax.evaluation import scenarios as sc
 
-    probe = ("probe", "Ours", None,
-             lambda p: p.replace(auth=p.auth.replace(risk_weights=jnp.asarray(PROBE_WEIGHTS, jnp.float32))))
-    res = protocol.run_configs(list(sh.METHODS) + list(TRACE_VARIANTS) + [probe], list(sc.SCENARIOS), 1, "heldout",
-                               seed=3, horizon_s=TRACE_S, env_overrides=dict(TRACE_PULL, record_qpos=True), record_inputs=True)
+    args, kwargs = trace_arguments()
+    res = protocol.run_configs(*args, **kwargs)
     probe_res = res.pop("probe")
     return {"res": res, "probe": probe_res, "methods": sh.METHODS, "variants": TRACE_VARIANTS}
 

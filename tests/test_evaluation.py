@@ -383,3 +383,39 @@ def test_shared_courses_and_parameters_equal_the_per_row_ones():
         assert a.shape == b.shape and a.dtype == b.dtype and a.weak_type == b.weak_type
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not all(np.array_equal(np.asarray(a[0]), np.asarray(a[1])) for a in jax.tree_util.tree_leaves(got))
+
+
+def test_a_second_protocol_call_reuses_the_compiled_chunk(trace_results):
+    """`protocol.compiled_chunk_fns`: the trace's call again (one chunk of it) neither traces nor compiles
+    (its compile phase under 2 % of the first's) and gives the first chunk's records bit for bit; a
+    controller recording other inputs, another chunk length or another precision is another key."""
+    import jax
+    from conftest import TRACE_S, trace_arguments
+
+    from uasc_jax.control import shared as sh
+    from uasc_jax.evaluation import protocol
+    from uasc_jax.evaluation import scenarios as sc
+
+    args, kwargs = trace_arguments()
+    first = trace_results["res"]["Ours"]
+    again = protocol.run_configs(*args, **{**kwargs, "horizon_s": protocol.CHUNK_S})
+    assert again["Ours"].phase_s["compile"] < 0.02 * first.phase_s["compile"], (again["Ours"].phase_s, first.phase_s)
+    for name in trace_results["methods"]:
+        a, b = trace_results["res"][name], again[name]
+        T = jax.tree_util.tree_leaves(b.rec)[0].shape[1]
+        assert T * round(TRACE_S / protocol.CHUNK_S) == jax.tree_util.tree_leaves(a.rec)[0].shape[1]
+        for x, y in zip(jax.tree_util.tree_leaves(a.rec), jax.tree_util.tree_leaves(b.rec)):
+            np.testing.assert_array_equal(np.asarray(x)[:, :T], np.asarray(y), err_msg=name)
+        for k in b.crec:
+            np.testing.assert_array_equal(np.asarray(a.crec[k])[:, :T], np.asarray(b.crec[k]), err_msg=f"{name} {k}")
+    env = sc.course_env(protocol.CHUNK_S, **kwargs["env_overrides"])
+    ts = sc.trial_set(["forward"], 1, protocol.operator_set("heldout"), 3)
+    m_b, axes = sc.course_model(env, ts)
+    base = (env, sh.SharedController(env, "full"), axes, 100, None, (m_b,))
+    key = protocol._memo_key(*base)
+    assert key == protocol._memo_key(*base[:1], sh.SharedController(env, "full"), *base[2:])
+    assert key != protocol._memo_key(base[0], sh.SharedController(env, "full", record_inputs=True), *base[2:])
+    assert key != protocol._memo_key(*base[:3], 50, *base[4:])
+    assert key != protocol._memo_key(sc.course_env(1.0, **kwargs["env_overrides"]), *base[1:])
+    with jax.default_matmul_precision("default"):
+        assert key != protocol._memo_key(*base)

@@ -13,6 +13,7 @@ is judged up to its own limit.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 
@@ -121,6 +122,45 @@ def compile_chunk_fns(init, chunk, params, m_b, inputs):
         return init_c.result(), chunk_c
 
 
+_COMPILED: collections.OrderedDict = collections.OrderedDict()  # compiled_chunk_fns' memo, oldest first
+MEMO_SIZE = 4  # compiled (init, chunk) pairs kept in this process
+
+
+def compiled_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh, params, m_b, inputs):
+    """`compile_chunk_fns(*make_chunk_fns(...))`, memoised in this process: a later call with the same
+    environment configuration, controller, model axes, chunk length, mesh and argument types (tree
+    structure, shapes, dtypes, weak types, shardings), under the same matmul precision and x64 setting,
+    reuses the compiled pair instead of tracing both functions again and loading them from the persistent
+    cache (a sweep of parameter values, `eval/benchmark.py`'s warm run). Everything the traced functions
+    read besides their arguments is fixed by that key: the scene and operator pool by the configuration,
+    the networks' structure by the controller's variant. `clear_compiled()` empties it (e.g. after changing
+    how dots are lowered)."""
+    key = _memo_key(env, ctrl, m_axes, chunk_ticks, mesh, (params, m_b, inputs))
+    if key in _COMPILED:
+        _COMPILED.move_to_end(key)
+        return _COMPILED[key]
+    fns = compile_chunk_fns(*make_chunk_fns(env, ctrl, m_axes, chunk_ticks, mesh), params, m_b, inputs)
+    _COMPILED[key] = fns
+    while len(_COMPILED) > MEMO_SIZE:
+        _COMPILED.popitem(last=False)
+    return fns
+
+
+def clear_compiled() -> None:
+    _COMPILED.clear()
+
+
+def _memo_key(env, ctrl, m_axes, chunk_ticks, mesh, args) -> tuple:
+    from jax.api_util import shaped_abstractify
+
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    sig = tuple((shaped_abstractify(x), getattr(x, "sharding", None)) for x in leaves)
+    axes_leaves, axes_def = jax.tree_util.tree_flatten(m_axes)
+    ctrl_key = (type(ctrl), ctrl.variant, ctrl.record_inputs, ctrl.loco.smooth, ctrl.loco.terrain_aware)
+    return (env.cfg, ctrl_key, tuple(axes_leaves), axes_def, int(chunk_ticks), mesh, treedef, sig,
+            jax.config.jax_default_matmul_precision, jax.config.jax_enable_x64)
+
+
 def _entry_params(name, model, baseline, fn):
     """One entry's parameters, its intent network in the full structure (`intent.embed_in_full`)."""
     p = sh.shared_params(name, model, baseline=baseline)
@@ -188,7 +228,7 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
                                shd.shard_batch(inputs, mesh))
     ctrl = sh.SharedController(env, "full", record_inputs=record_inputs)
     t0 = time.time()
-    init, chunk = compile_chunk_fns(*make_chunk_fns(env, ctrl, axes, chunk_ticks, mesh), params, m_b, inputs)
+    init, chunk = compiled_chunk_fns(env, ctrl, axes, chunk_ticks, mesh, params, m_b, inputs)
     t_run = time.time()
     es, cs = init(params, m_b, *inputs)
     recs = []
