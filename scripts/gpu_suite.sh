@@ -15,8 +15,11 @@
 #                                         one after the other on the same card: OUT/highest, OUT/tf32
 #   bash scripts/gpu_suite.sh coldstart OUT  the Table II protocol (5 methods x 150 trials) once from a cold
 #                                         start in a fresh process (phase times: setup, compile, rollout,
-#                                         metrics; r_succ), then again with XLA's GPU autotuning off
-#                                         (--xla_gpu_autotune_level=0): OUT/table2_cold*.json
+#                                         metrics; r_succ) for each ';'-separated XLA_FLAGS set of COLD_FLAGS
+#                                         ("none" = no flags; default: none, autotuning off
+#                                         (--xla_gpu_autotune_level=0), and that with Triton GEMMs off
+#                                         (--xla_gpu_enable_triton_gemm=false): dots to cuBLAS, nothing to
+#                                         compile for them): OUT/table2_cold*.json
 #   bash scripts/gpu_suite.sh variants OUT  bare-physics attribution variants of the solver at 16384
 #   bash scripts/gpu_suite.sh eval OUT    the baselines' sweep on tuning seeds (exported to
 #                                         uasc_jax/control/baseline_params.json, copied to OUT), then the
@@ -51,8 +54,11 @@ case "$part" in
         --parts physics --sizes "${SIZES:-16384}" --seconds 1.0 2>&1 | grep -v Deprec | tail -4 || true
     done ;;
   coldstart)
-    for flags in "" "--xla_gpu_autotune_level=0"; do
-      tag=$( [ -z "$flags" ] && echo "" || echo "_autotune0" )
+    IFS=';' read -r -a flagsets <<< "${COLD_FLAGS:-none;--xla_gpu_autotune_level=0;--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false}"
+    for flags in "${flagsets[@]}"; do
+      [ "$flags" = none ] && flags=""
+      tag=$(echo "$flags" | sed 's/--xla_gpu_//g; s/autotune_level=/autotune/; s/enable_triton_gemm=false/notriton/; s/ /_/g')
+      tag=${tag:+_$tag}
       d=$(mktemp -d)
       ( time XLA_FLAGS="$flags" timeout "${PART_S:-200}" python -m eval.benchmark --table2-child "${TRIALS:-30}" \
           --cache-dir "$d" --runs 1 ) > "$out/table2_cold$tag.json" 2> "$out/table2_cold$tag.err" || true
