@@ -57,7 +57,8 @@ case "$part" in
     IFS=';' read -r -a flagsets <<< "${COLD_FLAGS:-none;--xla_gpu_autotune_level=0;--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false}"
     for flags in "${flagsets[@]}"; do
       [ "$flags" = none ] && flags=""
-      tag=$(echo "$flags" | sed 's/--xla_gpu_//g; s/autotune_level=/autotune/; s/enable_triton_gemm=false/notriton/; s/ /_/g')
+      tag=$(echo "$flags" | sed 's/--xla_gpu_//g; s/autotune_level=/autotune/; s/enable_triton_gemm=false/notriton/;
+                                s/enable_command_buffer=/cmdbuf-/; s/ /_/g' | tr -c 'A-Za-z0-9._\n-' '-')
       tag=${tag:+_$tag}
       d=$(mktemp -d)
       ( time XLA_FLAGS="$flags" timeout "${PART_S:-200}" python -m eval.benchmark --table2-child "${TRIALS:-30}" \
