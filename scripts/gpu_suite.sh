@@ -15,9 +15,9 @@
 #                                         one after the other on the same card: OUT/highest, OUT/tf32
 #   bash scripts/gpu_suite.sh targets OUT  issue 19's three targets in one call (about 9 minutes): bare MJX,
 #                                         Locomotion, Ours and FOG at 16384 envs with the profile, at float32
-#                                         (OUT/highest.json), then at JAX's default (TF32; OUT/tf32.json), then
-#                                         the Table II protocol (150 trials per method) cold and warm in a fresh
-#                                         process (OUT/table2_cold.json, phase times in it)
+#                                         (OUT/highest.json), the Table II protocol (150 trials per method) cold
+#                                         and warm in a fresh process (OUT/table2_cold.json, phase times in it),
+#                                         then the four loops again at JAX's default (TF32; OUT/tf32.json)
 #   bash scripts/gpu_suite.sh coldstart OUT  the Table II protocol (5 methods x 150 trials) once from a cold
 #                                         start in a fresh process (phase times: setup, compile, rollout,
 #                                         metrics; r_succ) for each ';'-separated XLA_FLAGS set of COLD_FLAGS
@@ -63,12 +63,12 @@ case "$part" in
     timeout "${PROFILE_S:-240}" python -m eval.benchmark --out "$d/highest" --parts physics --sizes 16384 --seconds 1.0 \
       --profile --profile-envs 16384 2>&1 | grep -v Deprec | tail -6 || true
     cp "$d/highest/benchmark.json" "$out/highest.json" || true
-    JAX_DEFAULT_MATMUL_PRECISION=default timeout "${PART_S:-160}" python -m eval.benchmark --out "$d/tf32" \
-      --parts physics --sizes 16384 --seconds 1.0 2>&1 | grep -v Deprec | tail -4 || true
-    cp "$d/tf32/benchmark.json" "$out/tf32.json" || true
     ( time timeout "${COLD_S:-180}" python -m eval.benchmark --table2-child "${TRIALS:-30}" --cache-dir "$d/cache" \
         --runs 2 ) > "$out/table2_cold.json" 2> "$out/table2_cold.err" || true
-    tail -c 900 "$out/table2_cold.json"; echo; grep real "$out/table2_cold.err" || tail -5 "$out/table2_cold.err" ;;
+    tail -c 900 "$out/table2_cold.json"; echo; grep real "$out/table2_cold.err" || tail -5 "$out/table2_cold.err"
+    JAX_DEFAULT_MATMUL_PRECISION=default timeout "${PART_S:-160}" python -m eval.benchmark --out "$d/tf32" \
+      --parts physics --sizes 16384 --seconds 1.0 2>&1 | grep -v Deprec | tail -4 || true
+    cp "$d/tf32/benchmark.json" "$out/tf32.json" || true ;;
   coldstart)
     IFS=';' read -r -a flagsets <<< "${COLD_FLAGS:-none;--xla_gpu_autotune_level=0;--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false}"
     for flags in "${flagsets[@]}"; do
