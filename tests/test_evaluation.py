@@ -387,8 +387,9 @@ def test_shared_courses_and_parameters_equal_the_per_row_ones():
 
 def test_a_second_protocol_call_reuses_the_compiled_chunk(trace_results):
     """`protocol.compiled_chunk_fns`: the trace's call again (one chunk of it) neither traces nor compiles
-    (its compile phase under 2 % of the first's) and gives the first chunk's records bit for bit; a
-    controller recording other inputs, another chunk length or another precision is another key."""
+    (its compile phase under 2 % of the first's) and gives the first chunk's records bit for bit; the chunk
+    reuses the buffers of the state it is given; a controller recording other inputs, another chunk
+    length or another precision is another key."""
     import jax
     from conftest import TRACE_S, trace_arguments
 
@@ -408,6 +409,10 @@ def test_a_second_protocol_call_reuses_the_compiled_chunk(trace_results):
             np.testing.assert_array_equal(np.asarray(x)[:, :T], np.asarray(y), err_msg=name)
         for k in b.crec:
             np.testing.assert_array_equal(np.asarray(a.crec[k])[:, :T], np.asarray(b.crec[k]), err_msg=f"{name} {k}")
+    # the chunk writes its new state into the buffers of the state it was given (donated): all of it aliased
+    init_c, chunk_c = next(reversed(protocol._COMPILED.values()))
+    state_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(init_c.out_info))
+    assert chunk_c.memory_analysis().alias_size_in_bytes == state_bytes > 0
     env = sc.course_env(protocol.CHUNK_S, **kwargs["env_overrides"])
     ts = sc.trial_set(["forward"], 1, protocol.operator_set("heldout"), 3)
     m_b, axes = sc.course_model(env, ts)

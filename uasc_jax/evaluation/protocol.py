@@ -83,11 +83,13 @@ class Result:
     phase_s: dict = dataclasses.field(default_factory=dict)  # {setup, compile, rollout} seconds of the call
 
 
-def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh=None):
+def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh=None, donate: bool = False):
     """Jitted (init, chunk): init(params_b, m_b, keys, man, ops, sch) -> (es, cs) and
     chunk(params_b, m_b, es, cs) -> (es, cs, (rec, crec)) over chunk_ticks map ticks. With a mesh of
     several devices every output is placed along the batch axis over it (`sharding.AXIS`), so the
-    chunk can be compiled for the init's outputs before they exist (`compile_chunk_fns`)."""
+    chunk can be compiled for the init's outputs before they exist (`compile_chunk_fns`). donate: the
+    chunk takes over the buffers of the es and cs it is given (its new state is written into them: one
+    copy of the batch's state on the device instead of two); the caller must not use them again."""
 
     def init_one(params, m, key, man, op, sch):
         es = env.reset(m, key, man, op, schedule=sch, yaw0=0.0)
@@ -99,14 +101,14 @@ def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh=None):
         return rollout(env, ctrl, params, m, es, chunk_ticks, cs=cs)
 
     init = batch_jit(jax.vmap(init_one, in_axes=(0, m_axes, 0, 0, 0, 0)), mesh)
-    chunk = batch_jit(jax.vmap(chunk_one, in_axes=(0, m_axes, 0, 0)), mesh)
+    chunk = batch_jit(jax.vmap(chunk_one, in_axes=(0, m_axes, 0, 0)), mesh, donate_argnums=(2, 3) if donate else ())
     return init, chunk
 
 
-def batch_jit(fn, mesh=None):
+def batch_jit(fn, mesh=None, donate_argnums=()):
     """jax.jit(fn), its outputs (all batched along axis 0) placed over the mesh's devices where it has several."""
     out = {} if mesh is None or mesh.size == 1 else {"out_shardings": NamedSharding(mesh, P(shd.AXIS))}
-    return jax.jit(fn, **out)
+    return jax.jit(fn, donate_argnums=donate_argnums, **out)
 
 
 def compile_chunk_fns(init, chunk, params, m_b, inputs):
@@ -127,7 +129,8 @@ MEMO_SIZE = 4  # compiled (init, chunk) pairs kept in this process
 
 
 def compiled_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh, params, m_b, inputs):
-    """`compile_chunk_fns(*make_chunk_fns(...))`, memoised in this process: a later call with the same
+    """`compile_chunk_fns(*make_chunk_fns(..., donate=True))` (the chunk takes over the state it is given),
+    memoised in this process: a later call with the same
     environment configuration, controller, model axes, chunk length, mesh and argument types (tree
     structure, shapes, dtypes, weak types, shardings), under the same matmul precision and x64 setting,
     reuses the compiled pair instead of tracing both functions again and loading them from the persistent
@@ -139,7 +142,7 @@ def compiled_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh, params, m_b, i
     if key in _COMPILED:
         _COMPILED.move_to_end(key)
         return _COMPILED[key]
-    fns = compile_chunk_fns(*make_chunk_fns(env, ctrl, m_axes, chunk_ticks, mesh), params, m_b, inputs)
+    fns = compile_chunk_fns(*make_chunk_fns(env, ctrl, m_axes, chunk_ticks, mesh, donate=True), params, m_b, inputs)
     _COMPILED[key] = fns
     while len(_COMPILED) > MEMO_SIZE:
         _COMPILED.popitem(last=False)
