@@ -31,7 +31,8 @@ import os
 import sys
 import time
 
-DEFAULT_TRIALS = 2
+CPU_TRIALS = 2  # per scenario on a CPU (`--trials-per-scenario auto`): the CPU-sized main job
+GPU_TRIALS = 200  # per scenario on a GPU or TPU: 1000 paired trials per method
 TUNED = "Ours (tuned)"  # the Table II row of `--params DIR`
 
 
@@ -47,14 +48,29 @@ def _names(s, allowed, what):
     return out
 
 
+def trials_per_scenario(value: str, backend: str) -> int:
+    """`--trials-per-scenario`: a positive integer, or "auto": CPU_TRIALS on a CPU, GPU_TRIALS on an
+    accelerator (backend: `jax.default_backend()`)."""
+    if str(value).strip().lower() == "auto":
+        return CPU_TRIALS if backend == "cpu" else GPU_TRIALS
+    try:
+        n = int(value)
+    except ValueError:
+        raise ValueError(f"--trials-per-scenario {value!r}: expected a positive integer or 'auto'") from None
+    if n < 1:
+        raise ValueError(f"--trials-per-scenario {n} must be >= 1")
+    return n
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     from uasc_jax.cli import parser
 
     ap = parser("eval.evaluate", __doc__)
     ap.add_argument("--out", required=True, help="output directory")
-    ap.add_argument("--trials-per-scenario", type=int, default=DEFAULT_TRIALS,
-                    help="trials per scenario and method (default %(default)s; the paper's: 30)")
+    ap.add_argument("--trials-per-scenario", default="auto",
+                    help=f"trials per scenario and method, or 'auto' (the default): {CPU_TRIALS} on a CPU, "
+                         f"{GPU_TRIALS} on a GPU (the paper's: 30)")
     ap.add_argument("--methods", default=None, help="comma-separated Table II methods (default: all five)")
     ap.add_argument("--variants", default=None, help="comma-separated Table III variants (default: all five; 'none')")
     ap.add_argument("--scenarios", default=None, help="comma-separated scenarios (default: all five)")
@@ -82,8 +98,7 @@ def main(argv=None) -> int:
         raise ValueError("--methods must include Ours (every method is tested against it)")
     if not methods and not variants:
         raise ValueError("nothing to evaluate: --methods and --variants are both empty")
-    if args.trials_per_scenario < 1:
-        raise ValueError(f"--trials-per-scenario {args.trials_per_scenario} must be >= 1")
+    trials_per_scenario(args.trials_per_scenario, "cpu")  # a malformed value fails before JAX starts
     if not scenarios:
         raise ValueError("--scenarios is empty")
 
@@ -101,25 +116,34 @@ def main(argv=None) -> int:
         tuned = tuning.load_tuned(args.params)
         configs = configs + [(TUNED, "Ours", None, lambda p: tuning.apply_tuned(p, args.params)[0])]
         methods = methods + [TUNED]
+    import jax
+
     cache.enable_compilation_cache()
     t0 = time.time()
-    n_trials = args.trials_per_scenario * len(scenarios)
+    backend = jax.default_backend()
+    tps = trials_per_scenario(args.trials_per_scenario, backend)
+    n_trials = tps * len(scenarios)
     print(f"evaluating {len(configs)} configurations x {n_trials} paired trials ({len(scenarios)} scenarios x "
-          f"{args.trials_per_scenario}, {args.operators} operators) as one batch; "
+          f"{tps}{' (auto on ' + backend + ')' if str(args.trials_per_scenario).lower() == 'auto' else ''}, "
+          f"{args.operators} operators) as one batch on {jax.device_count()} {backend} device(s); "
           "its rollout chunk compiles once (about 2 minutes on a 2-core CPU) ...", file=sys.stderr, flush=True)
     bar = Progress(1, "rollout", unit="chunk")
 
-    res = protocol.run_configs(configs, scenarios, args.trials_per_scenario, args.operators, args.seed,
+    res = protocol.run_configs(configs, scenarios, tps, args.operators, args.seed,
                                chunk_s=args.chunk_s, horizon_s=args.horizon_s,
                                progress=lambda done, total, label: bar.update(done, label, total))
     bar.close()
+    phases = dict(next(iter(res.values())).phase_s)
     info = meta(["eval.evaluate"] + argv, seed=args.seed, wall_s=time.time() - t0, operators=args.operators,
-                scenarios=scenarios, trials_per_scenario=args.trials_per_scenario, tuned_params=tuned)
+                scenarios=scenarios, trials_per_scenario=tps, tuned_params=tuned, phase_s=phases)
     if not sharding.is_writer():  # a multi-process run: process 0 writes the results
         return 0
+    t_out = time.time()
     summary = write_outputs(args.out, res, methods, variants, info)
+    phases["tables_figures"] = time.time() - t_out
     print(_console_table(summary), file=sys.stdout)
-    print(f"report: {os.path.join(args.out, 'report.md')} ({info['wall_s']:.0f} s)", file=sys.stderr)
+    print(f"report: {os.path.join(args.out, 'report.md')} ({time.time() - t0:.0f} s: "
+          + ", ".join(f"{k} {v:.0f} s" for k, v in phases.items()) + ")", file=sys.stderr)
     return 0
 
 
@@ -133,6 +157,7 @@ def write_outputs(out_dir, res, methods, variants, info) -> dict:
     per = {name: mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits) for name, r in res.items()}
     trials = next(iter(res.values())).trials  # the same paired trials for every configuration
     n_trials = len(trials)
+    write_per_trial(os.path.join(out_dir, "per_trial.npz"), per, trials)
     summary = {}
     if methods:
         t2 = table2(per, methods, n_trials, info)
@@ -157,23 +182,68 @@ def write_outputs(out_dir, res, methods, variants, info) -> dict:
     return summary
 
 
+def write_per_trial(path, per, trials) -> None:
+    """Every configuration's per-trial results (`metrics.evaluate_trials`) as `CONFIG/KEY` arrays [B],
+    with the trials' scenario, section, operator and seed: the tables can be recomputed from it."""
+    import numpy as np
+
+    arrays = {f"{c}/{k}": np.asarray(v) for c, d in per.items() for k, v in d.items()}
+    arrays.update({"trials/scenario": np.asarray(trials.scenarios), "trials/section": np.asarray(trials.sections),
+                   "trials/operator": np.asarray(trials.operators), "trials/seed": np.asarray(trials.seeds)})
+    tmp = path + ".tmp.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
 # ------------------------------------------------------------------------------------------------
 # tables
 
 
-def table2(per, methods, n_trials, info) -> dict:
+def compare(per_a: dict, per_ref: dict, p: dict) -> dict:
+    """{metric or failure rule: `stats.paired_diff`} of configuration a against the reference on the same
+    trials: diff a - ref with its paired 95 % interval and p (McNemar's for r_succ and the failure rules,
+    the given Wilcoxon p otherwise)."""
     from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import outcome
+    from uasc_jax.evaluation import stats as st
 
-    out = {"methods": {m: mt.aggregate(per[m]) for m in methods},
-           "p_values": mt.p_values({m: per[m] for m in methods}) if len(methods) > 1 else {},
-           "trials_per_method": n_trials, "units": mt.METRIC_UNITS,
+    return {k: st.paired_diff(per_a, per_ref, k, p.get(k)) for k in mt.METRICS + outcome.FAILURE_RULES}
+
+
+def summaries(per_trial: dict, metrics) -> dict:
+    """{metric: `stats.summary`} (mean, std, 95 % interval, n) of one configuration's trials."""
+    from uasc_jax.evaluation import stats as st
+
+    return {k: st.summary(per_trial, k) for k in metrics}
+
+
+def failure_rates(per_trial: dict) -> dict:
+    """{rule: {"mean" (% of trials), "ci" (Wilson), "n"}} of one configuration's trials."""
+    from uasc_jax.evaluation import outcome
+    from uasc_jax.evaluation import stats as st
+
+    return {k: st.summary(per_trial, k) for k in outcome.FAILURE_RULES}
+
+
+def table2(per, methods, n_trials, info) -> dict:
+    """Table II of the methods' per-trial results `per` (`metrics.evaluate_trials`): every metric with its
+    95 % interval, every method's paired difference to Ours (`diff_vs_ours`), the Wilcoxon p of the
+    paper (`p_values`) and Holm's correction of them over the table (`p_holm`), failure counts and rates."""
+    from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import stats as st
+
+    pv = mt.p_values({m: per[m] for m in methods}) if len(methods) > 1 else {}
+    out = {"methods": {m: summaries(per[m], mt.METRICS) for m in methods},
+           "p_values": pv, "p_holm": st.holm_table(pv),
+           "diff_vs_ours": {m: compare(per[m], per["Ours"], pv[m]) for m in methods if m != "Ours"},
+           "trials_per_method": n_trials, "units": mt.METRIC_UNITS, "confidence": st.CONFIDENCE,
            "failures": {m: mt.failure_counts(per[m]) for m in methods},
+           "failure_rates": {m: failure_rates(per[m]) for m in methods},
            "paper": {m: {k: ({"mean": v[0], "std": v[1]} if v[1] is not None else v[0]) for k, v in d.items()}
                      for m, d in mt.PAPER_TABLE2.items()},
            "meta": info}
     if TUNED in methods and "Ours" in methods:
-        out["tuned_vs_nominal"] = tuned_vs_nominal(out["methods"]["Ours"], out["methods"][TUNED],
-                                                   out["p_values"][TUNED])
+        out["tuned_vs_nominal"] = tuned_vs_nominal(per["Ours"], per[TUNED], pv[TUNED])
     return out
 
 
@@ -196,32 +266,52 @@ def breakdown(per_trial: dict, labels) -> dict:
     return out
 
 
-def tuned_vs_nominal(nominal: dict, tuned: dict, p: dict) -> dict:
-    """Per Table II metric: {nominal, tuned, delta (tuned - nominal), p (Wilcoxon, paired by trial),
-    verdict}: "better" or "worse" by the metric's direction (`metrics.LOWER_IS_BETTER`), "equal" when the
-    means agree; `significant` is p < 0.05. A metric without a value on either side: verdict None."""
+def tuned_vs_nominal(per_nominal: dict, per_tuned: dict, p: dict) -> dict:
+    """Per Table II metric, tuned against nominal Ours on the same trials: {nominal, tuned (means),
+    diff (tuned - nominal), ci (its paired 95 % interval), p (McNemar for r_succ, Wilcoxon otherwise),
+    verdict}: "better" or "worse" by the metric's direction (`metrics.LOWER_IS_BETTER`) only when the
+    interval excludes zero, "inside the noise" when it does not; None without a value on either side."""
     from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import stats as st
 
     out = {}
     for k in mt.METRICS:
-        a, b = _value(nominal[k]), _value(tuned[k])
-        if a is None or b is None:
-            out[k] = {"nominal": a, "tuned": b, "delta": None, "p": p.get(k), "verdict": None, "significant": False}
-            continue
-        d = float(b) - float(a)
-        gain = -d if k in mt.LOWER_IS_BETTER else d
-        verdict = "equal" if abs(d) <= 1e-9 * max(1.0, abs(a)) else ("better" if gain > 0 else "worse")
-        out[k] = {"nominal": a, "tuned": b, "delta": d, "p": p.get(k), "verdict": verdict,
-                  "significant": p.get(k) is not None and p[k] < 0.05}
+        d = st.paired_diff(per_tuned, per_nominal, k, p.get(k))
+        a, b = st.summary(per_nominal, k)["mean"], st.summary(per_tuned, k)["mean"]
+        lo, hi = d["ci"]
+        if d["diff"] is None or lo is None:
+            verdict = None
+        elif lo > 0 or hi < 0:
+            verdict = "better" if (lo > 0) != (k in mt.LOWER_IS_BETTER) else "worse"
+        else:
+            verdict = "inside the noise"
+        out[k] = {"nominal": a, "tuned": b, **d, "verdict": verdict}
     return out
 
 
 def table3(per, variants, n_trials, info) -> dict:
+    """Table III of the variants: the four metrics with their intervals, every variant's paired difference
+    to `full` (`diff_vs_full`, its Wilcoxon p and Holm's correction), and the paired difference of each
+    adjacent pair in the paper's order (`adjacent["a -> b"]`: a - b, earlier minus later)."""
     from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import stats as st
 
-    return {"variants": {v: mt.aggregate(per[v], mt.TABLE3_METRICS) for v in variants},
-            "trials_per_variant": n_trials, "units": {k: mt.METRIC_UNITS[k] for k in mt.TABLE3_METRICS},
+    ks = mt.TABLE3_METRICS
+    ref = "full" if "full" in variants else None
+    pv = mt.p_values({v: per[v] for v in variants}, reference=ref, metrics=ks) if ref and len(variants) > 1 else {}
+    order = [v for v in mt.PAPER_TABLE3 if v in variants]
+    adjacent = {}
+    for a, b in zip(order, order[1:]):
+        pab = mt.p_values({a: per[a], b: per[b]}, reference=b, metrics=ks)[a]
+        adjacent[f"{a} -> {b}"] = {k: st.paired_diff(per[a], per[b], k, pab[k]) for k in ks}
+    return {"variants": {v: summaries(per[v], ks) for v in variants},
+            "p_values": pv, "p_holm": st.holm_table(pv),
+            "diff_vs_full": {v: {k: st.paired_diff(per[v], per[ref], k, pv[v].get(k)) for k in ks}
+                             for v in variants if ref and v != ref},
+            "adjacent": adjacent, "confidence": st.CONFIDENCE,
+            "trials_per_variant": n_trials, "units": {k: mt.METRIC_UNITS[k] for k in ks},
             "failures": {v: mt.failure_counts(per[v]) for v in variants},
+            "failure_rates": {v: failure_rates(per[v]) for v in variants},
             "paper": mt.PAPER_TABLE3, "meta": info}
 
 
@@ -233,44 +323,72 @@ def _value(x):
     return x["mean"] if isinstance(x, dict) else x
 
 
-def _fmt(x, k):
+def _digits(k):
     from uasc_jax.evaluation import metrics as mt
 
+    return 3 if mt.METRIC_UNITS.get(k) in ("m/s", "rad/s", "m", "m/s^2") else 1
+
+
+def _fmt(x, k):
     if x is None or (isinstance(x, dict) and x["mean"] is None):
         return "-"
-    digits = 3 if mt.METRIC_UNITS[k] in ("m/s", "rad/s", "m", "m/s^2") else 1
+    digits = _digits(k)
     if isinstance(x, dict):
         return f"{x['mean']:.{digits}f} ± {x['std']:.{digits}f}" if x.get("std") is not None else f"{x['mean']:.{digits}f}"
     return f"{x:.{digits}f}"
+
+
+def _fmt_ci(x, k, signed=False):
+    """"mean [low, high]" of a summary or a paired difference ({"diff", "ci"})."""
+    v = x.get("mean", x.get("diff"))
+    lo, hi = x["ci"]
+    if v is None:
+        return "-"
+    d = _digits(k)
+    f = f"{{:+.{d}f}}" if signed else f"{{:.{d}f}}"
+    return f.format(v) + ("" if lo is None else f" [{f.format(lo)}, {f.format(hi)}]")
 
 
 def _write_table2_text(t2, out_dir):
     from uasc_jax.evaluation import metrics as mt
 
     ms = list(t2["methods"])
+    pct = round(100 * t2["confidence"])
     head = "| Method | " + " | ".join(f"{k} ({mt.METRIC_UNITS[k]})" for k in mt.METRICS) + " |"
-    lines = [f"Table II, simulated ({t2['trials_per_method']} paired trials per method; paper's hardware values "
-             "in brackets; p: Wilcoxon vs Ours, * < 0.05)", "", head, "|" + "---|" * (len(mt.METRICS) + 1)]
+    lines = [f"Table II, simulated: mean [{pct} % interval] over {t2['trials_per_method']} paired trials per method "
+             "(rates: Wilson; means: bootstrap over trials); the paper's hardware values (mean ± std) in the row "
+             "below each method; * the Wilcoxon test against Ours at p < 0.05 after Holm's correction over the table",
+             "", head, "|" + "---|" * (len(mt.METRICS) + 1)]
     for m in ms:
         cells = []
         for k in mt.METRICS:
-            ours = _fmt(t2["methods"][m][k], k)
-            paper = t2["paper"].get(m, {}).get(k)
-            p = t2["p_values"].get(m, {}).get(k)
-            star = "*" if p is not None and p < 0.05 else ""
-            cells.append(f"{ours}{star} [{_fmt(paper, k)}]" if paper is not None else f"{ours}{star}")
+            p = t2["p_holm"].get(m, {}).get(k)
+            cells.append(_fmt_ci(t2["methods"][m][k], k) + ("*" if p is not None and p < 0.05 else ""))
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        if m in t2["paper"]:
+            lines.append(f"| {m} (paper) | " + " | ".join(_fmt(t2["paper"][m].get(k), k) for k in mt.METRICS) + " |")
+    if t2["diff_vs_ours"]:
+        lines += ["", f"Paired difference to Ours (method - Ours) [{pct} % interval], p (McNemar for r_succ, Wilcoxon "
+                  "otherwise, raw):", "", head, "|" + "---|" * (len(mt.METRICS) + 1)]
+        for m, dd in t2["diff_vs_ours"].items():
+            lines.append(f"| {m} | " + " | ".join(
+                _fmt_ci(dd[k], k, signed=True) + ("" if dd[k]["p"] is None else f" p={dd[k]['p']:.2g}")
+                for k in mt.METRICS) + " |")
     with open(os.path.join(out_dir, "table2.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
-    rows = ["method,metric,unit,mean,std,paper_mean,paper_std,p_vs_ours"]
+    rows = ["method,metric,unit,mean,std,paper_mean,paper_std,p_vs_ours,ci_low,ci_high,n,diff_vs_ours,"
+            "diff_ci_low,diff_ci_high,diff_p,p_holm"]
     for m in ms:
         for k in mt.METRICS:
             x = t2["methods"][m][k]
             pp = t2["paper"].get(m, {}).get(k)
             p = t2["p_values"].get(m, {}).get(k)
+            d = t2["diff_vs_ours"].get(m, {}).get(k, {"diff": None, "ci": [None, None], "p": None})
             rows.append(",".join(str(v) if v is not None else "" for v in (
-                m, k, mt.METRIC_UNITS[k], _value(x), x.get("std") if isinstance(x, dict) else None,
-                _value(pp) if pp is not None else None, pp.get("std") if isinstance(pp, dict) else None, p)))
+                m, k, mt.METRIC_UNITS[k], x["mean"], x["std"],
+                _value(pp) if pp is not None else None, pp.get("std") if isinstance(pp, dict) else None, p,
+                x["ci"][0], x["ci"][1], x["n"], d["diff"], d["ci"][0], d["ci"][1], d["p"],
+                t2["p_holm"].get(m, {}).get(k))))
     with open(os.path.join(out_dir, "table2.csv"), "w") as f:
         f.write("\n".join(rows) + "\n")
 
@@ -279,15 +397,23 @@ def _write_table3_text(t3, out_dir):
     from uasc_jax.evaluation import metrics as mt
 
     ks = mt.TABLE3_METRICS
-    lines = [f"Table III, simulated ({t3['trials_per_variant']} paired trials per variant; paper's in brackets)", "",
+    pct = round(100 * t3["confidence"])
+    lines = [f"Table III, simulated: mean [{pct} % interval] over {t3['trials_per_variant']} paired trials per variant "
+             "(paper's in brackets)", "",
              "| Variant | " + " | ".join(f"{k} ({mt.METRIC_UNITS[k]})" for k in ks) + " |", "|" + "---|" * (len(ks) + 1)]
-    rows = ["variant,metric,unit,value,std,paper"]
+    rows = ["variant,metric,unit,value,std,paper,ci_low,ci_high,n,diff_vs_full,diff_ci_low,diff_ci_high,diff_p"]
     for v, d in t3["variants"].items():
-        lines.append(f"| {v} | " + " | ".join(f"{_fmt(d[k], k)} [{_fmt(t3['paper'][v][k], k)}]" for k in ks) + " |")
+        lines.append(f"| {v} | " + " | ".join(f"{_fmt_ci(d[k], k)} [{_fmt(t3['paper'][v][k], k)}]" for k in ks) + " |")
         for k in ks:
+            dd = t3["diff_vs_full"].get(v, {}).get(k, {"diff": None, "ci": [None, None], "p": None})
             rows.append(",".join(str(x) if x is not None else "" for x in (
-                v, k, mt.METRIC_UNITS[k], _value(d[k]), d[k].get("std") if isinstance(d[k], dict) else None,
-                t3["paper"][v][k])))
+                v, k, mt.METRIC_UNITS[k], d[k]["mean"], d[k]["std"], t3["paper"][v][k], d[k]["ci"][0], d[k]["ci"][1],
+                d[k]["n"], dd["diff"], dd["ci"][0], dd["ci"][1], dd["p"])))
+    if t3["adjacent"]:
+        lines += ["", f"Adjacent steps of the ablation (earlier - later) [{pct} % interval]:", "",
+                  "| Step | " + " | ".join(ks) + " |", "|" + "---|" * (len(ks) + 1)]
+        for step, dd in t3["adjacent"].items():
+            lines.append(f"| {step} | " + " | ".join(_fmt_ci(dd[k], k, signed=True) for k in ks) + " |")
     with open(os.path.join(out_dir, "table3.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     with open(os.path.join(out_dir, "table3.csv"), "w") as f:
@@ -300,14 +426,14 @@ def _console_table(summary) -> str:
     lines = []
     if "table2" in summary:
         ks = ("e_v", "acc_mu", "f_peak", "m_stab", "r_slip", "r_succ", "t_complete")
-        lines.append(f"{'method':14s}" + "".join(f"{k:>12s}" for k in ks))
+        lines.append(f"{'method':14s}" + "".join(f"{k:>22s}" for k in ks))
         for m, d in summary["table2"]["methods"].items():
-            lines.append(f"{m:14s}" + "".join(f"{_fmt(d[k], k).split(' ')[0]:>12s}" for k in ks))
+            lines.append(f"{m:14s}" + "".join(f"{_fmt_ci(d[k], k):>22s}" for k in ks))
     if "table3" in summary:
         ks = mt.TABLE3_METRICS
-        lines.append(f"{'variant':24s}" + "".join(f"{k:>10s}" for k in ks))
+        lines.append(f"{'variant':24s}" + "".join(f"{k:>22s}" for k in ks))
         for v, d in summary["table3"]["variants"].items():
-            lines.append(f"{v:24s}" + "".join(f"{_fmt(d[k], k).split(' ')[0]:>10s}" for k in ks))
+            lines.append(f"{v:24s}" + "".join(f"{_fmt_ci(d[k], k):>22s}" for k in ks))
     return "\n".join(lines)
 
 
@@ -400,31 +526,43 @@ def authority_pattern(alpha, progress, sections, min_samples: int = 11) -> dict:
 # report
 
 
+CLAIM_METRICS = ("e_v", "e_omega", "acc_mu", "f_peak", "m_stab", "r_succ")  # "Ours is best on k" (Sec. VII-A)
+
+
 def claims(t2, t3) -> list:
-    """The paper's claims, checked on this run: [(claim, holds: bool, detail)]."""
+    """The paper's claims, judged on this run: [(claim, `stats.verdict`, detail)]. "Ours is best on k"
+    holds only when every baseline's paired interval (baseline - Ours) excludes zero in the paper's
+    direction; "the ablation is monotone in k" only when every adjacent step's does."""
     from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import stats as st
 
     out = []
     if t2 is not None and "Ours" in t2["methods"]:
-        ms = {m: d for m, d in t2["methods"].items() if m != TUNED}  # the paper's five methods
-        for k in ("e_v", "e_omega", "acc_mu", "f_peak", "m_stab", "r_succ"):
-            vals = {m: _value(d[k]) for m, d in ms.items() if _value(d[k]) is not None}
-            if len(vals) < 2 or "Ours" not in vals:
-                continue
-            best = (min if k in mt.LOWER_IS_BETTER else max)(vals, key=vals.get)
-            ties = [m for m in vals if vals[m] == vals[best]]
-            out.append((f"Ours is best on {k}", "Ours" in ties,
-                        ", ".join(f"{m} {_fmt(ms[m][k], k).split(' ')[0]}" for m in vals)))
-    if t3 is not None:
-        order = [v for v in mt.PAPER_TABLE3 if v in t3["variants"]]
-        if len(order) > 1:
-            for k in mt.TABLE3_METRICS:
-                vals = [_value(t3["variants"][v][k]) for v in order]
-                better = (lambda a, b: b <= a) if k in mt.LOWER_IS_BETTER else (lambda a, b: b >= a)
-                mono = all(better(a, b) for a, b in zip(vals, vals[1:]))
-                out.append((f"the ablation is monotone in {k}", mono,
-                            " -> ".join(f"{v} {_fmt(x, k)}" for v, x in zip(order, vals))))
+        others = [m for m in t2["diff_vs_ours"] if m != TUNED]  # the paper's baselines
+        for k in CLAIM_METRICS if others else ():
+            diffs = {m: t2["diff_vs_ours"][m][k] for m in others}
+            v = st.verdict(diffs, "lower" if k in mt.LOWER_IS_BETTER else "higher", t2["trials_per_method"])
+            out.append((f"Ours is best on {k}", v,
+                        ", ".join(f"{m} - Ours {_fmt_ci(d, k, signed=True)}" for m, d in diffs.items())))
+    if t3 is not None and t3["adjacent"]:
+        for k in mt.TABLE3_METRICS:
+            diffs = {s: d[k] for s, d in t3["adjacent"].items()}
+            v = st.verdict(diffs, "lower" if k in mt.LOWER_IS_BETTER else "higher", t3["trials_per_variant"])
+            out.append((f"the ablation is monotone in {k}", v,
+                        "; ".join(f"{s}: {_fmt_ci(d, k, signed=True)}" for s, d in diffs.items())))
     return out
+
+
+def _verdict_text(v, n) -> str:
+    if v["verdict"] == "holds":
+        return "holds"
+    if v["verdict"] == "contradicted":
+        return f"contradicted (by {', '.join(v['against'])})"
+    need = v["n_to_decide"]
+    way = f"; observed the other way: {', '.join(v['wrong_way'])}" if v.get("wrong_way") else ""
+    return (f"undecided at {n} trials (open: {', '.join(v['undecided'])}; "
+            + (f"about {need} trials a method would decide it at the observed effect" if need else
+               "an observed effect of zero") + way + ")")
 
 
 def _write_report(out_dir, summary, per, fig5, info):
@@ -460,19 +598,22 @@ def _write_report(out_dir, summary, per, fig5, info):
     tvn = (t2 or {}).get("tuned_vs_nominal")
     if tvn is not None:
         lines += [f"## Tuned parameters against nominal ({TUNED} vs Ours, paired trials)", "",
-                  f"tuned values: `{json.dumps(info.get('tuned_params'))}`", ""]
-        for verdict in ("better", "worse", "equal"):
+                  f"tuned values: `{json.dumps(info.get('tuned_params'))}`", "",
+                  "A metric is better or worse only where the paired 95 % interval of tuned - nominal excludes zero.", ""]
+        for verdict in ("better", "worse", "inside the noise"):
             ks = [k for k, d in tvn.items() if d["verdict"] == verdict]
-            sig = [k for k in ks if tvn[k]["significant"]]
-            by_mean = verdict != "equal"  # better / worse go by the mean; say whether any difference is significant
-            note = f" (p < 0.05: {', '.join(sig)})" if sig else (" (none at p < 0.05)" if ks and by_mean else "")
-            items = ", ".join(f"{k} {_fmt(tvn[k]['nominal'], k)} -> {_fmt(tvn[k]['tuned'], k)}" for k in ks)
-            lines.append(f"- {verdict}{' by the mean' if by_mean else ''}: {items or 'none'}{note}")
+            items = ", ".join(f"{k} {_fmt(tvn[k]['nominal'], k)} -> {_fmt(tvn[k]['tuned'], k)} "
+                              f"(diff {_fmt_ci(tvn[k], k, signed=True)})" for k in ks)
+            lines.append(f"- {verdict}: {items or 'none'}")
         lines.append("")
     cl = claims(t2, t3)
     if cl:
-        lines += ["## The paper's claims on this run", ""]
-        lines += [f"- {'holds' if ok else 'does not hold'}: {c} ({d})" for c, ok, d in cl]
+        lines += ["## The paper's claims on this run", "",
+                  "A claim holds only when every comparison's paired 95 % interval excludes zero in the paper's "
+                  "direction, is contradicted when one excludes it the other way, and is otherwise undecided.", ""]
+        for c, v, d in cl:
+            n = t2["trials_per_method"] if c.startswith("Ours") else t3["trials_per_variant"]
+            lines.append(f"- {_verdict_text(v, n)}: {c} ({d})")
         lines.append("")
     if fig5 is not None:
         lines += ["## Authority over one trial (fig5.png, trace_fig5.json)", "",

@@ -56,36 +56,62 @@ def fig2(plt, path, r):
     plt.close(fig)
 
 
+def _mean(d, k):
+    return d[k]["mean"] if isinstance(d[k], dict) else d[k]
+
+
 def category_scores(methods: dict) -> dict:
     """Fig. 3's normalised categories per method in [0, 1] (larger is better): speed accuracy,
     interaction load as min-over-methods / value of e_v and f_peak, slip resistance as
     (min + 1) / (value + 1) of r_slip (%, so that a zero slip rate stays finite), task success r_succ / 100."""
-    def mean(d, k):
-        return d[k]["mean"] if isinstance(d[k], dict) else d[k]
-
     out = {}
-    ev = {m: mean(d, "e_v") for m, d in methods.items()}
-    fp = {m: mean(d, "f_peak") for m, d in methods.items()}
-    sl = {m: mean(d, "r_slip") for m, d in methods.items()}
+    ev = {m: _mean(d, "e_v") for m, d in methods.items()}
+    fp = {m: _mean(d, "f_peak") for m, d in methods.items()}
+    sl = {m: _mean(d, "r_slip") for m, d in methods.items()}
     for m, d in methods.items():
         out[m] = {"speed accuracy": min(ev.values()) / max(ev[m], 1e-9),
                   "interaction load": min(fp.values()) / max(fp[m], 1e-9),
                   "slip resistance": (min(sl.values()) + 1.0) / (sl[m] + 1.0),
-                  "task success": mean(d, "r_succ") / 100.0}
+                  "task success": _mean(d, "r_succ") / 100.0}
+    return out
+
+
+def category_intervals(methods: dict) -> dict:
+    """Each method's fig. 3 score interval [low, high] from its metric's 95 % interval (`ci`) through the
+    same normalisation (the reference, the best method's mean, held fixed); None where a metric has none."""
+    ev = min(_mean(d, "e_v") for d in methods.values())
+    fp = min(_mean(d, "f_peak") for d in methods.values())
+    sl = min(_mean(d, "r_slip") for d in methods.values())
+    maps = {"speed accuracy": ("e_v", lambda x: ev / max(x, 1e-9)),
+            "interaction load": ("f_peak", lambda x: fp / max(x, 1e-9)),
+            "slip resistance": ("r_slip", lambda x: (sl + 1.0) / (x + 1.0)),
+            "task success": ("r_succ", lambda x: x / 100.0)}
+    out = {}
+    for m, d in methods.items():
+        out[m] = {}
+        for c, (k, f) in maps.items():
+            ci = d[k].get("ci") if isinstance(d[k], dict) else None
+            out[m][c] = None if ci is None or ci[0] is None else sorted([f(ci[0]), f(ci[1])])
     return out
 
 
 def fig3(plt, path, t2):
     sc = category_scores(t2["methods"])
+    iv = category_intervals(t2["methods"])
     cats = list(next(iter(sc.values())))
     fig, ax = plt.subplots(figsize=(8, 3.4))
     w = 0.8 / len(sc)
     for k, (m, d) in enumerate(sc.items()):
-        ax.bar(np.arange(len(cats)) + k * w, [d[c] for c in cats], w, label=m)
+        y = np.array([d[c] for c in cats])
+        lo = np.array([y[i] - iv[m][c][0] if iv[m][c] else 0.0 for i, c in enumerate(cats)])
+        hi = np.array([iv[m][c][1] - y[i] if iv[m][c] else 0.0 for i, c in enumerate(cats)])
+        ax.bar(np.arange(len(cats)) + k * w, y, w, label=m, yerr=np.vstack([np.maximum(lo, 0), np.maximum(hi, 0)]),
+               capsize=2, error_kw={"lw": 0.8})
     ax.set_xticks(np.arange(len(cats)) + 0.4 - w / 2)
     ax.set_xticklabels(cats)
     ax.set_ylabel("normalised score (1 best)")
     ax.set_ylim(0, 1.3)
+    ax.set_title(f"{t2['trials_per_method']} paired trials per method; bars: 95 % intervals", fontsize=8)
     ax.legend(fontsize=7, ncol=5, loc="upper center")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -145,8 +171,10 @@ def fig6(plt, path, t3):
     ks = ("acc_mu", "r_succ", "f_peak", "r_slip")
     fig, ax = plt.subplots(1, 4, figsize=(13, 3))
     for a, k in zip(ax, ks):
-        ours = [t3["variants"][v][k]["mean"] if isinstance(t3["variants"][v][k], dict) else t3["variants"][v][k] for v in vs]
-        a.plot(range(len(vs)), ours, "o-", label="simulation")
+        ours = np.array([_mean(t3["variants"][v], k) for v in vs], float)
+        ci = [t3["variants"][v][k].get("ci") if isinstance(t3["variants"][v][k], dict) else None for v in vs]
+        err = np.array([[y - c[0], c[1] - y] if c and c[0] is not None else [0.0, 0.0] for y, c in zip(ours, ci)]).T
+        a.errorbar(range(len(vs)), ours, yerr=np.maximum(err, 0), fmt="o-", capsize=3, label="simulation (95 % interval)")
         a.plot(range(len(vs)), [t3["paper"][v][k] for v in vs], "s--", label="paper")
         a.set_xticks(range(len(vs)))
         a.set_xticklabels([v.replace("_", "\n") for v in vs], fontsize=6)
@@ -157,15 +185,24 @@ def fig6(plt, path, t3):
     plt.close(fig)
 
 
-def fig7(plt, path, per, methods):
+def fig7(plt, path, per, methods, t2=None):
+    """Box plots over trials (median, quartiles, whiskers) of four metrics per method, with each method's
+    mean and its 95 % interval (`t2`'s `ci`) as a marker beside the box."""
     ks = ("e_v", "f_peak", "m_stab", "t_complete")
     fig, ax = plt.subplots(1, len(ks), figsize=(13, 3.2))
     for a, k in zip(ax, ks):
         data = [per[m][k][np.isfinite(per[m][k])] for m in methods]
         a.boxplot(data)
+        if t2 is not None:
+            for i, m in enumerate(methods):
+                x = t2["methods"][m][k]
+                if x["mean"] is not None and x["ci"][0] is not None:
+                    a.errorbar(i + 1.3, x["mean"], yerr=[[x["mean"] - x["ci"][0]], [x["ci"][1] - x["mean"]]],
+                               fmt="D", color="tab:red", ms=3, capsize=2, lw=1)
         a.set_xticks(range(1, len(methods) + 1))
         a.set_xticklabels(methods, rotation=30, fontsize=7)
-        a.set_title(f"{k} ({METRIC_UNITS[k]}) over trials")
+        a.set_title(f"{k} ({METRIC_UNITS[k]}) over trials", fontsize=9)
+    ax[0].set_ylabel("boxes: trials; red: mean, 95 % interval", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -192,7 +229,7 @@ def draw_all(out_dir, res, per, summary, tr) -> list:
     if t2:
         save("fig3.png", fig3, t2)
         save("fig4.png", fig4, res, methods)
-        save("fig7.png", fig7, per, methods)
+        save("fig7.png", fig7, per, methods, t2)
     if tr is not None:
         save("fig5.png", fig5, tr)
     if t3 and len(t3["variants"]) > 1:

@@ -33,6 +33,10 @@
 #                                         phase times, compile_stages (trace / lower / XLA per function), every
 #                                         chunk's wall; on the CPU the grouped form traced longer (README)
 #   bash scripts/gpu_suite.sh variants OUT  bare-physics attribution variants of the solver at 16384
+#   bash scripts/gpu_suite.sh tables OUT  the powered evaluation: every method and variant on 1000 paired trials
+#                                         (eval.evaluate's auto size on a GPU, seed ${SEED:-0}), cold in a fresh process;
+#                                         OUT/evaluation_gpu.tgz (commit as eval/results/evaluation_gpu/, its table2.json
+#                                         and table3.json also as eval/results/table2_gpu.json, table3_gpu.json)
 #   bash scripts/gpu_suite.sh eval OUT    the baselines' sweep on tuning seeds (exported to
 #                                         uasc_jax/control/baseline_params.json, copied to OUT), then the
 #                                         full Table II/III protocol (30 trials per scenario); OUT/eval.tgz
@@ -52,8 +56,8 @@
 # every GPU run before 2026-12-21 did: e.g. the bench part both ways for the cost of the precision.
 # Needs mujoco, mujoco-mjx, jax[cuda] importable (on the lent machine: the carried .whl/ wheels).
 set -euo pipefail
-part=${1:?usage: gpu_suite.sh bench|targets|grouping|precision|coldstart|wall|multigpu|variants|eval|tune|push|loco OUT}
-out=${2:?usage: gpu_suite.sh bench|targets|grouping|precision|coldstart|wall|multigpu|variants|eval|tune|push|loco OUT}
+part=${1:?usage: gpu_suite.sh bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
+out=${2:?usage: gpu_suite.sh bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 case "$part" in
@@ -108,6 +112,11 @@ case "$part" in
       n=$(echo "$v" | sed 's/--//g; s/[ =]/_/g')
       python -m eval.benchmark --out "$out/$n" --sizes 16384 --seconds 1.0 --bare-only $v 2>&1 | grep -v Deprec | tail -3
     done ;;
+  tables)
+    nvidia-smi -L || true
+    ( time python -m eval.evaluate --out "$out/evaluation_gpu" --seed "${SEED:-0}" ) 2>&1 | grep -v Deprec | tr '\r' '\n' \
+      | grep -v '^rollout: .*[1-9]/' || true
+    tar czf "$out/evaluation_gpu.tgz" -C "$out" evaluation_gpu && rm -r "$out/evaluation_gpu" ;;
   eval)
     python -m train.tune_baselines --out "$out/tune" --trials-per-scenario 8 --export 2>&1 | grep -v Deprec
     cp uasc_jax/control/baseline_params.json "$out/baseline_params.json"
@@ -124,5 +133,5 @@ case "$part" in
   loco)
     python -m eval.locomotion --envs 64 --seconds 20 --out "$out/loco" 2>&1 | grep -v Deprec
     python -m eval.locomotion --terrain asphalt --pull 25 --envs 64 --seconds 6 --out "$out/pull" 2>&1 | grep -v Deprec ;;
-  *) echo "unknown part $part: expected bench, targets, grouping, precision, coldstart, wall, multigpu, variants, eval, tune, push or loco" >&2; exit 2 ;;
+  *) echo "unknown part $part: expected bench, targets, grouping, precision, coldstart, wall, multigpu, variants, tables, eval, tune, push or loco" >&2; exit 2 ;;
 esac

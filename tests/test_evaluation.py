@@ -138,6 +138,14 @@ def test_evaluate_rejects_bad_arguments(capsys):
         evaluate.main(["--out", "/tmp/x", "--methods", "none", "--params", "/tmp/nowhere"])
     with pytest.raises(ValueError, match="scenarios \\['sideways'\\]"):
         evaluate.main(["--out", "/tmp/x", "--scenarios", "sideways"])
+    with pytest.raises(ValueError, match="'many': expected a positive integer or 'auto'"):
+        evaluate.main(["--out", "/tmp/x", "--trials-per-scenario", "many"])
+    with pytest.raises(ValueError, match="-trials-per-scenario 0 must be >= 1"):
+        evaluate.main(["--out", "/tmp/x", "--trials-per-scenario", "0"])
+    # auto: the CPU-sized main job on a CPU, 1000 paired trials per method (5 scenarios x 200) on a GPU
+    assert evaluate.trials_per_scenario("auto", "cpu") == evaluate.CPU_TRIALS == 2
+    assert evaluate.trials_per_scenario("AUTO", "gpu") == evaluate.GPU_TRIALS == 200
+    assert evaluate.trials_per_scenario("7", "gpu") == 7
     from uasc_jax.config import ConfigError
     from uasc_jax.evaluation import protocol
 
@@ -174,16 +182,22 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
     assert tvn["f_peak"]["p"] == t2["p_values"]["MSC-w/o-UA"]["f_peak"]  # the same trials, the same test
     for k, d in tvn.items():
         a, b = (evaluate._value(t2["methods"][m][k]) for m in ("Ours", evaluate.TUNED))
-        if a is not None and b is not None and a != b:
+        assert (d["nominal"], d["tuned"]) == (a, b)
+        if d["verdict"] in ("better", "worse"):  # called only outside the noise
+            assert d["ci"][0] > 0 or d["ci"][1] < 0, k
             assert d["verdict"] == ("better" if (b < a) == (k in mt.LOWER_IS_BETTER) else "worse"), k
     t2["methods"].pop(evaluate.TUNED)
     t2["p_values"].pop(evaluate.TUNED)
     assert set(t2["methods"]) == set(mt.PAPER_TABLE2)
+    n = len(res["Ours"].trials)
     for m in t2["methods"].values():
         assert set(m) == set(mt.METRICS)
-        assert isinstance(m["r_succ"], float) and isinstance(m["r_slip"], float)
-        assert {"mean", "std"} <= set(m["e_v"]) and m["f_peak"]["mean"] > 0
-    assert set(t2["p_values"]) == set(mt.PAPER_TABLE2) - {"Ours"}
+        for k in ("r_succ", "r_slip", "e_v", "f_peak"):  # every metric has its interval, rates in % like the rate
+            assert m[k]["ci"][0] <= m[k]["mean"] <= m[k]["ci"][1] and 0 <= m[k]["ci"][0], k
+        assert m["r_succ"]["n"] == n and m["r_succ"]["ci"][1] <= 100.0 and m["f_peak"]["mean"] > 0
+    assert set(t2["p_values"]) == set(t2["diff_vs_ours"]) | {evaluate.TUNED} == set(mt.PAPER_TABLE2) - {"Ours"} | {
+        evaluate.TUNED}
+    assert set(t2["p_holm"]["FOG"]) == set(mt.METRICS) and set(t2["diff_vs_ours"]["FOG"]) >= set(mt.METRICS)
     assert t2["trials_per_method"] == len(res["Ours"].trials) and t2["meta"]["command"] == "test"
     assert t2["paper"]["Ours"]["r_succ"] == 96.7 and t2["units"]["m_stab"] == "cm"
     # per scenario and section: the trials of each group add up to the method's, its rate to r_succ
@@ -192,12 +206,12 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
     for key in ("scenario", "section"):
         assert sum(b["trials"] for b in bc[key].values()) == len(res["Ours"].trials)
         assert sum(b["r_succ"] * b["trials"] for b in bc[key].values()) / len(res["Ours"].trials) == pytest.approx(
-            t2["methods"]["Ours"]["r_succ"])
+            t2["methods"]["Ours"]["r_succ"]["mean"])
         assert {r: sum(b["failures"][r] for b in bc[key].values()) for r in t2["failures"]["Ours"]} == t2["failures"]["Ours"]
     t3 = json.load(open(tmp_path / "table3.json"))
     assert list(t3["variants"]) == variants and set(t3["variants"]["full"]) == set(mt.TABLE3_METRICS)
     # the table's numbers are its configurations' own trials
-    assert t3["variants"]["full"]["r_succ"] == pytest.approx(100.0 * np.mean(
+    assert t3["variants"]["full"]["r_succ"]["mean"] == pytest.approx(100.0 * np.mean(
         mt.evaluate_trials(res["full"].rec, res["full"].crec, res["full"].trials.directions,
                            res["full"].time_limits)["success"]))
     tr = json.load(open(tmp_path / "trace_fig5.json"))
@@ -214,35 +228,48 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
     rep = open(tmp_path / "report.md").read()
     assert "Table II" in rep and "The paper's claims on this run" in rep
     assert "## Tuned parameters against nominal" in rep and '{"k_a": 1}' in rep
-    # "better" / "worse" go by the mean; the report says which differences are significant, or that none is
+    # "better" / "worse" only outside the noise; every metric is in one of the three lines
     tuned_part = rep.split("## Tuned parameters against nominal")[1].split("##")[0]
-    for verdict in ("better", "worse"):
+    for verdict in ("better", "worse", "inside the noise"):
         ks = [k for k, d in tvn.items() if d["verdict"] == verdict]
-        sig = [k for k in ks if tvn[k]["p"] is not None and tvn[k]["p"] < 0.05]
-        line = next(ln for ln in tuned_part.splitlines() if ln.startswith(f"- {verdict} by the mean: "))
-        if ks:
-            assert line.endswith(f"(p < 0.05: {', '.join(sig)})" if sig else "(none at p < 0.05)"), line
+        line = next(ln for ln in tuned_part.splitlines() if ln.startswith(f"- {verdict}: "))
+        assert all(f"{k} " in line for k in ks) and (ks or line.endswith("none")), line
     claims = rep.split("## The paper's claims on this run")[1].split("##")[0]
     assert "MSC-w/o-UA" in claims and evaluate.TUNED not in claims  # the claims are about the paper's five
+    for c, v, _ in evaluate.claims(t2, t3):  # each claim's line carries its verdict by the interval rule
+        assert any(ln.startswith(f"- {evaluate._verdict_text(v, n)}: {c} (") for ln in claims.splitlines()), c
+    per_trial = np.load(tmp_path / "per_trial.npz")
+    assert np.array_equal(per_trial["Ours/success"], mt.evaluate_trials(
+        res["Ours"].rec, res["Ours"].crec, res["Ours"].trials.directions, res["Ours"].time_limits)["success"])
     assert open(tmp_path / "table2.csv").readline().startswith("method,metric,unit,mean,std,paper_mean")
 
 
 def test_tuned_vs_nominal_by_hand():
+    """Per-trial results of 200 paired trials: tuned better on e_v (0.05 lower on each trial), worse on f_peak
+    (2 N higher), the same on m_stab, 10 points more successes, no successful trial for t_complete."""
     from eval.evaluate import tuned_vs_nominal
+    from uasc_jax.evaluation import stats as st
 
-    nom = {k: {"mean": 1.0, "std": 0.1} for k in mt.METRICS}
-    tun = {k: {"mean": 1.0, "std": 0.1} for k in mt.METRICS}
-    nom["r_succ"], tun["r_succ"] = 80.0, 90.0  # higher is better
-    tun["f_peak"] = {"mean": 1.5, "std": 0.1}  # lower is better: worse
-    tun["e_v"] = {"mean": 0.5, "std": 0.1}  # better
-    tun["t_complete"] = {"mean": None, "std": None}  # no successful trial
+    rng = np.random.default_rng(0)
+    n = 200
+    nom = {k: rng.normal(1.0, 0.1, n) for k in mt.METRICS if k not in mt.RATES}
+    tun = {k: v.copy() for k, v in nom.items()}
+    tun["e_v"] = nom["e_v"] - 0.05 + rng.normal(0, 0.01, n)
+    tun["f_peak"] = nom["f_peak"] + 2.0 + rng.normal(0, 0.1, n)
+    nom["success"] = np.arange(n) % 10 != 0  # 90 %
+    tun["success"] = np.ones(n, bool)  # 100 %: 20 discordant pairs, all one way
+    for d in (nom, tun):
+        d["slip_phases"], d["support_phases"] = np.zeros(n), np.full(n, 10.0)
+    nom["t_complete"] = tun["t_complete"] = np.full(n, np.nan)
     p = {k: 0.5 for k in mt.METRICS}
-    p["e_v"] = 0.01
     out = tuned_vs_nominal(nom, tun, p)
-    assert out["r_succ"]["verdict"] == "better" and out["r_succ"]["delta"] == pytest.approx(10.0)
-    assert out["f_peak"]["verdict"] == "worse" and not out["f_peak"]["significant"]
-    assert out["e_v"]["verdict"] == "better" and out["e_v"]["significant"]
-    assert out["m_stab"]["verdict"] == "equal" and out["t_complete"]["verdict"] is None
+    assert out["r_succ"]["verdict"] == "better" and out["r_succ"]["diff"] == pytest.approx(10.0)
+    assert out["r_succ"]["p"] == pytest.approx(2 * 0.5**20)  # McNemar's, not the given p
+    assert out["f_peak"]["verdict"] == "worse" and out["f_peak"]["ci"][0] > 1.9 and out["f_peak"]["p"] == 0.5
+    assert out["e_v"]["verdict"] == "better" and out["e_v"]["ci"][1] < -0.04
+    assert out["m_stab"]["verdict"] == "inside the noise" and out["m_stab"]["ci"] == [0.0, 0.0]
+    assert out["t_complete"]["verdict"] is None and out["t_complete"]["tuned"] is None
+    assert out["e_v"]["nominal"] == pytest.approx(st.summary(nom, "e_v")["mean"])
 
 
 def test_breakdown_by_course_by_hand():
@@ -500,3 +527,32 @@ def test_a_second_protocol_call_reuses_the_compiled_chunk(trace_results):
     assert key != protocol._memo_key(sc.course_env(1.0, **kwargs["env_overrides"]), *base[1:])
     with jax.default_matmul_precision("default"):
         assert key != protocol._memo_key(*base)
+
+
+def test_a_configuration_alone_and_in_a_mixed_batch_agree_within_the_interval(trace_results):
+    """Outcomes of single trials change with the batch they share (float rounding in batched kernels grows
+    in the chaotic closed loop), rates do not beyond their noise: Ours run alone, Ours inside the trace's
+    mixed batch and `full` (the same configuration, another row of that batch) on the same paired trials
+    give success, peak force, relative error and margin whose paired 95 % intervals hold zero, at the trace's
+    seed and at a second seed (6 s: the rollout reuses both compiled chunks)."""
+    from conftest import trace_arguments
+
+    from uasc_jax.evaluation import protocol
+    from uasc_jax.evaluation import stats as st
+
+    args, kwargs = trace_arguments()
+
+    def per(r):
+        return mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits)
+
+    mixed = trace_results["res"]
+    runs = [(per(protocol.run_configs(["Ours"], *args[1:], **kwargs)["Ours"]), per(mixed["Ours"]), per(mixed["full"]))]
+    short = {**kwargs, "seed": 4, "horizon_s": 6.0}
+    mixed4 = protocol.run_configs(*args, **short)
+    runs.append((per(protocol.run_configs(["Ours"], *args[1:], **short)["Ours"]), per(mixed4["Ours"]), per(mixed4["full"])))
+    for alone, ours, full in runs:
+        assert np.isfinite(alone["f_peak"]).all() and len(alone["f_peak"]) == len(args[1])
+        for a, b in ((alone, ours), (full, ours), (alone, full)):
+            for k in ("r_succ", "f_peak", "e_rel", "m_stab"):
+                d = st.paired_diff(a, b, k)
+                assert d["ci"][0] <= 0.0 <= d["ci"][1], (k, d)
