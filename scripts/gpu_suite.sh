@@ -60,6 +60,8 @@ part=${1:?usage: gpu_suite.sh bench|targets|grouping|precision|coldstart|wall|mu
 out=${2:?usage: gpu_suite.sh bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
+# The results' meta records `git rev-parse HEAD` unless UASC_COMMIT is set: a lent machine's copy of the tree
+# may carry another .git than the checkout's, so put UASC_COMMIT=<the sending checkout's commit> in the command.
 case "$part" in
   bench)
     python -m eval.benchmark --out "$out/bench" --parts physics --sizes "${SIZES:-16384,1024,4096,65536}" \

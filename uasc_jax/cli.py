@@ -94,10 +94,13 @@ _COMMIT: list = []  # HEAD as first read by this process
 def commit() -> str | None:
     """The checkout's short commit hash when this process first asked, or None outside a git checkout.
     Entry points ask at their start (`run`, `cache.enable_compilation_cache`), so a result written after
-    an hour records the code that ran, not a commit made meanwhile."""
+    an hour records the code that ran, not a commit made meanwhile. UASC_COMMIT overrides it (a GPU machine's
+    copy of the working tree can carry another .git than the checkout's: `scripts/gpu_suite.sh` sets it)."""
     import os
     import subprocess
 
+    if not _COMMIT and os.environ.get("UASC_COMMIT"):  # a copy of the tree whose .git is not the checkout's
+        _COMMIT.append(os.environ["UASC_COMMIT"])
     if not _COMMIT:
         try:
             head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
@@ -129,6 +132,7 @@ def meta(argv, seed=None, wall_s=None, **extra) -> dict:
             "machine": {"host": platform.node(), "cpu_count": os.cpu_count(), "platform": platform.platform(),
                         "jax_device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__,
                         "matmul_precision": matmul_precision()},
+            "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "wall_s": None if wall_s is None else round(float(wall_s), 1), **extra}
 
 
