@@ -9,12 +9,16 @@ Scalars (`mem_per_env_bytes`, its breakdown, `cpu_mujoco_steps_per_s`, `profile`
 the largest timed size; `table2_wall_s` and `intent_train_s` from the input that has them. `--table2` adds a
 `--table2-child` output (a `gpu_suite.sh targets` or `coldstart` run) under `table2_child`; `--extra-profile`
 adds another input's profile under `profile_<envs>`. Every input's command, commit, date, device and
-precision are kept under `sources`; inputs of different commits or precisions are refused."""
+precision are kept under `sources`; inputs of different commits or precisions are refused. `meta` holds the
+merge's own command line, the inputs' commit, date and device, and every input's command (`inputs`: file, role,
+command; an input's own `meta` is read first, its top-level keys otherwise), so eval/results/'s provenance check
+(tests/test_results_meta.py) holds after a rerun; an input's `meta` is not copied into `table2_child`."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 
 PER_SIZE = ("bare", "compile_s")
@@ -29,6 +33,19 @@ def _load(path: str) -> dict:
             return json.load(f)
     except (OSError, json.JSONDecodeError) as e:
         raise SystemExit(f"{path}: not a readable benchmark.json ({e})") from None
+
+
+def _prov(d: dict, key: str):
+    """An input's provenance field: its `meta`'s if it has one, else its top-level key."""
+    meta = d.get("meta") if isinstance(d.get("meta"), dict) else {}
+    return meta.get(key, d.get(key))
+
+
+def _input(path: str, d: dict, role: str) -> dict:
+    row = {"file": path, "role": role, "command": _prov(d, "command")}
+    if isinstance(d.get("meta"), dict) and d["meta"].get("meta_reconstructed"):
+        row["input_meta_reconstructed"] = True
+    return row
 
 
 def merge(docs: dict[str, dict]) -> dict:
@@ -64,6 +81,9 @@ def merge(docs: dict[str, dict]) -> dict:
     out["command"] = "python scripts/merge_benchmarks.py (the inputs' commands under sources)"
     out["sources"] = [{"file": p, **{k: d.get(k) for k in ("command", "commit", "date", "device", "matmul_precision")},
                        "sizes": sorted(d.get("bare", {}), key=int)} for p, d in docs.items()]
+    out["meta"] = {"command": "python scripts/merge_benchmarks.py " + shlex.join(docs),
+                   **{k: _prov(base, k) for k in ("commit", "date", "device", "matmul_precision")},
+                   "inputs": [_input(p, d, "benchmark") for p, d in docs.items()]}
     return {k: v for k, v in out.items() if v != {}}
 
 
@@ -79,15 +99,22 @@ def main(argv=None) -> int:
     ap.add_argument("--note", default=None, help="a line kept under note (e.g. which calls shared a machine)")
     a = ap.parse_args(argv)
     out = merge({p: _load(p) for p in a.inputs})
+    meta = out.pop("meta")
+    meta["command"] = "python scripts/merge_benchmarks.py " + shlex.join(sys.argv[1:] if argv is None else argv)
     if a.note:
         out["note"] = a.note
     for p in a.extra_profile:
-        prof = _load(p).get("profile")
+        doc = _load(p)
+        prof = doc.get("profile")
         if not prof:
             raise SystemExit(f"{p}: has no profile")
         out[f"profile_{prof['envs']}"] = {**prof, "file": p}
+        meta["inputs"].append(_input(p, doc, "extra_profile"))
     if a.table2:
-        out["table2_child"] = [{**_load(p), "file": p} for p in a.table2]
+        children = [(p, _load(p)) for p in a.table2]
+        out["table2_child"] = [{**{k: v for k, v in d.items() if k != "meta"}, "file": p} for p, d in children]
+        meta["inputs"] += [_input(p, d, "table2_child") for p, d in children]
+    out["meta"] = meta
     with open(a.out, "w") as f:
         json.dump(out, f, indent=1)
     print(f"wrote {a.out}: sizes {sorted(out.get('bare', {}), key=int)}", file=sys.stderr)
