@@ -1,5 +1,7 @@
-"""The protocol's batch with each configuration's parameters once (`run_configs(grouped=True)`, the
-default) against one copy per batch row (`grouped=False`): each form in its own fresh process, one after
+"""A/B of the protocol's two batch forms on the main job's batch: use before changing how configurations are batched.
+
+Each configuration's parameters once (`run_configs(grouped=True)`, the default) against one copy per batch
+row (`grouped=False`): each form in its own fresh process, one after
 the other, no persistent compilation cache, on the main job's configurations (the five methods and the
 five Table III variants, `--trials-per-scenario` trials per scenario). Prints and writes the phase times
 (setup, compile, rollout), JAX's compile stages (`eval.benchmark.CompileLog`: trace, lower, XLA) and each
@@ -7,7 +9,8 @@ configuration's r_succ (the forms differ by float rounding, which the closed loo
 
     python scripts/grouping_ab.py [--trials-per-scenario 2] [--out eval/results/cpu_grouping_ab/main_job_configs.json]
 
-Measured 2026-12-22 on the 2-core CPU (README "Evaluation"): see the JSON it writes.
+Measured 2026-12-22 on the 2-core CPU: eval/results/cpu_grouping_ab/main_job_configs.json (docs/gpu.md,
+"Grouping the configurations"). On a GPU, `bash scripts/gpu_suite.sh grouping OUT` times the Table II batch both ways.
 """
 
 import argparse

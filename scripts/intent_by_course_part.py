@@ -1,4 +1,5 @@
-"""What the intent ensemble reads on each part of the course, in the closed loop of the evaluation.
+"""What the intent ensemble reads on each course part in the evaluation's closed loop: run after retraining the
+intent models or changing the person model (docs/human_and_world.md).
 
     python scripts/intent_by_course_part.py [--method Ours] [--scenarios forward,s_bend] [--trials 6] [--seed 0]
                                             [--no-obstacles]

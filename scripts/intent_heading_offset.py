@@ -1,4 +1,5 @@
-"""Counterfactual probe: does the intent ensemble misread a forward walk when the robot's body is turned?
+"""Counterfactual probe of the intent ensemble with the robot's body turned: run to check a fix of the
+one-sided heading-offset misreading of forward walks (docs/human_and_world.md).
 
     python scripts/intent_heading_offset.py [--trials 12] [--seed 0] [--angles -10,-5,0,5,10] [--max-yaw 2]
 

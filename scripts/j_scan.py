@@ -1,4 +1,5 @@
-"""J of train/tune.py's gradient objective along one parameter, on a fine grid, in float64.
+"""J of train/tune.py's objective along one parameter on a fine float64 grid, or where two batch lanes diverge:
+use when the float64 gradient check (`python -m train.tune --x64 --check-only`) fails (docs/tuning.md).
 
     python scripts/j_scan.py [--param lambda_delta] [--half 1e-4] [--points 21] [--start-s 0 1]
 

@@ -1,5 +1,7 @@
-"""The evaluation protocol (eval.evaluate's trials and rules) for Table II methods with parameter overrides,
-all in one batch on the same paired trials: what a default would change before it is changed.
+"""Table II methods with locomotion-parameter overrides on the evaluation's paired trials: run before changing a default.
+
+The evaluation protocol (eval.evaluate's trials and rules), all configurations in one batch on the same
+paired trials: what a default would change before it is changed.
 
     python scripts/protocol_variants.py [--trials-per-scenario 30] [--scenarios forward,...] [--seed 0]
         [--out FILE.json] METHOD[:group.field=value,...] ...

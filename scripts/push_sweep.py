@@ -1,4 +1,5 @@
-"""Push-recovery parameter sweep of the locomotion layer (issue: push recovery under 35-50 N pulls).
+"""Push-recovery sweep of locomotion parameters under handle pulls: use before changing a gait / foothold / WBC
+default (docs/locomotion.md; `python -m eval.push_recovery` makes the full table).
 
     python scripts/push_sweep.py PULL_N TERRAIN ENVS MODES SPECS [PULL_DIR [SEED]]
     e.g. python scripts/push_sweep.py 35 asphalt 64 nominal,aware ";foothold.k_cp=1;foothold.k_cp=1,wbc.a_max_xy=4"

@@ -1,4 +1,5 @@
-"""The evaluation protocol sharded over several devices against the same trials on one device.
+"""Checks the evaluation protocol sharded over several devices against one device: run after changing
+uasc_jax/evaluation/protocol.py or uasc_jax/sharding.py.
 
 `protocol.run_configs` (its init and chunk compiled together for the init's sharded outputs,
 `protocol.compile_chunk_fns`) on every device of the machine, then with the mesh cut to one device:

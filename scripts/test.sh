@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Sets up (if needed) and runs the test suite.
+# Sets up (if needed) and runs the test suite: before every commit; the CI entry point (.ci/run calls it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

@@ -1,4 +1,5 @@
-"""TF32 matmuls emulated on the CPU: what an H100 computes for a float32 dot at JAX's default precision.
+"""TF32 matmuls emulated on the CPU (an H100's float32 dots at JAX's default precision): the library behind
+`scripts/protocol_variants.py --emulate-tf32` and tests/test_precision.py (docs/gpu.md).
 
 On an Ampere/Hopper GPU, JAX's DEFAULT matmul precision for float32 runs dots (`lax.dot_general`: jnp.dot,
 matmul, einsum, flax Dense, MJX's linear algebra) on TF32 tensor cores: both operands rounded to a 10-bit

@@ -1,5 +1,7 @@
-"""How the tuning objective J of train/tune.py changes when one tuned parameter moves by a large step:
-paired line scans along each coordinate of theta (`uasc_jax.tuning`), with the evaluation's settings.
+"""Paired line scans of train/tune.py's objective J along each tuned parameter at large steps: use to see whether
+J has structure before a (GPU-sized) tuning run (docs/tuning.md).
+
+The scans run along each coordinate of theta (`uasc_jax.tuning`), with the evaluation's settings.
 
     python scripts/theta_scan.py [--trials-per-scenario 6] [--starts 3,7,11] [--horizon-s 2]
                                  [--steps -1,-0.5,0.5,1] [--out FILE.json]
@@ -11,7 +13,7 @@ step s and coordinate i (theta is the unconstrained vector: a step of 1 multipli
 risk weight's logit by 1). Printed per coordinate and step: the mean paired change of J against the
 nominal on the same start states, its standard error and the count of states where J fell. train/tune.py's
 steps (lr 0.05, ES sigma 0.1) move theta by about a tenth of the smallest step here; this asks whether J has
-structure at larger scales than those steps see (the note of issue 18 in the README).
+structure at larger scales than those steps see (docs/tuning.md, "What was found").
 """
 
 from __future__ import annotations

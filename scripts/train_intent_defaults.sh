@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Regenerates the shipped intent defaults from today's code, in two stages:
+# Regenerates the shipped intent defaults (uasc_jax/models/defaults/) from the current code: run when
+# tests/test_intent.py::test_shipped_models_are_not_stale fails (docs/human_and_world.md). Two stages:
 #   1. walker data (pool operators 0-9, OOD operators 10-19; the robot follows the handle force) and
 #      a full model A trained on it;
 #   2. closed-loop data with the robot driven by the shared controller (Ours) under model A, appended

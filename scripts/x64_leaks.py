@@ -1,4 +1,5 @@
-"""Lists the float32 arithmetic left in the differentiated closed loop under jax_enable_x64.
+"""Lists the float32 arithmetic left in the differentiated closed loop under jax_enable_x64: run when the float64
+gradient check (`python -m train.tune --x64 --check-only`) fails; exits 1 if it finds any (docs/tuning.md).
 
     python scripts/x64_leaks.py [--ticks 1]
 

@@ -13,8 +13,8 @@ if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
 # Float32 dots at float32 precision on every backend. JAX's default lets an Ampere/Hopper GPU compute
 # them on TF32 tensor cores (10-bit mantissa), and the closed loop is not robust to that: the Table II
 # protocol on an H100 at the default gave Ours 82.7 % success where the CPU gives 96.0 %, and the CPU with
-# every dot's operands rounded to TF32 (scripts/tf32_emulation.py) 74.7 % (README "GPU and CPU
-# disagree"). The CPU computes float32 dots in float32 either way. JAX_DEFAULT_MATMUL_PRECISION in the
+# every dot's operands rounded to TF32 (scripts/tf32_emulation.py) 74.7 % (docs/gpu.md, "TF32 and the
+# whole-body control"). The CPU computes float32 dots in float32 either way. JAX_DEFAULT_MATMUL_PRECISION in the
 # environment (e.g. `default`, for a speed comparison) is left to JAX. JAX is not imported here: the
 # deployment runtime (uasc_jax.deploy) runs on NumPy alone; before JAX's import the environment variable
 # is set for it (and for child processes), after it the config.

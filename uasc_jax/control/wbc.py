@@ -166,8 +166,8 @@ def distribute_forces(W, r_feet, stance, mu, p: WbcParams):  # eqs. (38)-(39), Q
     # reg (no moment about the line through them), A^-1 Ws carries a component of order |Ws| / reg that
     # Gs^T cancels only in float32. With TF32 operands (JAX's default on an H100) the forces of 200
     # random trot stances erred by 0.98 N (median; up to 7.5 N, |A^-1 Ws| up to 2.6e4) against 0.02 N
-    # (up to 0.06) with four feet (scripts/force_distribution_tf32.py), and the Table II protocol fell
-    # from 96 % to 73 % success with these two dots alone rounded (README "GPU and CPU disagree")
+    # (up to 0.06) with four feet, and the Table II protocol fell from 96 % to 73 % success with these two
+    # dots alone rounded (docs/gpu.md, "TF32 and the whole-body control")
     hi = jax.lax.Precision.HIGHEST
     A = jnp.matmul(Gs, Gs.T, precision=hi) + p.reg * jnp.eye(6)
     lam = jnp.matmul(Gs.T, jnp.linalg.solve(A, Ws), precision=hi)

@@ -37,7 +37,7 @@ They were scaled from first guesses by `python -m train.calibrate_intent` until 
 force + motion models landed on Table III's real-people accuracies (79.3 %, 86.5 %, +-4) on the held-out
 operators: x2.5 posture, x3 balance-correction rate, x1.8 its excursion, x2 jerk rate, x0.5 lead
 (the quick 10-epoch, 3-member sweep measured force only 81.9 % / force + motion 90.4 % at x0.6 lead;
-x0.5 was the final step). The README lists the sweep.
+x0.5 was the final step). docs/human_and_world.md lists the sweep.
 """
 
 from __future__ import annotations
