@@ -7,7 +7,8 @@
 The trial is the evaluation's own (`eval/evaluate.py`: the same seed and trial index give the same
 operator, course, slick patches and obstacles), simulated in JAX/MJX with every 50 Hz record carrying
 the full qpos, then drawn offscreen with MuJoCo's renderer: EGL by default (`MUJOCO_GL=egl`, a GPU
-machine or Mesa's software EGL), `MUJOCO_GL=osmesa` where only OSMesa exists. Drawn over the scene:
+machine or Mesa's software EGL), `MUJOCO_GL=osmesa` where only OSMesa exists; the backend is checked before
+anything is simulated, and a missing library is named with the package to install. Drawn over the scene:
 
 * the handle force on the robot as an arrow from the grip, 2 cm per newton, orange, red above
   f_crit (38 N, eq. 28);
@@ -29,9 +30,39 @@ BAR_LEN_M = 0.6  # authority bar length (alpha~ = 1)
 F_CRIT_N = 38.0  # eq. (28)
 
 
+GL_HELP = {
+    "egl": "EGL: a GPU driver, or Mesa's software EGL on a CPU machine (Debian/Ubuntu: "
+           "apt-get install libegl1 libgl1-mesa-dri)",
+    "osmesa": "OSMesa, software rendering (Debian/Ubuntu: apt-get install libosmesa6)",
+    "glfw": "GLFW: needs a display (an X server, or Xvfb: apt-get install xvfb; xvfb-run python -m eval.render ...)",
+}
+TRUNK_RGBA = (0.85, 0.87, 0.9, 1.0)  # the Go2's light-grey shell
+GROUND_RGB = ((0.62, 0.58, 0.46), (0.50, 0.47, 0.37))  # the checker of the ground (relief reads in its squares)
+
+
 def _gl_setup():
     """MUJOCO_GL defaults to egl (set before mujoco is first imported to take effect)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def check_gl() -> str:
+    """Makes and frees a 16x16 offscreen OpenGL context with MUJOCO_GL's backend before anything is
+    simulated; returns the backend. Raises RuntimeError naming the backend, what failed and which system
+    package or MUJOCO_GL value to use instead."""
+    _gl_setup()
+    backend = os.environ["MUJOCO_GL"].lower()
+    try:
+        import mujoco
+
+        ctx = mujoco.GLContext(16, 16)
+        ctx.make_current()
+        ctx.free()
+    except Exception as e:  # noqa: BLE001 - any failure of the GL platform (import, library, context)
+        others = "; ".join(f"MUJOCO_GL={k}: {v}" for k, v in GL_HELP.items() if k != backend)
+        raise RuntimeError(f"eval.render cannot make an OpenGL context with MUJOCO_GL={backend} "
+                           f"({type(e).__name__}: {e}). It needs {GL_HELP.get(backend, 'that backend installed')}. "
+                           f"Or choose another backend: {others}.") from e
+    return backend
 
 
 def _add_connector(scn, kind, width, a, b, rgba):
@@ -124,16 +155,52 @@ def write_mp4(path: str, frame_iter, fps: int) -> int:
 
 
 def course_mj_model(env, m_b, axes, i: int = 0):
-    """A MuJoCo C copy of the scene with trial i's heightfield (terrain + friction map) and obstacles."""
-    import copy
-
+    """A MuJoCo C copy of the scene with trial i's heightfield (terrain + friction map) and obstacles, lit
+    for a video (`render_spec`: a checker on the ground so that its relief reads, a key light casting shadows
+    from the side and a fill light, the trunk in the Go2's light grey); kinematics as the env's model."""
+    import mujoco
     import numpy as np
 
-    m = copy.deepcopy(env.mj_model)
+    m = render_spec(env).compile()
+    ref = env.mj_model
+    if (m.nq, m.ngeom, m.nbody, m.nhfielddata) != (ref.nq, ref.ngeom, ref.nbody, ref.nhfielddata):
+        raise RuntimeError("the render scene's structure differs from the env's model")
+    m.hfield_data[:] = ref.hfield_data
+    m.geom_pos[:] = ref.geom_pos
     for field in ("hfield_data", "geom_pos"):
         if getattr(axes, field) is not None:
             getattr(m, field)[:] = np.asarray(getattr(m_b, field)[i]).reshape(getattr(m, field).shape)
+    m.vis.headlight.ambient[:] = 0.25
+    m.vis.headlight.diffuse[:] = 0.35
+    m.vis.headlight.specular[:] = 0.05
+    trunk = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "base")
+    if trunk >= 0:
+        m.geom_rgba[(m.geom_bodyid == trunk) & (m.geom_group < 3)] = TRUNK_RGBA
     return m
+
+
+def render_spec(env):
+    """The env's scene MJCF (`scene.scene_xml`) with visual additions only: a checker texture and material
+    on the terrain, a shadow-casting key light and a fill light (no geom, body or joint added)."""
+    import mujoco
+
+    from uasc_jax.envs import scene
+    from uasc_jax.envs.go2_model import GO2_XML_PATH
+
+    spec = mujoco.MjSpec.from_string(scene.scene_xml(env.cfg.terrain, float(env.mj_model.opt.timestep)),
+                                     include={"go2.xml": GO2_XML_PATH.read_bytes()})
+    spec.add_texture(name="ground", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                     width=512, height=512, rgb1=list(GROUND_RGB[0]), rgb2=list(GROUND_RGB[1]))
+    mat = spec.add_material(name="ground", texrepeat=[40, 40], specular=0.1)
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "ground"
+    for g in spec.geoms:
+        if g.name == "terrain":
+            g.material = "ground"
+            g.rgba = [1.0, 1.0, 1.0, 1.0]
+    spec.worldbody.add_light(pos=[3.0, -3.0, 5.0], dir=[-0.5, 0.5, -0.7], diffuse=[0.75, 0.72, 0.65],
+                             specular=[0.2, 0.2, 0.2], castshadow=True)
+    spec.worldbody.add_light(pos=[-3.0, 3.0, 4.0], dir=[0.5, -0.5, -0.7], diffuse=[0.3, 0.32, 0.38], castshadow=False)
+    return spec
 
 
 def main(argv=None) -> int:
@@ -158,7 +225,11 @@ def main(argv=None) -> int:
         ap.error("--width/--height must be >= 16 and --trial >= 0")
     if not args.out.endswith(".mp4"):
         ap.error(f"--out must name an .mp4 file, got {args.out!r}")
-    _gl_setup()
+    try:
+        check_gl()  # before minutes of simulation: a machine without the GL library learns it now
+    except RuntimeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
     import jax
     import numpy as np

@@ -353,6 +353,18 @@ def test_render_draws_a_trace_trial_with_its_force_and_authority(trace_results, 
         render.main(["--out", str(tmp_path / "x.mp4"), "--fps", "7"])
     with pytest.raises(SystemExit):
         render.main(["--out", str(tmp_path / "x.gif")])
+    # the GL backend is checked before anything is simulated; a failure names the package to install
+    import mujoco
+
+    def no_gl(*a, **k):
+        raise RuntimeError("OSMesaCreateContextExt")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(mujoco, "GLContext", no_gl)
+        mp.setenv("MUJOCO_GL", "osmesa")
+        with pytest.raises(RuntimeError, match="MUJOCO_GL=osmesa .*apt-get install libosmesa6.*MUJOCO_GL=egl"):
+            render.check_gl()
+        assert render.main(["--out", str(tmp_path / "x.mp4")]) == 2  # refused at once, nothing simulated
     r = trace_results["res"]["Ours"]
     i = list(r.trials.scenarios).index("forward")
     import jax
@@ -380,6 +392,11 @@ def test_render_draws_a_trace_trial_with_its_force_and_authority(trace_results, 
         return next(render.frames(m, one[0], wrench, np.asarray([a]), np.asarray([False]), one[1], HANDLE_GRIP, 160, 120))
 
     base = single(np.zeros((1, 6)), 0.5).astype(int)
+    # lit for a still frame: not dark, the trunk's light grey stands out, the ground's checker shows
+    assert base.mean() > 60, base.mean()
+    light_grey = (base.min(-1) > 150) & (np.ptp(base, axis=-1) < 40)
+    assert light_grey.mean() > 0.003, light_grey.mean()
+    assert base[-30:].std() > 5
     pull = np.zeros((1, 6))
     pull[0, 1] = 40.0  # 40 N sideways: an 0.8 m arrow from the grip
     assert np.abs(single(pull, 0.5) - base).sum() > 200 * 3  # the force arrow is drawn

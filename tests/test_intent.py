@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from uasc_jax.config import ConfigError
-from uasc_jax.control import confidence as cf
 from uasc_jax.envs.sensors import BRANCHES, OBS_DIM
 from uasc_jax.intent_data import DataConfig, IntentData
 from uasc_jax.models import checkpoint as ck
+from uasc_jax.models import confidence as cf
 from uasc_jax.models.intent import (
     WINDOW,
     IntentNet,

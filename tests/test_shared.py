@@ -157,8 +157,8 @@ def test_the_controllers_window_is_the_last_16_valid_readings(model):
     (v_d, w_d, mu, gamma) are the ensemble's (eqs. 7-16) on the raw window of the last 16 valid o_k
     (zeros before the first 16); a non-finite reading is not stored and restarts the count that
     gates gamma."""
-    from uasc_jax.control.confidence import ensemble_intent
     from uasc_jax.envs.sensors import OBS_DIM, normalize
+    from uasc_jax.models.confidence import ensemble_intent
     from uasc_jax.models.intent import WINDOW, ensemble_apply
 
     env = sc.course_env(1.0)

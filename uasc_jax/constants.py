@@ -7,8 +7,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
-from uasc_jax.envs.go2_model import LEGS
-
+LEGS = ("FL", "FR", "RL", "RR")  # leg order of every per-leg array (the MJCF's, envs/go2_model.py)
 JOINT_PARTS = ("hip", "thigh", "calf")
 JOINT_NAMES = tuple(f"{leg}_{p}_joint" for leg in LEGS for p in JOINT_PARTS)
 ACTUATOR_NAMES = tuple(f"{leg}_{p}" for leg in LEGS for p in JOINT_PARTS)

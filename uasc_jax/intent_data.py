@@ -155,7 +155,7 @@ _FINGERPRINT_FILES = ("config.py", "intent_data.py", "rollout.py", "envs/operato
                       "envs/sensors.py", "envs/guidance_env.py", "envs/terrain.py", "envs/robot.py", "envs/scene.py",
                       "envs/go2_model.py", "control/guidance.py", "control/locomotion.py", "control/gait.py",
                       "control/foothold.py", "control/wbc.py", "control/stance.py", "control/base.py",
-                      "control/shared.py", "control/authority.py", "control/robot_safe.py", "control/confidence.py",
+                      "control/shared.py", "control/authority.py", "control/robot_safe.py", "models/confidence.py",
                       "models/intent.py")
 
 

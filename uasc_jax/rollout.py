@@ -14,10 +14,12 @@ environment; `batch_rollout` vmaps it over environments (model fields with in_ax
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING
 
 import jax
 
-from uasc_jax.envs.guidance_env import GuidanceEnv
+if TYPE_CHECKING:  # annotations only: the root module takes any env with GuidanceEnv's methods
+    from uasc_jax.envs.guidance_env import GuidanceEnv
 
 
 def _like(new, old):

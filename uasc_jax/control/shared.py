@@ -47,12 +47,12 @@ from flax import struct
 from uasc_jax.config import MANEUVERS, ConfigError
 from uasc_jax.control import authority as au
 from uasc_jax.control import robot_safe as rs
-from uasc_jax.control.confidence import ConfidenceParams, confidence_params, ensemble_intent
 from uasc_jax.control.guidance import COMMAND_LIMITS, ForceFollowParams, force_follow_params, force_following
 from uasc_jax.control.locomotion import LocomotionController, LocoParams, LocoState, loco_params
 from uasc_jax.envs import robot
 from uasc_jax.envs.sensors import OBS_DIM, NormStats, normalize
 from uasc_jax.models.baselines import axis_class
+from uasc_jax.models.confidence import ConfidenceParams, confidence_params, ensemble_intent
 from uasc_jax.models.intent import (
     WINDOW,
     IntentNet,

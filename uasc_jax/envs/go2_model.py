@@ -21,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from uasc_jax.constants import LEGS  # the leg order, defined once at the package root
+
 ASSET_DIR = Path(__file__).resolve().parents[2] / "assets" / "go2"
 PARAMS_PATH = ASSET_DIR / "go2_parameters.json"
 GO2_XML_PATH = ASSET_DIR / "go2.xml"
 
-LEGS = ("FL", "FR", "RL", "RR")
 # contype/conaffinity bits: terrain -> feet, obstacles -> trunk/head.
 CONTACT_BITS = {"terrain": 1, "obstacle": 2}
 

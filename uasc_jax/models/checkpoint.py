@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from uasc_jax.control.confidence import ConfidenceParams, confidence_params, ensemble_intent
 from uasc_jax.envs.sensors import OBS_DIM, NormStats, normalize
+from uasc_jax.models.confidence import ConfidenceParams, confidence_params, ensemble_intent
 from uasc_jax.models.intent import WINDOW, IntentNet, ensemble_apply, init_ensemble, variant_modalities
 
 DEFAULTS_DIR = os.path.join(os.path.dirname(__file__), "defaults")

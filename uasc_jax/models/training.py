@@ -22,9 +22,9 @@ import orbax.checkpoint as ocp
 from flax import struct
 
 from uasc_jax.config import ConfigError
-from uasc_jax.control.confidence import ConfidenceParams, confidence_params, ensemble_intent
 from uasc_jax.envs.sensors import NormStats, compute_norm_stats, normalize
 from uasc_jax.intent_data import IntentData
+from uasc_jax.models.confidence import ConfidenceParams, confidence_params, ensemble_intent
 from uasc_jax.models.intent import (
     N_CLASSES,
     WINDOW,
