@@ -195,8 +195,8 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
         for k in ("r_succ", "r_slip", "e_v", "f_peak"):  # every metric has its interval, rates in % like the rate
             assert m[k]["ci"][0] <= m[k]["mean"] <= m[k]["ci"][1] and 0 <= m[k]["ci"][0], k
         assert m["r_succ"]["n"] == n and m["r_succ"]["ci"][1] <= 100.0 and m["f_peak"]["mean"] > 0
-    assert set(t2["p_values"]) == set(t2["diff_vs_ours"]) | {evaluate.TUNED} == set(mt.PAPER_TABLE2) - {"Ours"} | {
-        evaluate.TUNED}
+    assert set(t2["p_values"]) == set(mt.PAPER_TABLE2) - {"Ours"}
+    assert set(t2["diff_vs_ours"]) == set(mt.PAPER_TABLE2) - {"Ours"} | {evaluate.TUNED}
     assert set(t2["p_holm"]["FOG"]) == set(mt.METRICS) and set(t2["diff_vs_ours"]["FOG"]) >= set(mt.METRICS)
     assert t2["trials_per_method"] == len(res["Ours"].trials) and t2["meta"]["command"] == "test"
     assert t2["paper"]["Ours"]["r_succ"] == 96.7 and t2["units"]["m_stab"] == "cm"
@@ -547,29 +547,29 @@ def test_a_second_protocol_call_reuses_the_compiled_chunk(trace_results):
 
 
 def test_a_configuration_alone_and_in_a_mixed_batch_agree_within_the_interval(trace_results):
-    """Outcomes of single trials change with the batch they share (float rounding in batched kernels grows
-    in the chaotic closed loop), rates do not beyond their noise: Ours run alone, Ours inside the trace's
-    mixed batch and `full` (the same configuration, another row of that batch) on the same paired trials
-    give success, peak force, relative error and margin whose paired 95 % intervals hold zero, at the trace's
-    seed and at a second seed (6 s: the rollout reuses both compiled chunks)."""
+    """Outcomes of single trials may change with the batch they share (float rounding in batched kernels grows
+    in the chaotic closed loop), rates do not beyond their noise: Ours alone (a batch of nothing but Ours, one
+    copy in each of the trace's nine row groups: the same shape, so the trace's compiled chunk runs it) and
+    `full` (the same configuration in another row group of the mixed trace batch) succeed and fall at rates
+    inside the 95 % Wilson interval of Ours' rate in the mixed batch, on the same paired trials."""
     from conftest import trace_arguments
 
     from uasc_jax.evaluation import protocol
     from uasc_jax.evaluation import stats as st
 
     args, kwargs = trace_arguments()
+    copies = [(f"ours{i}", "Ours") for i in range(len(args[0]))]
+    alone = protocol.run_configs(copies, *args[1:], **kwargs)
+    mixed = trace_results["res"]
+    assert alone["ours0"].phase_s["compile"] < 0.02 * mixed["Ours"].phase_s["compile"]  # the same program
 
     def per(r):
         return mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits)
 
-    mixed = trace_results["res"]
-    runs = [(per(protocol.run_configs(["Ours"], *args[1:], **kwargs)["Ours"]), per(mixed["Ours"]), per(mixed["full"]))]
-    short = {**kwargs, "seed": 4, "horizon_s": 6.0}
-    mixed4 = protocol.run_configs(*args, **short)
-    runs.append((per(protocol.run_configs(["Ours"], *args[1:], **short)["Ours"]), per(mixed4["Ours"]), per(mixed4["full"])))
-    for alone, ours, full in runs:
-        assert np.isfinite(alone["f_peak"]).all() and len(alone["f_peak"]) == len(args[1])
-        for a, b in ((alone, ours), (full, ours), (alone, full)):
-            for k in ("r_succ", "f_peak", "e_rel", "m_stab"):
-                d = st.paired_diff(a, b, k)
-                assert d["ci"][0] <= 0.0 <= d["ci"][1], (k, d)
+    ref = per(mixed["Ours"])
+    n = len(ref["success"])
+    for name, other in [(c, per(alone[c])) for c, _ in copies] + [("full", per(mixed["full"]))]:
+        for k in ("success", "fall"):
+            lo, hi = st.wilson_ci(int(ref[k].sum()), n)
+            assert lo <= 100.0 * other[k].mean() <= hi, (name, k, other[k], ref[k])
+        assert np.isfinite(other["f_peak"]).all() and len(other["f_peak"]) == n

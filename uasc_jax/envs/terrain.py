@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
-from uasc_jax.config import TERRAINS, TerrainConfig, check_names
+from uasc_jax.config import TERRAINS, ConfigError, TerrainConfig, check_names
 from uasc_jax.constants import Go2Ids
 from uasc_jax.envs.scene import (
     FRICTION_SCALE,
@@ -90,10 +90,11 @@ def grid_xy(tc: TerrainConfig):
     return np.meshgrid(xs, xs)  # X varies along columns, Y along rows
 
 
-def generate_heights(name: str, tc: TerrainConfig, rng: np.random.Generator) -> np.ndarray:
-    """Heights [n_grid (rows, y), n_grid (cols, x)] in metres relative to ground level 0."""
+def generate_heights(name: str, tc: TerrainConfig, rng: np.random.Generator, spec: TerrainSpec | None = None) -> np.ndarray:
+    """Heights [n_grid (rows, y), n_grid (cols, x)] in metres relative to ground level 0 (`spec`: another
+    spec than the terrain's own, e.g. `CourseConfig.spec`)."""
     (name,) = check_names("terrain", name, TERRAINS)
-    spec = TERRAIN_SPECS[name]
+    spec = TERRAIN_SPECS[name] if spec is None else spec
     h = _smooth_noise(rng, tc.n_grid, tc.spacing_m, spec.sigma_m, spec.corr_m)
     X, Y = grid_xy(tc)
     if spec.rocks_per_m2 > 0:
@@ -118,11 +119,11 @@ def generate_heights(name: str, tc: TerrainConfig, rng: np.random.Generator) -> 
     return h * w
 
 
-def generate_friction(name: str, tc: TerrainConfig, rng: np.random.Generator) -> np.ndarray:
+def generate_friction(name: str, tc: TerrainConfig, rng: np.random.Generator, spec: TerrainSpec | None = None) -> np.ndarray:
     """Ground friction map [n_grid (rows, y), n_grid (cols, x)]: the class friction, with slick
-    patches (TerrainSpec.slick_*) outside the spawn area."""
+    patches (TerrainSpec.slick_*) outside the spawn area (`spec`: as in `generate_heights`)."""
     (name,) = check_names("terrain", name, TERRAINS)
-    spec = TERRAIN_SPECS[name]
+    spec = TERRAIN_SPECS[name] if spec is None else spec
     n = tc.n_grid
     mu = np.full((n, n), spec.friction)
     if spec.slick_frac > 0:
@@ -259,6 +260,63 @@ COURSE_RAMP_M = 0.1  # height/friction transitions between sections
 COURSE_CLEARANCE_M = (0.15, 0.3)  # lateral gap between the robot's side and an obstacle on a straight pass
 
 
+@dataclasses.dataclass(frozen=True)
+class CourseConfig:
+    """The physical knobs of the evaluation course that the world calibration sweeps
+    (`train/calibrate_world.py`); the defaults are the course as it is. All are properties of an outdoor
+    course, never of a method: every configuration of a batch meets the same ground.
+
+    slick_frac, slick_friction   share of the rough/block section's ground in slick patches (wet leaves,
+                                 mud, algae on rock) and their sliding friction (TerrainSpec.slick_*)
+    asphalt_slick_frac           slick patches on the asphalt parts too (leaf litter, wet grass on the
+                                 path), friction `asphalt_slick_friction`; 0: none (drawn from their own
+                                 random stream, so the rest of a seed's course is the same either way)
+    rough_sigma_m                height-noise std of the rough section (TerrainSpec.sigma_m)
+    block_max_m                  block heights of the block section, uniform in [0, block_max_m]
+    clearance_m                  lateral gap between the robot's side and an obstacle on a straight pass
+    """
+
+    slick_frac: float = SLICK_FRAC
+    slick_friction: float = SLICK_FRICTION
+    asphalt_slick_frac: float = 0.0
+    asphalt_slick_friction: float = SLICK_FRICTION
+    rough_sigma_m: float = 0.015
+    block_max_m: float = 0.04
+    clearance_m: tuple = COURSE_CLEARANCE_M
+
+    def __post_init__(self):
+        for f in ("slick_frac", "asphalt_slick_frac"):
+            v = getattr(self, f)
+            if not 0.0 <= v < 1.0:
+                raise ConfigError(f"course.{f}={v!r} is not allowed: expected a share in [0, 1)")
+        for f in ("slick_friction", "asphalt_slick_friction"):
+            v = getattr(self, f)
+            if not 0.0 < v <= FRICTION_SCALE:
+                raise ConfigError(f"course.{f}={v!r} is not allowed: expected a friction in (0, {FRICTION_SCALE}]")
+        if not 0.0 <= self.rough_sigma_m <= 0.05:
+            raise ConfigError(f"course.rough_sigma_m={self.rough_sigma_m!r} is not allowed: expected [0, 0.05] m")
+        if not 0.0 <= self.block_max_m <= 0.12:
+            raise ConfigError(f"course.block_max_m={self.block_max_m!r} is not allowed: expected [0, 0.12] m "
+                              "(the Go2 steps over about 0.1 m)")
+        c = tuple(self.clearance_m)
+        if len(c) != 2 or not 0.0 <= c[0] <= c[1]:
+            raise ConfigError(f"course.clearance_m={self.clearance_m!r} is not allowed: expected (low, high), "
+                              "0 <= low <= high")
+
+    def spec(self, name: str) -> TerrainSpec:
+        """The section terrain `name`'s spec with this course's knobs."""
+        base = TERRAIN_SPECS[name]
+        kw = {"slick_frac": self.slick_frac, "slick_friction": self.slick_friction} if base.slick_frac > 0 else {}
+        if name == "rough":
+            kw["sigma_m"] = self.rough_sigma_m
+        if base.block_m > 0:
+            kw["block_max_m"] = self.block_max_m
+        return dataclasses.replace(base, **kw)
+
+
+DEFAULT_COURSE = CourseConfig()
+
+
 def _band(s: np.ndarray, lo: float, hi: float) -> np.ndarray:
     a = np.clip((s - lo) / COURSE_RAMP_M + 0.5, 0.0, 1.0)
     b = np.clip((hi - s) / COURSE_RAMP_M + 0.5, 0.0, 1.0)
@@ -266,7 +324,7 @@ def _band(s: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 
 def course_obstacles(tc: TerrainConfig, rng: np.random.Generator, direction, half_width_m: float,
-                     active: bool = True) -> np.ndarray:
+                     active: bool = True, clearance_m=COURSE_CLEARANCE_M) -> np.ndarray:
     """Obstacle positions [n_obstacles, 3] in the obstacle zone, alternating sides of the route axis
     `direction` [2] (unit, world), each centred half_width_m + its own half size + a gap drawn from
     COURSE_CLEARANCE_M off the axis (the robot passes them on a straight line; a weave or a stray
@@ -282,39 +340,60 @@ def course_obstacles(tc: TerrainConfig, rng: np.random.Generator, direction, hal
             pos[i] = (0.0, 0.0, PARKED_Z)
             continue
         half = OBSTACLE_BOX_HALF[0] if kind == "box" else OBSTACLE_CYL_RADIUS
-        off = half_width_m + half + rng.uniform(*COURSE_CLEARANCE_M)
+        off = half_width_m + half + rng.uniform(*clearance_m)
         xy = along[i] * d + side * off * perp
         pos[i] = (xy[0], xy[1], OBSTACLE_BOX_HALF[2] if kind == "box" else 0.0)
         side = -side
     return pos
 
 
-def make_course_batch(sections, directions, half_widths, tc: TerrainConfig, seeds, with_obstacles: bool = True):
+def make_course_batch(sections, directions, half_widths, tc: TerrainConfig, seeds, with_obstacles: bool = True,
+                      courses=None):
     """The evaluation course of each env: `sections` [B] terrain names of the section (rough, blocks),
     `directions` [B, 2] route axes (world), `half_widths` [B] the robot's half extent across the
-    route (m), one seed per env. The env's terrain class (WBC friction cone) is its section's."""
+    route (m), one seed per env, `courses` one `CourseConfig` for all or one per env (default: the
+    course as it is). The env's terrain class (WBC friction cone) is its section's."""
     sections = check_names("course section", sections, TERRAINS)
     dirs = np.asarray(directions, float)
     if dirs.shape != (len(sections), 2) or len(seeds) != len(sections) or len(half_widths) != len(sections):
         raise ValueError(f"make_course_batch: {len(sections)} sections need [B, 2] directions, B seeds and "
                          f"B half widths; got {dirs.shape}, {len(seeds)}, {len(half_widths)}")
+    courses = course_list(courses, len(sections))
     X, Y = grid_xy(tc)
     hs, mus, obs = [], [], []
-    for name, d, hw, seed in zip(sections, dirs, half_widths, seeds):
+    asphalt = TERRAIN_SPECS["asphalt"]
+    for name, d, hw, seed, cc in zip(sections, dirs, half_widths, seeds, courses):
         d = d / np.linalg.norm(d)
         s = X * d[0] + Y * d[1]
         band = _band(s, *COURSE_SECTION_M)
         rng = np.random.default_rng([int(seed), 7])
         base = generate_heights("asphalt", tc, rng)
-        rough = generate_heights(name, tc, rng)
+        rough = generate_heights(name, tc, rng, cc.spec(name))
         hs.append(base * (1 - band) + rough * band)
-        mu_sec = generate_friction(name, tc, np.random.default_rng([int(seed), 8]))
-        mus.append(np.where(band > 0.5, mu_sec, TERRAIN_SPECS["asphalt"].friction))
-        obs.append(course_obstacles(tc, rng, d, float(hw), with_obstacles))
+        mu_sec = generate_friction(name, tc, np.random.default_rng([int(seed), 8]), cc.spec(name))
+        mu_path = np.full_like(mu_sec, asphalt.friction)
+        if cc.asphalt_slick_frac > 0:  # its own stream: the rest of the seed's course does not change
+            wet = dataclasses.replace(asphalt, slick_frac=cc.asphalt_slick_frac, slick_friction=cc.asphalt_slick_friction)
+            mu_path = generate_friction("asphalt", tc, np.random.default_rng([int(seed), 9]), wet)
+        mus.append(np.where(band > 0.5, mu_sec, mu_path))
+        obs.append(course_obstacles(tc, rng, d, float(hw), with_obstacles, cc.clearance_m))
     ids = np.array([TERRAINS.index(n) for n in sections])
     return TerrainBatch(names=sections, class_ids=ids, heights=np.stack(hs), friction=np.stack(mus),
                         obstacle_pos=np.stack(obs))
 
+
+
+def course_list(courses, n: int) -> list:
+    """n `CourseConfig`s from None (the default course), one CourseConfig, or a sequence of n."""
+    if courses is None:
+        return [DEFAULT_COURSE] * n
+    if isinstance(courses, CourseConfig):
+        return [courses] * n
+    courses = list(courses)
+    if len(courses) != n or not all(isinstance(c, CourseConfig) for c in courses):
+        raise ConfigError(f"courses: expected one CourseConfig or {n} of them, got {len(courses)} "
+                          f"({sorted({type(c).__name__ for c in courses})})")
+    return courses
 
 
 # ----------------------------------------------------------------------------------------------

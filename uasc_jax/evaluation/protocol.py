@@ -27,6 +27,7 @@ from uasc_jax import sharding as shd
 from uasc_jax.config import ConfigError
 from uasc_jax.control import shared as sh
 from uasc_jax.envs.population import OOD_OPERATORS
+from uasc_jax.envs.terrain import DEFAULT_COURSE, CourseConfig
 from uasc_jax.evaluation import scenarios as sc
 from uasc_jax.intent_data import TEST_OPERATORS
 from uasc_jax.models.intent import embed_in_full
@@ -55,15 +56,17 @@ def check_configs(names) -> tuple:
 
 
 def check_entries(configs) -> list:
-    """[(label, configuration name, baseline parameters or None, params_fn or None)] from names, such
-    triples or quadruples (a sweep runs one configuration with several baseline parameter sets, or
-    with its `SharedParams` changed by params_fn(p) -> p, under distinct labels)."""
+    """[(label, configuration name, baseline parameters or None, params_fn or None, course or None)] from
+    names, or tuples of two to five of those (a sweep runs one configuration with several baseline parameter
+    sets, with its `SharedParams` changed by params_fn(p) -> p, or on another `terrain.CourseConfig`
+    (the world calibration), under distinct labels)."""
     entries = []
     for c in configs:
-        e = (c, c, None, None) if isinstance(c, str) else tuple(c) + (None,) * (4 - len(tuple(c)))
-        if len(e) != 4 or not isinstance(e[0], str) or (e[3] is not None and not callable(e[3])):
+        e = (c, c, None, None, None) if isinstance(c, str) else tuple(c) + (None,) * (5 - len(tuple(c)))
+        if (len(e) != 5 or not isinstance(e[0], str) or (e[3] is not None and not callable(e[3]))
+                or (e[4] is not None and not isinstance(e[4], CourseConfig))):
             raise ConfigError(f"configuration entry {c!r} is not allowed: expected a name or (label, name, "
-                              "baseline or None[, params_fn])")
+                              "baseline or None[, params_fn or None[, CourseConfig]])")
         entries.append(e)
     check_configs(sorted({e[1] for e in entries}))
     labels = [e[0] for e in entries]
@@ -195,6 +198,14 @@ def _memo_key(env, ctrl, m_axes, chunk_ticks, mesh, args) -> tuple:
             jax.config.jax_default_matmul_precision, jax.config.jax_enable_x64)
 
 
+def world_rows(entries, n: int, n_pad: int, rows):
+    """(the entries' distinct courses in order, None the default; the generated-trial index of every batch
+    row): courses are generated per (course, trial), course w's trial t at index w * n + t; `rows`
+    [len(entries) * n_pad] is each batch row's trial (configuration-major, each padded to n_pad)."""
+    worlds = list(dict.fromkeys(e[4] for e in entries))
+    w_of = np.repeat([worlds.index(e[4]) for e in entries], n_pad)
+    return worlds, w_of * n + np.asarray(rows)
+
 def _entry_params(name, model, baseline, fn):
     """One entry's parameters, its intent network in the full structure (`intent.embed_in_full`)."""
     p = sh.shared_params(name, model, baseline=baseline)
@@ -211,9 +222,10 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
     models: {intent variant: IntentModel} (default: the shipped defaults, `checkpoint.load_default`);
     progress(done_chunks, total_chunks, label) is called after every chunk; record_inputs adds every tick's
     Algorithm 1 inputs to crec (`in_*` keys, `shared.PlanInputs`: the deployment replay).
-    configs: names, or (label, name, baseline parameters[, params_fn]) entries (results keyed by label;
-    params_fn(SharedParams) -> SharedParams changes one entry's parameters, e.g. its risk weights: all
-    entries still run as one batch).
+    configs: names, or (label, name, baseline parameters[, params_fn[, course]]) entries (results keyed by
+    label; params_fn(SharedParams) -> SharedParams changes one entry's parameters, e.g. its risk weights;
+    course, a `terrain.CourseConfig`, gives the entry's trials that course instead of the default: all
+    entries still run as one batch, the same trial seeds on every course).
     tuning: the baselines' sweep (train/tune_baselines.py): `seed` must be a tuning seed and `operators`
     the training operators' indices; otherwise a tuning seed is refused.
     grouped: each configuration's parameters once (`make_chunk_fns(groups=...)`, the default); False, one
@@ -254,14 +266,19 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
     n_pad = len(trial_rows)
     rows = np.tile(trial_rows, len(names))  # the trial of each batch row
     plist = []
-    for _, name, bp, fn in entries:
+    for _, name, bp, fn, _ in entries:
         variant = sh.configuration(name)[0]
         if variant not in models:
             models[variant] = ck.load_default(variant)
         plist.append(_entry_params(name, models[variant], bp or baseline, fn))
     # each entry's parameters and each trial's course built once, the courses gathered over the batch
     params = sh.stack_params(plist, rows=None if grouped else np.repeat(np.arange(len(names)), n_pad))
-    m_b, axes = sc.course_model(env, ts, rows=rows)
+    worlds, gen_rows = world_rows(entries, n, n_pad, rows)
+    if worlds == [None]:
+        m_b, axes = sc.course_model(env, ts, rows=rows)
+    else:  # each distinct course's trials generated once, each entry's rows gathered from its own
+        m_b, axes = sc.course_model(env, ts.take(np.tile(np.arange(n), len(worlds))), rows=gen_rows,
+                                    courses=[w if w is not None else DEFAULT_COURSE for w in worlds for _ in range(n)])
     inputs = sc.trial_inputs(ts.take(rows))
     if mesh.size > 1:  # the trial axis over the devices (uasc_jax.sharding), the parameters on every device
         params, m_b, inputs = (shd.shard_batch(params, mesh, None if grouped else 0), shd.shard_batch(m_b, mesh, axes),

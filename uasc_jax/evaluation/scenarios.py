@@ -110,15 +110,18 @@ def course_env(seconds: float, **overrides) -> GuidanceEnv:
     return GuidanceEnv(env_config(episode_s=seconds, operators=tuple(range(opm.N_POOL)), **overrides))
 
 
-def course_model(env: GuidanceEnv, ts: TrialSet, distinct: int | None = None, rows=None):
+def course_model(env: GuidanceEnv, ts: TrialSet, distinct: int | None = None, rows=None, courses=None):
     """(batched model, in_axes) of the trials' courses. `distinct` N: only the first N trials'
     courses are generated and repeated over the batch (benchmarks of large batches). `rows` (int [B']):
     the model of the batch ts.take(rows), each distinct trial's course generated once (the protocol's
-    configurations share their trials)."""
+    configurations share their trials). `courses`: one `terrain.CourseConfig` for all, or one per
+    generated trial (default: the course as it is)."""
     n = len(ts) if distinct is None else min(distinct, len(ts))
     hw = [SCENARIOS[s].half_width_m for s in ts.scenarios[:n]]
+    cl = terrain.course_list(courses, len(ts))[:n] if courses is not None and not isinstance(
+        courses, terrain.CourseConfig) else courses
     tb = terrain.make_course_batch(ts.sections[:n], ts.directions[:n], hw, env.cfg.terrain, ts.seeds[:n],
-                                   env.cfg.with_obstacles)
+                                   env.cfg.with_obstacles, cl)
     idx = np.arange(len(ts)) % n if rows is None else np.asarray(rows)
     if rows is not None and (idx.ndim != 1 or idx.size == 0 or idx.min() < 0 or idx.max() >= n):
         raise ConfigError(f"rows must index the {n} generated courses, got {idx.tolist()!r}")
