@@ -26,6 +26,7 @@ worse than nominal Ours (Wilcoxon paired by trial).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -62,6 +63,28 @@ def trials_per_scenario(value: str, backend: str) -> int:
     return n
 
 
+def course_and_baseline(course_items, baseline_path):
+    """(`terrain.CourseConfig` or None, baseline parameters dict or None) of `--course` and
+    `--baseline-params`; errors name the flag and what is wrong."""
+    from uasc_jax.config import ConfigError
+    from uasc_jax.control import shared as sh
+    from uasc_jax.envs import terrain
+
+    course = None
+    if course_items:
+        grid = terrain.parse_course_items(course_items)
+        many = [k for k, v in grid.items() if len(v) != 1]
+        if many:
+            raise ConfigError(f"--course {many}: one value per knob (train/calibrate_world.py sweeps several)")
+        course = terrain.CourseConfig(**{k: v[0] for k, v in grid.items()})
+    baseline = None
+    if baseline_path is not None:
+        if not os.path.isfile(baseline_path):
+            raise ConfigError(f"--baseline-params {baseline_path!r}: no such file")
+        baseline = sh.load_baseline_params(baseline_path)
+    return course, baseline
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     from uasc_jax.cli import parser
@@ -81,6 +104,13 @@ def main(argv=None) -> int:
     ap.add_argument("--params", default=None, metavar="DIR",
                     help="train/tune.py output directory: Ours with its tune.json 'tuned' values (risk weights, "
                          "lambda gains, beta, k_a) runs as one more Table II row, 'Ours (tuned)', against nominal Ours")
+    ap.add_argument("--course", action="append", default=[], metavar="KNOB=VALUE",
+                    help="run every configuration on another course: a terrain.CourseConfig knob and one value "
+                         "(repeatable; e.g. slick_frac=0.45, clearance_m=0.1:0.25; the world calibration's "
+                         "train/calibrate_world.py sweeps them)")
+    ap.add_argument("--baseline-params", default=None, metavar="FILE",
+                    help="the baselines' parameters (FOG gain, FASC / MSC-w/o-UA alpha) from FILE, a JSON like "
+                         "uasc_jax/control/baseline_params.json (default: that file)")
     ap.add_argument("--horizon-s", type=float, default=None,
                     help="simulate at most this long (default: the longest time limit; shorter: a smoke run)")
     args = ap.parse_args(argv)
@@ -99,6 +129,7 @@ def main(argv=None) -> int:
     if not methods and not variants:
         raise ValueError("nothing to evaluate: --methods and --variants are both empty")
     trials_per_scenario(args.trials_per_scenario, "cpu")  # a malformed value fails before JAX starts
+    course, baseline = course_and_baseline(args.course, args.baseline_params)
     if not scenarios:
         raise ValueError("--scenarios is empty")
 
@@ -129,13 +160,16 @@ def main(argv=None) -> int:
           "its rollout chunk compiles once (about 2 minutes on a 2-core CPU) ...", file=sys.stderr, flush=True)
     bar = Progress(1, "rollout", unit="chunk")
 
-    res = protocol.run_configs(configs, scenarios, tps, args.operators, args.seed,
+    if course is not None:  # every configuration on that course (an entry's fifth element)
+        configs = [(c, c, None, None, course) if isinstance(c, str) else tuple(c) + (course,) for c in configs]
+    res = protocol.run_configs(configs, scenarios, tps, args.operators, args.seed, baseline=baseline,
                                chunk_s=args.chunk_s, horizon_s=args.horizon_s,
                                progress=lambda done, total, label: bar.update(done, label, total))
     bar.close()
     phases = dict(next(iter(res.values())).phase_s)
     info = meta(["eval.evaluate"] + argv, seed=args.seed, wall_s=time.time() - t0, operators=args.operators,
-                scenarios=scenarios, trials_per_scenario=tps, tuned_params=tuned, phase_s=phases)
+                scenarios=scenarios, trials_per_scenario=tps, tuned_params=tuned, phase_s=phases,
+                course=None if course is None else dataclasses.asdict(course), baseline_params=baseline)
     if not sharding.is_writer():  # a multi-process run: process 0 writes the results
         return 0
     t_out = time.time()

@@ -138,6 +138,16 @@ def test_evaluate_rejects_bad_arguments(capsys):
         evaluate.main(["--out", "/tmp/x", "--methods", "none", "--params", "/tmp/nowhere"])
     with pytest.raises(ValueError, match="scenarios \\['sideways'\\]"):
         evaluate.main(["--out", "/tmp/x", "--scenarios", "sideways"])
+    with pytest.raises(ValueError, match="course 'mud=1': unknown knob 'mud'"):
+        evaluate.main(["--out", "/tmp/x", "--course", "mud=1"])
+    with pytest.raises(ValueError, match="one value per knob"):
+        evaluate.main(["--out", "/tmp/x", "--course", "slick_frac=0.2,0.4"])
+    with pytest.raises(ValueError, match="course.slick_frac=1.5 is not allowed"):
+        evaluate.main(["--out", "/tmp/x", "--course", "slick_frac=1.5"])
+    with pytest.raises(ValueError, match="--baseline-params '/tmp/nowhere.json': no such file"):
+        evaluate.main(["--out", "/tmp/x", "--baseline-params", "/tmp/nowhere.json"])
+    course, base = evaluate.course_and_baseline(["slick_frac=0.45", "clearance_m=0.1:0.25"], None)
+    assert (course.slick_frac, course.clearance_m, course.slick_friction, base) == (0.45, (0.1, 0.25), 0.2, None)
     with pytest.raises(ValueError, match="'many': expected a positive integer or 'auto'"):
         evaluate.main(["--out", "/tmp/x", "--trials-per-scenario", "many"])
     with pytest.raises(ValueError, match="-trials-per-scenario 0 must be >= 1"):

@@ -96,7 +96,7 @@ def test_world_calibration_judges_bands_and_spread_by_hand():
     ws = cw.worlds(grid)
     assert len(ws) == 2 and ws[1].slick_frac == 0.4 and ws[1].clearance_m == (0.1, 0.2)
     assert cw.worlds({}) == [terrain.DEFAULT_COURSE]
-    with pytest.raises(ConfigError, match="unknown knob 'mud'"):
+    with pytest.raises(ConfigError, match="course 'mud=1': unknown knob 'mud'"):
         cw.parse_grid(["mud=1"])
     with pytest.raises(ConfigError, match="values must be numbers"):
         cw.parse_grid(["slick_frac=wet"])

@@ -37,28 +37,10 @@ CPU_TRIALS, GPU_TRIALS = 1, 100
 
 
 def parse_grid(items) -> dict:
-    """{knob: [values]} from ["KNOB=v1,v2", ...]; knobs are `terrain.CourseConfig` fields (clearance_m takes
-    pairs written lo:hi)."""
-    from uasc_jax.config import ConfigError
-    from uasc_jax.envs.terrain import CourseConfig
+    """{knob: [values]} from ["KNOB=v1,v2", ...] (`terrain.parse_course_items`)."""
+    from uasc_jax.envs.terrain import parse_course_items
 
-    fields = {f.name for f in dataclasses.fields(CourseConfig)}
-    out = {}
-    for item in items or ():
-        if "=" not in item:
-            raise ConfigError(f"--grid {item!r}: expected KNOB=v1,v2,... with KNOB one of {sorted(fields)}")
-        k, vals = item.split("=", 1)
-        k = k.strip()
-        if k not in fields:
-            raise ConfigError(f"--grid {item!r}: unknown knob {k!r}, expected one of {sorted(fields)}")
-        try:
-            out[k] = [tuple(float(x) for x in v.split(":")) if k == "clearance_m" else float(v)
-                      for v in vals.split(",") if v.strip()]
-        except ValueError:
-            raise ConfigError(f"--grid {item!r}: values must be numbers (clearance_m: lo:hi)") from None
-        if not out[k]:
-            raise ConfigError(f"--grid {item!r}: no values")
-    return out
+    return parse_course_items(items)
 
 
 def worlds(grid: dict) -> list:

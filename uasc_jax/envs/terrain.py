@@ -383,6 +383,28 @@ def make_course_batch(sections, directions, half_widths, tc: TerrainConfig, seed
 
 
 
+def parse_course_items(items) -> dict:
+    """{knob: [values]} from ["KNOB=v1,v2", ...] (command-line flags); knobs are `CourseConfig` fields,
+    clearance_m takes pairs written lo:hi. Errors name the item and the allowed knobs."""
+    fields = [f.name for f in dataclasses.fields(CourseConfig)]
+    out = {}
+    for item in items or ():
+        if "=" not in item:
+            raise ConfigError(f"course {item!r}: expected KNOB=v1,v2,... with KNOB one of {fields}")
+        k, vals = item.split("=", 1)
+        k = k.strip()
+        if k not in fields:
+            raise ConfigError(f"course {item!r}: unknown knob {k!r}, expected one of {fields}")
+        try:
+            out[k] = [tuple(float(x) for x in v.split(":")) if k == "clearance_m" else float(v)
+                      for v in vals.split(",") if v.strip()]
+        except ValueError:
+            raise ConfigError(f"course {item!r}: values must be numbers (clearance_m: lo:hi)") from None
+        if not out[k]:
+            raise ConfigError(f"course {item!r}: no values")
+    return out
+
+
 def course_list(courses, n: int) -> list:
     """n `CourseConfig`s from None (the default course), one CourseConfig, or a sequence of n."""
     if courses is None:
