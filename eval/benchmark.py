@@ -614,7 +614,7 @@ def main(argv=None) -> int:
     res = json.loads(prev.read_text()) if prev.exists() and set(parts) != set(DEFAULT_PARTS) else {}
     command = "python -m eval.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
     commands = res.get("commands", {})
-    from uasc_jax.cli import commit, matmul_precision, write_json
+    from uasc_jax.cli import commit, matmul_precision, meta, write_json
 
     finished: set[str] = set()
 
@@ -632,6 +632,7 @@ def main(argv=None) -> int:
         res["date"] = datetime.date.today().isoformat()
         res["command"] = command
         res["commit"] = commit()
+        res["meta"] = meta(["eval.benchmark"] + list(argv if argv is not None else sys.argv[1:]))
         res["unfinished_parts"] = [p_ for p_ in parts if p_ not in finished]
         if not res["unfinished_parts"]:
             del res["unfinished_parts"]

@@ -66,8 +66,10 @@ def main(argv=None) -> int:
         print(f"{form:8s} setup {r['phase_s']['setup']:6.1f}  compile {r['phase_s']['compile']:6.1f}  rollout "
               f"{r['phase_s']['rollout']:6.1f}  total {r['total_s']:6.1f} s  trace {r['compile_stages']['stage_s']['trace']:5.1f} s",
               flush=True)
-    write_json(args.out, {"command": "python scripts/grouping_ab.py " + " ".join(argv or sys.argv[1:]),
-                          "commit": head, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "runs": runs})
+    command = "python scripts/grouping_ab.py " + " ".join(argv or sys.argv[1:])
+    date = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    write_json(args.out, {"command": command, "commit": head, "date": date, "runs": runs,
+                          "meta": {"command": command, "commit": head, "date": date}})
     print(f"wrote {args.out}")
     return 0
 

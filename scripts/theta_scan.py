@@ -106,10 +106,15 @@ def main(argv=None) -> int:
                          "fell": int((d < 0).sum()), "states": len(d)})
             print(f"{name:>14} {s:>6g} {d.mean():>9.4f} {se:>7.4f} {d.mean() / se:>6.2f} {int((d < 0).sum()):>3}/{len(d)}")
     if args.out:
+        from uasc_jax.cli import meta
+
+        command = "python scripts/theta_scan.py " + " ".join(argv or sys.argv[1:])
         with open(args.out, "w") as f:
-            json.dump({"command": "python scripts/theta_scan.py " + " ".join(argv or sys.argv[1:]),
+            json.dump({"command": command,
                        "nominal_J_mean": float(j0.mean()), "nominal_J": j0.tolist(), "rows": rows,
-                       "starts": starts, "horizon_s": H, "trials": B, "wall_s": time.time() - t0}, f, indent=1)
+                       "starts": starts, "horizon_s": H, "trials": B, "wall_s": time.time() - t0,
+                       "meta": meta(["scripts/theta_scan.py"] + list(argv or sys.argv[1:]), wall_s=time.time() - t0)},
+                      f, indent=1)
     return 0
 
 

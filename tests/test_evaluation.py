@@ -561,7 +561,8 @@ def test_a_configuration_alone_and_in_a_mixed_batch_agree_within_the_interval(tr
     in the chaotic closed loop), rates do not beyond their noise: Ours alone (a batch of nothing but Ours, one
     copy in each of the trace's nine row groups: the same shape, so the trace's compiled chunk runs it) and
     `full` (the same configuration in another row group of the mixed trace batch) succeed and fall at rates
-    inside the 95 % Wilson interval of Ours' rate in the mixed batch, on the same paired trials."""
+    inside the 95 % Wilson interval of Ours' rate in the mixed batch, on the same paired trials, at the
+    trace's seed and at a second one."""
     from conftest import trace_arguments
 
     from uasc_jax.evaluation import protocol
@@ -569,17 +570,20 @@ def test_a_configuration_alone_and_in_a_mixed_batch_agree_within_the_interval(tr
 
     args, kwargs = trace_arguments()
     copies = [(f"ours{i}", "Ours") for i in range(len(args[0]))]
-    alone = protocol.run_configs(copies, *args[1:], **kwargs)
-    mixed = trace_results["res"]
-    assert alone["ours0"].phase_s["compile"] < 0.02 * mixed["Ours"].phase_s["compile"]  # the same program
 
     def per(r):
         return mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits)
 
-    ref = per(mixed["Ours"])
-    n = len(ref["success"])
-    for name, other in [(c, per(alone[c])) for c, _ in copies] + [("full", per(mixed["full"]))]:
-        for k in ("success", "fall"):
-            lo, hi = st.wilson_ci(int(ref[k].sum()), n)
-            assert lo <= 100.0 * other[k].mean() <= hi, (name, k, other[k], ref[k])
-        assert np.isfinite(other["f_peak"]).all() and len(other["f_peak"]) == n
+    for seed in (kwargs["seed"], kwargs["seed"] + 1):
+        kw = dict(kwargs, seed=seed)
+        mixed = trace_results["res"] if seed == kwargs["seed"] else protocol.run_configs(*args, **kw)
+        alone = protocol.run_configs(copies, *args[1:], **kw)
+        assert alone["ours0"].phase_s["compile"] < 0.02 * trace_results["res"]["Ours"].phase_s["compile"]  # one program
+        assert tuple(alone["ours0"].trials.seeds) == tuple(mixed["Ours"].trials.seeds)
+        ref = per(mixed["Ours"])
+        n = len(ref["success"])
+        for name, other in [(c, per(alone[c])) for c, _ in copies] + [("full", per(mixed["full"]))]:
+            for k in ("success", "fall"):
+                lo, hi = st.wilson_ci(int(ref[k].sum()), n)
+                assert lo <= 100.0 * other[k].mean() <= hi, (seed, name, k, other[k], ref[k])
+            assert np.isfinite(other["f_peak"]).all() and len(other["f_peak"]) == n

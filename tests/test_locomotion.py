@@ -347,6 +347,8 @@ def test_benchmark_quick_runs_and_writes_json(tmp_path, capsys, monkeypatch):
     # written after the batch size, before the part ends (a run cut off keeps it), marked unfinished
     assert len(written) == 2 and written[0]["unfinished_parts"] == ["physics"] and "8" in written[0]["ratio"]["Ours"]
     assert "unfinished_parts" not in res and "cpu_mujoco_steps_per_s" not in written[0]
+    assert res["meta"]["command"] == "python -m eval.benchmark --quick --profile --out " + str(tmp_path)
+    assert res["meta"]["commit"] == cli.commit() and res["meta"]["date"] and res["meta"]["device"].startswith("cpu")
     for k in ("device", "bare", "closed_loop", "ratio", "mem_per_env_bytes", "cpu_mujoco_steps_per_s", "cpu_threads"):
         assert k in res
     assert set(res["bare"]) == {"8"} and set(res["closed_loop"]) == {"Locomotion", "Ours", "FOG"}
