@@ -1,27 +1,30 @@
-"""Batch evaluation of the five methods (Table II) and the ablation variants (Table III).
+"""Batch evaluation of the five methods (Table II) and the ablation variants (Table III), with intervals.
 
-    python -m eval.evaluate --out DIR [--trials-per-scenario N] [--methods ...] [--variants ...]
-                            [--scenarios ...] [--seed S] [--operators heldout|ood]
+    python -m eval.evaluate --out DIR [--trials-per-scenario N|auto] [--methods ...] [--variants ...]
+                            [--scenarios ...] [--seed S] [--operators heldout|ood] [--params DIR]
+                            [--course KNOB=VALUE ...] [--baseline-params FILE]
 
 The paper's protocol (Sec. VI-C): every method and variant runs the same trials (the chosen
 scenarios x N, paired by seed: the same operator, course, slick patches, obstacles and random
 streams), held-out operators by default (`--operators ood`: the out-of-distribution people), as
-batched closed-loop rollouts. Metrics (Sec. VI-D, `uasc_jax.evaluation.metrics`), the failure rules,
-the two-sided Wilcoxon signed-rank test of every metric of every method against Ours paired by trial.
+batched closed-loop rollouts. Metrics (Sec. VI-D, `uasc_jax.evaluation.metrics`) and the failure rules
+with 95 % intervals, every method's paired difference to Ours (McNemar for success and the failure
+rules), the paper's Wilcoxon test with Holm's correction, and the paper's claims judged by the intervals
+(`uasc_jax.evaluation.stats`, docs/evaluation.md). `--trials-per-scenario auto` (the default): 2 per
+scenario on a CPU (the main job, about 5 minutes on 2 cores), 200 on a GPU (1000 paired trials a method).
 
 Writes into DIR: table2.{json,csv,md}, table3.{json,csv,md} (ours beside the paper's), report.md,
-fig2.png (per scenario: handle force, base velocity, right-front toe), fig3.png (normalised
-categories), fig4.png (forward base velocity per method), fig5.png + trace_fig5.json (confidence,
-risk and authority over Ours' representative trial, rough and obstacle intervals shaded), fig6.png
-(ablation trend), fig7.png (box plots over trials). The paper's protocol is 30 trials per scenario
-(`--trials-per-scenario 30`: 54 minutes on a 2-core CPU, measured 2026-12-18 at bcca9bc); the default is
-CPU-sized (2 per scenario, about 5 minutes there, compile included: 288 s at 87e59ed). table2.json's `by_course` has each Table II
-method's success and failures per scenario and per course section.
+per_trial.npz (every configuration's per-trial results), fig2.png (per scenario: handle force, base
+velocity, right-front toe), fig3.png (normalised categories with intervals), fig4.png (forward base
+velocity per method), fig5.png + trace_fig5.json (confidence, risk and authority over Ours' representative
+trial), fig6.png (ablation trend with intervals), fig7.png (box plots over trials, each mean's interval).
+table2.json's `by_course` has each Table II method's success and failures per scenario and course section.
 
 `--params DIR` (a train/tune.py output): Ours with DIR/tune.json's tuned values (risk weights, lambda
 gains, beta, k_a) runs as one more Table II row, "Ours (tuned)", on the same paired trials beside the
 nominal methods; table2.json's `tuned_vs_nominal` and the report say on which metrics it is better or
-worse than nominal Ours (Wilcoxon paired by trial).
+worse than nominal Ours, by the paired interval. `--course` runs every configuration on another course
+(`terrain.CourseConfig`), `--baseline-params` takes the baselines' gains from a file.
 """
 
 from __future__ import annotations
@@ -52,15 +55,9 @@ def _names(s, allowed, what):
 def trials_per_scenario(value: str, backend: str) -> int:
     """`--trials-per-scenario`: a positive integer, or "auto": CPU_TRIALS on a CPU, GPU_TRIALS on an
     accelerator (backend: `jax.default_backend()`)."""
-    if str(value).strip().lower() == "auto":
-        return CPU_TRIALS if backend == "cpu" else GPU_TRIALS
-    try:
-        n = int(value)
-    except ValueError:
-        raise ValueError(f"--trials-per-scenario {value!r}: expected a positive integer or 'auto'") from None
-    if n < 1:
-        raise ValueError(f"--trials-per-scenario {n} must be >= 1")
-    return n
+    from uasc_jax.cli import trials_per_scenario as parse
+
+    return parse(value, backend, CPU_TRIALS, GPU_TRIALS)
 
 
 def course_and_baseline(course_items, baseline_path):
@@ -227,6 +224,20 @@ def write_per_trial(path, per, trials) -> None:
     tmp = path + ".tmp.npz"
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)
+
+
+def read_per_trial(path) -> tuple:
+    """({configuration: {key: array [B]}}, {"scenario", "section", "operator", "seed": array [B]}) from a
+    `per_trial.npz` (`write_per_trial`). Keys are split at their last "/" (configuration names such as
+    MSC-w/o-UA hold one; result keys never do)."""
+    import numpy as np
+
+    per, trials = {}, {}
+    with np.load(path, allow_pickle=False) as z:
+        for key in z.files:
+            config, k = key.rsplit("/", 1)
+            (trials if config == "trials" else per.setdefault(config, {}))[k] = z[key]
+    return per, trials
 
 
 # ------------------------------------------------------------------------------------------------
@@ -594,9 +605,13 @@ def _verdict_text(v, n) -> str:
         return f"contradicted (by {', '.join(v['against'])})"
     need = v["n_to_decide"]
     way = f"; observed the other way: {', '.join(v['wrong_way'])}" if v.get("wrong_way") else ""
-    return (f"undecided at {n} trials (open: {', '.join(v['undecided'])}; "
-            + (f"about {need} trials a method would decide it at the observed effect" if need else
-               "an observed effect of zero") + way + ")")
+    if need:
+        size = f"about {need} trials a method would decide it at the observed effect"
+    elif v.get("no_interval"):
+        size = f"no interval for {', '.join(v['no_interval'])} (too few trials carry the metric)"
+    else:
+        size = "an observed effect of zero"
+    return f"undecided at {n} trials (open: {', '.join(v['undecided'])}; {size}{way})"
 
 
 def _write_report(out_dir, summary, per, fig5, info):

@@ -197,7 +197,8 @@ def fig7(plt, path, per, methods, t2=None):
             for i, m in enumerate(methods):
                 x = t2["methods"][m][k]
                 if x["mean"] is not None and x["ci"][0] is not None:
-                    a.errorbar(i + 1.3, x["mean"], yerr=[[x["mean"] - x["ci"][0]], [x["ci"][1] - x["mean"]]],
+                    a.errorbar(i + 1.3, x["mean"], yerr=[[max(x["mean"] - x["ci"][0], 0.0)],
+                                                        [max(x["ci"][1] - x["mean"], 0.0)]],
                                fmt="D", color="tab:red", ms=3, capsize=2, lw=1)
         a.set_xticks(range(1, len(methods) + 1))
         a.set_xticklabels(methods, rotation=30, fontsize=7)

@@ -163,8 +163,10 @@ def course_mj_model(env, m_b, axes, i: int = 0):
 
     m = render_spec(env).compile()
     ref = env.mj_model
-    if (m.nq, m.ngeom, m.nbody, m.nhfielddata) != (ref.nq, ref.ngeom, ref.nbody, ref.nhfielddata):
-        raise RuntimeError("the render scene's structure differs from the env's model")
+    got, want = (m.nq, m.ngeom, m.nbody, m.nhfielddata), (ref.nq, ref.ngeom, ref.nbody, ref.nhfielddata)
+    if got != want:
+        raise RuntimeError(f"the render scene's (nq, ngeom, nbody, nhfielddata) {got} differ from the env "
+                           f"model's {want}")
     m.hfield_data[:] = ref.hfield_data
     m.geom_pos[:] = ref.geom_pos
     for field in ("hfield_data", "geom_pos"):

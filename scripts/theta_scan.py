@@ -113,7 +113,7 @@ def main(argv=None) -> int:
             json.dump({"command": command,
                        "nominal_J_mean": float(j0.mean()), "nominal_J": j0.tolist(), "rows": rows,
                        "starts": starts, "horizon_s": H, "trials": B, "wall_s": time.time() - t0,
-                       "meta": meta(["scripts/theta_scan.py"] + list(argv or sys.argv[1:]), wall_s=time.time() - t0)},
+                       "meta": meta([], wall_s=time.time() - t0, command=command)},
                       f, indent=1)
     return 0
 

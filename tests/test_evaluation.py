@@ -248,9 +248,17 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
     assert "MSC-w/o-UA" in claims and evaluate.TUNED not in claims  # the claims are about the paper's five
     for c, v, _ in evaluate.claims(t2, t3):  # each claim's line carries its verdict by the interval rule
         assert any(ln.startswith(f"- {evaluate._verdict_text(v, n)}: {c} (") for ln in claims.splitlines()), c
-    per_trial = np.load(tmp_path / "per_trial.npz")
-    assert np.array_equal(per_trial["Ours/success"], mt.evaluate_trials(
+    # the per-trial file rebuilds the tables (configuration names with "/" included)
+    per, trials = evaluate.read_per_trial(tmp_path / "per_trial.npz")
+    assert set(per) == set(methods) | set(variants) | {evaluate.TUNED} and "MSC-w/o-UA" in per
+    assert list(trials["scenario"]) == list(res["Ours"].trials.scenarios)
+    assert np.array_equal(per["Ours"]["success"], mt.evaluate_trials(
         res["Ours"].rec, res["Ours"].crec, res["Ours"].trials.directions, res["Ours"].time_limits)["success"])
+    again = evaluate.table2(per, methods, n, info)
+    for m in methods:
+        for k in ("r_succ", "f_peak", "e_v"):
+            assert again["methods"][m][k]["mean"] == pytest.approx(t2["methods"][m][k]["mean"]), (m, k)
+            assert again["methods"][m][k]["ci"] == pytest.approx(t2["methods"][m][k]["ci"]), (m, k)
     assert open(tmp_path / "table2.csv").readline().startswith("method,metric,unit,mean,std,paper_mean")
 
 

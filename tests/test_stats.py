@@ -59,6 +59,29 @@ def test_slip_rate_pools_phases_and_t_complete_counts_successful_trials_only():
     assert r["mean"] == pytest.approx(75.0) and r["ci"] == pytest.approx(st.wilson_ci(3, 4))
 
 
+def test_one_trial_carrying_a_metric_gives_no_interval_and_no_verdict():
+    """t_complete of one successful trial of ten: resamples without it are undefined, the rest repeat it; that
+    must not read as certainty (a zero-width interval would call every comparison)."""
+    t = np.full(10, np.nan)
+    t[3] = 9.0
+    one = {"t_complete": t, "success": np.arange(10) == 3}
+    s = st.summary(one, "t_complete")
+    assert s["mean"] == pytest.approx(9.0) and s["ci"] == [None, None] and s["n"] == 1
+    other = {"t_complete": np.full(10, 8.0), "success": np.ones(10, bool)}
+    d = st.paired_diff(other, one, "t_complete")
+    assert d["diff"] == pytest.approx(-1.0) and d["ci"] == [None, None]
+    v = st.verdict({"FOG": d}, "lower", 10)
+    assert v["verdict"] == "undecided" and v["no_interval"] == ["FOG"] and v["n_to_decide"] is None
+    with pytest.raises(ValueError, match="at least one comparison"):
+        st.verdict({}, "lower", 10)
+
+
+def test_failure_rule_rates_by_hand():
+    flags = np.array([True] * 3 + [False] * 17)
+    s = st.summary({"force": flags}, "force")
+    assert s["mean"] == pytest.approx(15.0) and s["ci"] == pytest.approx(st.wilson_ci(3, 20)) and s["std"] is None
+
+
 def test_paired_interval_sees_a_shift_that_the_trials_spread_hides():
     """The same trials vary a lot (the course), a method adds 0.5 N to each: the two methods' own
     intervals overlap, the paired difference's excludes zero; a constant shift has a zero-width interval."""

@@ -25,6 +25,22 @@ def _parts(tc):
     return outside & (band > 0.99), outside & (band < 0.01)
 
 
+# sha256 (16 hex digits) of make_course_batch(["rough", "blocks"], ...) below, computed with the generator
+# of e4bdc41 (before CourseConfig): the knobs' defaults must leave every committed course as it was
+COURSE_DIGEST_E4BDC41 = "b9922ac00649c22e"
+
+
+def test_the_default_course_is_the_course_before_the_knobs():
+    import hashlib
+
+    tc = TerrainConfig()
+    tb = terrain.make_course_batch(["rough", "blocks"], [[1.0, 0.0], [0.0, -1.0]], [0.16, 0.38], tc, [5, 1012], True)
+    h = hashlib.sha256()
+    for a in (tb.heights, tb.friction, tb.obstacle_pos):
+        h.update(np.ascontiguousarray(a, np.float64).tobytes())
+    assert h.hexdigest()[:16] == COURSE_DIGEST_E4BDC41
+
+
 def test_the_default_course_is_the_terrain_specs_course():
     for name in ("rough", "blocks"):
         assert terrain.DEFAULT_COURSE.spec(name) == terrain.TERRAIN_SPECS[name]
@@ -72,6 +88,10 @@ def test_course_config_errors_name_the_field():
             terrain.CourseConfig(**kw)
     with pytest.raises(ConfigError, match="expected one CourseConfig or 2"):
         terrain.course_list([terrain.DEFAULT_COURSE], 2)
+    with pytest.raises(ConfigError, match="course.clearance_m="):
+        terrain.CourseConfig(clearance_m=(0.1, float("inf")))
+    c = terrain.CourseConfig(clearance_m=[0.1, 0.2])  # a list from a config file: stored as a tuple, hashable
+    assert c.clearance_m == (0.1, 0.2) and hash(c) == hash(terrain.CourseConfig(clearance_m=(0.1, 0.2)))
 
 
 def test_each_protocol_entry_gets_its_own_course_rows():
@@ -111,3 +131,22 @@ def test_world_calibration_judges_bands_and_spread_by_hand():
     assert not far["calibrated"] and far["in_band"] == {"r_succ": False, "r_slip": True, "f_peak": True}
     assert far["distance"] == pytest.approx(18.3 / 5)
     assert dataclasses.asdict(ws[0])["slick_frac"] == 0.2
+    none = dict(ok, r_slip={"mean": None, "ci": [None, None]})  # no trial carries the metric
+    j = cw.judge(none, {"force": 4, "slip": 3, "obstacle": 3})
+    assert not j["calibrated"] and not j["in_band"]["r_slip"] and j["distance"] == float("inf")
+
+
+def test_world_calibration_writes_its_table_for_a_candidate_without_intervals(tmp_path):
+    """A CPU-sized run has one trial a candidate: intervals and even values may be missing; the table says "-"."""
+    from train import calibrate_world as cw
+
+    m = {"r_succ": {"mean": 0.0, "ci": [0.0, 79.3]}, "r_slip": {"mean": None, "ci": [None, None]},
+         "f_peak": {"mean": 31.0, "ci": [None, None]}}
+    row = {"label": "world0", "course": dataclasses.asdict(terrain.DEFAULT_COURSE), "fog_gain": 0.75, "metrics": m,
+           "failures": {"timeout": 1}}
+    row.update(cw.judge(m, row["failures"]))
+    out = {"candidates": [row], "best": "world0", "trials_per_candidate": 1,
+           "targets": {k: {"value": t, "band": b} for k, (t, b) in cw.TARGETS.items()}, "meta": {"grid": {}}}
+    cw._write_md(out, str(tmp_path / "t.md"))
+    line = (tmp_path / "t.md").read_text().splitlines()[4]
+    assert "| default course | 0.75 | 0.0 [0.0, 79.3] | - | 31.0 |" in line and line.endswith("| inf |")

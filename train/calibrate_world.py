@@ -19,7 +19,7 @@ spread and its distance to the targets (the largest |value - target| / half-band
 
 Writes DIR/calibrate_world.json (`candidates`, `targets`, `best`, `meta`), DIR/calibrate_world.md and
 DIR/calibrate_world.png. `--trials-per-scenario auto` (the default): 1 per scenario on a CPU, 100 on a GPU
-(500 tuning trials a candidate). `--quick`: the forward scenario, 4 s, the CPU smoke run of the tests.
+(500 tuning trials a candidate). `--quick`: the forward scenario, 4 s, a CPU smoke run.
 """
 
 from __future__ import annotations
@@ -64,9 +64,11 @@ def failure_spread(failures: dict) -> dict:
 
 
 def judge(summary: dict, failures: dict) -> dict:
-    """Bands, spread and distance of one candidate: summary {metric: {"mean", "ci"}} of r_succ, r_slip, f_peak."""
-    bands = {k: bool(abs(summary[k]["mean"] - t) <= b) for k, (t, b) in TARGETS.items()}
-    dist = max(abs(summary[k]["mean"] - t) / b for k, (t, b) in TARGETS.items())
+    """Bands, spread and distance of one candidate: summary {metric: {"mean", "ci"}} of r_succ, r_slip, f_peak.
+    A metric without a value (no trial carries it) is out of its band, its distance infinite."""
+    bands = {k: summary[k]["mean"] is not None and bool(abs(summary[k]["mean"] - t) <= b) for k, (t, b) in TARGETS.items()}
+    dist = max(abs(summary[k]["mean"] - t) / b if summary[k]["mean"] is not None else float("inf")
+               for k, (t, b) in TARGETS.items())
     spread = failure_spread(failures)
     return {"in_band": bands, "spread": spread, "distance": float(dist),
             "calibrated": bool(all(bands.values()) and spread["ok"])}
@@ -86,15 +88,17 @@ def main(argv=None) -> int:
                     help=f"tuning trials per scenario and candidate, or 'auto': {CPU_TRIALS} on a CPU, {GPU_TRIALS} on a GPU")
     ap.add_argument("--quick", action="store_true", help="forward scenario, 4 s (a CPU smoke run)")
     args = ap.parse_args(argv)
+    from uasc_jax.cli import trials_per_scenario
     from uasc_jax.config import ConfigError
 
+    trials_per_scenario(args.trials_per_scenario, "cpu", CPU_TRIALS, GPU_TRIALS)  # a bad value fails before JAX
     grid = parse_grid(args.grid)
     cands = worlds(grid)
     try:
         gains = None if args.fog_gains is None else [float(g) for g in args.fog_gains.split(",") if g.strip()]
     except ValueError:
         raise ConfigError(f"--fog-gains {args.fog_gains!r}: expected comma-separated numbers") from None
-    if gains is not None and (not gains or min(gains) <= 0):
+    if gains is not None and (not gains or not all(0 < g < float("inf") for g in gains)):
         raise ConfigError(f"--fog-gains {args.fog_gains!r}: expected positive gain factors")
 
     import jax
@@ -108,12 +112,7 @@ def main(argv=None) -> int:
     from uasc_jax.evaluation import stats as st
 
     backend = jax.default_backend()
-    if str(args.trials_per_scenario).lower() == "auto":
-        tps = CPU_TRIALS if backend == "cpu" else GPU_TRIALS
-    else:
-        tps = int(args.trials_per_scenario)
-        if tps < 1:
-            raise ConfigError(f"--trials-per-scenario {tps} must be >= 1")
+    tps = trials_per_scenario(args.trials_per_scenario, backend, CPU_TRIALS, GPU_TRIALS)
     base = sh.load_baseline_params()
     gains = gains or [float(base["fog_gain"])]
     cache.enable_compilation_cache()
@@ -156,6 +155,14 @@ def _knobs(row, grid_keys) -> str:
     return ", ".join(f"{k}={row['course'][k]}" for k in grid_keys) or "default course"
 
 
+def _cell(x) -> str:
+    """"mean [low, high]" of a summary, "-" for what it lacks."""
+    if x["mean"] is None:
+        return "-"
+    lo, hi = x["ci"]
+    return f"{x['mean']:.1f}" + ("" if lo is None else f" [{lo:.1f}, {hi:.1f}]")
+
+
 def _write_md(out, path):
     keys = list(out["meta"]["grid"])
     lines = [f"World calibration on FOG: {out['trials_per_candidate']} tuning trials per candidate; targets (Table II "
@@ -164,8 +171,7 @@ def _write_md(out, path):
              "|---|---|---|---|---|---|---|---|"]
     for r in out["candidates"]:
         m = r["metrics"]
-        cell = {k: f"{m[k]['mean']:.1f} [{m[k]['ci'][0]:.1f}, {m[k]['ci'][1]:.1f}]" if m[k]["mean"] is not None else "-"
-                for k in ("r_succ", "r_slip", "f_peak")}
+        cell = {k: _cell(m[k]) for k in ("r_succ", "r_slip", "f_peak")}
         sp = ", ".join(f"{k} {v:.2f}" for k, v in r["spread"]["shares"].items() if v > 0) or "none"
         ok = "".join("y" if r["in_band"][k] else "n" for k in ("r_succ", "r_slip", "f_peak")) + (
             " spread" if r["spread"]["ok"] else "")
@@ -187,10 +193,12 @@ def _plot(plt, out, path):
     for a, k in zip(ax, ("r_succ", "r_slip", "f_peak")):
         t, b = out["targets"][k]["value"], out["targets"][k]["band"]
         a.axhspan(t - b, t + b, color="tab:green", alpha=0.15, label="Table II FOG band")
-        y = np.array([r["metrics"][k]["mean"] for r in rows], float)
-        lo = np.array([r["metrics"][k]["ci"][0] for r in rows], float)
-        hi = np.array([r["metrics"][k]["ci"][1] for r in rows], float)
-        a.errorbar(x, y, yerr=[y - lo, hi - y], fmt="o", capsize=2)
+        nan = float("nan")
+        y = np.array([nan if r["metrics"][k]["mean"] is None else r["metrics"][k]["mean"] for r in rows], float)
+        lo = np.array([nan if r["metrics"][k]["ci"][0] is None else r["metrics"][k]["ci"][0] for r in rows], float)
+        hi = np.array([nan if r["metrics"][k]["ci"][1] is None else r["metrics"][k]["ci"][1] for r in rows], float)
+        err = np.nan_to_num(np.maximum([y - lo, hi - y], 0.0))
+        a.errorbar(x, y, yerr=err, fmt="o", capsize=2)
         a.set_xticks(x)
         a.set_xticklabels([r["label"] for r in rows], rotation=60, fontsize=6)
         a.set_title(k)

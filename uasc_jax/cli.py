@@ -39,6 +39,20 @@ def pyplot(path: str):
     return plt
 
 
+def trials_per_scenario(value, backend: str, cpu: int, gpu: int) -> int:
+    """A `--trials-per-scenario` value: a positive integer, or "auto": `cpu` on a CPU backend, `gpu` on an
+    accelerator (backend: `jax.default_backend()`); errors name the flag and the value."""
+    if str(value).strip().lower() == "auto":
+        return cpu if backend == "cpu" else gpu
+    try:
+        n = int(value)
+    except ValueError:
+        raise ValueError(f"--trials-per-scenario {value!r}: expected a positive integer or 'auto'") from None
+    if n < 1:
+        raise ValueError(f"--trials-per-scenario {n} must be >= 1")
+    return n
+
+
 def positive_int(text: str) -> int:
     """An argparse type: an integer >= 1 (the error names the value)."""
     import argparse
@@ -95,7 +109,8 @@ def commit() -> str | None:
     """The checkout's short commit hash when this process first asked, or None outside a git checkout.
     Entry points ask at their start (`run`, `cache.enable_compilation_cache`), so a result written after
     an hour records the code that ran, not a commit made meanwhile. UASC_COMMIT overrides it (a GPU machine's
-    copy of the working tree can carry another .git than the checkout's: `scripts/gpu_suite.sh` sets it)."""
+    copy of the working tree can carry another .git than the checkout's: put UASC_COMMIT=<the sending
+    checkout's commit> in the command, as `scripts/gpu_suite.sh` says)."""
     import os
     import subprocess
 
@@ -118,8 +133,9 @@ def matmul_precision() -> str:
     return str(jax.config.jax_default_matmul_precision or "default")
 
 
-def meta(argv, seed=None, wall_s=None, **extra) -> dict:
-    """Run metadata for every output JSON: command, seed, commit, date, machine, wall time (s)."""
+def meta(argv, seed=None, wall_s=None, command: str | None = None, **extra) -> dict:
+    """Run metadata for every output JSON: command ("python -m " + argv, or `command` for a script),
+    seed, commit, date, machine, device, wall time (s)."""
     import datetime
     import os
     import platform
@@ -127,7 +143,7 @@ def meta(argv, seed=None, wall_s=None, **extra) -> dict:
     import jax
 
     dev = jax.devices()[0]
-    return {"command": "python -m " + " ".join(argv), "seed": seed, "commit": commit(),
+    return {"command": command or "python -m " + " ".join(argv), "seed": seed, "commit": commit(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "machine": {"host": platform.node(), "cpu_count": os.cpu_count(), "platform": platform.platform(),
                         "jax_device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__,

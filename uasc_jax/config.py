@@ -15,6 +15,9 @@ TERRAINS = ("asphalt", "leaf_soil", "rocky_mossy", "grass", "rough", "blocks")
 MANEUVERS = ("forward", "backward", "leftward", "rightward", "s_bend")  # class order of Table II
 N_OPERATORS = 10  # the fixed pool (0-9); ids 10-19 are the out-of-distribution set
 N_POOL = 20
+TRAIN_OPERATORS = tuple(range(8))  # training and validation operators (intent data, the baselines' tuning)
+TEST_OPERATORS = (8, 9)  # held-out operators: the evaluation's people
+SPLITS = ("train", "val", "test", "ood")  # intent-data splits by operator (OOD: ids N_OPERATORS..N_POOL-1)
 PULL_DIRS = ("lateral", "forward", "backward", "random")  # EnvConfig.pull_dir; base-frame angles below
 PULL_ANGLES = {"lateral": 1.5707963, "forward": 0.0, "backward": 3.1415927}
 

@@ -23,11 +23,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from uasc_jax.config import (
+from uasc_jax.config import (  # noqa: F401  (SPLITS and the operator sets: also imported from here)
     MANEUVERS,
     N_OPERATORS,
     N_POOL,
+    SPLITS,
     TERRAINS,
+    TEST_OPERATORS,
+    TRAIN_OPERATORS,
     ConfigError,
     check_names,
     env_config,
@@ -39,10 +42,7 @@ from uasc_jax.envs.guidance_env import GuidanceEnv
 from uasc_jax.rollout import rollout
 
 WINDOW = 16  # GRU observation window (paper Sec. III: 16 steps at 50 Hz)
-TRAIN_OPERATORS = tuple(range(8))
-TEST_OPERATORS = (8, 9)
 OOD_OPERATORS = tuple(range(N_OPERATORS, N_POOL))
-SPLITS = ("train", "val", "test", "ood")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -298,10 +298,11 @@ class CourseConfig:
         if not 0.0 <= self.block_max_m <= 0.12:
             raise ConfigError(f"course.block_max_m={self.block_max_m!r} is not allowed: expected [0, 0.12] m "
                               "(the Go2 steps over about 0.1 m)")
-        c = tuple(self.clearance_m)
-        if len(c) != 2 or not 0.0 <= c[0] <= c[1]:
+        c = tuple(float(x) for x in self.clearance_m)
+        if len(c) != 2 or not 0.0 <= c[0] <= c[1] <= 1.0:
             raise ConfigError(f"course.clearance_m={self.clearance_m!r} is not allowed: expected (low, high), "
-                              "0 <= low <= high")
+                              "0 <= low <= high <= 1 m")
+        object.__setattr__(self, "clearance_m", c)  # a tuple: the config is hashable (one course per entry)
 
     def spec(self, name: str) -> TerrainSpec:
         """The section terrain `name`'s spec with this course's knobs."""

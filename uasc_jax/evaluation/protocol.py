@@ -24,12 +24,11 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from uasc_jax import sharding as shd
-from uasc_jax.config import ConfigError
+from uasc_jax.config import TEST_OPERATORS, ConfigError
 from uasc_jax.control import shared as sh
 from uasc_jax.envs.population import OOD_OPERATORS
 from uasc_jax.envs.terrain import DEFAULT_COURSE, CourseConfig
 from uasc_jax.evaluation import scenarios as sc
-from uasc_jax.intent_data import TEST_OPERATORS
 from uasc_jax.models.intent import embed_in_full
 from uasc_jax.rollout import init_controller, rollout
 

@@ -27,6 +27,7 @@ CONFIDENCE = 0.95
 N_RESAMPLES = 4999
 BOOTSTRAP_SEED = 0  # the bootstrap's own stream: the same tables give the same intervals
 POWER = 0.8  # the power of the trial count that `n_to_decide` estimates
+MIN_DEFINED = 0.99  # share of resamples on which a statistic must be defined for its interval
 
 
 def ratio_parts(per_trial: dict, k: str):
@@ -58,22 +59,27 @@ def _rng():
 
 
 def _bootstrap(data, statistic, point):
-    """95 % BCa interval of statistic over data (a tuple of [B] arrays resampled by the same indices).
-    A degenerate resampling distribution (every resample the same, e.g. all-zero differences) gives
-    [point, point]; BCa's failure on a distribution it cannot correct falls back to the percentile
-    interval of the same resamples."""
+    """95 % BCa interval of statistic over data (a tuple of [B] arrays resampled by the same indices:
+    (num, den) pairs of ratios). None bounds where a ratio has fewer than two trials that carry it, or the
+    statistic is undefined on more than 1 % of the resamples. A degenerate resampling distribution (every
+    resample the same, e.g. all-zero differences) gives [point, point]; BCa's failure on a distribution it
+    cannot correct falls back to the percentile interval of the same resamples."""
     from scipy.stats import bootstrap
 
-    n = len(data[0])
-    if n < 2 or not np.isfinite(point):
+    # every ratio needs two trials that carry it (den > 0): with one, resamples without it are undefined
+    # and the rest repeat it, which would read as certainty
+    if min(int(np.sum(np.asarray(d) > 0)) for d in data[1::2]) < 2 or not np.isfinite(point):
         return [None, None]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = bootstrap(data, statistic, n_resamples=N_RESAMPLES, paired=True, vectorized=True,
                         confidence_level=CONFIDENCE, method="BCa", rng=_rng(), batch=500)
         dist = res.bootstrap_distribution
-        dist = dist[np.isfinite(dist)]
-        if len(dist) == 0 or np.ptp(dist) == 0:
+        finite = np.isfinite(dist)
+        if finite.mean() < MIN_DEFINED:  # too many resamples without the statistic: no interval
+            return [None, None]
+        dist = dist[finite]
+        if np.ptp(dist) == 0:
             return [float(point), float(point)]
         lo, hi = res.confidence_interval
         if not (np.isfinite(lo) and np.isfinite(hi)):
@@ -185,9 +191,14 @@ def verdict(diffs: dict, better: str, n: int) -> dict:
     reference, "ci"}}; better "lower" or "higher" (the metric's good direction). holds: every interval
     excludes zero in the claim's direction; contradicted: one excludes it the other way; otherwise
     undecided at n trials, with `n_to_decide` (the most any undecided comparison needs at its observed
-    effect; None when an undecided effect is zero) and the undecided names."""
+    effect; None when an undecided effect is zero or has no interval) and the undecided names. Each
+    comparison is judged at 95 % on its own (no multiplicity correction: with four tied baselines one
+    interval excludes zero by chance in about 10 % of claims; Holm's correction is on the p-values).
+    `no_interval` names the comparisons without one."""
     if better not in ("lower", "higher"):
         raise ValueError(f"better={better!r}: expected 'lower' or 'higher'")
+    if not diffs:
+        raise ValueError("a verdict needs at least one comparison")
     sign = 1.0 if better == "lower" else -1.0  # other - reference > 0 is the claim's direction for 'lower'
     supports, against, open_ = [], [], []
     for name, d in diffs.items():
@@ -207,4 +218,5 @@ def verdict(diffs: dict, better: str, n: int) -> dict:
     need = [n_to_decide(n, diffs[m]) for m in open_]
     wrong_way = [m for m in open_ if diffs[m]["diff"] is not None and sign * diffs[m]["diff"] < 0]
     return {"verdict": "undecided", "against": [], "undecided": open_, "wrong_way": wrong_way,
+            "no_interval": [m for m in open_ if diffs[m]["ci"][0] is None],
             "n_to_decide": None if any(x is None for x in need) else max(need)}

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +24,6 @@ from flax import struct
 
 from uasc_jax.config import ConfigError
 from uasc_jax.envs.sensors import NormStats, compute_norm_stats, normalize
-from uasc_jax.intent_data import IntentData
 from uasc_jax.models.confidence import ConfidenceParams, confidence_params, ensemble_intent
 from uasc_jax.models.intent import (
     N_CLASSES,
@@ -33,6 +33,9 @@ from uasc_jax.models.intent import (
     init_ensemble,
     variant_modalities,
 )
+
+if TYPE_CHECKING:  # annotations only: the data container lives with its generator, an application module
+    from uasc_jax.intent_data import IntentData
 
 EVAL_CHUNK = 4096
 
@@ -193,7 +196,7 @@ def heldout_report(model, data: IntentData, conf: ConfidenceParams | None = None
     """intent.json: the model's metrics on the held-out operators (split "test"), `baselines` (the
     rules and the constant of `models.baselines`, tuned on the training split: their parameters come
     from the model's info), and `ood` (the same on the out-of-distribution operators, when present)."""
-    from uasc_jax.intent_data import SPLITS
+    from uasc_jax.config import SPLITS
     from uasc_jax.models.baselines import evaluate_baselines
 
     bp = model.info.get("baselines_params")
@@ -211,8 +214,8 @@ def heldout_report(model, data: IntentData, conf: ConfidenceParams | None = None
 
 def ood_group_metrics(model, data: IntentData, conf: ConfidenceParams | None = None) -> dict:
     """{group: {acc_mu, e_v, e_omega, operators}} of the model on each OOD group (population.OOD_GROUPS)."""
+    from uasc_jax.config import SPLITS
     from uasc_jax.envs.population import ood_group_of
-    from uasc_jax.intent_data import SPLITS
 
     groups = {}
     ood = data.split == SPLITS.index("ood")
