@@ -11,7 +11,7 @@ batched closed-loop rollouts. Metrics (Sec. VI-D, `uasc_jax.evaluation.metrics`)
 with 95 % intervals, every method's paired difference to Ours (McNemar for success and the failure
 rules), the paper's Wilcoxon test with Holm's correction, and the paper's claims judged by the intervals
 (`uasc_jax.evaluation.stats`, docs/evaluation.md). `--trials-per-scenario auto` (the default): 2 per
-scenario on a CPU (the main job, about 5 minutes on 2 cores), 200 on a GPU (1000 paired trials a method).
+scenario on a CPU (the main job, about 5 minutes on 2 cores after the install), 200 on a GPU (1000 paired trials a method).
 
 Writes into DIR: table2.{json,csv,md}, table3.{json,csv,md} (ours beside the paper's), report.md,
 per_trial.npz (every configuration's per-trial results), fig2.png (per scenario: handle force, base
