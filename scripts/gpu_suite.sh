@@ -116,8 +116,10 @@ case "$part" in
     done ;;
   tables)
     nvidia-smi -L || true
-    ( time python -m eval.evaluate --out "$out/evaluation_gpu" --seed "${SEED:-0}" ) 2>&1 | grep -v Deprec | tr '\r' '\n' \
-      | grep -v '^rollout: .*[1-9]/' || true
+    rc=0
+    ( time python -m eval.evaluate --out "$out/evaluation_gpu" --seed "${SEED:-0}" ) > "$out/tables_run.log" 2>&1 || rc=$?
+    grep -v Deprec "$out/tables_run.log" | tr '\r' '\n' | grep -v '^rollout: .*[1-9]/' || true
+    if [ "$rc" -ne 0 ]; then echo "eval.evaluate failed (exit $rc): no archive" >&2; exit "$rc"; fi
     tar czf "$out/evaluation_gpu.tgz" -C "$out" evaluation_gpu && rm -r "$out/evaluation_gpu" ;;
   eval)
     python -m train.tune_baselines --out "$out/tune" --trials-per-scenario 8 --export 2>&1 | grep -v Deprec

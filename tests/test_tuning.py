@@ -205,3 +205,19 @@ def test_baseline_sweep_keeps_the_best_success_then_the_lower_peak_force():
     assert shipped["fog_gain"] == chosen["FOG"]
     assert shipped["alpha_const"] == {"FASC": chosen["FASC"], "MSC-w/o-UA": chosen["MSC-w/o-UA"]}
     assert shipped["success_rates"] == {f"{r['baseline']}={r['value']}": r["success_rate"] for r in sweep["candidates"]}
+
+
+def test_baseline_sweep_covers_the_whole_authority_range_and_refuses_a_bad_course(tmp_path):
+    """The sweep's candidates: constant authority 0 (robot only) to 1 (human only) by 0.1 for FASC and
+    MSC-w/o-UA (below the adaptive law's alpha_min too), FOG's gains up to the calibrated world's 2.5 and
+    beyond; a bad --course knob is refused before anything runs."""
+    from train import tune_baselines as tb
+    from uasc_jax.config import ConfigError
+
+    cands = tb.candidates()
+    for name in ("FASC", "MSC-w/o-UA"):
+        assert [v for b, v, _ in cands if b == name] == pytest.approx([0.1 * i for i in range(11)])
+    assert {2.5, 3.0} <= {v for b, v, _ in cands if b == "FOG"}
+    with pytest.raises(ConfigError, match="unknown knob 'mud'"):
+        tb.main(["--out", str(tmp_path / "o"), "--course", "mud=1"])
+    assert not (tmp_path / "o").exists()

@@ -17,14 +17,15 @@ the chosen values to uasc_jax/control/baseline_params.json, which `control.share
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 import time
 
 TUNE_SEED = 777  # the evaluation refuses this seed: tuning trials are never evaluation trials
-FOG_GAINS = (0.5, 0.75, 1.0, 1.5, 2.0)
-ALPHAS = (0.2, 0.4, 0.6, 0.75, 0.9)
+FOG_GAINS = (0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0)  # the world calibration put FOG at 2.5 on the hard course
+ALPHAS = tuple(round(0.1 * i, 1) for i in range(11))  # 0 (robot only) to 1 (human only), below alpha_min too
 
 
 def candidates():
@@ -54,7 +55,12 @@ def main(argv=None) -> int:
     ap.add_argument("--trials-per-scenario", type=int, default=2, help="tuning trials per scenario and candidate")
     ap.add_argument("--export", action="store_true", help="write the chosen values to uasc_jax/control/baseline_params.json")
     ap.add_argument("--quick", action="store_true", help="forward scenario only, 6 s (a CPU smoke run)")
+    ap.add_argument("--course", action="append", default=[], metavar="KNOB=VALUE",
+                    help="sweep on another course: a terrain.CourseConfig knob and one value (repeatable)")
     args = ap.parse_args(argv)
+    from eval.evaluate import course_and_baseline
+
+    course, _ = course_and_baseline(args.course, None)  # a bad knob fails before JAX starts
 
     from uasc_jax import cache
     from uasc_jax.cli import Progress, meta, write_json
@@ -70,7 +76,7 @@ def main(argv=None) -> int:
     cands = candidates()
     horizon = 6.0 if args.quick else max(sc.SCENARIOS[s].time_limit_s for s in scen)
     entries = [(f"{name}={val}", method, {"fog_gain": val if name == "FOG" else 1.0,
-                                          "alpha_const": {"FASC": val, "MSC-w/o-UA": val}})
+                                          "alpha_const": {"FASC": val, "MSC-w/o-UA": val}}, None, course)
                for name, val, method in cands]
     t0 = time.time()
     print(f"{len(cands)} candidates x {len(scen) * args.trials_per_scenario} tuning trials of {horizon:.1f} s ...",
@@ -83,7 +89,7 @@ def main(argv=None) -> int:
     wall = time.time() - t0
     n = len(res[entries[0][0]].trials)
     rows = []
-    for (label, _, _), (name, val, _) in zip(entries, cands):
+    for (label, *_), (name, val, _) in zip(entries, cands):
         r = res[label]
         # the evaluation's own per-trial metrics: peak force and slip over each trial's walk (standing
         # start and the time after completion excluded), as in Table II
@@ -98,6 +104,7 @@ def main(argv=None) -> int:
               "chosen": chosen, "quick": bool(args.quick),
               "units": {"success_rate": "fraction of trials", "f_peak": "N (mean over trials of the peak over the walk)",
                         "r_slip": "slipped / support phases over the walks"},
+              "course": None if course is None else dataclasses.asdict(course),
               "meta": meta(["train.tune_baselines"] + list(sys.argv[1:] if argv is None else argv), seed=TUNE_SEED,
                            wall_s=wall)}
     write_json(os.path.join(args.out, "sweep.json"), result)
@@ -134,4 +141,6 @@ def _plot(rows, path):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from uasc_jax.cli import run
+
+    run(main)
