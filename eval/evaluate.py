@@ -262,19 +262,12 @@ def summaries(per_trial: dict, metrics) -> dict:
     return {k: st.summary(per_trial, k) for k in metrics}
 
 
-def failure_rates(per_trial: dict) -> dict:
-    """{rule: {"mean" (% of trials), "ci" (Wilson), "n"}} of one configuration's trials."""
-    from uasc_jax.evaluation import outcome
-    from uasc_jax.evaluation import stats as st
-
-    return {k: st.summary(per_trial, k) for k in outcome.FAILURE_RULES}
-
-
 def table2(per, methods, n_trials, info) -> dict:
     """Table II of the methods' per-trial results `per` (`metrics.evaluate_trials`): every metric with its
     95 % interval, every method's paired difference to Ours (`diff_vs_ours`), the Wilcoxon p of the
     paper (`p_values`) and Holm's correction of them over the table (`p_holm`), failure counts and rates."""
     from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import outcome
     from uasc_jax.evaluation import stats as st
 
     pv = mt.p_values({m: per[m] for m in methods}) if len(methods) > 1 else {}
@@ -283,12 +276,13 @@ def table2(per, methods, n_trials, info) -> dict:
            "diff_vs_ours": {m: compare(per[m], per["Ours"], pv[m]) for m in methods if m != "Ours"},
            "trials_per_method": n_trials, "units": mt.METRIC_UNITS, "confidence": st.CONFIDENCE,
            "failures": {m: mt.failure_counts(per[m]) for m in methods},
-           "failure_rates": {m: failure_rates(per[m]) for m in methods},
+           "failure_rates": {m: summaries(per[m], outcome.FAILURE_RULES) for m in methods},
            "paper": {m: {k: ({"mean": v[0], "std": v[1]} if v[1] is not None else v[0]) for k, v in d.items()}
                      for m, d in mt.PAPER_TABLE2.items()},
            "meta": info}
     if TUNED in methods and "Ours" in methods:
-        out["tuned_vs_nominal"] = tuned_vs_nominal(per["Ours"], per[TUNED], pv[TUNED])
+        out["tuned_vs_nominal"] = tuned_vs_nominal(out["methods"]["Ours"], out["methods"][TUNED],
+                                                   out["diff_vs_ours"][TUNED])
     return out
 
 
@@ -311,18 +305,18 @@ def breakdown(per_trial: dict, labels) -> dict:
     return out
 
 
-def tuned_vs_nominal(per_nominal: dict, per_tuned: dict, p: dict) -> dict:
-    """Per Table II metric, tuned against nominal Ours on the same trials: {nominal, tuned (means),
-    diff (tuned - nominal), ci (its paired 95 % interval), p (McNemar for r_succ, Wilcoxon otherwise),
-    verdict}: "better" or "worse" by the metric's direction (`metrics.LOWER_IS_BETTER`) only when the
-    interval excludes zero, "inside the noise" when it does not; None without a value on either side."""
+def tuned_vs_nominal(nominal: dict, tuned: dict, diffs: dict) -> dict:
+    """Per Table II metric, tuned against nominal Ours on the same trials, from the table's own numbers:
+    `nominal`, `tuned` ({metric: `stats.summary`}) and `diffs` ({metric: `stats.paired_diff`} of tuned -
+    nominal, i.e. `diff_vs_ours[TUNED]`): {nominal, tuned (means), diff, ci (its paired 95 % interval), p
+    (McNemar for r_succ, Wilcoxon otherwise), verdict}: "better" or "worse" by the metric's direction
+    (`metrics.LOWER_IS_BETTER`) only when the interval excludes zero, "inside the noise" when it does not;
+    None without a value on either side."""
     from uasc_jax.evaluation import metrics as mt
-    from uasc_jax.evaluation import stats as st
 
     out = {}
     for k in mt.METRICS:
-        d = st.paired_diff(per_tuned, per_nominal, k, p.get(k))
-        a, b = st.summary(per_nominal, k)["mean"], st.summary(per_tuned, k)["mean"]
+        d = diffs[k]
         lo, hi = d["ci"]
         if d["diff"] is None or lo is None:
             verdict = None
@@ -330,7 +324,7 @@ def tuned_vs_nominal(per_nominal: dict, per_tuned: dict, p: dict) -> dict:
             verdict = "better" if (lo > 0) != (k in mt.LOWER_IS_BETTER) else "worse"
         else:
             verdict = "inside the noise"
-        out[k] = {"nominal": a, "tuned": b, **d, "verdict": verdict}
+        out[k] = {"nominal": nominal[k]["mean"], "tuned": tuned[k]["mean"], **d, "verdict": verdict}
     return out
 
 
@@ -339,6 +333,7 @@ def table3(per, variants, n_trials, info) -> dict:
     to `full` (`diff_vs_full`, its Wilcoxon p and Holm's correction), and the paired difference of each
     adjacent pair in the paper's order (`adjacent["a -> b"]`: a - b, earlier minus later)."""
     from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import outcome
     from uasc_jax.evaluation import stats as st
 
     ks = mt.TABLE3_METRICS
@@ -356,7 +351,7 @@ def table3(per, variants, n_trials, info) -> dict:
             "adjacent": adjacent, "confidence": st.CONFIDENCE,
             "trials_per_variant": n_trials, "units": {k: mt.METRIC_UNITS[k] for k in ks},
             "failures": {v: mt.failure_counts(per[v]) for v in variants},
-            "failure_rates": {v: failure_rates(per[v]) for v in variants},
+            "failure_rates": {v: summaries(per[v], outcome.FAILURE_RULES) for v in variants},
             "paper": mt.PAPER_TABLE3, "meta": info}
 
 

@@ -265,7 +265,7 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
 def test_tuned_vs_nominal_by_hand():
     """Per-trial results of 200 paired trials: tuned better on e_v (0.05 lower on each trial), worse on f_peak
     (2 N higher), the same on m_stab, 10 points more successes, no successful trial for t_complete."""
-    from eval.evaluate import tuned_vs_nominal
+    from eval.evaluate import compare, summaries, tuned_vs_nominal
     from uasc_jax.evaluation import stats as st
 
     rng = np.random.default_rng(0)
@@ -279,8 +279,10 @@ def test_tuned_vs_nominal_by_hand():
     for d in (nom, tun):
         d["slip_phases"], d["support_phases"] = np.zeros(n), np.full(n, 10.0)
     nom["t_complete"] = tun["t_complete"] = np.full(n, np.nan)
+    for d in (nom, tun):  # the failure rules' flags (the table's comparison covers them too)
+        d.update({r: ~d["success"] if r == "timeout" else np.zeros(n, bool) for r in outcome.FAILURE_RULES})
     p = {k: 0.5 for k in mt.METRICS}
-    out = tuned_vs_nominal(nom, tun, p)
+    out = tuned_vs_nominal(summaries(nom, mt.METRICS), summaries(tun, mt.METRICS), compare(tun, nom, p))
     assert out["r_succ"]["verdict"] == "better" and out["r_succ"]["diff"] == pytest.approx(10.0)
     assert out["r_succ"]["p"] == pytest.approx(2 * 0.5**20)  # McNemar's, not the given p
     assert out["f_peak"]["verdict"] == "worse" and out["f_peak"]["ci"][0] > 1.9 and out["f_peak"]["p"] == 0.5
