@@ -8,6 +8,7 @@ from conftest import compile_fast
 
 from uasc_jax.config import MANEUVERS, env_config
 from uasc_jax.control.stance import StanceController, stance_params
+from uasc_jax.envs import robot
 from uasc_jax.envs.guidance_env import GuidanceEnv
 from uasc_jax.envs.sensors import OBS_DIM
 from uasc_jax.rollout import make_batch_rollout, rollout
@@ -63,13 +64,21 @@ def test_same_seed_same_rollout_different_seed_differs(setup):
     assert np.abs(np.asarray(a) - np.asarray(c)).max() > 1e-3
 
 
-def test_batched_and_unbatched_steps_agree_and_nan_is_flagged_per_env(setup):
+@pytest.fixture(scope="module")
+def step2(setup):
+    """Two environments' batched physics step, compiled once for the tests below."""
     env, m_b, axes, ctrl, _ = setup
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     m2 = jax.tree_util.tree_map(lambda x, a: x[:2] if a == 0 else x, m_b, axes)
     es = compile_fast(jax.vmap(env.reset, in_axes=(axes, 0)), m2, keys)(m2, keys)
     tau = jnp.stack([jnp.full(12, 1.0), jnp.full(12, -1.0)])
     step_b = compile_fast(jax.vmap(env.physics_step, in_axes=(axes, 0, 0)), m2, es, tau)
+    return m2, es, tau, step_b
+
+
+def test_batched_and_unbatched_steps_agree_and_nan_is_flagged_per_env(setup, step2):
+    env, m_b, axes, ctrl, _ = setup
+    m2, es, tau, step_b = step2
     out_b = step_b(m2, es, tau)
     one = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
     m_of = lambda i: jax.tree_util.tree_map(lambda x, a: x[i] if a == 0 else x, m2, axes)  # noqa: E731
@@ -84,6 +93,39 @@ def test_batched_and_unbatched_steps_agree_and_nan_is_flagged_per_env(setup):
     assert np.asarray(out.diverged).tolist() == [False, True]
     assert np.all(np.isfinite(np.asarray(out.data.qpos)))  # the bad env is frozen, not propagated
     np.testing.assert_array_equal(np.asarray(out.data.qpos[1]), np.asarray(es.data.qpos[1]))
+
+
+def test_motor_torque_speed_curve_by_hand():
+    """robot.motor_torque: flat to the knee (0.5 x 30.1 rad/s), linear to zero at 30.1 rad/s while motoring,
+    the full limit while braking; the share of joints cut."""
+    lim = jnp.asarray([23.7, 23.7, 45.43, 23.7, 23.7, 45.43])
+    qd = jnp.asarray([10.0, 22.575, 22.575, -22.575, 31.0, 15.05])
+    tau = jnp.asarray([23.7, 23.7, 45.43, 23.7, 23.7, 40.0])
+    out, sat = robot.motor_torque(tau, qd, lim, 30.1, 0.5)
+    # 10 rad/s: below the knee; 22.575: half-way down the line (motoring), braking at -22.575: full; past the
+    # no-load speed: nothing; at the knee: full
+    np.testing.assert_allclose(np.asarray(out), [23.7, 11.85, 22.715, 23.7, 0.0, 40.0], rtol=1e-5)
+    assert float(sat) == pytest.approx(3 / 6)
+    flat, sat1 = robot.motor_torque(tau * 2, qd, lim, 30.1, 1.0)  # knee at the no-load speed: the flat limit
+    np.testing.assert_allclose(np.asarray(flat), [23.7, 23.7, 45.43, 23.7, 0.0, 45.43], rtol=1e-5)
+    assert float(sat1) == 1.0
+
+
+def test_the_physics_step_applies_the_motor_curve_and_records_saturation(setup, step2):
+    """At 25 rad/s on every joint a full-limit command in the direction of motion is cut to (30.1 - 25) /
+    15.05 of the limit (the default knee 0.5), and `sat` says all 12 joints were cut; against the motion the
+    full command passes and nothing is cut."""
+    env = setup[0]
+    m2, es, _, step_b = step2
+    lim = jnp.asarray(env.ids.torque_limits)
+    qv = es.data.qvel.at[:, env.ids.qvel_joints].set(25.0)
+    es = es.replace(data=es.data.replace(qvel=qv))
+    tau = jnp.stack([lim, -lim])
+    out = step_b(m2, es, tau)
+    ctrl = np.asarray(out.data.ctrl)
+    np.testing.assert_allclose(ctrl[0], np.asarray(lim) * (30.1 - 25.0) / 15.05, rtol=1e-4)
+    np.testing.assert_allclose(ctrl[1], -np.asarray(lim), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(out.sat), [1.0, 0.0])
 
 
 def test_rollout_gradient_wrt_controller_params_is_finite():

@@ -358,3 +358,44 @@ def test_train_and_eval_commands(heldout, tmp_path):
     # rerunning the finished command resumes from its checkpoint and trains nothing more
     assert train_intent.main(argv) == 0
     assert len(open(out / "history.jsonl").read().splitlines()) == 1
+
+
+def test_course_episodes_cut_trials_and_split_by_operator():
+    """intent_data.course_episodes: a 24 s trial is three 8 s episodes; an episode without a valid window
+    (the robot down from the start of it) is dropped; test and OOD operators get their splits, training
+    operators train or every val_every-th validation; the section is the episode's terrain."""
+    import types
+
+    from uasc_jax.config import SPLITS, TERRAINS
+    from uasc_jax.intent_data import course_episodes
+
+    B, T = 3, 1200
+    rng = np.random.default_rng(0)
+    fallen = np.zeros((B, T), bool)
+    fallen[2, 500:] = True  # trial 2 falls at 10 s: its third episode (16-24 s) has no valid window
+    lab = types.SimpleNamespace(v_d=rng.normal(size=(B, T)), w_d=rng.normal(size=(B, T)),
+                                maneuver=rng.integers(0, 5, (B, T)), ambiguous=np.zeros((B, T), bool))
+    rec = types.SimpleNamespace(obs=rng.normal(size=(B, T, OBS_DIM)), fallen=fallen, diverged=np.zeros((B, T), bool),
+                                label=lab)
+    cfg = DataConfig()
+    out = course_episodes(rec, np.asarray([8, 12, 3]), np.asarray([0, 1, 4]), ("rough", "blocks", "rough"), cfg)
+    assert out["obs"].shape == (8, 400, OBS_DIM) and out["trial"].tolist() == [0, 0, 0, 1, 1, 1, 2, 2]
+    np.testing.assert_array_equal(out["obs"][4], rec.obs[1, 400:800])
+    np.testing.assert_array_equal(out["maneuver"][7], lab.maneuver[2, 400:800])
+    assert out["split"].tolist()[:6] == [SPLITS.index("test")] * 3 + [SPLITS.index("ood")] * 3
+    # operator 3, scenario 4, trial 2: (3 + 4 + 2) % val_every (6) != 0 -> train
+    assert out["split"].tolist()[6:] == [SPLITS.index("train")] * 2
+    assert out["valid"][7, :100].all() and not out["valid"][7, 100:].any()
+    assert out["terrain"].tolist() == [TERRAINS.index("rough")] * 3 + [TERRAINS.index("blocks")] * 3 + \
+        [TERRAINS.index("rough")] * 2
+
+
+def test_intent_data_seeds_are_neither_evaluation_nor_tuning_trials():
+    from uasc_jax.config import ConfigError
+    from uasc_jax.evaluation import protocol
+
+    assert not set(protocol.INTENT_DATA_SEEDS) & set(protocol.TUNING_SEEDS)
+    with pytest.raises(ConfigError, match="intent models' data seed"):
+        protocol.run_configs(["Ours"], ["forward"], 1, seed=protocol.INTENT_DATA_SEEDS[0])
+    with pytest.raises(ConfigError, match="not an intent data seed"):
+        protocol.run_configs(["Ours"], ["forward"], 1, operators=(0,), seed=0, intent_data=True)

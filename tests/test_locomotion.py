@@ -425,11 +425,12 @@ def test_locomotion_eval_short_run_forward_walks(tmp_path):
     for mode in ("terrain_aware", "nominal"):
         r = res[mode]
         assert set(r) == {"envs", "falls", "v_err", "w_err", "slip_rate", "m_stab_cm", "max_tau_ratio",
-                          "max_joint_speed_ratio"}
+                          "max_joint_speed_ratio", "torque_cut_pct"}
         assert r["envs"] == 3 and r["falls"] == 0
         assert r["v_err"] < 0.15 and r["w_err"] < 0.2  # tracks the commanded velocity (m/s, rad/s)
         assert r["max_tau_ratio"] < 1.0  # no joint asked for more than its torque limit
         assert r["max_joint_speed_ratio"] < 1.0  # nor moved faster than the motors' 30.1 rad/s
+        assert r["torque_cut_pct"] < 2.0  # and the motors' torque-speed curve cut few joint samples
         assert r["slip_rate"] <= 0.05 and r["m_stab_cm"] > 5.0
 
 

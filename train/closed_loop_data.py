@@ -1,15 +1,17 @@
-"""Closed-loop intent data: episodes with the robot driven by the shared controller (Ours).
+"""Closed-loop intent data: episodes with the robot driven by the shared controller.
 
     python -m train.closed_loop_data --model OUT_A/model --data OUT_A/data.npz --out MERGED.npz
 
-Runs `intent_data.generate_closed_loop` with the intent model of --model driving Ours, appends the
-episodes to the walker data of --data (the earlier data; the retrained model sees both), and writes
-MERGED.npz and, beside it, closed_loop.json: the --model's intent metrics on the closed-loop
-held-out episodes (the "before" of retraining). After retraining on MERGED.npz,
+Runs `intent_data.generate_closed_loop` (Ours on one terrain patch per episode) and
+`intent_data.generate_course` (the evaluation's course, Ours and MSC-w/o-UA at constant authorities, on the
+intent data seed) with the intent model of --model, appends both to the walker data of --data (the earlier
+data; the retrained model sees all three), and writes MERGED.npz and, beside it, closed_loop.json: the
+--model's intent metrics on the held-out episodes of each closed-loop kind ("before" on the terrain
+patches, "course_before" on the course). After retraining on MERGED.npz,
 
     python -m train.closed_loop_data --after NEW_MODEL --out MERGED.npz
 
-adds the new model's metrics on the same closed-loop episodes ("after"). A progress bar shows the batches.
+adds the new model's metrics on the same episodes ("after", "course_after"). Progress bars show the batches.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ import json
 import os
 import sys
 import time
+
+import numpy as np
 
 from uasc_jax.cli import run
 
@@ -32,12 +36,13 @@ def main(argv=None) -> int:
     ap.add_argument("--after", help="only evaluate this retrained model on the closed-loop episodes of --out")
     ap.add_argument("--out", required=True, help="merged data file to write (.npz)")
     ap.add_argument("--reps", type=int, help="closed-loop episodes per (pool operator, terrain) (default: the data's)")
+    ap.add_argument("--course-reps", type=int, help="course trials per (operator, scenario, driver) (default: the data's)")
     args = ap.parse_args(argv)
 
     from tqdm import tqdm
 
     from uasc_jax import cache
-    from uasc_jax.intent_data import DataConfig, IntentData, generate_closed_loop, summary
+    from uasc_jax.intent_data import DRIVERS, DataConfig, IntentData, generate_closed_loop, generate_course, summary
     from uasc_jax.models.checkpoint import load_model
     from uasc_jax.models.training import heldout_report
 
@@ -48,13 +53,17 @@ def main(argv=None) -> int:
     rep_path = os.path.join(os.path.dirname(os.path.abspath(args.out)), "closed_loop.json")
     if args.after:
         merged = IntentData.load(args.out)
-        after = heldout_report(load_model(args.after), merged.subset(merged.driver == 1))
+        new = load_model(args.after)
         with open(rep_path) as f:
             rep = json.load(f)
+        after = heldout_report(new, merged.subset(merged.driver == DRIVERS.index("closed_loop")))
         rep["after"] = {k: after[k] for k in keys}
+        if np.any(merged.driver == DRIVERS.index("course")):
+            ca = heldout_report(new, merged.subset(merged.driver == DRIVERS.index("course")))
+            rep["course_after"] = {k: ca[k] for k in keys}
         rep["after_model"] = os.path.abspath(args.after)
         write_json(rep_path, rep)
-        print(json.dumps({"before": rep["before"], "after": rep["after"]}))
+        print(json.dumps({k: rep[k] for k in ("before", "after", "course_before", "course_after") if k in rep}))
         return 0
     if not (args.model and args.data):
         ap.error("--model and --data are required (or --after)")
@@ -63,6 +72,8 @@ def main(argv=None) -> int:
     cfg = DataConfig()
     if args.reps is not None:
         cfg = dataclasses.replace(cfg, closed_loop_reps=args.reps)
+    if args.course_reps is not None:
+        cfg = dataclasses.replace(cfg, course_reps=args.course_reps)
     t0 = time.time()
     with tqdm(total=1, desc="closed-loop data (batches)", unit="batch", file=sys.stderr) as bar:
         def prog(i, n):
@@ -73,13 +84,27 @@ def main(argv=None) -> int:
         cl = generate_closed_loop(cfg, model, progress=prog)
     gen_s = time.time() - t0
     merged = IntentData.concat(walker, cl)
-    merged.save(args.out)
     before = heldout_report(model, cl)
     rep = {"model": os.path.abspath(args.model), "closed_loop_episodes": summary(cl), "generate_s": round(gen_s, 1),
            "before": {k: before[k] for k in keys}}
+    if cfg.course_reps > 0:
+        t1 = time.time()
+        with tqdm(total=1, desc="course episodes (chunks)", unit="chunk", file=sys.stderr) as bar:
+            def prog_c(i, n):
+                bar.total = n
+                bar.n = i
+                bar.refresh()
+
+            co = generate_course(cfg, model, progress=prog_c)
+        merged = IntentData.concat(merged, co)
+        cb = heldout_report(model, co)
+        rep.update(course_episodes=summary(co), course_generate_s=round(time.time() - t1, 1),
+                   course_before={k: cb[k] for k in keys})
+    merged.save(args.out)
     write_json(rep_path, rep)
-    print(json.dumps(rep["before"]))
-    print(f"{len(cl.split)} closed-loop episodes in {gen_s:.0f} s; merged data {args.out}", file=sys.stderr)
+    print(json.dumps({k: rep[k] for k in ("before", "course_before") if k in rep}))
+    print(f"{len(cl.split)} closed-loop and {len(merged.split) - len(walker.split) - len(cl.split)} course episodes "
+          f"in {time.time() - t0:.0f} s; merged data {args.out}", file=sys.stderr)
     return 0
 
 

@@ -218,6 +218,9 @@ class EnvConfig:
     pull_start_s: float = 2.0
     pull_s: float = 0.5
     pull_dir: str = "lateral"
+    # the motors' torque-speed curve (`robot.motor_torque`): the peak torque flat up to this share of the
+    # no-load joint speed (30.1 rad/s), then falling linearly to zero at it; 1.0: a flat limit
+    motor_knee_frac: float = 0.5
     record_qpos: bool = False  # StepRecord.qpos: every 50 Hz record carries the full qpos (eval/render.py)
     rates: RatesConfig = dataclasses.field(default_factory=RatesConfig)
     terrain: TerrainConfig = dataclasses.field(default_factory=TerrainConfig)
@@ -243,6 +246,8 @@ class EnvConfig:
         _require(isinstance(self.n_envs, int) and self.n_envs > 0, "env.n_envs", self.n_envs,
                  "a positive integer")
         _require(self.pull_dir in PULL_DIRS, "env.pull_dir", self.pull_dir, f"one of {list(PULL_DIRS)}")
+        _require(isinstance(self.motor_knee_frac, (int, float)) and 0.0 <= self.motor_knee_frac <= 1.0,
+                 "env.motor_knee_frac", self.motor_knee_frac, "a share of the no-load speed in [0, 1]")
         _require(self.pull_n >= 0 and self.pull_s >= 0, "env.pull_n/pull_s", (self.pull_n, self.pull_s), ">= 0")
         _require(self.episode_s > 0, "env.episode_s", self.episode_s, "> 0 s")
         if not self.with_obstacles and self.terrain.n_obstacles:

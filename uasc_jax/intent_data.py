@@ -42,6 +42,9 @@ from uasc_jax.envs.guidance_env import GuidanceEnv
 from uasc_jax.rollout import rollout
 
 WINDOW = 16  # GRU observation window (paper Sec. III: 16 steps at 50 Hz)
+# who drove the robot in an episode: the data walker (`generate`), Ours on one terrain (`generate_closed_loop`),
+# Ours or MSC-w/o-UA on the evaluation's course (`generate_course`)
+DRIVERS = ("walker", "closed_loop", "course")
 OOD_OPERATORS = tuple(range(N_OPERATORS, N_POOL))
 
 
@@ -63,14 +66,27 @@ class DataConfig:
     # (`generate_closed_loop`); their OOD episodes per (operator, terrain): closed_loop_ood_reps
     closed_loop_reps: int = 2
     closed_loop_ood_reps: int = 1
+    # course episodes (`generate_course`): the evaluation's course (sections, slick patches, obstacles) under
+    # shared control at varied authority, course_reps trials per (operator, scenario, driver): Ours and
+    # MSC-w/o-UA at each constant authority of course_alphas; each trial cut into episode_s episodes up to
+    # course_horizon_s (the loop's distribution: obstacle detours, yaw off the course axis, stops at the finish)
+    course_reps: int = 2
+    course_alphas: tuple = (0.3, 0.7)
+    course_horizon_s: float = 24.0
 
     def __post_init__(self):
         object.__setattr__(self, "terrains", check_names("data.terrains", self.terrains, TERRAINS))
         for f, lo in (("reps", 1), ("ood_reps", 0), ("batch_envs", 1), ("stride", 1), ("val_every", 2),
-                      ("closed_loop_reps", 0), ("closed_loop_ood_reps", 0)):
+                      ("closed_loop_reps", 0), ("closed_loop_ood_reps", 0), ("course_reps", 0)):
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= lo):
                 raise ConfigError(f"data.{f}={v!r} is not allowed: expected an integer >= {lo}")
+        object.__setattr__(self, "course_alphas", tuple(float(a) for a in self.course_alphas))
+        if not all(0.0 <= a <= 1.0 for a in self.course_alphas):
+            raise ConfigError(f"data.course_alphas={self.course_alphas!r} is not allowed: expected authorities in [0, 1]")
+        if not self.course_horizon_s >= self.episode_s:
+            raise ConfigError(f"data.course_horizon_s={self.course_horizon_s!r} is not allowed: expected >= "
+                              f"episode_s ({self.episode_s})")
         if not self.episode_s * 50 > WINDOW + 10:
             raise ConfigError(f"data.episode_s={self.episode_s!r} is not allowed: expected > 0.52 s")
 
@@ -89,7 +105,7 @@ class IntentData:
     operator: np.ndarray
     terrain: np.ndarray
     split: np.ndarray  # 0 train, 1 val, 2 test, 3 ood
-    driver: np.ndarray | None = None  # [E] 0: the data walker drove the robot, 1: the shared controller (Ours)
+    driver: np.ndarray | None = None  # [E] DRIVERS: 0 the data walker, 1 Ours on a terrain patch, 2 the course
     fingerprint: str = ""  # data_fingerprint() of the code and config that generated it
 
     def save(self, path: str) -> None:
@@ -156,7 +172,7 @@ _FINGERPRINT_FILES = ("config.py", "intent_data.py", "rollout.py", "envs/operato
                       "envs/go2_model.py", "control/guidance.py", "control/locomotion.py", "control/gait.py",
                       "control/foothold.py", "control/wbc.py", "control/stance.py", "control/base.py",
                       "control/shared.py", "control/authority.py", "control/robot_safe.py", "models/confidence.py",
-                      "models/intent.py")
+                      "models/intent.py", "evaluation/scenarios.py", "evaluation/protocol.py")
 
 
 def data_fingerprint(cfg: DataConfig) -> str:
@@ -248,6 +264,79 @@ def generate_closed_loop(cfg: DataConfig, model, progress=None) -> IntentData:
     env = GuidanceEnv(ecfg)
     ctrl = SharedController(env, model.variant)
     return _run_table(cfg, env, ctrl, shared_params("Ours", model), table, keys, tseeds, 1, progress)
+
+
+def course_episodes(rec, trial_ops, trial_scen, sections, cfg: DataConfig) -> dict:
+    """Cuts each course trial's 50 Hz records (`protocol.Result.rec` [B, T]) into episode_s episodes from its
+    start: {obs, v_d, w_d, maneuver, ambiguous, valid [E, T_ep], operator, terrain, split, trial [E]}.
+    valid: the robot up and the physics sound (a fall ends a trial's data); an episode without one valid
+    window is dropped. split by operator: training operators to train, every val_every-th (operator,
+    scenario, trial) to validation; TEST_OPERATORS test; OOD_OPERATORS ood. terrain: the course section."""
+    t_ep = int(round(cfg.episode_s * 50))
+    obs = np.asarray(rec.obs)
+    n_ep = obs.shape[1] // t_ep
+    valid = ~(np.asarray(rec.fallen) | np.asarray(rec.diverged))
+    lab = rec.label
+    out = {k: [] for k in ("obs", "v_d", "w_d", "maneuver", "ambiguous", "valid", "operator", "terrain", "split", "trial")}
+    for b in range(obs.shape[0]):
+        op = int(trial_ops[b])
+        if op in OOD_OPERATORS:
+            split = SPLITS.index("ood")
+        elif op in TEST_OPERATORS:
+            split = SPLITS.index("test")
+        else:
+            split = SPLITS.index("val") if (op + int(trial_scen[b]) + b) % cfg.val_every == 0 else SPLITS.index("train")
+        for e in range(n_ep):
+            sl = slice(e * t_ep, (e + 1) * t_ep)
+            v = valid[b, sl]
+            if not (v[WINDOW - 1:] & v[:len(v) - WINDOW + 1]).any():
+                continue
+            for k, x in (("obs", obs), ("v_d", lab.v_d), ("w_d", lab.w_d), ("maneuver", lab.maneuver),
+                         ("ambiguous", lab.ambiguous), ("valid", valid)):
+                out[k].append(np.asarray(x[b, sl]))
+            out["operator"].append(op)
+            out["terrain"].append(TERRAINS.index(sections[b]))
+            out["split"].append(split)
+            out["trial"].append(b)
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def course_entries(cfg: DataConfig) -> list:
+    """The protocol entries that drive the course episodes: Ours, then MSC-w/o-UA at each course alpha."""
+    return [("Ours", "Ours")] + [(f"MSC-w/o-UA alpha={a:g}", "MSC-w/o-UA", {"fog_gain": 1.0, "alpha_const": {
+        "FASC": a, "MSC-w/o-UA": a}}) for a in cfg.course_alphas]
+
+
+def generate_course(cfg: DataConfig, model, progress=None) -> IntentData:
+    """Course episodes (driver 2): every operator of the pool and the OOD set walks every scenario of the
+    evaluation (`evaluation.scenarios`) course_reps times on courses of the intent data seed
+    (`protocol.INTENT_DATA_SEEDS`: never an evaluation or tuning seed), the robot under Ours (intent model
+    `model`) and under MSC-w/o-UA at each constant authority of cfg.course_alphas, all in one batch of the
+    evaluation's protocol runner; the records cut into episodes by `course_episodes`."""
+    from uasc_jax.evaluation import protocol
+    from uasc_jax.evaluation import scenarios as sc
+
+    # the trial runner cycles operators and alternates sections: every second cycle swaps neighbouring
+    # operators so that each operator meets both sections
+    ops = tuple(o if r % 2 == 0 else o ^ 1 for r in range(max(cfg.course_reps, 1)) for o in range(N_POOL))
+    entries = course_entries(cfg)
+    res = protocol.run_configs(entries, list(sc.SCENARIOS), len(ops), operators=ops,
+                               seed=protocol.INTENT_DATA_SEEDS[0], models={model.variant: model},
+                               horizon_s=cfg.course_horizon_s, intent_data=True,
+                               progress=None if progress is None else (lambda i, n, _: progress(i, n)))
+    parts = []
+    for _, r in res.items():
+        scen = np.asarray([list(sc.SCENARIOS).index(s) for s in r.trials.scenarios])
+        parts.append(course_episodes(r.rec, r.trials.operators, scen, r.trials.sections, cfg))
+    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    if not np.all(np.isfinite(cat["obs"][cat["valid"]])):
+        raise FloatingPointError("intent data: non-finite observations on valid course samples")
+    return IntentData(obs=cat["obs"].astype(np.float32), v_d=cat["v_d"].astype(np.float32),
+                      w_d=cat["w_d"].astype(np.float32), ambiguous=cat["ambiguous"].astype(bool),
+                      valid=cat["valid"].astype(bool), maneuver=cat["maneuver"].astype(np.int32),
+                      operator=cat["operator"].astype(np.int32), terrain=cat["terrain"].astype(np.int32),
+                      split=cat["split"].astype(np.int32), driver=np.full(len(cat["split"]), 2, np.int32),
+                      fingerprint=data_fingerprint(cfg))
 
 
 def _run_table(cfg, env, ctrl, params, table, keys, tseeds, driver: int, progress) -> IntentData:

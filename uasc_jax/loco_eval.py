@@ -73,7 +73,7 @@ def make_runner(seconds: float, terrain_aware: bool, pull_n: float = 0.0, pull_d
         es, cs, (rec, crec) = rollout(env, ctrl, p, m, es, cfg.n_map_ticks, cs)
         res = {"vel": rec.vel, "fallen": rec.fallen[-1] | rec.diverged[-1], "d_stab": crec["d_stab"],
                "slip": crec["slip_phases"], "support": crec["support_phases"], "max_tau": crec["max_tau"][-1],
-               "max_qdot": crec["max_qdot"][-1]}
+               "max_qdot": crec["max_qdot"][-1], "sat": rec.sat}
         if fall_time:
             down = rec.fallen | rec.diverged
             ticks = jnp.arange(down.shape[0], dtype=jnp.float32)
@@ -112,6 +112,9 @@ def metrics(out: dict, cmds: np.ndarray, control_hz: int) -> dict:
         "m_stab_cm": float(100 * np.asarray(out["d_stab"])[sel][:, int(SETTLE_S * control_hz):].mean()),
         # the largest demanded |tau| / limit of any joint and env (the applied torque is clipped at 1)
         "max_tau_ratio": float(np.asarray(out["max_tau"]).max()),
+        # the share of joint samples (50 Hz, after the settling time) whose command the motors cut: the
+        # limits and the torque-speed curve (`robot.motor_torque`)
+        "torque_cut_pct": float(100 * np.asarray(out["sat"])[sel][:, int(SETTLE_S * control_hz):].mean()),
         "max_joint_speed_ratio": float(np.asarray(out["max_qdot"]).max()),
     }
 

@@ -20,7 +20,7 @@ from uasc_jax.config import MANEUVERS, PULL_ANGLES, EnvConfig, check_names
 from uasc_jax.constants import Go2Ids, ids_from_model
 from uasc_jax.envs import operator as opm
 from uasc_jax.envs import robot, sensors, terrain
-from uasc_jax.envs.go2_model import HANDLE_GRIP
+from uasc_jax.envs.go2_model import HANDLE_GRIP, max_joint_speed
 from uasc_jax.envs.scene import compile_scene
 from uasc_jax.numerics import real
 
@@ -47,6 +47,7 @@ class EnvState:
     rng: jax.Array
     pull_angle: jax.Array  # base-frame direction of the scripted pull (rad; EnvConfig.pull_dir)
     pull_n: jax.Array  # its magnitude (N; EnvConfig.pull_n at reset, a state so one batch can mix forces)
+    sat: jax.Array  # share of the 12 joints whose torque command the motors cut at the last physics step
 
 
 @struct.dataclass
@@ -66,6 +67,7 @@ class StepRecord:
     fallen: jax.Array
     collided: jax.Array
     diverged: jax.Array
+    sat: jax.Array  # share of joints torque-saturated at the last physics step (`robot.motor_torque`)
     qpos: jax.Array | None = None  # [nq] with EnvConfig.record_qpos (rendering), else None
 
 
@@ -101,6 +103,7 @@ class GuidanceEnv:
         self.tg = terrain.TerrainGeometry.from_config(cfg.terrain, self.ids)
         self.pool = opm.operator_pool(cfg.population_scale)
         self.grip_body = jnp.asarray(HANDLE_GRIP, dtype=real())
+        self.max_joint_speed = max_joint_speed()
         self.grip_home_z = float(self.ids.home_qpos[2] + HANDLE_GRIP[2])
         self._maneuver_ids = jnp.asarray([MANEUVERS.index(n) for n in cfg.maneuvers])
         self._operator_ids = jnp.asarray(cfg.operators)
@@ -167,6 +170,7 @@ class GuidanceEnv:
             rng=k_next,
             pull_angle=self._pull_angle(rng),
             pull_n=jnp.asarray(self.cfg.pull_n, real()),
+            sat=jnp.zeros((), real()),
         )
         return self.observe(m, s)
 
@@ -183,7 +187,8 @@ class GuidanceEnv:
     # ---- 500 Hz --------------------------------------------------------------------------------
 
     def physics_step(self, m: mjx.Model, s: EnvState, tau: jax.Array) -> EnvState:
-        """Operator coupling and one MJX step under joint torques tau [12] (clipped to limits)."""
+        """Operator coupling and one MJX step under joint torques tau [12], cut to what the motors deliver
+        at the joints' speeds (`robot.motor_torque`: the torque limits and the torque-speed curve)."""
         rng, k_op = jax.random.split(s.rng)
         d = s.data
         grip = robot.point_world(d, self.grip_body)
@@ -204,7 +209,9 @@ class GuidanceEnv:
         torque = wrench[3:] + jnp.cross(grip - com, wrench[:3])
         xfrc = jnp.zeros((m.nbody, 6)).at[self.ids.base_body].set(jnp.concatenate([wrench[:3], torque]))
         lim = jnp.asarray(self.ids.torque_limits, dtype=real())
-        d_in = d.replace(ctrl=jnp.clip(tau, -lim, lim), xfrc_applied=xfrc)
+        tau_out, sat = robot.motor_torque(tau, robot.joint_vel(d, self.ids), lim, self.max_joint_speed,
+                                          self.cfg.motor_knee_frac)
+        d_in = d.replace(ctrl=tau_out, xfrc_applied=xfrc)
         # the ground friction under each foot (slick patches), from the foot positions of the last step
         m_f = terrain.with_foot_friction(m, self.tg, self.ids.foot_geoms, d.geom_xpos[self.ids.foot_geoms][:, :2])
         d_new = mjx.step(m_f, d_in)
@@ -223,6 +230,7 @@ class GuidanceEnv:
             collided=s.collided | self.obstacle_contact(d_new),
             diverged=bad,
             rng=rng,
+            sat=sat,
         )
 
     def obstacle_contact(self, d) -> jax.Array:
@@ -315,6 +323,7 @@ class GuidanceEnv:
             fallen=s.fallen,
             collided=s.collided,
             diverged=s.diverged,
+            sat=s.sat,
             qpos=d.qpos if self.cfg.record_qpos else None,
         )
 

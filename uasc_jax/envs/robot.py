@@ -95,3 +95,20 @@ def joint_pos(d, ids: Go2Ids) -> jnp.ndarray:
 
 def joint_vel(d, ids: Go2Ids) -> jnp.ndarray:
     return d.qvel[ids.qvel_joints]
+
+
+def motor_torque(tau, qdot, tau_max, w_max: float, knee_frac: float):
+    """The torque the joint motors deliver for a command tau [12] at joint speeds qdot [12] (N m).
+
+    Not in the paper, which runs joint torque control at 500 Hz: the Go2's motors, like any motor on a
+    fixed bus voltage, give their peak torque tau_max only at low speed. While motoring (tau * qdot > 0)
+    the available torque is flat up to the knee speed knee_frac * w_max and falls linearly to zero at the
+    no-load speed w_max (30.1 rad/s, the parameter sheet); braking (tau * qdot <= 0) keeps tau_max.
+    knee_frac = 1 is a flat limit (MuJoCo's forcerange alone). Returns (delivered torque [12], share of
+    the 12 joints whose command was cut)."""
+    speed = jnp.abs(qdot)
+    span = jnp.maximum(w_max * (1.0 - knee_frac), 1e-6)
+    derate = jnp.clip((w_max - speed) / span, 0.0, 1.0)
+    lim = jnp.where(tau * qdot > 0.0, tau_max * derate, tau_max)
+    out = jnp.clip(tau, -lim, lim)
+    return out, jnp.mean((jnp.abs(tau) > lim).astype(out.dtype))

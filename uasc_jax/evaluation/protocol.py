@@ -35,6 +35,7 @@ from uasc_jax.rollout import init_controller, rollout
 CHUNK_S = 2.0  # simulated seconds per compiled chunk
 OPERATOR_SETS = {"heldout": TEST_OPERATORS, "ood": OOD_OPERATORS}
 TUNING_SEEDS = (777,)  # train/tune_baselines.TUNE_SEED: never an evaluation seed
+INTENT_DATA_SEEDS = (4242,)  # the intent models' course episodes (`intent_data.generate_course`): never evaluation
 
 
 def operator_set(name: str) -> tuple:
@@ -215,7 +216,7 @@ def _entry_params(name, model, baseline, fn):
 def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "heldout", seed: int = 0,
                 models=None, baseline=None, chunk_s: float = CHUNK_S, horizon_s: float | None = None,
                 progress=None, env_overrides=None, record_inputs: bool = False, tuning: bool = False,
-                grouped: bool = True) -> dict:
+                grouped: bool = True, intent_data: bool = False) -> dict:
     """Runs every configuration on the same trials. Returns {config: Result}.
 
     models: {intent variant: IntentModel} (default: the shipped defaults, `checkpoint.load_default`);
@@ -227,6 +228,9 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
     entries still run as one batch, the same trial seeds on every course).
     tuning: the baselines' sweep (train/tune_baselines.py): `seed` must be a tuning seed and `operators`
     the training operators' indices; otherwise a tuning seed is refused.
+    intent_data: the intent models' course episodes (`intent_data.generate_course`): `seed` must be an intent
+    data seed and `operators` a tuple of operator ids (held-out and OOD ones included: the intent models'
+    test and OOD splits, on seeds no evaluation uses).
     grouped: each configuration's parameters once (`make_chunk_fns(groups=...)`, the default); False, one
     copy per batch row (the form before 2026-12-22: a single vmap, cheaper to trace, the same values up to
     float rounding; `eval/benchmark.py`'s Table II child compares the two)."""
@@ -243,9 +247,15 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
         ops = tuple(operators)
         if set(ops) & (set(OPERATOR_SETS["heldout"]) | set(OPERATOR_SETS["ood"])):
             raise ConfigError(f"tuning operators {ops} include evaluation operators")
+    elif intent_data:
+        if seed not in INTENT_DATA_SEEDS:
+            raise ConfigError(f"seed={seed} is not an intent data seed {INTENT_DATA_SEEDS}")
+        ops = tuple(int(o) for o in operators)
     else:
         if seed in TUNING_SEEDS:
             raise ConfigError(f"seed={seed} is the baselines' tuning seed: evaluation trials must not be tuning trials")
+        if seed in INTENT_DATA_SEEDS:
+            raise ConfigError(f"seed={seed} is the intent models' data seed: evaluation trials must not be training data")
         ops = operator_set(operators)
     ts = sc.trial_set(scenarios, trials_per_scenario, ops, seed)
     limits = np.asarray([sc.SCENARIOS[s].time_limit_s for s in ts.scenarios])
