@@ -26,25 +26,30 @@ def _parts(tc):
 
 
 # sha256 (16 hex digits) of make_course_batch(["rough", "blocks"], ...) below, computed with the generator
-# of e4bdc41 (before CourseConfig): the knobs' defaults must leave every committed course as it was
+# of e4bdc41 (before CourseConfig): PRE_CALIBRATION_COURSE must reproduce every course of the results before
+# the world calibration
 COURSE_DIGEST_E4BDC41 = "b9922ac00649c22e"
 
 
-def test_the_default_course_is_the_course_before_the_knobs():
+def test_the_pre_calibration_course_is_the_course_before_the_knobs():
     import hashlib
 
     tc = TerrainConfig()
-    tb = terrain.make_course_batch(["rough", "blocks"], [[1.0, 0.0], [0.0, -1.0]], [0.16, 0.38], tc, [5, 1012], True)
+    tb = terrain.make_course_batch(["rough", "blocks"], [[1.0, 0.0], [0.0, -1.0]], [0.16, 0.38], tc, [5, 1012], True,
+                                   terrain.PRE_CALIBRATION_COURSE)
     h = hashlib.sha256()
     for a in (tb.heights, tb.friction, tb.obstacle_pos):
         h.update(np.ascontiguousarray(a, np.float64).tobytes())
     assert h.hexdigest()[:16] == COURSE_DIGEST_E4BDC41
 
 
-def test_the_default_course_is_the_terrain_specs_course():
+def test_the_pre_calibration_course_is_the_terrain_specs_course_and_the_default_is_calibrated():
+    pre = terrain.PRE_CALIBRATION_COURSE
     for name in ("rough", "blocks"):
-        assert terrain.DEFAULT_COURSE.spec(name) == terrain.TERRAIN_SPECS[name]
-    assert terrain.DEFAULT_COURSE.clearance_m == terrain.COURSE_CLEARANCE_M
+        assert pre.spec(name) == terrain.TERRAIN_SPECS[name]
+    assert pre.clearance_m == terrain.COURSE_CLEARANCE_M and pre.asphalt_slick_frac == 0.0
+    d = terrain.DEFAULT_COURSE  # sweep 4's candidate in all three FOG bands (docs/human_and_world.md)
+    assert (d.slick_frac, d.slick_friction, d.asphalt_slick_frac, d.clearance_m) == (0.45, 0.1, 0.35, (0.1, 0.25))
     _, a = _course()
     _, b = _course(terrain.CourseConfig())
     for f in ("heights", "friction", "obstacle_pos"):
@@ -57,12 +62,16 @@ def test_course_knobs_act_as_documented():
     slick = terrain.CourseConfig(slick_frac=0.5, slick_friction=0.1)
     _, s = _course(slick)
     assert np.mean(s.friction[0][sec] == 0.1) == pytest.approx(0.5, abs=0.06)  # half the section
-    assert np.mean(base.friction[0][sec] == terrain.SLICK_FRICTION) == pytest.approx(terrain.SLICK_FRAC, abs=0.05)
+    assert np.mean(base.friction[0][sec] == terrain.DEFAULT_COURSE.slick_friction) == pytest.approx(
+        terrain.DEFAULT_COURSE.slick_frac, abs=0.05)
     np.testing.assert_array_equal(s.heights, base.heights)  # friction only
     wet = terrain.CourseConfig(asphalt_slick_frac=0.3, asphalt_slick_friction=0.15)
     _, w = _course(wet)
     assert np.mean(w.friction[0][path] == 0.15) == pytest.approx(0.3, abs=0.05)
-    assert not np.any(base.friction[0][path] != terrain.TERRAIN_SPECS["asphalt"].friction)  # default: a dry path
+    _, pre = _course(terrain.PRE_CALIBRATION_COURSE)
+    assert not np.any(pre.friction[0][path] != terrain.TERRAIN_SPECS["asphalt"].friction)  # before: a dry path
+    assert np.mean(base.friction[0][path] == terrain.DEFAULT_COURSE.asphalt_slick_friction) == pytest.approx(
+        terrain.DEFAULT_COURSE.asphalt_slick_frac, abs=0.05)  # calibrated: wet patches on the path
     np.testing.assert_array_equal(w.friction[0][sec], base.friction[0][sec])  # its own stream
     np.testing.assert_array_equal(w.heights, base.heights)
     np.testing.assert_array_equal(w.obstacle_pos, base.obstacle_pos)

@@ -263,7 +263,7 @@ COURSE_CLEARANCE_M = (0.15, 0.3)  # lateral gap between the robot's side and an 
 @dataclasses.dataclass(frozen=True)
 class CourseConfig:
     """The physical knobs of the evaluation course that the world calibration sweeps
-    (`train/calibrate_world.py`); the defaults are the course as it is. All are properties of an outdoor
+    (`train/calibrate_world.py`); the defaults are the calibrated course. All are properties of an outdoor
     course, never of a method: every configuration of a batch meets the same ground.
 
     slick_frac, slick_friction   share of the rough/block section's ground in slick patches (wet leaves,
@@ -276,13 +276,15 @@ class CourseConfig:
     clearance_m                  lateral gap between the robot's side and an obstacle on a straight pass
     """
 
-    slick_frac: float = SLICK_FRAC
-    slick_friction: float = SLICK_FRICTION
-    asphalt_slick_frac: float = 0.0
+    # the defaults: the world calibrated on Table II's FOG row (`train.calibrate_world`, sweep 4 of
+    # eval/results/calibrate_world_gpu/, docs/human_and_world.md); PRE_CALIBRATION_COURSE is the course before
+    slick_frac: float = 0.45
+    slick_friction: float = 0.1
+    asphalt_slick_frac: float = 0.35
     asphalt_slick_friction: float = SLICK_FRICTION
     rough_sigma_m: float = 0.015
     block_max_m: float = 0.04
-    clearance_m: tuple = COURSE_CLEARANCE_M
+    clearance_m: tuple = (0.1, 0.25)
 
     def __post_init__(self):
         for f in ("slick_frac", "asphalt_slick_frac"):
@@ -316,6 +318,10 @@ class CourseConfig:
 
 
 DEFAULT_COURSE = CourseConfig()
+# the course before the world calibration (every result before 2026-12-23's calibration ran on it): the
+# section's terrain specs (TERRAIN_SPECS), no slick path, the wider obstacle clearance
+PRE_CALIBRATION_COURSE = CourseConfig(slick_frac=SLICK_FRAC, slick_friction=SLICK_FRICTION, asphalt_slick_frac=0.0,
+                                      clearance_m=COURSE_CLEARANCE_M)
 
 
 def _band(s: np.ndarray, lo: float, hi: float) -> np.ndarray:
