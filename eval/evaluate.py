@@ -194,6 +194,9 @@ def write_outputs(out_dir, res, methods, variants, info) -> dict:
         t2 = table2(per, methods, n_trials, info)
         t2["by_course"] = {m: {"scenario": breakdown(per[m], trials.scenarios),
                                "section": breakdown(per[m], trials.sections)} for m in methods}
+        t2["intent_by_course_part"] = {m: mt.intent_by_course_part(res[m].rec, res[m].crec, trials.directions,
+                                                                   trials.sections) for m in methods}
+        t2["intent_offline"] = intent_offline()
         write_json(os.path.join(out_dir, "table2.json"), t2)
         _write_table2_text(t2, out_dir)
         summary["table2"] = t2
@@ -211,6 +214,17 @@ def write_outputs(out_dir, res, methods, variants, info) -> dict:
     figures.draw_all(out_dir, res, per, summary, fig5)
     _write_report(out_dir, summary, per, fig5, info)
     return summary
+
+
+def intent_offline() -> dict:
+    """The shipped full intent model's offline accuracy on its held-out episodes (`model.json` report:
+    held-out operators 8, 9 on the intent data's own seeds), beside which the closed loop's acc_mu is read:
+    {"acc_mu", "n_samples", "data_fingerprint"}."""
+    from uasc_jax.models import checkpoint as ck
+
+    info = ck.load_default("full").info
+    return {"acc_mu": float(info["report"]["acc_mu"]), "n_samples": int(info["report"]["n_samples"]),
+            "data_fingerprint": info.get("data_fingerprint")}
 
 
 def write_per_trial(path, per, trials) -> None:
@@ -366,6 +380,8 @@ def _value(x):
 def _digits(k):
     from uasc_jax.evaluation import metrics as mt
 
+    if k == "gamma":  # a confidence in [0, 1]
+        return 2
     return 3 if mt.METRIC_UNITS.get(k) in ("m/s", "rad/s", "m", "m/s^2") else 1
 
 
@@ -414,6 +430,17 @@ def _write_table2_text(t2, out_dir):
             lines.append(f"| {m} | " + " | ".join(
                 _fmt_ci(dd[k], k, signed=True) + ("" if dd[k]["p"] is None else f" p={dd[k]['p']:.2g}")
                 for k in mt.METRICS) + " |")
+    if t2.get("intent_by_course_part"):
+        off = t2["intent_offline"]
+        parts = mt.COURSE_PARTS + ("walk",)
+        lines += ["", f"The intent estimate by course part: acc_mu (%, pooled over unambiguous samples) and gamma "
+                  f"[{pct} % interval over trials]; the full model's offline held-out acc_mu is {off['acc_mu']:.1f} % "
+                  f"({off['n_samples']} samples):", "",
+                  "| Method | " + " | ".join(f"{p} acc_mu | {p} gamma" for p in parts) + " |",
+                  "|" + "---|" * (2 * len(parts) + 1)]
+        for m, d in t2["intent_by_course_part"].items():
+            lines.append(f"| {m} | " + " | ".join(f"{_fmt_ci(d[p]['acc_mu'], 'acc_mu')} | {_fmt_ci(d[p]['gamma'], 'gamma')}"
+                                                    for p in parts) + " |")
     with open(os.path.join(out_dir, "table2.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     rows = ["method,metric,unit,mean,std,paper_mean,paper_std,p_vs_ours,ci_low,ci_high,n,diff_vs_ours,"

@@ -37,6 +37,11 @@
 #                                         (eval.evaluate's auto size on a GPU, seed ${SEED:-0}), cold in a fresh process;
 #                                         OUT/evaluation_gpu.tgz (commit as eval/results/evaluation_gpu/, its table2.json
 #                                         and table3.json also as eval/results/table2_gpu.json, table3_gpu.json)
+#   bash scripts/gpu_suite.sh calibrate OUT  the world calibration's check of the default (calibrated) course: FOG at
+#                                         the gains ${GAINS:-2.0,2.5,3.0} on 500 tuning trials each (OUT/calibrate/)
+#   bash scripts/gpu_suite.sh world OUT   that check, then the baselines' sweep on the calibrated world at 300 tuning
+#                                         trials a candidate, exported (OUT/tune_baselines/, with baseline_params.json);
+#                                         then `tables` on the exported parameters
 #   bash scripts/gpu_suite.sh eval OUT    the baselines' sweep on tuning seeds (exported to
 #                                         uasc_jax/control/baseline_params.json, copied to OUT), then the
 #                                         full Table II/III protocol (30 trials per scenario); OUT/eval.tgz
@@ -56,8 +61,8 @@
 # every GPU run before 2026-12-21 did: e.g. the bench part both ways for the cost of the precision.
 # Needs a CUDA jax and mujoco==4.0.1, mujoco-mjx==3.17.0, brax==0.14.2 installed with pip (docs/gpu.md).
 set -euo pipefail
-part=${1:?usage: gpu_suite.sh bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
-out=${2:?usage: gpu_suite.sh bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
+part=${1:?usage: gpu_suite.sh calibrate|world|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
+out=${2:?usage: gpu_suite.sh calibrate|world|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 # The results' meta records `git rev-parse HEAD` unless UASC_COMMIT is set: a lent machine's copy of the tree
@@ -121,6 +126,18 @@ case "$part" in
     grep -v Deprec "$out/tables_run.log" | tr '\r' '\n' | grep -v '^rollout: .*[1-9]/' || true
     if [ "$rc" -ne 0 ]; then echo "eval.evaluate failed (exit $rc): no archive" >&2; exit "$rc"; fi
     tar czf "$out/evaluation_gpu.tgz" -C "$out" evaluation_gpu && rm -r "$out/evaluation_gpu" ;;
+  calibrate)
+    nvidia-smi -L || true
+    python -m train.calibrate_world --out "$out/calibrate" --fog-gains "${GAINS:-2.0,2.5,3.0}" 2>&1 | grep -v Deprec \
+      | tr '\r' '\n' | grep -v 'chunk/s' || true
+    test -f "$out/calibrate/calibrate_world.json" ;;
+  world)
+    nvidia-smi -L || true
+    python -m train.calibrate_world --out "$out/calibrate" --fog-gains "${GAINS:-2.0,2.5,3.0}" 2>&1 | grep -v Deprec \
+      | tr '\r' '\n' | grep -v 'chunk/s' || true
+    python -m train.tune_baselines --out "$out/tune_baselines" --trials-per-scenario 60 --export 2>&1 | grep -v Deprec \
+      | tr '\r' '\n' | grep -v 'chunk/s' || true
+    cp uasc_jax/control/baseline_params.json "$out/tune_baselines/baseline_params.json" ;;
   eval)
     python -m train.tune_baselines --out "$out/tune" --trials-per-scenario 8 --export 2>&1 | grep -v Deprec
     cp uasc_jax/control/baseline_params.json "$out/baseline_params.json"
@@ -137,5 +154,5 @@ case "$part" in
   loco)
     python -m eval.locomotion --envs 64 --seconds 20 --out "$out/loco" 2>&1 | grep -v Deprec
     python -m eval.locomotion --terrain asphalt --pull 25 --envs 64 --seconds 6 --out "$out/pull" 2>&1 | grep -v Deprec ;;
-  *) echo "unknown part $part: expected bench, targets, grouping, precision, coldstart, wall, multigpu, variants, tables, eval, tune, push or loco" >&2; exit 2 ;;
+  *) echo "unknown part $part: expected calibrate, world, bench, targets, grouping, precision, coldstart, wall, multigpu, variants, tables, eval, tune, push or loco" >&2; exit 2 ;;
 esac

@@ -218,6 +218,17 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
         assert sum(b["r_succ"] * b["trials"] for b in bc[key].values()) / len(res["Ours"].trials) == pytest.approx(
             t2["methods"]["Ours"]["r_succ"]["mean"])
         assert {r: sum(b["failures"][r] for b in bc[key].values()) for r in t2["failures"]["Ours"]} == t2["failures"]["Ours"]
+    # the intent estimate by course part: the parts partition the walk's samples, accuracies are rates, and the
+    # offline accuracy is the shipped full model's
+    ib = t2["intent_by_course_part"]["Ours"]
+    assert sum(ib[p]["samples"] for p in mt.COURSE_PARTS) == ib["walk"]["samples"] > 0
+    for p in mt.COURSE_PARTS + ("walk",):
+        if ib[p]["acc_mu"]["mean"] is not None:
+            assert 0.0 <= ib[p]["acc_mu"]["mean"] <= 100.0 and 0.0 <= ib[p]["gamma"]["mean"] <= 1.0, p
+    from uasc_jax.models import checkpoint as ck
+
+    assert t2["intent_offline"]["acc_mu"] == ck.load_default("full").info["report"]["acc_mu"]
+    assert "The intent estimate by course part" in open(tmp_path / "table2.md").read()
     t3 = json.load(open(tmp_path / "table3.json"))
     assert list(t3["variants"]) == variants and set(t3["variants"]["full"]) == set(mt.TABLE3_METRICS)
     # the table's numbers are its configurations' own trials

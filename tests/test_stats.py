@@ -184,3 +184,37 @@ def test_ablation_monotonicity_is_judged_on_adjacent_steps():
     verdicts = {c: v["verdict"] for c, v, _ in evaluate.claims(None, t3)}
     assert verdicts["the ablation is monotone in f_peak"] == "holds"  # 3 N lower at each step, 0.5 N noise
     assert verdicts["the ablation is monotone in r_succ"] == "undecided"
+
+
+def test_intent_by_course_part_reads_each_part_by_hand():
+    """metrics.intent_by_course_part on two synthetic forward walks at 0.5 m/s: the estimate is right
+    everywhere but in the obstacle zone (2.2-3.0 m), where it names another maneuver at gamma 0.2; ambiguous
+    samples do not count for acc_mu; the walk pools the parts by their samples."""
+    import types
+
+    from uasc_jax.evaluation import metrics as mt
+
+    T, hz = 500, 50
+    t = (np.arange(T) + 1.0) / hz
+    x = np.maximum(0.0, t - 1.0) * 0.5
+    pos = np.zeros((2, T, 3))
+    pos[..., 0] = x
+    obst = (x >= 2.2) & (x < 3.0)
+    mu = np.zeros((2, T, 5))
+    mu[:, :, 0] = np.where(obst, 0.1, 0.9)
+    mu[:, :, 1] = np.where(obst, 0.9, 0.1)
+    amb = np.zeros((2, T), bool)
+    amb[:, (x >= 0.8) & (x < 1.0)] = True  # in the section: left out of acc_mu, kept for gamma
+    rec = types.SimpleNamespace(base_pos=pos, label=types.SimpleNamespace(maneuver=np.zeros((2, T), int), ambiguous=amb))
+    crec = {"mu": mu, "gamma": np.where(obst, 0.2, 0.8)[None].repeat(2, 0)}
+    out = mt.intent_by_course_part(rec, crec, np.tile([[1.0, 0.0]], (2, 1)), ("rough", "blocks"))
+    walking = np.arange(T) / hz > 2.0  # segment_masks: from 1 s after the 1 s standing start
+    for part, lo, hi in (("asphalt", -1, 0.8), ("section", 0.8, 2.0), ("obstacle", 2.2, 3.0), ("after", 3.0, 3.8)):
+        m = walking & (x >= lo) & (x < hi)
+        assert out[part]["acc_mu"]["mean"] == pytest.approx(0.0 if part == "obstacle" else 100.0)
+        assert out[part]["gamma"]["mean"] == pytest.approx(0.2 if part == "obstacle" else 0.8)
+        assert out[part]["samples"] == 2 * int(np.sum(m & ~amb[0])) and out[part]["acc_mu"]["n"] == 2
+    n_ob = np.sum(walking & obst)
+    n_all = sum(out[p]["samples"] for p in mt.COURSE_PARTS) // 2
+    assert out["walk"]["acc_mu"]["mean"] == pytest.approx(100.0 * (n_all - n_ob) / n_all)
+    assert out["walk"]["acc_mu"]["ci"] == [pytest.approx(out["walk"]["acc_mu"]["mean"])] * 2  # identical trials

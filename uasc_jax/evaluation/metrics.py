@@ -168,3 +168,47 @@ def p_values(per_method: dict, reference: str = "Ours", metrics=METRICS) -> dict
             continue
         out[name] = {k: wilcoxon_p(pt[k], ref[k]) for k in metrics}
     return out
+
+
+COURSE_PARTS = ("asphalt", "section", "obstacle", "after")  # `scenarios.segment_masks`, the section pooled
+
+
+def intent_by_course_part(rec, crec, directions, sections, control_hz: int = 50) -> dict:
+    """What the intent estimate reads on each course part of one configuration's trials: {part: {"acc_mu":
+    {mean, ci, n}, "gamma": {mean, ci, n}, "samples": n}} for COURSE_PARTS and "walk" (every part together).
+    acc_mu (%): the share of unambiguous samples whose argmax mu is the person's maneuver, pooled over the
+    trials' samples (the offline held-out accuracy's reading: a ratio of sums); gamma: the mean confidence
+    (eqs. 14-16) over the part's samples. Intervals: a bootstrap over trials (`stats`), n the trials with
+    samples in the part. The parts are `scenarios.segment_masks` (from 1 s after the walk starts, up to the
+    finish line)."""
+    from uasc_jax.evaluation import stats as st
+    from uasc_jax.evaluation.scenarios import segment_masks
+
+    prog = outcome.progress(rec, directions)
+    top = np.asarray(crec["mu"]).argmax(-1)
+    lab = np.asarray(rec.label.maneuver)
+    clear = ~np.asarray(rec.label.ambiguous)
+    gamma = np.asarray(crec["gamma"], float)
+    B = len(prog)
+    parts = COURSE_PARTS + ("walk",)
+    hit = np.zeros((len(parts), B))
+    cnt = np.zeros((len(parts), B))
+    gsum = np.zeros((len(parts), B))
+    gcnt = np.zeros((len(parts), B))
+    for b in range(B):
+        masks = segment_masks(prog[b], sections[b], control_hz)
+        masks["section"] = masks.pop(sections[b])
+        masks["walk"] = np.any([masks[p] for p in COURSE_PARTS], axis=0)
+        for j, p in enumerate(parts):
+            m = masks[p]
+            c = m & clear[b]
+            hit[j, b], cnt[j, b] = np.sum(top[b][c] == lab[b][c]), np.sum(c)
+            gsum[j, b], gcnt[j, b] = np.sum(gamma[b][m]), np.sum(m)
+    out = {}
+    for j, p in enumerate(parts):
+        row = {}
+        for k, (num, den, scale) in (("acc_mu", (hit[j], cnt[j], 100.0)), ("gamma", (gsum[j], gcnt[j], 1.0))):
+            row[k] = st.ratio_summary(num, den, scale)
+        row["samples"] = int(cnt[j].sum())
+        out[p] = row
+    return out

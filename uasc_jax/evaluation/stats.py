@@ -146,6 +146,18 @@ def summary(per_trial: dict, k: str) -> dict:
     return {"mean": point, "std": std, "ci": ci, "n": n}
 
 
+def ratio_summary(num, den, scale: float) -> dict:
+    """{"mean", "ci", "n"} of scale * sum(num) / sum(den) over trials (num, den [B]: a statistic pooled over
+    the trials' samples), the interval a bootstrap over the trials that carry it (`summary`'s rules: None
+    with fewer than two)."""
+    num, den = np.asarray(num, float), np.asarray(den, float)
+    point = float(_ratio(num, den, scale)) if den.sum() > 0 else float("nan")
+    n = int(np.sum(den > 0))
+    if not np.isfinite(point):
+        return {"mean": None, "ci": [None, None], "n": n}
+    return {"mean": point, "ci": _bootstrap((num, den), lambda a, b, axis=-1: _ratio(a, b, scale, axis), point), "n": n}
+
+
 def paired_diff(per_a: dict, per_b: dict, k: str, p=None) -> dict:
     """{"diff": a - b, "ci": 95 % paired bootstrap interval, "p"} of metric (or failure rule) k of two
     configurations on the same trials; p is McNemar's for r_succ and the failure rules, else the
