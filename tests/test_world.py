@@ -152,10 +152,10 @@ def test_world_calibration_writes_its_table_for_a_candidate_without_intervals(tm
     m = {"r_succ": {"mean": 0.0, "ci": [0.0, 79.3]}, "r_slip": {"mean": None, "ci": [None, None]},
          "f_peak": {"mean": 31.0, "ci": [None, None]}}
     row = {"label": "world0", "course": dataclasses.asdict(terrain.DEFAULT_COURSE), "fog_gain": 0.75, "metrics": m,
-           "failures": {"timeout": 1}}
+           "failures": {"timeout": 1}, "torque_cut_pct": 0.25}
     row.update(cw.judge(m, row["failures"]))
     out = {"candidates": [row], "best": "world0", "trials_per_candidate": 1,
            "targets": {k: {"value": t, "band": b} for k, (t, b) in cw.TARGETS.items()}, "meta": {"grid": {}}}
     cw._write_md(out, str(tmp_path / "t.md"))
     line = (tmp_path / "t.md").read_text().splitlines()[4]
-    assert "| default course | 0.75 | 0.0 [0.0, 79.3] | - | 31.0 |" in line and line.endswith("| inf |")
+    assert "| default course | 0.75 | 0.0 [0.0, 79.3] | - | 31.0 |" in line and line.endswith("| inf | 0.25 |")

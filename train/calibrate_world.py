@@ -102,6 +102,7 @@ def main(argv=None) -> int:
         raise ConfigError(f"--fog-gains {args.fog_gains!r}: expected positive gain factors")
 
     import jax
+    import numpy as np
 
     from train.tune_baselines import TUNE_SEED
     from uasc_jax import cache
@@ -135,6 +136,9 @@ def main(argv=None) -> int:
         per = metrics.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits)
         row["metrics"] = {k: st.summary(per, k) for k in ("r_succ", "r_slip", "f_peak", "acc_mu", "m_stab")}
         row["failures"] = metrics.failure_counts(per)
+        # the motors' torque-speed curve at work: the share of joint samples (50 Hz, every trial's whole
+        # record) whose torque command the motors cut (`robot.motor_torque`)
+        row["torque_cut_pct"] = float(100 * np.mean(np.asarray(r.rec.sat)))
         row.update(judge(row["metrics"], row["failures"]))
     best = min(rows, key=lambda x: (not x["calibrated"], x["distance"]))
     phases = dict(next(iter(res.values())).phase_s)
@@ -167,8 +171,8 @@ def _write_md(out, path):
     keys = list(out["meta"]["grid"])
     lines = [f"World calibration on FOG: {out['trials_per_candidate']} tuning trials per candidate; targets (Table II "
              "FOG): " + ", ".join(f"{k} {v['value']} +- {v['band']}" for k, v in out["targets"].items()), "",
-             "| candidate | FOG gain | success (%) | slip (%) | f_peak (N) | failure rules (share) | in bands | distance |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| candidate | FOG gain | success (%) | slip (%) | f_peak (N) | failure rules (share) | in bands | distance "
+             "| motor cut (%) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in out["candidates"]:
         m = r["metrics"]
         cell = {k: _cell(m[k]) for k in ("r_succ", "r_slip", "f_peak")}
@@ -176,7 +180,7 @@ def _write_md(out, path):
         ok = "".join("y" if r["in_band"][k] else "n" for k in ("r_succ", "r_slip", "f_peak")) + (
             " spread" if r["spread"]["ok"] else "")
         lines.append(f"| {_knobs(r, keys)} | {r['fog_gain']} | {cell['r_succ']} | {cell['r_slip']} | {cell['f_peak']} | "
-                     f"{sp} | {ok} | {r['distance']:.2f} |")
+                     f"{sp} | {ok} | {r['distance']:.2f} | {r['torque_cut_pct']:.2f} |")
     lines += ["", f"Nearest: {out['best']} ({'calibrated' if next(r for r in out['candidates'] if r['label'] == out['best'])['calibrated'] else 'not in every band'})."]
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
