@@ -67,12 +67,14 @@ class DataConfig:
     closed_loop_reps: int = 2
     closed_loop_ood_reps: int = 1
     # course episodes (`generate_course`): the evaluation's course (sections, slick patches, obstacles) under
-    # shared control at varied authority, course_reps trials per (operator, scenario, driver): Ours and
-    # MSC-w/o-UA at each constant authority of course_alphas; each trial cut into episode_s episodes up to
-    # course_horizon_s (the loop's distribution: obstacle detours, yaw off the course axis, stops at the finish)
+    # shared control at varied authority: course_reps trials per (training operator, scenario, driver), the
+    # drivers Ours and MSC-w/o-UA at each constant authority of course_alphas; course_reps per (held-out
+    # operator, scenario) and one per (OOD operator, scenario) under Ours; each trial cut into episode_s
+    # episodes up to course_horizon_s (the loop's distribution: obstacle detours, yaw off the course axis,
+    # stops at the finish)
     course_reps: int = 2
     course_alphas: tuple = (0.3, 0.7)
-    course_horizon_s: float = 24.0
+    course_horizon_s: float = 16.0
 
     def __post_init__(self):
         object.__setattr__(self, "terrains", check_names("data.terrains", self.terrains, TERRAINS))
@@ -307,27 +309,40 @@ def course_entries(cfg: DataConfig) -> list:
         "FASC": a, "MSC-w/o-UA": a}}) for a in cfg.course_alphas]
 
 
+def course_operator_cycles(cfg: DataConfig) -> tuple:
+    """(training operators' cycle, held-out and OOD operators' cycle) of the course trials: the trial runner
+    cycles its operators and alternates sections, so every second pass of an operator set swaps neighbouring
+    operators (each meets both sections): course_reps passes of the training and held-out operators, one of
+    the OOD operators."""
+    def passes(ops, n):
+        return tuple(o if r % 2 == 0 else ops[i ^ 1] for r in range(n) for i, o in enumerate(ops))
+
+    return passes(TRAIN_OPERATORS, cfg.course_reps), passes(TEST_OPERATORS, cfg.course_reps) + OOD_OPERATORS
+
+
 def generate_course(cfg: DataConfig, model, progress=None) -> IntentData:
-    """Course episodes (driver 2): every operator of the pool and the OOD set walks every scenario of the
-    evaluation (`evaluation.scenarios`) course_reps times on courses of the intent data seed
-    (`protocol.INTENT_DATA_SEEDS`: never an evaluation or tuning seed), the robot under Ours (intent model
-    `model`) and under MSC-w/o-UA at each constant authority of cfg.course_alphas, all in one batch of the
-    evaluation's protocol runner; the records cut into episodes by `course_episodes`."""
+    """Course episodes (driver 2) on the evaluation's course and scenarios (`evaluation.scenarios`), on the
+    intent data seed (`protocol.INTENT_DATA_SEEDS`: never an evaluation or tuning seed), each trial cut into
+    episodes up to cfg.course_horizon_s by `course_episodes`. The training operators walk every scenario
+    course_reps times under Ours (intent model `model`) and under MSC-w/o-UA at each constant authority of
+    cfg.course_alphas (the robot under shared control at varied authority); the held-out operators
+    course_reps times and the OOD operators once, under Ours (what the evaluation meets). Two batches of the
+    evaluation's protocol runner."""
     from uasc_jax.evaluation import protocol
     from uasc_jax.evaluation import scenarios as sc
 
-    # the trial runner cycles operators and alternates sections: every second cycle swaps neighbouring
-    # operators so that each operator meets both sections
-    ops = tuple(o if r % 2 == 0 else o ^ 1 for r in range(max(cfg.course_reps, 1)) for o in range(N_POOL))
-    entries = course_entries(cfg)
-    res = protocol.run_configs(entries, list(sc.SCENARIOS), len(ops), operators=ops,
-                               seed=protocol.INTENT_DATA_SEEDS[0], models={model.variant: model},
-                               horizon_s=cfg.course_horizon_s, intent_data=True,
-                               progress=None if progress is None else (lambda i, n, _: progress(i, n)))
+    if cfg.course_reps < 1:
+        raise ConfigError("generate_course: data.course_reps is 0 (no course episodes)")
+    train_ops, eval_ops = course_operator_cycles(cfg)
     parts = []
-    for _, r in res.items():
-        scen = np.asarray([list(sc.SCENARIOS).index(s) for s in r.trials.scenarios])
-        parts.append(course_episodes(r.rec, r.trials.operators, scen, r.trials.sections, cfg))
+    for k, (ops, entries) in enumerate(((train_ops, course_entries(cfg)), (eval_ops, [("Ours", "Ours")]))):
+        res = protocol.run_configs(entries, list(sc.SCENARIOS), len(ops), operators=ops,
+                                   seed=protocol.INTENT_DATA_SEEDS[0], models={model.variant: model},
+                                   horizon_s=cfg.course_horizon_s, intent_data=True,
+                                   progress=None if progress is None else (lambda i, n, _, k=k: progress(k * n + i, 2 * n)))
+        for _, r in res.items():
+            scen = np.asarray([list(sc.SCENARIOS).index(s) for s in r.trials.scenarios])
+            parts.append(course_episodes(r.rec, r.trials.operators, scen, r.trials.sections, cfg))
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     if not np.all(np.isfinite(cat["obs"][cat["valid"]])):
         raise FloatingPointError("intent data: non-finite observations on valid course samples")
