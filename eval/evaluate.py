@@ -217,14 +217,22 @@ def write_outputs(out_dir, res, methods, variants, info) -> dict:
 
 
 def intent_offline() -> dict:
-    """The shipped full intent model's offline accuracy on its held-out episodes (`model.json` report:
-    held-out operators 8, 9 on the intent data's own seeds), beside which the closed loop's acc_mu is read:
-    {"acc_mu", "n_samples", "data_fingerprint"}."""
+    """The shipped full intent model's offline accuracy, beside which the closed loop's acc_mu is read:
+    {"acc_mu", "n_samples"} on all its held-out episodes (`model.json` report: held-out operators 8, 9 on the
+    intent data's own seeds: walker, terrain-patch and course episodes), "course_acc_mu" on the held-out
+    course episodes alone (`closed_loop.json` course_after; None without them), "data_fingerprint"."""
+    import json
+
     from uasc_jax.models import checkpoint as ck
 
     info = ck.load_default("full").info
+    course = None
+    path = os.path.join(ck.DEFAULTS_DIR, "closed_loop.json")
+    if os.path.isfile(path):
+        with open(path) as f:
+            course = json.load(f).get("course_after", {}).get("acc_mu")
     return {"acc_mu": float(info["report"]["acc_mu"]), "n_samples": int(info["report"]["n_samples"]),
-            "data_fingerprint": info.get("data_fingerprint")}
+            "course_acc_mu": None if course is None else float(course), "data_fingerprint": info.get("data_fingerprint")}
 
 
 def write_per_trial(path, per, trials) -> None:
@@ -435,7 +443,9 @@ def _write_table2_text(t2, out_dir):
         parts = mt.COURSE_PARTS + ("walk",)
         lines += ["", f"The intent estimate by course part: acc_mu (%, pooled over unambiguous samples) and gamma "
                   f"[{pct} % interval over trials]; the full model's offline held-out acc_mu is {off['acc_mu']:.1f} % "
-                  f"({off['n_samples']} samples):", "",
+                  f"({off['n_samples']} samples)" + ("" if off["course_acc_mu"] is None else
+                                                     f", {off['course_acc_mu']:.1f} % on its held-out course episodes")
+                  + ":", "",
                   "| Method | " + " | ".join(f"{p} acc_mu | {p} gamma" for p in parts) + " |",
                   "|" + "---|" * (2 * len(parts) + 1)]
         for m, d in t2["intent_by_course_part"].items():
