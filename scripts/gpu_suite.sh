@@ -42,6 +42,8 @@
 #   bash scripts/gpu_suite.sh world OUT   that check, then the baselines' sweep on the calibrated world at 300 tuning
 #                                         trials a candidate, exported (OUT/tune_baselines/, with baseline_params.json);
 #                                         then `tables` on the exported parameters
+#   bash scripts/gpu_suite.sh authority OUT  the authority dose-response (eval/authority_sweep.py): constant alpha 0-1
+#                                         by 0.1 and Ours, 1000 paired trials a point (${OPERATORS:-heldout} operators)
 #   bash scripts/gpu_suite.sh eval OUT    the baselines' sweep on tuning seeds (exported to
 #                                         uasc_jax/control/baseline_params.json, copied to OUT), then the
 #                                         full Table II/III protocol (30 trials per scenario); OUT/eval.tgz
@@ -61,8 +63,8 @@
 # every GPU run before 2026-12-21 did: e.g. the bench part both ways for the cost of the precision.
 # Needs a CUDA jax and mujoco==4.0.1, mujoco-mjx==3.17.0, brax==0.14.2 installed with pip (docs/gpu.md).
 set -euo pipefail
-part=${1:?usage: gpu_suite.sh calibrate|world|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
-out=${2:?usage: gpu_suite.sh calibrate|world|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
+part=${1:?usage: gpu_suite.sh calibrate|world|authority|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
+out=${2:?usage: gpu_suite.sh calibrate|world|authority|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 # The results' meta records `git rev-parse HEAD` unless UASC_COMMIT is set: a lent machine's copy of the tree
@@ -138,6 +140,11 @@ case "$part" in
     python -m train.tune_baselines --out "$out/tune_baselines" --trials-per-scenario 60 --export 2>&1 | grep -v Deprec \
       | tr '\r' '\n' | grep -v 'chunk/s' || true
     cp uasc_jax/control/baseline_params.json "$out/tune_baselines/baseline_params.json" ;;
+  authority)
+    nvidia-smi -L || true
+    python -m eval.authority_sweep --out "$out/authority" --seed "${SEED:-0}" --operators "${OPERATORS:-heldout}" 2>&1 \
+      | grep -v Deprec | tr '\r' '\n' | grep -v 'chunk/s' || true
+    test -f "$out/authority/authority_sweep.json" ;;
   eval)
     python -m train.tune_baselines --out "$out/tune" --trials-per-scenario 8 --export 2>&1 | grep -v Deprec
     cp uasc_jax/control/baseline_params.json "$out/baseline_params.json"
@@ -154,5 +161,5 @@ case "$part" in
   loco)
     python -m eval.locomotion --envs 64 --seconds 20 --out "$out/loco" 2>&1 | grep -v Deprec
     python -m eval.locomotion --terrain asphalt --pull 25 --envs 64 --seconds 6 --out "$out/pull" 2>&1 | grep -v Deprec ;;
-  *) echo "unknown part $part: expected calibrate, world, bench, targets, grouping, precision, coldstart, wall, multigpu, variants, tables, eval, tune, push or loco" >&2; exit 2 ;;
+  *) echo "unknown part $part: expected calibrate, world, authority, bench, targets, grouping, precision, coldstart, wall, multigpu, variants, tables, eval, tune, push or loco" >&2; exit 2 ;;
 esac
