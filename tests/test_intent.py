@@ -155,10 +155,10 @@ def test_shipped_defaults_reproduce_their_recorded_heldout_metrics(heldout):
             assert m[k] == pytest.approx(rec[k], abs=1e-3), (variant, k)
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (calibration): the force-only model reads 75.0 % on the held-out "
-                   "operators (2026-12-16), 0.3 below Table III's 79.3 - 4, since the person leads a lagging robot "
-                   "only beyond 0.1 m and walks less readably on uneven ground (rough 71.6 / blocks 65.6 % before the "
-                   "last softening); the population needs recalibrating (train.calibrate_intent)")
+@pytest.mark.xfail(strict=True, reason="known gap (calibration): the force-only model reads 73.1 % on the held-out "
+                   "operators (2026-12-23, retrained with the course episodes; 75.0 % before), 2.2 below Table III's "
+                   "79.3 - 4: the person leads a lagging robot only beyond 0.1 m and walks less readably on uneven "
+                   "ground; the population needs recalibrating on today's data (train.calibrate_intent)")
 def test_shipped_force_only_model_meets_table3():
     """Table III calibration: force only 79.3 +- 4 on the held-out operators."""
     fo = ck.load_default("force_only").info["test_metrics"]
@@ -294,7 +294,7 @@ def test_checkpoint_errors_name_the_problem(tmp_path):
 
 
 def _as_train_val(heldout: IntentData) -> IntentData:
-    d = heldout.subset(np.arange(len(heldout.split)))
+    d = heldout.subset(heldout.driver == 0)  # the walker episodes: a small training set
     d.split = np.where(d.operator == 8, 0, 1).astype(d.split.dtype)
     return d
 
@@ -335,7 +335,7 @@ def test_train_and_eval_commands(heldout, tmp_path):
     from eval import intent as eval_intent
     from train import train_intent
 
-    d = heldout.subset(np.arange(len(heldout.split)))
+    d = heldout.subset(heldout.driver == 0)  # the walker episodes: a small data file
     op9 = np.nonzero(d.operator == 9)[0]
     d.split = np.zeros_like(d.split)
     d.split[op9[::2]] = 1
