@@ -146,8 +146,12 @@ def test_evaluate_rejects_bad_arguments(capsys):
         evaluate.main(["--out", "/tmp/x", "--course", "slick_frac=1.5"])
     with pytest.raises(ValueError, match="--baseline-params '/tmp/nowhere.json': no such file"):
         evaluate.main(["--out", "/tmp/x", "--baseline-params", "/tmp/nowhere.json"])
-    course, base = evaluate.course_and_baseline(["slick_frac=0.45", "clearance_m=0.1:0.25"], None)
-    assert (course.slick_frac, course.clearance_m, course.slick_friction, base) == (0.45, (0.1, 0.25), 0.2, None)
+    from uasc_jax.envs.terrain import DEFAULT_COURSE
+
+    course, base = evaluate.course_and_baseline(["slick_frac=0.3", "clearance_m=0.05:0.2"], None)
+    # the knobs given, the default course's values for the rest
+    assert (course.slick_frac, course.clearance_m, course.slick_friction, base) == (
+        0.3, (0.05, 0.2), DEFAULT_COURSE.slick_friction, None)
     with pytest.raises(ValueError, match="'many': expected a positive integer or 'auto'"):
         evaluate.main(["--out", "/tmp/x", "--trials-per-scenario", "many"])
     with pytest.raises(ValueError, match="-trials-per-scenario 0 must be >= 1"):
