@@ -226,15 +226,13 @@ def _plot(plt, out, path):
         return
     import numpy as np
 
+    from uasc_jax.cli import save_figure, summary_errorbars
+
     a = np.asarray(out["alphas"])
     fig, axes = plt.subplots(1, 5, figsize=(16, 3.2))
     for ax, k in zip(axes, ("r_succ", "f_peak", "e_rel", "t_complete", "r_slip")):
-        s = [out["curve"][label(x)][k] for x in out["alphas"]]
-        y = np.array([np.nan if v["mean"] is None else v["mean"] for v in s])
-        lo = np.array([np.nan if v["ci"][0] is None else v["ci"][0] for v in s])
-        hi = np.array([np.nan if v["ci"][1] is None else v["ci"][1] for v in s])
-        ax.errorbar(a, y, yerr=np.nan_to_num(np.maximum([y - lo, hi - y], 0)), fmt="o-", capsize=2,
-                    label="constant alpha")
+        y, err = summary_errorbars([out["curve"][label(x)][k] for x in out["alphas"]])
+        ax.errorbar(a, y, yerr=err, fmt="o-", capsize=2, label="constant alpha")
         o = out["ours"][k]
         if o["mean"] is not None:
             ax.axhline(o["mean"], color="tab:red", lw=1, label="Ours (adaptive)")
@@ -243,9 +241,7 @@ def _plot(plt, out, path):
         ax.set_xlabel("alpha (human authority)")
         ax.set_title(k)
     axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(plt, fig, path)
 
 
 if __name__ == "__main__":

@@ -191,25 +191,21 @@ def _plot(plt, out, path):
         return
     import numpy as np
 
+    from uasc_jax.cli import save_figure, summary_errorbars
+
     rows = out["candidates"]
     fig, ax = plt.subplots(1, 3, figsize=(12, 3.2))
     x = np.arange(len(rows))
     for a, k in zip(ax, ("r_succ", "r_slip", "f_peak")):
         t, b = out["targets"][k]["value"], out["targets"][k]["band"]
         a.axhspan(t - b, t + b, color="tab:green", alpha=0.15, label="Table II FOG band")
-        nan = float("nan")
-        y = np.array([nan if r["metrics"][k]["mean"] is None else r["metrics"][k]["mean"] for r in rows], float)
-        lo = np.array([nan if r["metrics"][k]["ci"][0] is None else r["metrics"][k]["ci"][0] for r in rows], float)
-        hi = np.array([nan if r["metrics"][k]["ci"][1] is None else r["metrics"][k]["ci"][1] for r in rows], float)
-        err = np.nan_to_num(np.maximum([y - lo, hi - y], 0.0))
+        y, err = summary_errorbars([r["metrics"][k] for r in rows])
         a.errorbar(x, y, yerr=err, fmt="o", capsize=2)
         a.set_xticks(x)
         a.set_xticklabels([r["label"] for r in rows], rotation=60, fontsize=6)
         a.set_title(k)
     ax[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(plt, fig, path)
 
 
 if __name__ == "__main__":

@@ -74,14 +74,17 @@ def main(argv=None) -> int:
         cfg = dataclasses.replace(cfg, closed_loop_reps=args.reps)
     if args.course_reps is not None:
         cfg = dataclasses.replace(cfg, course_reps=args.course_reps)
-    t0 = time.time()
-    with tqdm(total=1, desc="closed-loop data (batches)", unit="batch", file=sys.stderr) as bar:
-        def prog(i, n):
-            bar.total = n
-            bar.n = i
-            bar.refresh()
+    def run_with_bar(desc, unit, fn):
+        with tqdm(total=1, desc=desc, unit=unit, file=sys.stderr) as bar:
+            def prog(i, n):
+                bar.total = n
+                bar.n = i
+                bar.refresh()
 
-        cl = generate_closed_loop(cfg, model, progress=prog)
+            return fn(cfg, model, progress=prog)
+
+    t0 = time.time()
+    cl = run_with_bar("closed-loop data (batches)", "batch", generate_closed_loop)
     gen_s = time.time() - t0
     merged = IntentData.concat(walker, cl)
     before = heldout_report(model, cl)
@@ -89,13 +92,7 @@ def main(argv=None) -> int:
            "before": {k: before[k] for k in keys}}
     if cfg.course_reps > 0:
         t1 = time.time()
-        with tqdm(total=1, desc="course episodes (chunks)", unit="chunk", file=sys.stderr) as bar:
-            def prog_c(i, n):
-                bar.total = n
-                bar.n = i
-                bar.refresh()
-
-            co = generate_course(cfg, model, progress=prog_c)
+        co = run_with_bar("course episodes (chunks)", "chunk", generate_course)
         merged = IntentData.concat(merged, co)
         cb = heldout_report(model, co)
         rep.update(course_episodes=summary(co), course_generate_s=round(time.time() - t1, 1),

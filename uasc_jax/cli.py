@@ -25,6 +25,25 @@ def parser(prog: str, doc: str):
                                    formatter_class=argparse.RawDescriptionHelpFormatter, epilog=doc)
 
 
+def summary_errorbars(summaries):
+    """(y, yerr) for matplotlib's errorbar from interval summaries [{"mean", "ci": [low, high]}] (`stats.summary`):
+    nan where a mean is missing, no bar where an interval is."""
+    import numpy as np
+
+    nan = float("nan")
+    y = np.array([nan if v["mean"] is None else v["mean"] for v in summaries], float)
+    lo = np.array([nan if v["ci"][0] is None else v["ci"][0] for v in summaries], float)
+    hi = np.array([nan if v["ci"][1] is None else v["ci"][1] for v in summaries], float)
+    return y, np.nan_to_num(np.maximum([y - lo, hi - y], 0.0))
+
+
+def save_figure(plt, fig, path: str, dpi: int = 90) -> None:
+    """tight_layout, save to path, close."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
 def pyplot(path: str):
     """matplotlib.pyplot on the Agg backend, or None (with a note that `path` is not drawn) where
     matplotlib is not installed (a bare GPU image: the JSON is the result, the plot a view of it)."""
