@@ -135,15 +135,12 @@ def summary(per_trial: dict, k: str) -> dict:
     trial-level std (None for rates), the 95 % interval (Wilson for r_succ, a bootstrap over trials
     otherwise) and the number of trials it is over."""
     num, den, scale = ratio_parts(per_trial, k)
-    point = float(_ratio(num, den, scale))
-    n = int(np.sum(den > 0))
     if k == "r_succ" or (k in per_trial and np.asarray(per_trial[k]).dtype == bool):
-        return {"mean": point, "std": None, "ci": wilson_ci(int(num.sum()), len(num)), "n": len(num)}
-    if not np.isfinite(point):
-        return {"mean": None, "std": None, "ci": [None, None], "n": n}
-    ci = _bootstrap((num, den), lambda a, b, axis=-1: _ratio(a, b, scale, axis), point)
-    std = None if k == "r_slip" else float(np.std(num[den > 0]))
-    return {"mean": point, "std": std, "ci": ci, "n": n}
+        return {"mean": float(_ratio(num, den, scale)), "std": None, "ci": wilson_ci(int(num.sum()), len(num)),
+                "n": len(num)}
+    r = ratio_summary(num, den, scale)
+    std = None if k == "r_slip" or r["mean"] is None else float(np.std(num[den > 0]))
+    return {"mean": r["mean"], "std": std, "ci": r["ci"], "n": r["n"]}
 
 
 def ratio_summary(num, den, scale: float) -> dict:
@@ -151,7 +148,7 @@ def ratio_summary(num, den, scale: float) -> dict:
     the trials' samples), the interval a bootstrap over the trials that carry it (`summary`'s rules: None
     with fewer than two)."""
     num, den = np.asarray(num, float), np.asarray(den, float)
-    point = float(_ratio(num, den, scale)) if den.sum() > 0 else float("nan")
+    point = float(_ratio(num, den, scale))
     n = int(np.sum(den > 0))
     if not np.isfinite(point):
         return {"mean": None, "ci": [None, None], "n": n}
