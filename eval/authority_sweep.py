@@ -1,7 +1,8 @@
 """The authority dose-response: constant human authority alpha from 0 to 1 against Ours on the same paired trials.
 
     python -m eval.authority_sweep --out DIR [--alphas 0,0.1,...,1] [--trials-per-scenario N|auto]
-                                   [--operators heldout|ood] [--seed S] [--quick]
+                                   [--operators heldout|ood] [--seed S] [--readings all|none|NAME,...]
+                                   [--groups K|auto] [--quick]
 
 Every constant alpha runs MSC-w/o-UA (the intent ensemble's command u_h*, the robot-safe command u_r*, the blend
 of eq. 27 at a fixed alpha: Algorithm 1 without the uncertainty adaptation) and Ours runs the adaptive law
@@ -13,9 +14,20 @@ by what Ours itself read in them: each trial's mean confidence gamma (eqs. 14-16
 constant alpha (highest success, then lower f_peak) against Ours, paired, with the interval, and whether
 adaptive authority wins, loses or is inside the noise there.
 
+The readings (`READINGS`): where the paper is silent the controller keeps a documented default and makes the
+alternative a parameter; each alternative runs on the same trials, against the configuration it changes (Ours,
+or MSC-w/o-UA at its tuned constant alpha): J_prog aimed at u_h* instead of the tracked person, Phi without the
+shrink, the admittance (eq. 40) without gamma for Ours and with it for MSC-w/o-UA, alpha_min 0 for Ours, and a
+robot-safe command that optimises its yaw. `authority_trace` says what Ours' authority followed: the
+correlation of its effective authority with gamma and with eta over the walk, eta's percentiles and how often
+it passed eta_crit.
+
 Writes DIR/authority_sweep.json (`alphas`, `curve` {alpha: {metric: summary}}, `ours`, `diff_vs_ours`
-{alpha: {metric: {diff, ci, p}}}, `best_constant`, `cells`, `meta`) and DIR/authority_sweep.png.
+{alpha: {metric: {diff, ci, p}}}, `best_constant`, `cells`, `readings` {name: {configuration, reference,
+summary, diff_vs_reference}}, `authority_trace` {configuration: ...}, `meta`) and DIR/authority_sweep.png.
 `--trials-per-scenario auto` (the default): 1 per scenario on a CPU, 200 on a GPU (1000 paired trials a point).
+`--groups auto`: the configurations in 1 batch on a CPU, 2 equal batches on a GPU (10 configurations x 1000
+trials a batch, the size of the powered evaluation; equal batches share one compiled program).
 `--quick`: the forward scenario, alphas 0, 0.5, 1, 6 s (a CPU smoke run).
 """
 
@@ -29,6 +41,83 @@ METRICS = ("r_succ", "f_peak", "e_rel", "t_complete", "r_slip", "f_avg")
 CPU_TRIALS, GPU_TRIALS = 1, 200
 ALPHAS = tuple(round(0.1 * i, 1) for i in range(11))
 CELL_AXES = ("gamma", "eta")
+MSC_TUNED = "MSC-w/o-UA (tuned alpha)"
+
+
+def _set(group: str, **kw):
+    """params_fn setting fields of one parameter group of `SharedParams` (float32 leaves: one compiled program)."""
+    def fn(p):
+        import jax.numpy as jnp
+
+        g = getattr(p, group)
+        return p.replace(**{group: g.replace(**{k: jnp.asarray(v, jnp.float32) for k, v in kw.items()})})
+    return fn
+
+
+# name -> (configuration it changes: "Ours" or MSC_TUNED, parameter group, {field: value}, what it reads)
+READINGS = {
+    "Ours: J_prog toward u_h*": ("Ours", "safe", {"prog_to_uh": 1.0},
+                                 "u_r*'s progress term aims at the human-oriented command, not the tracked person"),
+    "Ours: Phi without the shrink": ("Ours", "human", {"shrink": 0.0},
+                                     "u_h*'s direction normalised: uncertainty counted in alpha only"),
+    "Ours: admittance without gamma": ("Ours", "method", {"admittance_gamma": 0.0}, "eq. (40) with gamma = 1"),
+    "Ours: alpha_min 0": ("Ours", "auth", {"alpha_min": 0.0}, "eq. (23)'s floor at 0 (Table I: 0.2)"),
+    "Ours: u_r* yaw": ("Ours", "safe", {"yaw_opt": 1.0}, "u_r* optimises its yaw (J_prog's heading term, the yaw arc)"),
+    "MSC-w/o-UA: admittance with gamma": (MSC_TUNED, "method", {"admittance_gamma": 1.0},
+                                          "eq. (40) with the live gamma, as Ours"),
+    "MSC-w/o-UA: J_prog toward u_h*": (MSC_TUNED, "safe", {"prog_to_uh": 1.0}, "as for Ours"),
+    "MSC-w/o-UA: u_r* yaw": (MSC_TUNED, "safe", {"yaw_opt": 1.0}, "as for Ours"),
+}
+
+
+def parse_readings(text: str) -> tuple:
+    from uasc_jax.config import ConfigError
+
+    if text == "all":
+        return tuple(READINGS)
+    if text == "none":
+        return ()
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in READINGS]
+    if bad or not names:
+        raise ConfigError(f"--readings {text!r}: unknown {bad}; expected all, none or names from {list(READINGS)}")
+    return names
+
+
+def split_groups(entries: list, k: int) -> list:
+    """`entries` in k batches of equal size (the last padded with copies of its last entry, under labels
+    that are dropped): one compiled program for all of them."""
+    size = -(-len(entries) // k)
+    out = [list(entries[i * size:(i + 1) * size]) for i in range(k) if entries[i * size:(i + 1) * size]]
+    last = out[-1]
+    while len(last) < size:
+        last.append((f"_pad{len(last)}",) + tuple(last[-1][1:]))
+    return out
+
+
+def authority_trace(rec, crec, per, alpha_min: float, eta_crit: float) -> dict:
+    """What one configuration's authority followed over its trials' walks: Pearson correlations of the
+    effective authority with gamma and with eta (samples pooled), eta's and gamma's 5/50/95th percentiles,
+    the share of samples with eta above eta_crit and with the effective authority at alpha_min (Table I's 0.2,
+    also for a reading that lowers it) or below."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from uasc_jax.evaluation import metrics as mt
+
+    a = np.asarray(crec["alpha_eff"], float)
+    walk = np.asarray(mt.walk_mask(a.shape[1], jnp.asarray(per["t_complete"]), jnp.asarray(per["time_limit"])),
+                      bool)
+    a, g, e = a[walk], np.asarray(crec["gamma"], float)[walk], np.asarray(crec["eta"], float)[walk]
+
+    def corr(x, y):
+        return None if x.std() < 1e-9 or y.std() < 1e-9 else float(np.corrcoef(x, y)[0, 1])
+
+    pct = lambda x: [round(float(v), 4) for v in np.percentile(x, [5, 50, 95])] if x.size else None  # noqa: E731
+    return {"samples": int(a.size), "corr_alpha_gamma": corr(a, g), "corr_alpha_eta": corr(a, e),
+            "eta_p5_p50_p95": pct(e), "gamma_p5_p50_p95": pct(g), "alpha_eff_p5_p50_p95": pct(a),
+            "eta_above_crit_pct": float(100 * np.mean(e > eta_crit)) if e.size else None,
+            "alpha_at_floor_pct": float(100 * np.mean(a <= alpha_min + 1e-3)) if a.size else None}
 
 
 def parse_alphas(text: str) -> tuple:
@@ -129,6 +218,26 @@ def analyse(per: dict, alphas, g, e) -> dict:
     return out
 
 
+def analyse_readings(per: dict, readings, a_msc: float) -> dict:
+    """Each reading's summary and its paired difference to the configuration it changes (`READINGS`)."""
+    import numpy as np
+
+    from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import stats as st
+
+    out = {}
+    for r in readings:
+        ref, group, kw, what = READINGS[r]
+        pa, pb = per[r], per[ref]
+        pv = {k: mt.wilcoxon_p(np.asarray(pa[k], float), np.asarray(pb[k], float)) for k in METRICS
+              if k not in ("r_succ", "r_slip")}
+        out[r] = {"configuration": ref if ref == "Ours" else f"MSC-w/o-UA at alpha {a_msc:g}",
+                  "reference": ref, "change": {f"{group}.{k}": v for k, v in kw.items()}, "reads": what,
+                  "summary": {k: st.summary(pa, k) for k in METRICS},
+                  "diff_vs_reference": {k: st.paired_diff(pa, pb, k, pv.get(k)) for k in METRICS}}
+    return out
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     from uasc_jax.cli import parser
@@ -140,6 +249,9 @@ def main(argv=None) -> int:
                     help=f"evaluation trials per scenario, or 'auto': {CPU_TRIALS} on a CPU, {GPU_TRIALS} on a GPU")
     ap.add_argument("--operators", default="heldout", help="heldout (the evaluation's people) or ood")
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed (never the tuning or intent data seed)")
+    ap.add_argument("--readings", default="all",
+                    help="the paper-silent readings to run beside the curve: all, none or comma-separated names")
+    ap.add_argument("--groups", default="auto", help="batches the configurations run in (auto: 1 on a CPU, 2 on a GPU)")
     ap.add_argument("--quick", action="store_true", help="forward scenario, alphas 0, 0.5, 1, 6 s (a CPU smoke run)")
     args = ap.parse_args(argv)
     from uasc_jax.cli import trials_per_scenario
@@ -148,6 +260,9 @@ def main(argv=None) -> int:
     trials_per_scenario(args.trials_per_scenario, "cpu", CPU_TRIALS, GPU_TRIALS)  # bad values fail before JAX
     operator_set(args.operators)
     alphas = (0.0, 0.5, 1.0) if args.quick else parse_alphas(args.alphas)
+    readings = parse_readings(args.readings)
+    if args.groups != "auto" and not (args.groups.isdigit() and int(args.groups) >= 1):
+        raise ValueError(f"--groups {args.groups!r}: expected a positive integer or auto")
 
     import jax
     import numpy as np
@@ -167,14 +282,27 @@ def main(argv=None) -> int:
     scen = ["forward"] if args.quick else list(sc.SCENARIOS)
     entries = [(label(a), "MSC-w/o-UA", {"fog_gain": float(base["fog_gain"]),
                                          "alpha_const": {"FASC": a, "MSC-w/o-UA": a}}) for a in alphas]
-    entries.append(("Ours", "Ours"))
+    entries.append(("Ours", "Ours", None))
+    a_msc = float(base["alpha_const"]["MSC-w/o-UA"])
+    if readings and any(READINGS[r][0] == MSC_TUNED for r in readings) and a_msc not in alphas:
+        entries.append((MSC_TUNED, "MSC-w/o-UA", None))
+    for r in readings:
+        ref, group, kw, _ = READINGS[r]
+        entries.append((r, "Ours" if ref == "Ours" else "MSC-w/o-UA", None, _set(group, **kw)))
+    k = (1 if backend == "cpu" else 2) if args.groups == "auto" else int(args.groups)
+    batches = split_groups(entries, min(k, len(entries)))
     t0 = time.time()
-    print(f"{len(alphas)} constant authorities and Ours x {len(scen) * tps} paired trials ({backend}) ...", file=sys.stderr)
-    bar = Progress(1, "authority sweep")
-    res = protocol.run_configs(entries, scen, tps, operators=args.operators, seed=args.seed,
-                               horizon_s=6.0 if args.quick else None,
-                               progress=lambda d, total, lab: bar.update(d, "", total))
-    bar.close()
+    print(f"{len(alphas)} constant authorities, Ours and {len(readings)} readings x {len(scen) * tps} paired trials "
+          f"({backend}, {len(batches)} batches) ...", file=sys.stderr)
+    res, phases = {}, {}
+    for i, batch in enumerate(batches):
+        bar = Progress(1, f"authority sweep {i + 1}/{len(batches)}")
+        r = protocol.run_configs(batch, scen, tps, operators=args.operators, seed=args.seed,
+                                 horizon_s=6.0 if args.quick else None,
+                                 progress=lambda d, total, lab: bar.update(d, "", total))
+        bar.close()
+        res.update({n: v for n, v in r.items() if not n.startswith("_pad")})
+        phases[f"batch{i}"] = dict(next(iter(r.values())).phase_s)
     per = {}
     for name, r in res.items():
         p = mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits)
@@ -183,10 +311,18 @@ def main(argv=None) -> int:
     ours = res["Ours"]
     g = trial_means(ours.rec, ours.crec, per["Ours"], "gamma")
     e = trial_means(ours.rec, ours.crec, per["Ours"], "eta")
+    if a_msc in alphas:
+        per[MSC_TUNED] = per[label(a_msc)]
+    ap0 = sh.au.authority_params()
+    msc_key = label(a_msc) if a_msc in alphas else MSC_TUNED
+    traced = ["Ours"] + [r for r in readings if READINGS[r][0] == "Ours"] + ([msc_key] if msc_key in res else [])
+    traces = {n: authority_trace(res[n].rec, res[n].crec, per[n], float(ap0.alpha_min), float(ap0.eta_crit))
+              for n in traced}
     out = {"alphas": list(alphas), "trials": len(ours.trials), "operators": args.operators, "scenarios": scen,
            "method": "MSC-w/o-UA at each constant alpha; Ours adaptive", **analyse(per, alphas, g, e),
+           "readings": analyse_readings(per, readings, a_msc), "authority_trace": traces,
            "meta": meta(["eval.authority_sweep"] + argv, seed=args.seed, wall_s=time.time() - t0,
-                        phase_s=dict(ours.phase_s))}
+                        phase_s=phases, msc_tuned_alpha=a_msc)}
     write_json(os.path.join(args.out, "authority_sweep.json"), out)
     _plot(pyplot(os.path.join(args.out, "authority_sweep.png")), out, os.path.join(args.out, "authority_sweep.png"))
     print(summary_text(out))
@@ -218,6 +354,25 @@ def summary_text(out) -> str:
                          f"{dd['diff']:+.1f}: {c['verdict_success']}")
         else:
             lines.append(f"- {name}: {c['trials']} trials")
+
+    def dtxt(d):
+        lo, hi = d["ci"]
+        if d["diff"] is None:
+            return "-"
+        return f"{d['diff']:+.2f}" + ("" if lo is None else f" [{lo:+.2f}, {hi:+.2f}]")
+
+    if out.get("readings"):
+        lines += ["", "Readings (minus the configuration each changes, paired):", "",
+                  "| reading | success | f_peak | e_rel | t_complete |", "|---|---|---|---|---|"]
+        for r, v in out["readings"].items():
+            d = v["diff_vs_reference"]
+            lines.append(f"| {r} | " + " | ".join(dtxt(d[k]) for k in ("r_succ", "f_peak", "e_rel", "t_complete"))
+                         + " |")
+    for n, t in out.get("authority_trace", {}).items():
+        c = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731
+        lines.append(f"- {n}: corr(alpha_eff, gamma) {c(t['corr_alpha_gamma'])}, corr(alpha_eff, eta) "
+                     f"{c(t['corr_alpha_eta'])}, eta p5/p50/p95 {t['eta_p5_p50_p95']}, eta > eta_crit "
+                     f"{c(t['eta_above_crit_pct'])} %, alpha_eff at the floor {c(t['alpha_at_floor_pct'])} %")
     return "\n".join(lines)
 
 

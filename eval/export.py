@@ -54,6 +54,7 @@ def controller_parameters(p: sh.SharedParams) -> dict:
     """Every parameter the runtime uses, by the equations' groups."""
     human = _group(p.human)
     human["directions"] = [list(d) for d in au.MANEUVER_DIRECTIONS]
+    human["direction_floor"] = au.DIRECTION_FLOOR
     return {
         "confidence": _group(p.conf),  # eq. (16): lambda_H, lambda_sigma
         "authority": _group(p.auth),  # eqs. (21)-(28): risk weights, bounds, beta, W_u, lambda_delta, thresholds

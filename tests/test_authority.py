@@ -153,6 +153,37 @@ def test_human_command_phi_by_hand():
     np.testing.assert_allclose(au.human_command(hp, 2.0, -3.0, onehot[2], at_nom), [0.0, 0.3, -0.8], atol=1e-6)
 
 
+def test_human_command_without_the_shrink_by_hand():
+    """Phi with shrink 0: the posterior-weighted direction normalised (v_d at full speed whatever the
+    split), scaled by |d| / DIRECTION_FLOOR only below the floor; the NumPy runtime's Phi agrees."""
+    from uasc_jax.deploy import runtime as rt
+
+    hp = au.human_command_params(shrink=0.0)
+    at_nom = jnp.array([-0.65, 0.0, 0.0, 0.0, 0.0])
+    # 60/40 forward/leftward: the unit vector of (0.6, 0.4) x 0.5 m/s (with the shrink: (0.3, 0.2))
+    want = 0.5 * np.array([0.6, 0.4]) / np.hypot(0.6, 0.4)
+    np.testing.assert_allclose(au.human_command(hp, 0.5, 0.0, jnp.array([0.6, 0, 0.4, 0, 0]), at_nom)[:2], want,
+                               atol=1e-6)
+    # 95/5 forward/backward: |d| = 0.9 -> 0.5 m/s forward (with the shrink 0.45)
+    np.testing.assert_allclose(au.human_command(hp, 0.5, 0.0, jnp.array([0.95, 0.05, 0, 0, 0]), at_nom)[:2],
+                               [0.5, 0.0], atol=1e-6)
+    # 52/48: |d| = 0.04 < the floor 0.1 -> 0.4 of the speed
+    np.testing.assert_allclose(au.human_command(hp, 0.5, 0.0, jnp.array([0.52, 0.48, 0, 0, 0]), at_nom)[:2],
+                               [0.2, 0.0], atol=1e-5)
+    # the default keeps the shrink
+    assert float(au.human_command_params().shrink) == 1.0
+    man = {"limits": [float(x) for x in hp.limits], "r_nom": [-0.65, 0.0], "k_r": [0.5, 0.0], "shrink": 0.0,
+           "directions": [list(d) for d in au.MANEUVER_DIRECTIONS], "direction_floor": au.DIRECTION_FLOOR}
+    mu = jax.nn.softmax(jax.random.normal(jax.random.PRNGKey(0), (64, 5)) * 2.0)
+    x_r = at_nom + 0.2 * jax.random.normal(jax.random.PRNGKey(1), (64, 5))
+    for sh_ in (0.0, 1.0):
+        hpp = au.human_command_params(shrink=sh_)
+        for i in range(64):
+            j = np.asarray(au.human_command(hpp, 0.4, 0.1, mu[i], x_r[i]))
+            n = rt.human_command(dict(man, shrink=sh_), 0.4, 0.1, [float(x) for x in mu[i]], [float(x) for x in x_r[i]])
+            np.testing.assert_allclose(n, j, atol=1e-5)
+
+
 def _safe_inputs(n_cells=11, **kw):
     from uasc_jax.control.robot_safe import SafeInputs
 
@@ -161,9 +192,56 @@ def _safe_inputs(n_cells=11, **kw):
     base = dict(x_r=jnp.array([-0.65, 0.0, 0.0, 0.0, 0.0]), f_int=jnp.zeros(2), v_robot=jnp.array([0.5, 0.0, 0.0]),
                 cells=jnp.stack([gx, gy], -1), occupancy=jnp.zeros((n_cells, n_cells)),
                 rho=jnp.ones((n_cells, n_cells)), slope=jnp.zeros((n_cells, n_cells)), d_stab=jnp.asarray(0.1),
-                u_prev=jnp.zeros(3))
+                u_prev=jnp.zeros(3), u_h=jnp.zeros(3))
     base.update(kw)
     return SafeInputs(**base)
+
+
+def test_robot_safe_alternative_readings_by_hand():
+    """prog_to_uh 1: J_prog alone is minimised by u_h*; yaw_opt 1: the yaw rate moves to k_psi Delta psi
+    (planar: it stays at the last command's), and an obstacle ahead-left turns u_r* right (the reached
+    point follows the yaw arc), where the planar command cannot turn; the NumPy runtime agrees with
+    prog_to_uh 1 on random inputs."""
+    from uasc_jax.control import robot_safe as rs
+    from uasc_jax.deploy import runtime as rt
+
+    u_h = jnp.array([0.2, -0.1, 0.3])
+    to_uh = rs.robot_safe_params(weights=jnp.array([1.0, 0, 0, 0, 0]), iterations=30, prog_to_uh=1.0, yaw_opt=1.0)
+    u, _ = rs.robot_safe_command(to_uh, _safe_inputs(u_h=u_h))
+    np.testing.assert_allclose(u, u_h, atol=1e-4)
+    yaw = rs.robot_safe_params(weights=jnp.array([1.0, 0, 0, 0, 0]), iterations=30, yaw_opt=1.0, k_psi=1.5)
+    inp = _safe_inputs(x_r=jnp.array([-0.65, 0.0, 0.0, 0.0, 0.2]))
+    np.testing.assert_allclose(rs.robot_safe_command(yaw, inp)[0], [0.5, 0.0, 0.3], atol=1e-4)
+    planar = rs.robot_safe_params(weights=jnp.array([1.0, 0, 0, 0, 0]), iterations=30)
+    assert float(rs.robot_safe_command(planar, inp.replace(u_prev=jnp.array([0.0, 0.0, 0.25])))[0][2]) == 0.25
+    # the obstacle ahead-left of where 0.5 m/s reaches in 0.5 s (0.25, 0): the yaw-aware command turns right
+    occ = jnp.zeros((11, 11)).at[5, 6].set(1.0)  # the cell (0.25, 0.1)
+    up = jnp.array([0.5, 0.0, 0.0])
+    w = jnp.array([0.5, 2.0, 0.0, 0.0, 1.0])
+    u_y, _ = rs.robot_safe_command(rs.robot_safe_params(weights=w, yaw_opt=1.0, k_psi=0.0),
+                                   _safe_inputs(occupancy=occ, u_prev=up))
+    u_p, _ = rs.robot_safe_command(rs.robot_safe_params(weights=w), _safe_inputs(occupancy=occ, u_prev=up))
+    assert float(u_y[2]) < -0.02 and float(u_p[2]) == 0.0
+    # rotating the reach by a zero yaw rate is the identity (the default reading's numbers)
+    p0 = rs.robot_safe_params()
+    np.testing.assert_array_equal(np.asarray(rs.reach_point(p0, up.at[2].set(0.7))), [0.25, 0.0])
+    # the runtime's hand-derived solver with J_prog aimed at u_h*
+    p = rs.robot_safe_params(prog_to_uh=1.0)
+    c = rt.robot_safe_constants({f: np.asarray(getattr(p, f)) for f in
+                                 ("weights", "limits", "r_nom", "k_r", "horizon_s", "kernel_m", "margin_target",
+                                  "k_arm", "f_scale", "slope_max", "w_u", "step", "radius", "prog_to_uh")}
+                                | {"iterations": p.iterations})
+    k = jax.random.split(jax.random.PRNGKey(7), 4)
+    for i in range(16):
+        kk = jax.random.split(k[i % 4], 3)
+        inp = _safe_inputs(occupancy=(jax.random.uniform(kk[0], (11, 11)) < 0.15).astype(jnp.float32),
+                           u_h=jax.random.uniform(kk[1], (3,), minval=-0.5, maxval=0.5),
+                           f_int=10.0 * jax.random.normal(kk[2], (2,)))
+        j = np.asarray(rs.robot_safe_command(p, inp)[0])
+        n = rt.robot_safe_command(c, {f: np.asarray(getattr(inp, f)) for f in
+                                      ("x_r", "f_int", "v_robot", "cells", "occupancy", "rho", "slope", "d_stab",
+                                       "u_prev", "u_h")})
+        np.testing.assert_allclose(n, j, atol=2e-5)
 
 
 def test_robot_safe_command_by_hand_and_its_terms():

@@ -58,3 +58,44 @@ def test_bad_arguments_name_what_is_wrong():
         aw.main(["--out", "/tmp/x", "--trials-per-scenario", "zero"])
     with pytest.raises(ConfigError, match="operators"):
         aw.main(["--out", "/tmp/x", "--operators", "everyone"])
+
+
+def test_readings_batches_and_trace_by_hand():
+    """The readings parse and each changes one field of its group; `split_groups` cuts 13 entries into
+    2 equal batches padded with a copy; `authority_trace` on a hand-made record: alpha = gamma exactly
+    (correlation 1), eta constant (no correlation), eta above 0.82 in a known share."""
+    import jax.numpy as jnp
+
+    from uasc_jax.control import shared as sh
+    from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.models import checkpoint as ck
+
+    assert aw.parse_readings("none") == () and len(aw.parse_readings("all")) == len(aw.READINGS)
+    with pytest.raises(ConfigError, match="--readings"):
+        aw.parse_readings("Ours: nonsense")
+    model = ck.load_default("full")
+    ps = {"Ours": sh.shared_params("Ours", model), aw.MSC_TUNED: sh.shared_params("MSC-w/o-UA", model)}
+    p = ps["Ours"]
+    for name, (ref, group, kw, _) in aw.READINGS.items():
+        p = ps[ref]
+        q = aw._set(group, **kw)(p)
+        for f, v in kw.items():
+            assert float(getattr(getattr(q, group), f)) == v, name
+            assert float(getattr(getattr(p, group), f)) != v, f"{name}: the default already reads so"
+    b = aw.split_groups([(f"c{i}", "Ours", None) for i in range(13)], 2)
+    assert [len(x) for x in b] == [7, 7] and b[1][-1][0].startswith("_pad") and b[1][-1][1:] == ("Ours", None)
+    T = 150  # the walk: the samples after the standing start (metrics.STAND_S)
+    n_walk = int(np.asarray(mt.walk_mask(T, jnp.full(2, jnp.nan), jnp.full(2, T / 50))).sum() // 2)
+    gam = np.zeros((2, T))
+    gam[:, T - n_walk:] = np.linspace(0, 1, n_walk)  # a ramp over the walk: a fifth of it at alpha_min or below
+    eta = np.full((2, T), 0.5)
+    eta[:, T - n_walk::10] = 0.9  # every tenth walk sample above eta_crit (uncorrelated with the ramp in gamma)
+    crec = {"alpha_eff": gam.copy(), "gamma": gam, "eta": eta}
+    per = {"t_complete": np.array([np.nan, np.nan]), "time_limit": np.array([T / 50, T / 50])}
+    t = aw.authority_trace(None, crec, per, alpha_min=0.2, eta_crit=0.82)
+    assert t["samples"] == 2 * n_walk and n_walk >= 50 and t["corr_alpha_gamma"] == pytest.approx(1.0)
+    assert t["eta_above_crit_pct"] == pytest.approx(100 * len(range(0, n_walk, 10)) / n_walk)
+    assert t["corr_alpha_eta"] is not None and abs(t["corr_alpha_eta"]) < 0.3
+    assert t["alpha_at_floor_pct"] == pytest.approx(100 * np.mean(np.linspace(0, 1, n_walk) <= 0.2 + 1e-3))
+    assert float(jnp.asarray(ps["Ours"].method.admittance_gamma)) == 1.0
+    assert float(jnp.asarray(ps[aw.MSC_TUNED].method.admittance_gamma)) == 0.0

@@ -57,7 +57,7 @@ def test_manifest_describes_everything_the_runtime_needs(artifact):
     from uasc_jax.deploy.runtime import sha256
 
     man = json.load(open(os.path.join(artifact, "manifest.json")))
-    assert man["schema_version"] == 2 and man["control_hz"] == 50 and man["window"] == 16
+    assert man["schema_version"] == 3 and man["control_hz"] == 50 and man["window"] == 16
     assert (man["parameters"]["risk_ahead_m"], man["parameters"]["risk_ramp_m"]) == pytest.approx((0.45, 0.1))
     assert man["maneuvers"] == ["forward", "backward", "leftward", "rightward", "s_bend"]
     assert man["created"] and "git_commit" in man
@@ -208,6 +208,14 @@ def test_artifact_errors_name_the_problem(artifact, tmp_path):
     (bad / "manifest.json").write_text(json.dumps(man))
     with pytest.raises(ArtifactError, match="schema_version 99"):
         SharedControlRuntime(str(bad))
+    # a robot-safe reading the runtime does not implement (yaw_opt; robot_safe.py) is refused by name
+    man = json.load(open(os.path.join(artifact, "manifest.json")))
+    man["parameters"]["robot_safe"]["yaw_opt"] = 1.0
+    yaw = tmp_path / "yaw"
+    shutil.copytree(artifact, yaw)
+    (yaw / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ArtifactError, match="yaw_opt"):
+        SharedControlRuntime(str(yaw))
 
 
 def test_export_applies_tuned_values_and_refuses_unknown_ones(tmp_path):

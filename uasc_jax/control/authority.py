@@ -79,6 +79,7 @@ class HumanCommandParams:
     limits: jax.Array  # [3] |vx|, |vy|, |wz| of the feasible command box (m/s, m/s, rad/s)
     r_nom: jax.Array  # [2] nominal waist position relative to the base (robot yaw frame, m)
     k_r: jax.Array  # [2] relative-position correction (1/s): the robot keeps the person at r_nom
+    shrink: jax.Array  # 1: an ambiguous posterior shortens the direction (the default); 0: unit direction
 
 
 # The relative state both commands keep (Phi of eq. 17 and J_prog of eq. 19): the person's waist
@@ -88,10 +89,24 @@ R_NOM_M = (-0.65, 0.0)
 K_R = (0.5, 0.0)
 
 
-def human_command_params() -> HumanCommandParams:
-    """Table I's guidance limits (`operator.VELOCITY_LIMITS`), R_NOM_M and K_R."""
+# below this length of the posterior-weighted direction, Phi without the shrink (shrink = 0) scales the
+# direction by |d| / DIRECTION_FLOOR instead of normalising it: a posterior split evenly between opposite
+# classes has no direction to normalise
+DIRECTION_FLOOR = 0.1
+
+
+def human_command_params(shrink: float = 1.0) -> HumanCommandParams:
+    """Table I's guidance limits (`operator.VELOCITY_LIMITS`), R_NOM_M and K_R; `shrink` 1 (the default
+    reading of Phi, see `human_command`) or 0 (the direction normalised)."""
     return HumanCommandParams(limits=jnp.asarray(VELOCITY_LIMITS, jnp.float32),
-                              r_nom=jnp.asarray(R_NOM_M, jnp.float32), k_r=jnp.asarray(K_R, jnp.float32))
+                              r_nom=jnp.asarray(R_NOM_M, jnp.float32), k_r=jnp.asarray(K_R, jnp.float32),
+                              shrink=jnp.asarray(shrink, jnp.float32))
+
+
+def direction_scale(shrink, d_norm):
+    """The factor on Phi's posterior-weighted direction d: 1 with the shrink (|d| itself scales v_d), and
+    1 / max(|d|, DIRECTION_FLOOR) without it (unit length, v_d at full speed); linear in `shrink` between."""
+    return shrink + (1.0 - shrink) / jnp.maximum(d_norm, DIRECTION_FLOOR)
 
 
 def human_command(hp: HumanCommandParams, v_d, w_d, mu: jax.Array, x_r: jax.Array) -> jax.Array:  # eq. (17)
@@ -100,9 +115,13 @@ def human_command(hp: HumanCommandParams, v_d, w_d, mu: jax.Array, x_r: jax.Arra
     The planar direction is the posterior-weighted mean of the classes' directions
     (MANEUVER_DIRECTIONS); its length (1 when one class is certain, less when the posterior splits
     between opposite directions) scales the intended speed v_d, so an ambiguous intent moves the robot
-    more slowly. The yaw rate is the intended w_d. The relative state adds k_r (r - r_nom): a person
-    who falls behind (r_x below r_nom) slows the robot, one who crowds it speeds it up."""
+    more slowly. The paper does not say whether Phi shrinks; the authority (eq. 23) counts the same
+    uncertainty through gamma again, so `hp.shrink` = 0 normalises the direction instead
+    (`direction_scale`; the authority sweep runs both). The yaw rate is the intended w_d. The relative
+    state adds k_r (r - r_nom): a person who falls behind (r_x below r_nom) slows the robot, one who
+    crowds it speeds it up."""
     d = mu @ jnp.asarray(MANEUVER_DIRECTIONS, jnp.float32)
+    d = d * direction_scale(hp.shrink, safe_norm(d))
     v = jnp.maximum(v_d, 0.0) * d + hp.k_r * (x_r[:2] - hp.r_nom)
     u = jnp.concatenate([v, jnp.asarray(w_d)[None]])
     return jnp.clip(u, -hp.limits, hp.limits)

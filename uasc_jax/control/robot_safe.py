@@ -7,7 +7,11 @@ robot's sensors give: the person tracker's x_r, the robot's own velocity estimat
 (cells relative to the base, robot yaw frame) and the support margin. Terms (u = [vx, vy, wz]):
 
   J_prog    keep up with the person: || u_xy - (v_person + k_r (r - r_nom)) ||^2 with the person's
-            velocity v_person = v_robot + r_dot (from x_r): match them and hold the nominal distance
+            velocity v_person = v_robot + r_dot (from x_r): match them and hold the nominal distance.
+            The paper does not say what "progress" aims at: `prog_to_uh` in [0, 1] moves the target
+            from the tracked person (0, the default) to the human-oriented command u_h* (1). With
+            `yaw_opt` > 0 it also has a yaw term yaw_opt (wz - k_psi Delta psi)^2 (turn toward the
+            person's heading, the tracker's Delta psi of eq. 4; with prog_to_uh, toward u_h*'s yaw rate)
   J_safe    obstacle clearance and support margin: occupancy of the map cells around the point the
             command reaches in `horizon_s` (Gaussian kernel of width `kernel_m`), plus
             max(0, margin_target - d_stab)^2 / margin_target^2 x ||u_xy||^2 (slow down on a small margin)
@@ -20,6 +24,13 @@ robot's sensors give: the person tracker's x_r, the robot's own velocity estimat
             does not (a cost of the reached cells alone would back the robot away from a rough patch
             ahead instead of slowing it down onto it; measured: u_r* < 0 before the rough section)
   J_smooth  || u - u_prev ||^2 (weighted like eq. 25's W_u)
+
+Every term but J_smooth is planar by default (`yaw_opt` = 0): the solve starts from the last command,
+so u_r*'s yaw rate is the last command's. `yaw_opt` = 1 gives u_r* a yaw it optimises: the yaw term
+of J_prog, and the point the command reaches in horizon_s moves along the arc the yaw rate turns
+(its chord, rotated by wz horizon_s / 2), so J_safe and J_terrain steer away from obstacles and rough
+cells by turning as well as by slowing. The NumPy runtime (`uasc_jax.deploy`) implements the default
+(yaw_opt = 0) and refuses an artifact that sets it.
 """
 
 from __future__ import annotations
@@ -47,6 +58,9 @@ class RobotSafeParams:
     w_u: jax.Array  # [3] smoothing weights
     step: jax.Array  # largest projected-gradient step length (`curvature_step`)
     radius: jax.Array  # trust region of one step (m/s, rad/s)
+    prog_to_uh: jax.Array  # J_prog's target: 0 the tracked person (default), 1 the human-oriented u_h*
+    yaw_opt: jax.Array  # 0: planar J_r (default); 1: J_prog's yaw term and the reached point on the yaw arc
+    k_psi: jax.Array  # yaw rate per rad of the person's relative heading in J_prog's yaw term (1/s)
     iterations: int = struct.field(pytree_node=False, default=8)
 
 
@@ -55,11 +69,12 @@ def robot_safe_params(**overrides) -> RobotSafeParams:
     weighs less than the measured force); Table I's limits; look-ahead 0.5 s; kernel 0.15 m; margin
     target 0.06 m; k_arm 170 N/m (the population median); f_scale 38 N (f_crit); 8 steps of at most 0.2
     and 0.2 m/s each (the trust region kept every one of 512 random starts at or below its start cost,
-    where 0.3 let one rise)."""
+    where 0.3 let one rise). The readings where the paper is silent: J_prog toward the tracked person
+    (prog_to_uh 0), planar (yaw_opt 0; k_psi 1/s when on)."""
     p = dict(weights=jnp.asarray([0.5, 2.0, 1.0, 1.0, 1.0]), limits=jnp.asarray(VELOCITY_LIMITS),
              r_nom=jnp.asarray(R_NOM_M), k_r=jnp.asarray(K_R), horizon_s=0.5, kernel_m=0.15,
              margin_target=0.06, k_arm=170.0, f_scale=38.0, slope_max=0.5, w_u=jnp.asarray([1.0, 1.0, 0.5]),
-             step=0.2, radius=0.2)
+             step=0.2, radius=0.2, prog_to_uh=0.0, yaw_opt=0.0, k_psi=1.0)
     iters = overrides.pop("iterations", 8)
     unknown = sorted(set(overrides) - set(p))
     if unknown:
@@ -81,10 +96,20 @@ class SafeInputs:
     slope: jax.Array  # [C, C] slope (rad)
     d_stab: jax.Array  # support margin (m)
     u_prev: jax.Array  # [3] last command
+    u_h: jax.Array  # [3] this tick's human-oriented command u_h* (J_prog's target when prog_to_uh > 0)
+
+
+def reach_point(p: RobotSafeParams, u):
+    """Where command u takes the base in horizon_s (robot yaw frame): horizon_s u_xy, rotated by
+    yaw_opt wz horizon_s / 2 (the chord of the arc a constant yaw rate turns, to first order)."""
+    th = p.yaw_opt * u[2] * p.horizon_s * 0.5
+    c, s = jnp.cos(th), jnp.sin(th)
+    x, y = p.horizon_s * u[0], p.horizon_s * u[1]
+    return jnp.stack([c * x - s * y, s * x + c * y])
 
 
 def _kernel(p: RobotSafeParams, inp: SafeInputs, u):
-    reach = p.horizon_s * u[:2]
+    reach = reach_point(p, u)
     d2 = jnp.sum((inp.cells - reach) ** 2, axis=-1)
     return jnp.exp(-d2 / (p.kernel_m**2))
 
@@ -92,8 +117,9 @@ def _kernel(p: RobotSafeParams, inp: SafeInputs, u):
 def cost_terms(p: RobotSafeParams, inp: SafeInputs, u: jax.Array) -> jax.Array:
     """[5] J_prog, J_safe, J_force, J_terrain, J_smooth of eq. (19) at command u."""
     v_person = inp.v_robot[:2] + inp.x_r[2:4]
-    target = v_person + p.k_r * (inp.x_r[:2] - p.r_nom)
-    j_prog = jnp.sum((u[:2] - target) ** 2)
+    target = (1.0 - p.prog_to_uh) * (v_person + p.k_r * (inp.x_r[:2] - p.r_nom)) + p.prog_to_uh * inp.u_h[:2]
+    yaw_target = (1.0 - p.prog_to_uh) * p.k_psi * inp.x_r[4] + p.prog_to_uh * inp.u_h[2]
+    j_prog = jnp.sum((u[:2] - target) ** 2) + p.yaw_opt * (u[2] - yaw_target) ** 2
     k = _kernel(p, inp, u)
     short = jnp.maximum(p.margin_target - inp.d_stab, 0.0) / p.margin_target
     j_safe = jnp.sum(k * inp.occupancy) + short**2 * jnp.sum(u[:2] ** 2)

@@ -76,12 +76,18 @@ class MethodParams:
     alpha_const: jax.Array  # constant authority of FOG (1), FASC and MSC-w/o-UA
     critical_set: jax.Array  # 1: the critical set (eq. 28) replaces the command by u_safe
     risk_to_locomotion: jax.Array  # 1: eta goes to the gait (eqs. 30-31) and the admittance (eq. 40)
+    admittance_gamma: jax.Array  # 1: the admittance's K_a (eq. 40) scales with the live gamma; 0: gamma = 1
 
 
 def method_params(intent_command=1.0, adaptive=1.0, alpha_const=1.0, critical_set=1.0,
-                  risk_to_locomotion=1.0) -> MethodParams:
+                  risk_to_locomotion=1.0, admittance_gamma=None) -> MethodParams:
+    """`admittance_gamma` defaults to `adaptive`: the methods with the adaptive law use the live gamma in
+    eq. (40), the constant-authority ones gamma = 1 (the paper gives eq. 40 for its own method only; the
+    authority sweep runs the other reading for both)."""
+    if admittance_gamma is None:
+        admittance_gamma = adaptive
     return MethodParams(*(jnp.asarray(x, jnp.float32) for x in (intent_command, adaptive, alpha_const, critical_set,
-                                                                  risk_to_locomotion)))
+                                                                  risk_to_locomotion, admittance_gamma)))
 
 
 @struct.dataclass
@@ -283,11 +289,13 @@ def map_risk_inputs(inp: PlanInputs) -> jax.Array:
                               jnp.sum(jnp.where(w > 0, w * inp.map_rho, 0.0)) / n, d_obs, inp.d_stab)
 
 
-def safe_inputs(inp: PlanInputs, ft, x_r, u_prev) -> rs.SafeInputs:
-    """u_r*'s inputs; the robot's own velocity estimate is the context xi's last three elements."""
+def safe_inputs(inp: PlanInputs, ft, x_r, u_prev, u_h) -> rs.SafeInputs:
+    """u_r*'s inputs; the robot's own velocity estimate is the context xi's last three elements; u_h the
+    tick's human-oriented command (J_prog's target where `RobotSafeParams.prog_to_uh` > 0)."""
     v_robot = jnp.where(jnp.isfinite(inp.obs[-3:]), inp.obs[-3:], 0.0)
     return rs.SafeInputs(x_r=x_r, f_int=ft[:2], v_robot=v_robot, cells=inp.map_xy, occupancy=inp.map_occupancy,
-                         rho=inp.map_rho, slope=inp.map_slope, d_stab=inp.d_stab, u_prev=u_prev)
+                         rho=inp.map_rho, slope=inp.map_slope, d_stab=inp.d_stab, u_prev=u_prev,
+                         u_h=u_h)
 
 
 def force_intent(ft: jax.Array, u_f: jax.Array):
@@ -347,7 +355,7 @@ class SharedController:
             cs = cs.replace(inputs=inp)
         # gamma and eta to the gait (eqs. 30-31) and the admittance (eq. 40)
         mp = params.method
-        g_loco = mp.adaptive * cs.gamma + (1.0 - mp.adaptive)
+        g_loco = mp.admittance_gamma * cs.gamma + (1.0 - mp.admittance_gamma)
         e_loco = mp.risk_to_locomotion * cs.eta
         return cs.replace(loco=self.loco.set_authority_inputs(self.loco.command(cs.loco, cs.u_prev), g_loco, e_loco))
 
@@ -383,7 +391,7 @@ class SharedController:
         cues = au.risk_cues(ap, map_risk_inputs(inp), ft[:3])
         eta = au.locomotion_risk(ap, cues)
         # robot-safe command (eqs. 18-19)
-        u_r, _ = rs.robot_safe_command(params.safe, safe_inputs(inp, ft, x_r, cs.u_prev))
+        u_r, _ = rs.robot_safe_command(params.safe, safe_inputs(inp, ft, x_r, cs.u_prev, u_h))
         # authority (eqs. 23-26), blend (eq. 27), critical set (eq. 28); a faulty reading is critical too
         u_safe = safe_command(inp.ft)
         u, alpha_bar, diag = au.shared_command(ap, u_h, u_r, u_safe, gamma, eta, cs.alpha_bar, ft[:3], inp.d_stab,

@@ -16,7 +16,8 @@ import os
 
 import numpy as np
 
-SCHEMA_VERSION = 2  # 2: the terrain cues weigh the map by risk_window (parameters.risk_ramp_m)
+SCHEMA_VERSION = 3  # 2: the terrain cues weigh the map by risk_window (parameters.risk_ramp_m); 3: Phi's shrink,
+# J_prog's prog_to_uh and yaw_opt (refused unless 0), the method's admittance_gamma
 F = np.float32
 
 
@@ -157,9 +158,13 @@ def _finite(x) -> float:
 # ---- commands (3-vectors as lists of Python floats) ------------------------------------------------
 
 def human_command(hp, v_d, w_d, mu, x_r):  # eq. (17)
-    """u_h* = Phi(v_d, w_d, mu, x_r): posterior-weighted direction x v_d, plus k_r (r - r_nom), boxed."""
+    """u_h* = Phi(v_d, w_d, mu, x_r): posterior-weighted direction (normalised when hp["shrink"] is 0, as
+    authority.direction_scale) x v_d, plus k_r (r - r_nom), boxed."""
     dx = sum(m * d[0] for m, d in zip(mu, hp["directions"]))
     dy = sum(m * d[1] for m, d in zip(mu, hp["directions"]))
+    sh = hp["shrink"]
+    scale = sh + (1.0 - sh) / max(math.sqrt(dx * dx + dy * dy + 1e-12), hp["direction_floor"])
+    dx, dy = dx * scale, dy * scale
     v = max(v_d, 0.0)
     (kx, ky), (rx, ry), lim = hp["k_r"], hp["r_nom"], hp["limits"]
     return [_clip(v * dx + kx * (x_r[0] - rx), -lim[0], lim[0]), _clip(v * dy + ky * (x_r[1] - ry), -lim[1], lim[1]),
@@ -272,7 +277,8 @@ def robot_safe_constants(rp) -> dict:
             "wu2": [float(x) ** 2 for x in rp["w_u"]], "lim": [float(x) for x in rp["limits"]],
             "step": float(rp["step"]), "radius": float(rp["radius"]), "iterations": int(rp["iterations"]),
             "margin": float(rp["margin_target"]), "slope_max": float(rp["slope_max"]),
-            "k_r": [float(x) for x in rp["k_r"]], "r_nom": [float(x) for x in rp["r_nom"]]}
+            "k_r": [float(x) for x in rp["k_r"]], "r_nom": [float(x) for x in rp["r_nom"]],
+            "prog_to_uh": float(rp["prog_to_uh"])}
 
 
 CONVERGED = 1e-9  # a step that moved u by less than this (m/s, rad/s) ends the iterations early
@@ -286,12 +292,13 @@ def robot_safe_command(c, inp):  # eq. (18)
     length follows the curvature), far below the 1e-5 parity the replay checks."""
     cell_risk = ((1.0 - inp["rho"]) + inp["slope"] * (1.0 / c["slope_max"])).reshape(-1)
     x_r = [float(x) for x in inp["x_r"]]
+    m = c["prog_to_uh"]  # J_prog's target: the tracked person (0) or u_h* (1)
     vx, vy = float(inp["v_robot"][0]), float(inp["v_robot"][1])
     cells = inp["cells"].reshape(-1, 2).astype(np.float64)
     w3 = np.stack([inp["occupancy"].reshape(-1), cell_risk, np.ones_like(cell_risk)]).astype(np.float64)
     q = {"cells": cells, "cells1": np.concatenate([cells, np.ones((len(cells), 1))], 1), "w3a": w3 * np.exp((cells * cells).sum(-1) * (-1.0 / c["kap2"])),
-         "tx": vx + x_r[2] + c["k_r"][0] * (x_r[0] - c["r_nom"][0]),
-         "ty": vy + x_r[3] + c["k_r"][1] * (x_r[1] - c["r_nom"][1]),
+         "tx": (1.0 - m) * (vx + x_r[2] + c["k_r"][0] * (x_r[0] - c["r_nom"][0])) + m * float(inp["u_h"][0]),
+         "ty": (1.0 - m) * (vy + x_r[3] + c["k_r"][1] * (x_r[1] - c["r_nom"][1])) + m * float(inp["u_h"][1]),
          "fx": float(inp["f_int"][0]), "fy": float(inp["f_int"][1]), "vx": vx, "vy": vy,
          "u_prev": [float(x) for x in inp["u_prev"]]}
     c = dict(c, short2=(max(c["margin"] - float(inp["d_stab"]), 0.0) / c["margin"]) ** 2)
@@ -451,6 +458,9 @@ class SharedControlRuntime:
             self.window = int(man["window"])
             self.n_classes = len(man["maneuvers"])
             self.safe_c = robot_safe_constants(p["robot_safe"])
+            if float(p["robot_safe"]["yaw_opt"]) != 0.0:
+                raise ArtifactError(f"{path}: parameters.robot_safe.yaw_opt = {p['robot_safe']['yaw_opt']}: this "
+                                    "runtime implements the planar robot-safe command (yaw_opt 0) only")
             self.pc = p  # JSON numbers: Python floats and lists of them
             for group in ("confidence", "authority", "human_command", "force_follow", "method", "safe_command"):
                 if not isinstance(p[group], dict):
@@ -572,7 +582,7 @@ class SharedControlRuntime:
         eta = _clip(sum(wi * c for wi, c in zip(ap["risk_weights"], cues)), 0.0, 1.0)  # eq. (21)
         v_robot = np.where(np.isfinite(obs[-3:]), obs[-3:], 0.0)
         safe_in = dict(x_r=x_r, f_int=ft[:2], v_robot=v_robot, cells=xy, occupancy=inp["map_occupancy"],
-                       rho=inp["map_rho"], slope=inp["map_slope"], d_stab=d_stab, u_prev=self.u_prev)
+                       rho=inp["map_rho"], slope=inp["map_slope"], d_stab=d_stab, u_prev=self.u_prev, u_h=u_h)
         u_r = robot_safe_command(self.safe_c, safe_in).tolist()
         u_safe = safe_command(pc["safe_command"], ft_l)
         u, self.alpha_bar, alpha, alpha_eff, crit = shared_command(
