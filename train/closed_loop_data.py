@@ -42,7 +42,14 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     from uasc_jax import cache
-    from uasc_jax.intent_data import DRIVERS, DataConfig, IntentData, generate_closed_loop, generate_course, summary
+    from uasc_jax.intent_data import (
+        DRIVERS,
+        DataConfig,
+        IntentData,
+        generate_closed_loop,
+        generate_course,
+        summary,
+    )
     from uasc_jax.models.checkpoint import load_model
     from uasc_jax.models.training import heldout_report
 
