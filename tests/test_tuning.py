@@ -195,16 +195,24 @@ def test_baseline_sweep_keeps_the_best_success_then_the_lower_peak_force():
     assert choose(rows) == {"FOG": 2.0, "FASC": 0.9, "MSC-w/o-UA": 0.4}
     with pytest.raises(ValueError, match="FASC"):
         choose([r for r in rows if r["baseline"] != "FASC"])
+    import glob
+
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    with open(os.path.join(root, "eval", "results", "tune_baselines_cpu", "sweep.json")) as f:
-        sweep = json.load(f)
     with open(sh.BASELINE_PARAMS_JSON) as f:
         shipped = json.load(f)
+    # the committed sweep the shipped values came from: the one whose candidates' success rates they record
+    sweeps = []
+    for path in sorted(glob.glob(os.path.join(root, "eval", "results", "tune_baselines_*", "sweep.json"))):
+        with open(path) as f:
+            sw = json.load(f)
+        if {f"{r['baseline']}={r['value']}": r["success_rate"] for r in sw["candidates"]} == shipped["success_rates"]:
+            sweeps.append(sw)
+    assert len(sweeps) == 1, "baseline_params.json matches no committed sweep (eval/results/tune_baselines_*/)"
+    sweep = sweeps[0]
     chosen = choose(sweep["candidates"])
     assert sweep["chosen"] == chosen
     assert shipped["fog_gain"] == chosen["FOG"]
     assert shipped["alpha_const"] == {"FASC": chosen["FASC"], "MSC-w/o-UA": chosen["MSC-w/o-UA"]}
-    assert shipped["success_rates"] == {f"{r['baseline']}={r['value']}": r["success_rate"] for r in sweep["candidates"]}
 
 
 def test_baseline_sweep_covers_the_whole_authority_range_and_refuses_a_bad_course(tmp_path):
