@@ -194,9 +194,11 @@ def write_outputs(out_dir, res, methods, variants, info) -> dict:
         t2 = table2(per, methods, n_trials, info)
         t2["by_course"] = {m: {"scenario": breakdown(per[m], trials.scenarios),
                                "section": breakdown(per[m], trials.sections)} for m in methods}
-        t2["intent_by_course_part"] = {m: mt.intent_by_course_part(res[m].rec, res[m].crec, trials.directions,
-                                                                   trials.sections) for m in methods}
         t2["intent_offline"] = intent_offline()
+        t2["intent_by_course_part"] = {m: mt.intent_by_course_part(res[m].rec, res[m].crec, trials.directions,
+                                                                   trials.sections,
+                                                                   split_s=t2["intent_offline"]["course_horizon_s"])
+                                       for m in methods}
         write_json(os.path.join(out_dir, "table2.json"), t2)
         _write_table2_text(t2, out_dir)
         summary["table2"] = t2
@@ -231,8 +233,10 @@ def intent_offline() -> dict:
     if os.path.isfile(path):
         with open(path) as f:
             course = json.load(f).get("course_after", {}).get("acc_mu")
+    h = info.get("data_config", {}).get("course_horizon_s") if course is not None else None
     return {"acc_mu": float(info["report"]["acc_mu"]), "n_samples": int(info["report"]["n_samples"]),
-            "course_acc_mu": None if course is None else float(course), "data_fingerprint": info.get("data_fingerprint")}
+            "course_acc_mu": None if course is None else float(course),
+            "course_horizon_s": None if h is None else float(h), "data_fingerprint": info.get("data_fingerprint")}
 
 
 def write_per_trial(path, per, trials) -> None:
@@ -440,11 +444,15 @@ def _write_table2_text(t2, out_dir):
                 for k in mt.METRICS) + " |")
     if t2.get("intent_by_course_part"):
         off = t2["intent_offline"]
-        parts = mt.COURSE_PARTS + ("walk",)
+        parts = mt.COURSE_PARTS + ("walk",) + tuple(p for p in ("walk_early", "walk_late")
+                                                    if p in next(iter(t2["intent_by_course_part"].values())))
         lines += ["", f"The intent estimate by course part: acc_mu (%, pooled over unambiguous samples) and gamma "
                   f"[{pct} % interval over trials]; the full model's offline held-out acc_mu is {off['acc_mu']:.1f} % "
                   f"({off['n_samples']} samples)" + ("" if off["course_acc_mu"] is None else
                                                      f", {off['course_acc_mu']:.1f} % on its held-out course episodes")
+                  + ("" if off.get("course_horizon_s") is None else
+                     f"; walk_early / walk_late: the walk's samples up to {off['course_horizon_s']:g} s of trial time "
+                     "(the length of the trials its course episodes were cut from) and after")
                   + ":", "",
                   "| Method | " + " | ".join(f"{p} acc_mu | {p} gamma" for p in parts) + " |",
                   "|" + "---|" * (2 * len(parts) + 1)]

@@ -226,6 +226,8 @@ def test_writes_tables_figures_and_report_of_paired_trials(trace_results, tmp_pa
     # offline accuracy is the shipped full model's
     ib = t2["intent_by_course_part"]["Ours"]
     assert sum(ib[p]["samples"] for p in mt.COURSE_PARTS) == ib["walk"]["samples"] > 0
+    assert t2["intent_offline"]["course_horizon_s"] == 16.0  # the shipped models' course episodes' trial length
+    assert ib["walk_early"]["samples"] + ib["walk_late"]["samples"] == ib["walk"]["samples"]
     for p in mt.COURSE_PARTS + ("walk",):
         if ib[p]["acc_mu"]["mean"] is not None:
             assert 0.0 <= ib[p]["acc_mu"]["mean"] <= 100.0 and 0.0 <= ib[p]["gamma"]["mean"] <= 1.0, p

@@ -218,3 +218,13 @@ def test_intent_by_course_part_reads_each_part_by_hand():
     n_all = sum(out[p]["samples"] for p in mt.COURSE_PARTS) // 2
     assert out["walk"]["acc_mu"]["mean"] == pytest.approx(100.0 * (n_all - n_ob) / n_all)
     assert out["walk"]["acc_mu"]["ci"] == [pytest.approx(out["walk"]["acc_mu"]["mean"])] * 2  # identical trials
+    # split at 6 s of trial time: the obstacle zone (x 2.2-3.0 m, t 5.4-7.0 s) straddles it; early + late = walk
+    sp = mt.intent_by_course_part(rec, crec, np.tile([[1.0, 0.0]], (2, 1)), ("rough", "blocks"), split_s=6.0)
+    in_parts = (x < 3.8) & ~((x >= 2.0) & (x < 2.2))  # the parts above (2.0-2.2 m lies in none)
+    cnt = lambda m: int(np.sum(m & ~amb[0] & in_parts))  # noqa: E731
+    n_early, n_late = cnt(walking & (t <= 6.0)), cnt(walking & (t > 6.0))
+    assert sp["walk_early"]["samples"] == 2 * n_early and sp["walk_late"]["samples"] == 2 * n_late
+    assert sp["walk_early"]["samples"] + sp["walk_late"]["samples"] == sp["walk"]["samples"]
+    assert sp["walk_early"]["acc_mu"]["mean"] == pytest.approx(100.0 * (n_early - cnt(walking & obst & (t <= 6.0))) / n_early)
+    assert sp["walk_late"]["acc_mu"]["mean"] == pytest.approx(100.0 * (n_late - cnt(walking & obst & (t > 6.0))) / n_late)
+    assert "walk_early" not in out

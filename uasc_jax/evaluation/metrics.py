@@ -173,14 +173,15 @@ def p_values(per_method: dict, reference: str = "Ours", metrics=METRICS) -> dict
 COURSE_PARTS = ("asphalt", "section", "obstacle", "after")  # `scenarios.segment_masks`, the section pooled
 
 
-def intent_by_course_part(rec, crec, directions, sections, control_hz: int = 50) -> dict:
+def intent_by_course_part(rec, crec, directions, sections, control_hz: int = 50, split_s: float | None = None) -> dict:
     """What the intent estimate reads on each course part of one configuration's trials: {part: {"acc_mu":
     {mean, ci, n}, "gamma": {mean, ci, n}, "samples": n}} for COURSE_PARTS and "walk" (every part together).
     acc_mu (%): the share of unambiguous samples whose argmax mu is the person's maneuver, pooled over the
     trials' samples (the offline held-out accuracy's reading: a ratio of sums); gamma: the mean confidence
     (eqs. 14-16) over the part's samples. Intervals: a bootstrap over trials (`stats`), n the trials with
     samples in the part. The parts are `scenarios.segment_masks` (from 1 s after the walk starts, up to the
-    finish line)."""
+    finish line). With `split_s` also "walk_early" and "walk_late": the walk's samples at trial time t <= split_s
+    and after it (the intent data's course episodes cover trials up to their `course_horizon_s`)."""
     from uasc_jax.evaluation import stats as st
     from uasc_jax.evaluation.scenarios import segment_masks
 
@@ -190,7 +191,8 @@ def intent_by_course_part(rec, crec, directions, sections, control_hz: int = 50)
     clear = ~np.asarray(rec.label.ambiguous)
     gamma = np.asarray(crec["gamma"], float)
     B = len(prog)
-    parts = COURSE_PARTS + ("walk",)
+    parts = COURSE_PARTS + ("walk",) + (() if split_s is None else ("walk_early", "walk_late"))
+    early = (np.arange(prog.shape[1]) + 1.0) / control_hz <= (np.inf if split_s is None else split_s)
     hit = np.zeros((len(parts), B))
     cnt = np.zeros((len(parts), B))
     gsum = np.zeros((len(parts), B))
@@ -199,6 +201,8 @@ def intent_by_course_part(rec, crec, directions, sections, control_hz: int = 50)
         masks = segment_masks(prog[b], sections[b], control_hz)
         masks["section"] = masks.pop(sections[b])
         masks["walk"] = np.any([masks[p] for p in COURSE_PARTS], axis=0)
+        if split_s is not None:
+            masks["walk_early"], masks["walk_late"] = masks["walk"] & early, masks["walk"] & ~early
         for j, p in enumerate(parts):
             m = masks[p]
             c = m & clear[b]
