@@ -180,19 +180,9 @@ def analyse(per: dict, alphas, g, e) -> dict:
     """Curve, Ours, paired differences, the best constant and the gamma x eta cells from the per-trial results
     {configuration label: `metrics.evaluate_trials`} (constants under `label(a)`, and "Ours") and Ours' per-trial
     mean gamma g and eta e [B]."""
-    import numpy as np
 
-    from uasc_jax.evaluation import metrics as mt
-    from uasc_jax.evaluation import stats as st
 
-    def summ(p):
-        return {k: st.summary(p, k) for k in METRICS}
-
-    def diffs(pa, pb):
-        pv = {k: mt.wilcoxon_p(np.asarray(pa[k], float), np.asarray(pb[k], float)) for k in METRICS
-              if k not in ("r_succ", "r_slip")}
-        return {k: st.paired_diff(pa, pb, k, pv.get(k)) for k in METRICS}
-
+    summ, diffs = summaries, paired_diffs
     curve = {label(a): summ(per[label(a)]) for a in alphas}
     out = {"curve": curve, "ours": summ(per["Ours"]),
            "diff_vs_ours": {label(a): diffs(per[label(a)], per["Ours"]) for a in alphas}}
@@ -218,23 +208,34 @@ def analyse(per: dict, alphas, g, e) -> dict:
     return out
 
 
-def analyse_readings(per: dict, readings, a_msc: float) -> dict:
-    """Each reading's summary and its paired difference to the configuration it changes (`READINGS`)."""
+def summaries(p: dict) -> dict:
+    """{metric: `stats.summary`} of one configuration's per-trial results over METRICS."""
+    from uasc_jax.evaluation import stats as st
+
+    return {k: st.summary(p, k) for k in METRICS}
+
+
+def paired_diffs(pa: dict, pb: dict) -> dict:
+    """{metric: a - b with its paired interval and p} (`stats.paired_diff`; Wilcoxon's p for the means, McNemar's
+    for success, none for the pooled slip rate)."""
     import numpy as np
 
     from uasc_jax.evaluation import metrics as mt
     from uasc_jax.evaluation import stats as st
 
+    pv = {k: mt.wilcoxon_p(np.asarray(pa[k], float), np.asarray(pb[k], float)) for k in METRICS
+          if k not in ("r_succ", "r_slip")}
+    return {k: st.paired_diff(pa, pb, k, pv.get(k)) for k in METRICS}
+
+
+def analyse_readings(per: dict, readings, a_msc: float) -> dict:
+    """Each reading's summary and its paired difference to the configuration it changes (`READINGS`)."""
     out = {}
     for r in readings:
         ref, group, kw, what = READINGS[r]
-        pa, pb = per[r], per[ref]
-        pv = {k: mt.wilcoxon_p(np.asarray(pa[k], float), np.asarray(pb[k], float)) for k in METRICS
-              if k not in ("r_succ", "r_slip")}
         out[r] = {"configuration": ref if ref == "Ours" else f"MSC-w/o-UA at alpha {a_msc:g}",
                   "reference": ref, "change": {f"{group}.{k}": v for k, v in kw.items()}, "reads": what,
-                  "summary": {k: st.summary(pa, k) for k in METRICS},
-                  "diff_vs_reference": {k: st.paired_diff(pa, pb, k, pv.get(k)) for k in METRICS}}
+                  "summary": summaries(per[r]), "diff_vs_reference": paired_diffs(per[r], per[ref])}
     return out
 
 
