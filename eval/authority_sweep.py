@@ -28,7 +28,8 @@ summary, diff_vs_reference}}, `authority_trace` {configuration: ...}, `meta`) an
 `--trials-per-scenario auto` (the default): 1 per scenario on a CPU, 200 on a GPU (1000 paired trials a point).
 `--groups auto`: the configurations in 1 batch on a CPU, 2 equal batches on a GPU (10 configurations x 1000
 trials a batch, the size of the powered evaluation; equal batches share one compiled program).
-`--quick`: the forward scenario, alphas 0, 0.5, 1, 6 s (a CPU smoke run).
+`--quick`: the forward scenario, alphas 0, 0.5, 1, 6 s (a CPU smoke run). `--from-json FILE` redraws the figure
+and reprints the summary of a written sweep.
 """
 
 from __future__ import annotations
@@ -245,6 +246,8 @@ def main(argv=None) -> int:
 
     ap = parser("eval.authority_sweep", __doc__)
     ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--from-json", default=None, metavar="FILE",
+                    help="draw DIR/authority_sweep.png and print the summary from a written authority_sweep.json; runs nothing")
     ap.add_argument("--alphas", default=",".join(f"{a:g}" for a in ALPHAS), help="comma-separated constant authorities")
     ap.add_argument("--trials-per-scenario", default="auto",
                     help=f"evaluation trials per scenario, or 'auto': {CPU_TRIALS} on a CPU, {GPU_TRIALS} on a GPU")
@@ -255,6 +258,10 @@ def main(argv=None) -> int:
     ap.add_argument("--groups", default="auto", help="batches the configurations run in (auto: 1 on a CPU, 2 on a GPU)")
     ap.add_argument("--quick", action="store_true", help="forward scenario, alphas 0, 0.5, 1, 6 s (a CPU smoke run)")
     args = ap.parse_args(argv)
+    if args.from_json:
+        os.makedirs(args.out, exist_ok=True)
+        print(replot(args.from_json, os.path.join(args.out, "authority_sweep.png")))
+        return 0
     from uasc_jax.cli import trials_per_scenario
     from uasc_jax.evaluation.protocol import operator_set
 
@@ -378,6 +385,8 @@ def summary_text(out) -> str:
 
 
 def _plot(plt, out, path):
+    """The curve (top row: each metric against alpha, Ours as a band) and, with readings, each reading's paired
+    difference to the configuration it changes (bottom row: success and peak force, 95 % intervals)."""
     if plt is None:
         return
     import numpy as np
@@ -385,8 +394,11 @@ def _plot(plt, out, path):
     from uasc_jax.cli import save_figure, summary_errorbars
 
     a = np.asarray(out["alphas"])
-    fig, axes = plt.subplots(1, 5, figsize=(16, 3.2))
-    for ax, k in zip(axes, ("r_succ", "f_peak", "e_rel", "t_complete", "r_slip")):
+    readings = out.get("readings") or {}
+    rows = 2 if readings else 1
+    fig, axes = plt.subplots(rows, 5, figsize=(16, 3.2 * rows + (0.4 * len(readings) if readings else 0)),
+                             squeeze=False)
+    for ax, k in zip(axes[0], ("r_succ", "f_peak", "e_rel", "t_complete", "r_slip")):
         y, err = summary_errorbars([out["curve"][label(x)][k] for x in out["alphas"]])
         ax.errorbar(a, y, yerr=err, fmt="o-", capsize=2, label="constant alpha")
         o = out["ours"][k]
@@ -396,8 +408,34 @@ def _plot(plt, out, path):
                 ax.axhspan(o["ci"][0], o["ci"][1], color="tab:red", alpha=0.15)
         ax.set_xlabel("alpha (human authority)")
         ax.set_title(k)
-    axes[0].legend(fontsize=7)
+    axes[0][0].legend(fontsize=7)
+    if readings:
+        names = list(readings)
+        ys = np.arange(len(names))
+        for ax, k, unit in ((axes[1][0], "r_succ", "points"), (axes[1][1], "f_peak", "N")):
+            d = [readings[n]["diff_vs_reference"][k] for n in names]
+            x, err = summary_errorbars([{"mean": v["diff"], "ci": v["ci"]} for v in d])
+            ax.errorbar(x, ys, xerr=err, fmt="o", capsize=2)
+            ax.axvline(0.0, color="k", lw=0.8)
+            ax.set_yticks(ys)
+            ax.set_yticklabels(names if k == "r_succ" else [""] * len(names), fontsize=7)
+            ax.invert_yaxis()
+            ax.set_xlabel(f"{k}: reading - its reference ({unit})")
+        for ax in axes[1][2:]:
+            ax.axis("off")
     save_figure(plt, fig, path)
+
+
+def replot(json_path: str, png_path: str) -> str:
+    """The figure and the summary text again from a written authority_sweep.json (`--from-json`)."""
+    import json
+
+    from uasc_jax.cli import pyplot
+
+    with open(json_path) as f:
+        out = json.load(f)
+    _plot(pyplot(png_path), out, png_path)
+    return summary_text(out)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ def _per(success, f_peak, rng):
             "slip_phases": np.ones(B), "support_phases": np.full(B, 20.0)}
 
 
-def test_dose_response_cells_and_best_constant_by_hand():
+def test_dose_response_cells_and_best_constant_by_hand(tmp_path, capsys):
     """90 trials on a 3 x 3 grid of (gamma, eta), 10 a cell. alpha = 0 succeeds everywhere at 30 N; alpha = 1
     fails every high-eta trial; Ours fails the 10 trials of the (low gamma, high eta) cell and succeeds
     elsewhere at 32 N. The best constant is alpha 0; in that cell adaptive authority loses by 100 points with an
@@ -41,6 +41,16 @@ def test_dose_response_cells_and_best_constant_by_hand():
     assert loses["verdict_success"] == "adaptive loses"
     assert all(c["verdict_success"] == "inside the noise" for n, c in cells.items() if n != "gamma low x eta high")
     assert "Best constant: alpha = 0" in aw.summary_text(dict(out, alphas=[0.0, 1.0], trials=90, operators="heldout"))
+    # the figure and the summary again from the written JSON (--from-json), with a reading beside the curve
+    import json
+
+    full = dict(out, alphas=[0.0, 1.0], trials=90, operators="heldout",
+                readings={"Ours: u_r* yaw": {"diff_vs_reference": aw.paired_diffs(per[aw.label(0.0)], per["Ours"])}})
+    path = tmp_path / "authority_sweep.json"
+    path.write_text(json.dumps(full))
+    assert aw.main(["--out", str(tmp_path / "fig"), "--from-json", str(path)]) == 0
+    assert (tmp_path / "fig" / "authority_sweep.png").stat().st_size > 10_000
+    assert "| Ours: u_r* yaw | +11.11" in capsys.readouterr().out
 
 
 def test_best_constant_breaks_ties_by_peak_force_then_the_lower_alpha():
