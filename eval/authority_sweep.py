@@ -24,7 +24,9 @@ it passed eta_crit.
 
 Writes DIR/authority_sweep.json (`alphas`, `curve` {alpha: {metric: summary}}, `ours`, `diff_vs_ours`
 {alpha: {metric: {diff, ci, p}}}, `best_constant`, `cells`, `readings` {name: {configuration, reference,
-summary, diff_vs_reference}}, `authority_trace` {configuration: ...}, `meta`) and DIR/authority_sweep.png.
+summary, diff_vs_reference}}, `authority_trace` {configuration: ...}, `meta`), DIR/authority_sweep.png and
+DIR/per_trial.npz (every configuration's per-trial results, `eval.evaluate.read_per_trial`; Ours' row also holds
+each trial's walk_mean_gamma and walk_mean_eta).
 `--trials-per-scenario auto` (the default): 1 per scenario on a CPU, 200 on a GPU (1000 paired trials a point).
 `--groups auto`: the configurations in 1 batch on a CPU, 2 equal batches on a GPU (10 configurations x 1000
 trials a batch, the size of the powered evaluation; equal batches share one compiled program).
@@ -332,6 +334,11 @@ def main(argv=None) -> int:
            "meta": meta(["eval.authority_sweep"] + argv, seed=args.seed, wall_s=time.time() - t0,
                         phase_s=phases, msc_tuned_alpha=a_msc)}
     write_json(os.path.join(args.out, "authority_sweep.json"), out)
+    from eval.evaluate import write_per_trial
+
+    # every configuration's per-trial results, and Ours' per-trial mean gamma and eta (the cells' axes)
+    per["Ours"] = dict(per["Ours"], walk_mean_gamma=g, walk_mean_eta=e)
+    write_per_trial(os.path.join(args.out, "per_trial.npz"), per, ours.trials)
     _plot(pyplot(os.path.join(args.out, "authority_sweep.png")), out, os.path.join(args.out, "authority_sweep.png"))
     print(summary_text(out))
     return 0

@@ -43,7 +43,9 @@
 #                                         trials a candidate, exported (OUT/tune_baselines/, with baseline_params.json);
 #                                         then `tables` on the exported parameters
 #   bash scripts/gpu_suite.sh authority OUT  the authority dose-response (eval/authority_sweep.py): constant alpha 0-1
-#                                         by 0.1 and Ours, 1000 paired trials a point (${OPERATORS:-heldout} operators)
+#                                         by 0.1, Ours and the readings, 1000 paired trials a point, for each of
+#                                         ${OPERATORS:-heldout ood} (OUT/authority/, OUT/authority_ood/; 246 + 220 s
+#                                         on one H100 at 22ede02)
 #   bash scripts/gpu_suite.sh eval OUT    the baselines' sweep on tuning seeds (exported to
 #                                         uasc_jax/control/baseline_params.json, copied to OUT), then the
 #                                         full Table II/III protocol (30 trials per scenario); OUT/eval.tgz
@@ -142,9 +144,12 @@ case "$part" in
     cp uasc_jax/control/baseline_params.json "$out/tune_baselines/baseline_params.json" ;;
   authority)
     nvidia-smi -L || true
-    python -m eval.authority_sweep --out "$out/authority" --seed "${SEED:-0}" --operators "${OPERATORS:-heldout}" 2>&1 \
-      | grep -v Deprec | tr '\r' '\n' | grep -v 'chunk/s' || true
-    test -f "$out/authority/authority_sweep.json" ;;
+    for ops in ${OPERATORS:-heldout ood}; do
+      sub=authority; [ "$ops" = heldout ] || sub="authority_$ops"
+      python -m eval.authority_sweep --out "$out/$sub" --seed "${SEED:-0}" --operators "$ops" 2>&1 \
+        | grep -v Deprec | tr '\r' '\n' | grep -v 'chunk/s' | grep -v '%|' || true
+      test -f "$out/$sub/authority_sweep.json"
+    done ;;
   eval)
     python -m train.tune_baselines --out "$out/tune" --trials-per-scenario 8 --export 2>&1 | grep -v Deprec
     cp uasc_jax/control/baseline_params.json "$out/baseline_params.json"
