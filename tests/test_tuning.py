@@ -229,3 +229,33 @@ def test_baseline_sweep_covers_the_whole_authority_range_and_refuses_a_bad_cours
     with pytest.raises(ConfigError, match="unknown knob 'mud'"):
         tb.main(["--out", str(tmp_path / "o"), "--course", "mud=1"])
     assert not (tmp_path / "o").exists()
+
+
+def test_heldout_summary_judges_tuned_against_nominal_by_hand():
+    """tuning.heldout_summary: means over trials with their bootstrap interval, and the paired difference of
+    the tuned sets to nominal: a set 0.1 lower on every trial differs by exactly -0.1 ([-0.1, -0.1]); one that
+    is lower on some trials and higher on others by the same amount straddles zero; unequal trials refused.
+    The committed quick tuning's per-trial J gives the summary its `_summary` line prints."""
+    from train import tune
+    from uasc_jax import tuning as tn
+
+    nom = np.array([1.2, 1.5, 1.4, 1.6, 1.3, 1.45])
+    hs = tn.heldout_summary({"nominal": nom, "gradient": nom - 0.1, "es": nom + np.array([0.1, -0.1] * 3)})
+    assert hs["nominal"]["mean"] == pytest.approx(nom.mean()) and hs["nominal"]["n"] == 6
+    lo, hi = hs["nominal"]["ci"]
+    assert lo < nom.mean() < hi
+    d = hs["gradient_minus_nominal"]
+    assert d["diff"] == pytest.approx(-0.1) and d["ci"] == [pytest.approx(-0.1), pytest.approx(-0.1)]
+    e = hs["es_minus_nominal"]
+    assert e["diff"] == pytest.approx(0.0, abs=1e-12) and e["ci"][0] < 0 < e["ci"][1]
+    with pytest.raises(ValueError, match="same trials"):
+        tn.heldout_summary({"nominal": nom, "gradient": nom[:3]})
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with open(os.path.join(root, "eval", "results", "tune_cpu_quick", "tune.json")) as f:
+        r = json.load(f)
+    r["heldout_summary"] = tn.heldout_summary(r["heldout_per_trial"])
+    n = len(r["heldout_per_trial"]["nominal"])
+    assert r["heldout_summary"]["nominal"]["mean"] == pytest.approx(r["objective_nominal_heldout"])
+    g = r["heldout_summary"]["gradient_minus_nominal"]
+    assert (f"held-out J gradient minus nominal: {g['diff']:+.4f} [{g['ci'][0]:+.4f}, {g['ci'][1]:+.4f}] ({n} trials)"
+            in tune._summary(r))

@@ -39,7 +39,9 @@ rules, over H-second closed-loop segments.
    walk (after the standing start) for each.
 
 Writes DIR/tune.json (`objective_trace`, `tuned`, `nominal`, `grad_check`, `finite_fraction`,
-`objective_nominal_heldout`, `objective_tuned_heldout`, `es` {the same for the ES run}, `sim_steps`
+`objective_nominal_heldout`, `objective_tuned_heldout`, `heldout_summary` {set: J's mean with its interval over the
+held-out trials; gradient_minus_nominal, es_minus_nominal: paired differences with interval and p}, `es` {the same
+for the ES run}, `sim_steps`
 {"gradient": n, "es": n}, `meta`), DIR/tune.png, and DIR/checkpoints/. `eval/evaluate.py --params DIR`
 and `eval/export.py --tuned DIR` take the tuned values. `--quick`: a CPU run of about 10 minutes.
 """
@@ -425,6 +427,7 @@ def main(argv=None) -> int:
         "objective_nominal_heldout": mean(obj_h["nominal"]),
         "objective_tuned_heldout": mean(obj_h["gradient"]),
         "heldout_per_trial": obj_h,
+        "heldout_summary": tn.heldout_summary(obj_h),
         "es": {"objective_trace": es_trace, "tuned": nat(theta_es), "iterations": es_iters, "pairs": cfg["es_pairs"],
                "sigma": args.sigma, "objective_tuned_heldout": mean(obj_h["es"]), "selection": sel_es,
                "objective_nominal_heldout": mean(obj_h["nominal"])},
@@ -452,6 +455,11 @@ def _summary(r) -> str:
     nom, gr, es = flat(r["nominal"]), flat(r["tuned"]), flat(r["es"]["tuned"])
     for k in r["grad_check"]:
         lines.append(f"{k:>14} {nom[k]:10.4g} {gr[k]:10.4g} {es[k]:10.4g} {r['grad_check'][k]:20.3g}")
+    hs = r.get("heldout_summary", {})
+    for k in ("gradient_minus_nominal", "es_minus_nominal"):
+        if k in hs and hs[k]["ci"][0] is not None:
+            lines.append(f"held-out J {k.replace('_', ' ')}: {hs[k]['diff']:+.4f} [{hs[k]['ci'][0]:+.4f}, "
+                         f"{hs[k]['ci'][1]:+.4f}] ({hs['nominal']['n']} trials)")
     lines.append(f"held-out J: nominal {r['objective_nominal_heldout']:.4f}, gradient {r['objective_tuned_heldout']:.4f}, "
                  f"ES {r['es']['objective_tuned_heldout']:.4f}; finite gradients {100 * r['finite_fraction']:.1f} %; "
                  f"sim steps gradient {r['sim_steps']['gradient']:,} ES {r['sim_steps']['es']:,}")

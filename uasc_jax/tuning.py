@@ -191,3 +191,24 @@ def central_differences(fn, theta, h: float):
     pts = jnp.concatenate([theta[None] + e, theta[None] - e, theta[None]], 0)
     j = jnp.asarray(fn(pts))
     return pts, (j[:P] - j[P:2 * P]) / (2.0 * h)
+
+
+def heldout_summary(per_trial_j: dict) -> dict:
+    """The held-out judgement of tuned parameter sets from each set's objective J per held-out trial
+    ({"nominal": [N], "gradient": [N], ...}, the same trials in the same order): {set: {"mean", "std", "ci",
+    "n"}} (a bootstrap interval over trials, `stats.summary`) and {set}_minus_nominal: the paired difference of
+    J (negative: the tuned set is better) with its interval and Wilcoxon's p (`stats.paired_diff`)."""
+    from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import stats as st
+
+    per = {k: {"J": np.asarray(v, float)} for k, v in per_trial_j.items()}
+    n = {len(v["J"]) for v in per.values()}
+    if len(n) != 1 or "nominal" not in per:
+        raise ValueError(f"heldout_summary: every set needs J on the same trials, with 'nominal' among them; got "
+                         f"{ {k: len(v['J']) for k, v in per.items()} }")
+    out = {k: st.summary(v, "J") for k, v in per.items()}
+    for k in per:
+        if k != "nominal":
+            out[f"{k}_minus_nominal"] = st.paired_diff(per[k], per["nominal"], "J",
+                                                       mt.wilcoxon_p(per[k]["J"], per["nominal"]["J"]))
+    return out
