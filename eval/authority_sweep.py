@@ -183,8 +183,6 @@ def analyse(per: dict, alphas, g, e) -> dict:
     """Curve, Ours, paired differences, the best constant and the gamma x eta cells from the per-trial results
     {configuration label: `metrics.evaluate_trials`} (constants under `label(a)`, and "Ours") and Ours' per-trial
     mean gamma g and eta e [B]."""
-
-
     summ, diffs = summaries, paired_diffs
     curve = {label(a): summ(per[label(a)]) for a in alphas}
     out = {"curve": curve, "ours": summ(per["Ours"]),
@@ -231,14 +229,16 @@ def paired_diffs(pa: dict, pb: dict) -> dict:
     return {k: st.paired_diff(pa, pb, k, pv.get(k)) for k in METRICS}
 
 
-def analyse_readings(per: dict, readings, a_msc: float) -> dict:
-    """Each reading's summary and its paired difference to the configuration it changes (`READINGS`)."""
+def analyse_readings(per: dict, readings, a_msc: float, msc_key: str) -> dict:
+    """Each reading's summary and its paired difference to the configuration it changes (`READINGS`; MSC_TUNED's
+    per-trial results are per[msc_key], MSC-w/o-UA at its tuned alpha a_msc)."""
     out = {}
     for r in readings:
         ref, group, kw, what = READINGS[r]
         out[r] = {"configuration": ref if ref == "Ours" else f"MSC-w/o-UA at alpha {a_msc:g}",
                   "reference": ref, "change": {f"{group}.{k}": v for k, v in kw.items()}, "reads": what,
-                  "summary": summaries(per[r]), "diff_vs_reference": paired_diffs(per[r], per[ref])}
+                  "summary": summaries(per[r]),
+                  "diff_vs_reference": paired_diffs(per[r], per[msc_key if ref == MSC_TUNED else ref])}
     return out
 
 
@@ -294,7 +294,9 @@ def main(argv=None) -> int:
                                          "alpha_const": {"FASC": a, "MSC-w/o-UA": a}}) for a in alphas]
     entries.append(("Ours", "Ours", None))
     a_msc = float(base["alpha_const"]["MSC-w/o-UA"])
-    if readings and any(READINGS[r][0] == MSC_TUNED for r in readings) and a_msc not in alphas:
+    # the configuration MSC-w/o-UA's readings change: its curve point at the tuned alpha, or its own entry
+    msc_key = label(a_msc) if a_msc in alphas else MSC_TUNED
+    if msc_key == MSC_TUNED and any(READINGS[r][0] == MSC_TUNED for r in readings):
         entries.append((MSC_TUNED, "MSC-w/o-UA", None))
     for r in readings:
         ref, group, kw, _ = READINGS[r]
@@ -321,16 +323,13 @@ def main(argv=None) -> int:
     ours = res["Ours"]
     g = trial_means(ours.rec, ours.crec, per["Ours"], "gamma")
     e = trial_means(ours.rec, ours.crec, per["Ours"], "eta")
-    if a_msc in alphas:
-        per[MSC_TUNED] = per[label(a_msc)]
     ap0 = sh.au.authority_params()
-    msc_key = label(a_msc) if a_msc in alphas else MSC_TUNED
     traced = ["Ours"] + [r for r in readings if READINGS[r][0] == "Ours"] + ([msc_key] if msc_key in res else [])
     traces = {n: authority_trace(res[n].rec, res[n].crec, per[n], float(ap0.alpha_min), float(ap0.eta_crit))
               for n in traced}
     out = {"alphas": list(alphas), "trials": len(ours.trials), "operators": args.operators, "scenarios": scen,
            "method": "MSC-w/o-UA at each constant alpha; Ours adaptive", **analyse(per, alphas, g, e),
-           "readings": analyse_readings(per, readings, a_msc), "authority_trace": traces,
+           "readings": analyse_readings(per, readings, a_msc, msc_key), "authority_trace": traces,
            "meta": meta(["eval.authority_sweep"] + argv, seed=args.seed, wall_s=time.time() - t0,
                         phase_s=phases, msc_tuned_alpha=a_msc)}
     write_json(os.path.join(args.out, "authority_sweep.json"), out)

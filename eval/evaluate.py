@@ -444,8 +444,7 @@ def _write_table2_text(t2, out_dir):
                 for k in mt.METRICS) + " |")
     if t2.get("intent_by_course_part"):
         off = t2["intent_offline"]
-        parts = mt.COURSE_PARTS + ("walk",) + tuple(p for p in ("walk_early", "walk_late")
-                                                    if p in next(iter(t2["intent_by_course_part"].values())))
+        parts = mt.COURSE_PARTS + ("walk",) + (() if off.get("course_horizon_s") is None else ("walk_early", "walk_late"))
         lines += ["", f"The intent estimate by course part: acc_mu (%, pooled over unambiguous samples) and gamma "
                   f"[{pct} % interval over trials]; the full model's offline held-out acc_mu is {off['acc_mu']:.1f} % "
                   f"({off['n_samples']} samples)" + ("" if off["course_acc_mu"] is None else

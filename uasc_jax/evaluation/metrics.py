@@ -192,7 +192,7 @@ def intent_by_course_part(rec, crec, directions, sections, control_hz: int = 50,
     gamma = np.asarray(crec["gamma"], float)
     B = len(prog)
     parts = COURSE_PARTS + ("walk",) + (() if split_s is None else ("walk_early", "walk_late"))
-    early = (np.arange(prog.shape[1]) + 1.0) / control_hz <= (np.inf if split_s is None else split_s)
+    early = None if split_s is None else (np.arange(prog.shape[1]) + 1.0) / control_hz <= split_s
     hit = np.zeros((len(parts), B))
     cnt = np.zeros((len(parts), B))
     gsum = np.zeros((len(parts), B))
@@ -201,7 +201,7 @@ def intent_by_course_part(rec, crec, directions, sections, control_hz: int = 50,
         masks = segment_masks(prog[b], sections[b], control_hz)
         masks["section"] = masks.pop(sections[b])
         masks["walk"] = np.any([masks[p] for p in COURSE_PARTS], axis=0)
-        if split_s is not None:
+        if early is not None:
             masks["walk_early"], masks["walk_late"] = masks["walk"] & early, masks["walk"] & ~early
         for j, p in enumerate(parts):
             m = masks[p]
