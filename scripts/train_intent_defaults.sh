@@ -7,6 +7,8 @@
 #      MSC-w/o-UA at constant authorities), appended to the walker data; the three Table III variants
 #      trained on the union (8 epochs: the union is about 3.7x the walker data, so 8 epochs are about 30
 #      walker-data epochs of steps; model A's best epoch was 7 of 20) and exported; the held-out episodes;
+#      the full and force + motion models (and A) with the heading-offset augmentation (--heading-aug), which
+#      needs Delta psi to undo: force only has none, a turned robot's force reads to it like a lateral pull;
 #      closed_loop.json: A's and the new model's metrics on each closed-loop kind's held-out episodes.
 #   bash scripts/train_intent_defaults.sh [OUT]      (OUT defaults to out/intent_defaults)
 set -euo pipefail
@@ -14,10 +16,11 @@ cd "$(dirname "$0")/.."
 out=${1:-out/intent_defaults}
 py=${PYTHON:-.venv/bin/python}
 t0=$(date +%s)
-"$py" -m train.train_intent --out "$out/walker"
+aug="--heading-aug 20"  # the variants that see Delta psi: windows re-read with the robot's body turned by up to 20 deg
+"$py" -m train.train_intent $aug --out "$out/walker"
 "$py" -m train.closed_loop_data --model "$out/walker/model" --data "$out/walker/data.npz" --out "$out/merged.npz"
-"$py" -m train.train_intent --epochs 8 --data "$out/merged.npz" --out "$out/full" --export uasc_jax/models/defaults/full
-"$py" -m train.train_intent --epochs 8 --modalities force_motion --data "$out/merged.npz" --out "$out/force_motion" \
+"$py" -m train.train_intent --epochs 8 $aug --data "$out/merged.npz" --out "$out/full" --export uasc_jax/models/defaults/full
+"$py" -m train.train_intent --epochs 8 $aug --modalities force_motion --data "$out/merged.npz" --out "$out/force_motion" \
   --export uasc_jax/models/defaults/force_motion
 "$py" -m train.train_intent --epochs 8 --modalities force_only --data "$out/merged.npz" --out "$out/force_only" \
   --export uasc_jax/models/defaults/force_only

@@ -330,6 +330,31 @@ def test_training_learns_is_deterministic_and_resumes(heldout, tmp_path):
     assert json.loads((tmp_path / "model" / "model.json").read_text())["note"] == "test"
 
 
+def test_heading_augmentation_turns_windows_in_raw_units(heldout):
+    """training.turn_windows: p = 0 is the identity; p = 1 turns each window by one angle within
+    +-max_deg (recovered from the raw force pair), the padded samples stay as they are."""
+    from uasc_jax.envs.sensors import normalize, turn_body
+    from uasc_jax.models.training import train_norm_stats, turn_windows
+
+    data = _as_train_val(heldout)
+    norm = train_norm_stats(data)
+    raw = jnp.asarray(heldout.obs[:8, 100:100 + WINDOW]).at[0, :3].set(0.0)  # three padded samples
+    x = normalize(norm, raw)  # as to_device: invalid samples zero in raw units
+    key = jax.random.PRNGKey(0)
+    np.testing.assert_array_equal(turn_windows(norm, x, key, 10.0, 0.0), x)
+    y = turn_windows(norm, x, key, 10.0, 1.0)
+    np.testing.assert_array_equal(y[0, :3], x[0, :3])
+    back = y * norm.std + norm.mean
+    ang = jnp.arctan2(raw[..., 1], raw[..., 0]) - jnp.arctan2(back[..., 1], back[..., 0])  # = theta per window
+    ang = (ang[:, 3:] + jnp.pi) % (2 * jnp.pi) - jnp.pi
+    assert float(jnp.abs(ang - ang[:, :1]).max()) < 1e-3  # one angle over the window
+    assert 0 < float(jnp.abs(ang).max()) <= np.radians(10.0) + 1e-4
+    theta = ang[:, 0]
+    np.testing.assert_allclose(back[:, 3:], turn_body(raw, theta[:, None])[:, 3:], atol=2e-3)
+    with pytest.raises(ConfigError, match="heading_aug_deg"):
+        TrainConfig(heading_aug_deg=120.0)
+
+
 def test_train_and_eval_commands(heldout, tmp_path):
     """train.train_intent on a small data file (no simulation), then eval.intent on its model."""
     from eval import intent as eval_intent

@@ -38,6 +38,9 @@ def parse_args(argv=None):
     ap.add_argument("--data", help="reuse an intent data file (OUT/data.npz of an earlier run)")
     ap.add_argument("--epochs", type=int, help="override the number of epochs")
     ap.add_argument("--members", type=int, help="override the ensemble size")
+    ap.add_argument("--heading-aug", type=float, default=0.0, metavar="DEG",
+                    help="heading-offset augmentation: half the training windows re-read with the robot's body "
+                         "turned by up to +-DEG (TrainConfig.heading_aug_deg; default 0, none)")
     ap.add_argument("--export", help="also copy the selected model directory here (e.g. the shipped defaults)")
     return ap.parse_args(argv)
 
@@ -63,6 +66,8 @@ def main(argv=None) -> int:
         tcfg = dataclasses.replace(tcfg, epochs=args.epochs)
     if args.members is not None:
         tcfg = dataclasses.replace(tcfg, members=args.members)
+    if args.heading_aug:
+        tcfg = dataclasses.replace(tcfg, heading_aug_deg=args.heading_aug)
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
 

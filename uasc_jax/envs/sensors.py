@@ -225,6 +225,26 @@ def sense(ss: SensorState, sc: SensorConfig, fs_hz: float, wrench_world: jax.Arr
                        rdot_est=rdot_est, dpsi_est=dpsi_est, x_r=x_r)
 
 
+# o_k's robot-yaw-frame xy pairs (f_int, f_dot_int, r, r_dot, obstacle bearing, odometry velocity) and
+# the tracker's relative heading: what changes when the robot's body turns under an unchanged world
+TURN_PAIRS = ((0, 1), (3, 4), (6, 7), (8, 9), (21, 22), (23, 24))
+DELTA_PSI = 10
+
+
+def turn_body(obs, theta):
+    """o_k [..., OBS_DIM] as the sensors would read it with the robot's body turned by theta (rad,
+    counter-clockwise, broadcast over the leading axes) about the vertical, everything else the same:
+    every robot-yaw-frame xy pair rotated by -theta, Delta psi less theta (wrapped to [-pi, pi)); the
+    waist IMU's own-frame readings, the map scalars, the clearance and the yaw rates unchanged."""
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    out = obs
+    for i, j in TURN_PAIRS:
+        x, y = obs[..., i], obs[..., j]
+        out = out.at[..., i].set(c * x + s * y).at[..., j].set(-s * x + c * y)
+    dpsi = (obs[..., DELTA_PSI] - theta + jnp.pi) % (2 * jnp.pi) - jnp.pi
+    return out.at[..., DELTA_PSI].set(dpsi)
+
+
 def observation(ss: SensorState, xi: jax.Array) -> jax.Array:  # eq. (5)
     """o_k = [f_int, f_dot_int, x_r, v_h, a_h, xi] (eq. 5), [OBS_DIM]: every element a sensor reading
     (F/T, the person tracker's x_r, the waist IMU's v_h and a_h, the context xi)."""

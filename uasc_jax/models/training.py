@@ -23,7 +23,7 @@ import orbax.checkpoint as ocp
 from flax import struct
 
 from uasc_jax.config import ConfigError
-from uasc_jax.envs.sensors import NormStats, compute_norm_stats, normalize
+from uasc_jax.envs.sensors import NormStats, compute_norm_stats, normalize, turn_body
 from uasc_jax.models.confidence import ConfidenceParams, confidence_params, ensemble_intent
 from uasc_jax.models.intent import (
     N_CLASSES,
@@ -50,6 +50,12 @@ class TrainConfig:
     weight_decay: float = 1e-4
     ambiguous_smoothing: float = 0.5
     w_ce: float = 1.0  # weight of the cross-entropy term
+    # heading-offset augmentation: with probability heading_aug_p a training window is re-read with the
+    # robot's body turned by a uniform angle in +-heading_aug_deg (`sensors.turn_body`, one angle per
+    # window), labels unchanged: a forward-walking person is still walking forward when the robot's
+    # yaw is off their heading, as it is in the closed loop's obstacle detours (docs/human_and_world.md)
+    heading_aug_deg: float = 0.0
+    heading_aug_p: float = 0.5
     seed: int = 0
 
     def __post_init__(self):
@@ -62,6 +68,10 @@ class TrainConfig:
             raise ConfigError(f"train.ambiguous_smoothing={self.ambiguous_smoothing!r} is not allowed: expected [0, 1]")
         if not self.lr > 0:
             raise ConfigError(f"train.lr={self.lr!r} is not allowed: expected > 0")
+        if not 0 <= self.heading_aug_deg <= 90:
+            raise ConfigError(f"train.heading_aug_deg={self.heading_aug_deg!r} is not allowed: expected [0, 90]")
+        if not 0 <= self.heading_aug_p <= 1:
+            raise ConfigError(f"train.heading_aug_p={self.heading_aug_p!r} is not allowed: expected [0, 1]")
 
 
 @struct.dataclass
@@ -98,6 +108,21 @@ def gather(dd: DeviceData, idx: jax.Array):
     return (jax.vmap(one)(e, t), dd.v_d[e, t], dd.w_d[e, t], dd.maneuver[e, t], dd.ambiguous[e, t])
 
 
+def turn_windows(norm: NormStats, x: jax.Array, key, max_deg: float, p: float) -> jax.Array:
+    """Heading-offset augmentation of normalised windows x [N, W, OBS_DIM]: each window, with
+    probability p, re-read with the robot's body turned by one uniform angle in +-max_deg
+    (`sensors.turn_body` on the raw readings, then normalised again). Zero-padded (invalid) samples
+    stay zero in raw units."""
+    k1, k2 = jax.random.split(key)
+    n = x.shape[0]
+    theta = jnp.radians(max_deg) * jax.random.uniform(k1, (n,), minval=-1.0, maxval=1.0)
+    theta = jnp.where(jax.random.uniform(k2, (n,)) < p, theta, 0.0)
+    raw = x * norm.std + norm.mean
+    keep = jnp.all(jnp.abs(raw) < 1e-4, axis=-1, keepdims=True)  # to_device zeroes invalid samples
+    keep = keep | (theta == 0)[:, None, None]  # unturned windows exactly as they were
+    return jnp.where(keep, x, normalize(norm, turn_body(raw, theta[:, None])))
+
+
 def soft_targets(maneuver, ambiguous, smoothing: float):
     onehot = jax.nn.one_hot(maneuver, N_CLASSES)
     s = jnp.where(ambiguous, smoothing, 0.0)[:, None]
@@ -116,8 +141,11 @@ def loss_terms(net: IntentNet, params, x, v_d, w_d, target):
 class Trainer:
     """Compiled epoch and evaluation functions for one (config, data) pair."""
 
-    def __init__(self, cfg: TrainConfig, dd: DeviceData, n_train: int):
+    def __init__(self, cfg: TrainConfig, dd: DeviceData, n_train: int, norm: NormStats | None = None):
+        if cfg.heading_aug_deg > 0 and norm is None:
+            raise ValueError("Trainer: heading augmentation needs the normalisation statistics (norm)")
         self.cfg = cfg
+        self.norm = norm
         self.net = IntentNet(modalities=variant_modalities(cfg.variant))
         self.dd = dd
         self.steps = max(1, n_train // cfg.batch)
@@ -129,8 +157,10 @@ class Trainer:
         params = init_ensemble(self.net, jax.random.PRNGKey(self.cfg.seed), self.cfg.members)
         return params, jax.vmap(self.opt.init)(params)
 
-    def _member_loss(self, params, dd, idx):
+    def _member_loss(self, params, dd, idx, key):
         x, v_d, w_d, man, amb = gather(dd, idx)
+        if self.cfg.heading_aug_deg > 0:
+            x = turn_windows(self.norm, x, key, self.cfg.heading_aug_deg, self.cfg.heading_aug_p)
         tgt = soft_targets(man, amb, self.cfg.ambiguous_smoothing)
         l_v, l_w, ce = loss_terms(self.net, params, x, v_d, w_d, tgt)
         return l_v + l_w + self.cfg.w_ce * ce, jnp.stack([l_v, l_w, ce])
@@ -140,18 +170,20 @@ class Trainer:
         keys = jax.random.split(key, E)
         perms = jax.vmap(lambda k: jax.random.permutation(k, train_idx.shape[0])[: S * B])(keys)
         batches = train_idx[perms].reshape(E, S, B, 2).transpose(1, 0, 2, 3)  # [S, E, B, 2]
+        aug_keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1), S))(keys).transpose(1, 0, 2)
 
-        def member_step(p, o, idx):
-            (_, terms), g = jax.value_and_grad(self._member_loss, has_aux=True)(p, dd, idx)
+        def member_step(p, o, idx, k):
+            (_, terms), g = jax.value_and_grad(self._member_loss, has_aux=True)(p, dd, idx, k)
             upd, o = self.opt.update(g, o, p)
             return optax.apply_updates(p, upd), o, terms
 
-        def step(carry, idx):
+        def step(carry, xs):
             p, o = carry
-            p, o, terms = jax.vmap(member_step)(p, o, idx)
+            idx, k = xs
+            p, o, terms = jax.vmap(member_step)(p, o, idx, k)
             return (p, o), terms
 
-        (params, opt_state), terms = jax.lax.scan(step, (params, opt_state), batches)
+        (params, opt_state), terms = jax.lax.scan(step, (params, opt_state), (batches, aug_keys))
         return params, opt_state, terms.mean(axis=(0, 1))  # [3] mean l_v, l_w, ce
 
     def epoch(self, params, opt_state, train_idx, key):
@@ -297,7 +329,7 @@ def fit(data: IntentData, cfg: TrainConfig, stride: int = 2, ckpt_dir: str | Non
     if len(train_idx) < cfg.batch or len(val_idx) == 0:
         raise ValueError(f"fit: {len(train_idx)} training / {len(val_idx)} validation windows; need at least "
                          f"batch={cfg.batch} training windows and some validation windows")
-    tr = Trainer(cfg, dd, len(train_idx))
+    tr = Trainer(cfg, dd, len(train_idx), norm)
     params, opt_state = tr.init()
     best = _leaves(params)
     best_score, best_epoch, start, history = np.inf, -1, 0, []
