@@ -46,6 +46,7 @@ from flax import struct
 
 from uasc_jax.config import MANEUVERS, ConfigError
 from uasc_jax.control import authority as au
+from uasc_jax.control import monitor as mon
 from uasc_jax.control import robot_safe as rs
 from uasc_jax.control.guidance import COMMAND_LIMITS, ForceFollowParams, force_follow_params, force_following
 from uasc_jax.control.locomotion import LocomotionController, LocoParams, LocoState, loco_params
@@ -103,6 +104,7 @@ class SharedParams:
     safe: rs.RobotSafeParams  # eqs. (18)-(19)
     force: ForceFollowParams  # the force mapping of FOG and FASC
     method: MethodParams
+    monitor: mon.MonitorParams  # the fault monitor's thresholds and degraded modes (`control.monitor`)
 
 
 # method -> (intent network variant, MethodParams fields, terrain-aware footholds)
@@ -173,7 +175,7 @@ def shared_params(name: str, model, baseline: dict | None = None, **method_overr
     return SharedParams(
         loco=lp.replace(terrain_aware=jnp.asarray(tfa, real())), intent=model.params, norm=model.norm,
         conf=confidence_params(), auth=au.authority_params(), human=au.human_command_params(),
-        safe=rs.robot_safe_params(), force=ff, method=method_params(**mkw))
+        safe=rs.robot_safe_params(), force=ff, method=method_params(**mkw), monitor=mon.monitor_params())
 
 
 @jax.jit
@@ -216,6 +218,7 @@ class SharedState:
     cues: jax.Array  # [5] the normalised risk cues of eq. (21)
     f_norm: jax.Array  # |f_int| the critical set saw (N)
     d_stab: jax.Array  # d_stab the risk and the critical set saw (m)
+    mon: mon.MonitorState  # the fault monitor (flags, degraded mode)
     inputs: PlanInputs | None = None  # the last tick's inputs (SharedController(record_inputs=True) only)
 
 
@@ -271,6 +274,15 @@ def plan_inputs(view, d_stab) -> PlanInputs:
                       map_occupancy=mp.o, map_xy=cells, d_stab=jnp.asarray(d_stab, real()))
 
 
+def sanitize_inputs(inp: PlanInputs, map_ok) -> PlanInputs:
+    """The tick's inputs with the map cells that are not finite in every layer (`map_ok` False: no sensor
+    return) as unknown ground, the worst the risk cues and u_r* can see: height 0, slope 0.5 rad,
+    traversability 0, occupied. Finite maps pass exactly as they were."""
+    bad = ~map_ok
+    return inp.replace(map_h=jnp.where(bad, 0.0, inp.map_h), map_slope=jnp.where(bad, 0.5, inp.map_slope),
+                       map_rho=jnp.where(bad, 0.0, inp.map_rho), map_occupancy=jnp.where(bad, 1.0, inp.map_occupancy))
+
+
 def map_risk_inputs(inp: PlanInputs) -> jax.Array:
     """m_k (eq. 20) from the local map and the robot state. The terrain terms describe the ground the
     robot stands on and its next steps, the map cells up to about RISK_AHEAD_M ahead of the base (robot
@@ -316,6 +328,7 @@ class SharedController:
         # record_inputs: every tick's PlanInputs go into the records (deployment replay, eval/replay.py)
         self.record_inputs = record_inputs
         self.net = IntentNet(modalities=variant_modalities(variant))
+        self.control_hz = float(env.cfg.rates.control_hz)
         # smooth: the soft-argmin foothold selection (differentiable through the footholds)
         self.loco = LocomotionController(env, terrain_aware=True, smooth=smooth)
 
@@ -327,6 +340,7 @@ class SharedController:
             u_h=jnp.zeros(3), u_r=jnp.zeros(3), gamma=z, eta=z, alpha=z, alpha_eff=z,
             critical=jnp.zeros((), bool), fault=jnp.zeros((), bool), v_d=z, w_d=z,
             mu=jnp.full(len(MANEUVERS), 1.0 / len(MANEUVERS)), cues=jnp.zeros(5), f_norm=z, d_stab=z,
+            mon=mon.init_state(OBS_DIM, view.tmap.h.shape),
             inputs=plan_inputs(view, jnp.zeros(())) if self.record_inputs else None,
         )
 
@@ -349,7 +363,7 @@ class SharedController:
         return ensemble_intent(params.conf, v, w, logits)
 
     def plan(self, params: SharedParams, m, cs: SharedState, view) -> SharedState:
-        inp = plan_inputs(view, cs.loco.d_stab_contact)
+        inp = plan_inputs(view, cs.loco.d_stab_contact)  # raw: the monitor sees the map's holes
         cs = self.tick(params, cs, inp)
         if self.record_inputs:
             cs = cs.replace(inputs=inp)
@@ -364,6 +378,11 @@ class SharedController:
         reproduces in NumPy): the new command is `u_prev` of the returned state."""
         mp = params.method
         ap = params.auth
+        # the fault monitor on the raw readings (control.monitor), then the map's unknown cells as worst ground
+        map_ok = jnp.isfinite(inp.map_h) & jnp.isfinite(inp.map_slope) & jnp.isfinite(inp.map_rho) & jnp.isfinite(
+            inp.map_occupancy)
+        ms = mon.tick(params.monitor, cs.mon, inp.obs, inp.x_r, inp.map_h, jnp.all(map_ok))
+        inp = sanitize_inputs(inp, map_ok)
         # ring buffer; a non-finite reading is not stored, restarts the valid count and is critical
         fault = ~(jnp.all(jnp.isfinite(inp.obs)) & jnp.all(jnp.isfinite(inp.ft)) & jnp.all(jnp.isfinite(inp.x_r)))
         # (the new sample's gate inputs from finite values only: a NaN in the branch jnp.where drops
@@ -398,15 +417,25 @@ class SharedController:
                                                adaptive=mp.adaptive, alpha_const=mp.alpha_const,
                                                use_critical=mp.critical_set > 0.5)
         crit = diag["critical"] | fault
-        u = jnp.clip(jnp.where(fault, u_safe, u), -COMMAND_LIMITS, COMMAND_LIMITS)
-        return cs.replace(
+        u = jnp.where(fault, u_safe, u)
+        # degraded modes (control.monitor): robot-only authority (u_r*, the critical set still applies) or a
+        # controlled stop from the last command
+        u_ro = jnp.where(diag["critical"], u_safe, u_r)
+        u_stop = mon.stop_command(params.monitor, cs.u_prev, 1.0 / self.control_hz)
+        u = jnp.where(ms.mode == 2, u_stop, jnp.where(ms.mode == 1, u_ro, u))
+        u = jnp.clip(u, -COMMAND_LIMITS, COMMAND_LIMITS)
+        diag["alpha_eff"] = jnp.where(ms.mode > 0, 0.0, diag["alpha_eff"])
+        return cs.replace(mon=ms,
             xbuf=xbuf, head=head, n_valid=n_valid, alpha_bar=alpha_bar, u_prev=u, u_h=u_h, u_r=u_r, gamma=gamma, eta=eta,
             alpha=diag["alpha"], alpha_eff=diag["alpha_eff"], critical=crit,
             fault=fault, v_d=v_est, w_d=w_est, mu=mu, cues=cues, f_norm=safe_norm(ft[:3]), d_stab=inp.d_stab,
         )
 
     def update(self, params: SharedParams, m, cs: SharedState, view) -> SharedState:
-        return cs.replace(loco=self.loco.update(params.loco, m, cs.loco, view))
+        """100 Hz: the monitor's F/T checks, the locomotion layer on the map with unknown cells as worst ground."""
+        ms = mon.ft_sample(params.monitor, cs.mon, view.ft)
+        view = view.replace(tmap=mon.sanitize_map(view.tmap))
+        return cs.replace(loco=self.loco.update(params.loco, m, cs.loco, view), mon=ms)
 
     def act(self, params: SharedParams, m, cs: SharedState, view):
         tau, loco = self.loco.act(params.loco, m, cs.loco, view)
@@ -416,7 +445,8 @@ class SharedController:
         r = self.loco.record(cs.loco)
         r.update(u_h=cs.u_h, u_r=cs.u_r, gamma=cs.gamma, eta=cs.eta, alpha=cs.alpha, alpha_eff=cs.alpha_eff,
                  critical=cs.critical, fault=cs.fault, v_d=cs.v_d, w_d=cs.w_d, mu=cs.mu, cues=cs.cues,
-                 max_tau=cs.loco.max_tau, u=cs.u_prev, f_norm=cs.f_norm, d_stab_seen=cs.d_stab)
+                 max_tau=cs.loco.max_tau, u=cs.u_prev, f_norm=cs.f_norm, d_stab_seen=cs.d_stab,
+                 mon_flags=cs.mon.flags, mon_mode=cs.mon.mode)
         if self.record_inputs:
             r.update({f"in_{f.name}": getattr(cs.inputs, f.name) for f in dataclasses.fields(cs.inputs)})
         return r

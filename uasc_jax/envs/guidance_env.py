@@ -18,6 +18,7 @@ from mujoco import mjx
 
 from uasc_jax.config import MANEUVERS, PULL_ANGLES, EnvConfig, check_names
 from uasc_jax.constants import Go2Ids, ids_from_model
+from uasc_jax.envs import faults as flt
 from uasc_jax.envs import operator as opm
 from uasc_jax.envs import robot, sensors, terrain
 from uasc_jax.envs.go2_model import HANDLE_GRIP, max_joint_speed
@@ -48,6 +49,7 @@ class EnvState:
     pull_angle: jax.Array  # base-frame direction of the scripted pull (rad; EnvConfig.pull_dir)
     pull_n: jax.Array  # its magnitude (N; EnvConfig.pull_n at reset, a state so one batch can mix forces)
     sat: jax.Array  # share of the 12 joints whose torque command the motors cut at the last physics step
+    fault: flt.FaultState | None = None  # this trial's fault (`uasc_jax.envs.faults`); None: no fault machinery
 
 
 @struct.dataclass
@@ -69,6 +71,7 @@ class StepRecord:
     diverged: jax.Array
     sat: jax.Array  # share of joints torque-saturated at the last physics step (`robot.motor_torque`)
     qpos: jax.Array | None = None  # [nq] with EnvConfig.record_qpos (rendering), else None
+    fault_on: jax.Array | None = None  # the trial's fault active (envs with fault state only)
 
 
 @struct.dataclass
@@ -122,19 +125,20 @@ class GuidanceEnv:
     # ---- reset -------------------------------------------------------------------------------
 
     def reset(self, m: mjx.Model, rng: jax.Array, maneuver=None, operator=None, schedule=None,
-              pool=None, yaw0=None) -> EnvState:
+              pool=None, yaw0=None, fault=None) -> EnvState:
         """The jit-compiled `_reset` (same arguments)."""
-        return self._reset_jit(m, rng, maneuver, operator, schedule, pool, yaw0)
+        return self._reset_jit(m, rng, maneuver, operator, schedule, pool, yaw0, fault)
 
     def _reset(self, m: mjx.Model, rng: jax.Array, maneuver=None, operator=None, schedule=None,
-               pool=None, yaw0=None) -> EnvState:
+               pool=None, yaw0=None, fault=None) -> EnvState:
         """Robot in the home pose at the origin. The operator's trial is `schedule` (an
         `operator.Schedule`) or, when None, a random schedule (`operator.random_schedule`) whose
         first maneuver is `maneuver`; maneuver/operator are sampled from the config's allowed sets
         unless given (class id / operator id, traced ints are fine). `pool` replaces the env's
         operator pool (an argument rather than a constant: calibration sweeps share one compile).
         `yaw0` fixes the start heading (default: uniform in +-0.2 rad); the evaluation's courses
-        start at 0, along the route frame their terrain was laid out in."""
+        start at 0, along the route frame their terrain was laid out in. `fault`: a `faults.FaultState`
+        (its held readings are overwritten here), or None for no fault machinery."""
         k_man, k_op, k_yaw, k_op0, k_map, k_next, k_sch = jax.random.split(rng, 7)
         if maneuver is None:
             maneuver = jax.random.choice(k_man, self._maneuver_ids)
@@ -171,6 +175,8 @@ class GuidanceEnv:
             pull_angle=self._pull_angle(rng),
             pull_n=jnp.asarray(self.cfg.pull_n, real()),
             sat=jnp.zeros((), real()),
+            fault=None if fault is None else fault.replace(
+                held_ft=jnp.zeros(6, real()), held_xr=x_r0.astype(real()), held_obs=jnp.zeros(sensors.OBS_DIM, real())),
         )
         return self.observe(m, s)
 
@@ -182,7 +188,11 @@ class GuidanceEnv:
     def sensor_view(self, s: EnvState) -> SensorView:
         """The controller's view of `s` (see SensorView): sensor readings only."""
         d = s.data.replace(xfrc_applied=jnp.zeros_like(s.data.xfrc_applied))
-        return SensorView(robot=d, ft=s.sens.ft, ft_dot=s.sens.ft_dot, x_r=s.sens.x_r, obs=s.obs, tmap=s.tmap)
+        ft, ft_dot, x_r = s.sens.ft, s.sens.ft_dot, s.sens.x_r
+        if s.fault is not None:  # the readings as the faulty sensors give them
+            ft, ft_dot = flt.ft_reading(s.fault, s.t, ft, ft_dot)
+            x_r = flt.xr_reading(s.fault, s.t, x_r)
+        return SensorView(robot=d, ft=ft, ft_dot=ft_dot, x_r=x_r, obs=s.obs, tmap=s.tmap)
 
     # ---- 500 Hz --------------------------------------------------------------------------------
 
@@ -204,11 +214,15 @@ class GuidanceEnv:
             along = (jnp.cos(s.pull_angle) * R[:, 0] + jnp.sin(s.pull_angle) * R[:, 1]) * jnp.array([1.0, 1.0, 0.0])
             pull = jnp.concatenate([along * s.pull_n * t_in, jnp.zeros(3)])
             wrench = wrench + pull if self.cfg.with_operator else pull
+        lim = jnp.asarray(self.ids.torque_limits, dtype=real())
+        if s.fault is not None:  # the person letting go or stumbling; a bystander's push; a weak or dead motor
+            wrench = flt.handle_wrench(s.fault, s.t, wrench, grip[:2] - s.op.waist)
+            lim = lim * flt.torque_scale(s.fault, s.t)
         # wrench at the grip -> force/torque at the base COM (xfrc_applied convention)
         com = d.xipos[self.ids.base_body]
         torque = wrench[3:] + jnp.cross(grip - com, wrench[:3])
-        xfrc = jnp.zeros((m.nbody, 6)).at[self.ids.base_body].set(jnp.concatenate([wrench[:3], torque]))
-        lim = jnp.asarray(self.ids.torque_limits, dtype=real())
+        f_base = wrench[:3] if s.fault is None else wrench[:3] + flt.push_force(s.fault, s.t)
+        xfrc = jnp.zeros((m.nbody, 6)).at[self.ids.base_body].set(jnp.concatenate([f_base, torque]))
         tau_out, sat = robot.motor_torque(tau, robot.joint_vel(d, self.ids), lim, self.max_joint_speed,
                                           self.cfg.motor_knee_frac)
         d_in = d.replace(ctrl=tau_out, xfrc_applied=xfrc)
@@ -258,7 +272,8 @@ class GuidanceEnv:
                                           robot.lin_vel_world(d)[:2], robot.yaw(d))
         ss = sensors.sense(s.sens, self.cfg.sensors, float(self.cfg.rates.sensor_hz), s.wrench, robot.base_rot(d),
                            person, x_r_true, k)
-        return s.replace(sens=ss, rng=rng)
+        fault = None if s.fault is None else flt.hold(s.fault, s.t, ss.ft, ss.x_r)
+        return s.replace(sens=ss, rng=rng, fault=fault)
 
     # ---- 50 Hz ---------------------------------------------------------------------------------
 
@@ -293,7 +308,11 @@ class GuidanceEnv:
         """Assembles o_k (eq. 5) from the sensors' readings, and the (ground-truth) labels."""
         rng, k = jax.random.split(s.rng)
         obs = sensors.observation(s.sens, self.context(m, s, k))
-        return s.replace(obs=obs, label=opm.labels(s.op), rng=rng)
+        if s.fault is None:
+            return s.replace(obs=obs, label=opm.labels(s.op), rng=rng)
+        fault = flt.hold_obs(s.fault, s.t, obs)
+        obs = flt.obs_reading(s.fault, s.t, obs, s.sens.ft, s.sens.ft_dot, s.sens.x_r)
+        return s.replace(obs=obs, label=opm.labels(s.op), rng=rng, fault=fault)
 
     # ---- 10 Hz ---------------------------------------------------------------------------------
 
@@ -303,6 +322,8 @@ class GuidanceEnv:
         d = s.data
         tmap = terrain.local_map(m, self.tg, self.cfg.terrain, robot.base_pos(d)[:2], robot.yaw(d), k,
                                  self.cfg.sensors.map_seg_error)
+        if s.fault is not None:  # a stale map or holes in it
+            tmap = flt.map_reading(s.fault, s.t, tmap, s.tmap, robot.base_pos(d)[:2], robot.yaw(d))
         return s.replace(tmap=tmap, rng=rng)
 
     # ---- records -------------------------------------------------------------------------------
@@ -325,6 +346,7 @@ class GuidanceEnv:
             diverged=s.diverged,
             sat=s.sat,
             qpos=d.qpos if self.cfg.record_qpos else None,
+            fault_on=None if s.fault is None else flt.any_active(s.fault, s.t),
         )
 
 

@@ -87,7 +87,8 @@ class Result:
     phase_s: dict = dataclasses.field(default_factory=dict)  # {setup, compile, rollout} seconds of the call
 
 
-def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh=None, donate: bool = False, groups: int | None = None):
+def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh=None, donate: bool = False, groups: int | None = None,
+                   fault_spec=None):
     """Jitted (init, chunk): init(params_b, m_b, keys, man, ops, sch) -> (es, cs) and
     chunk(params_b, m_b, es, cs) -> (es, cs, (rec, crec)) over chunk_ticks map ticks. With a mesh of
     several devices every output is placed along the batch axis over it (`sharding.AXIS`), so the
@@ -99,10 +100,15 @@ def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh=None, donate: bool 
     G) and the B rows are G consecutive groups of B / G rows, group g run with pytree g: the rows are
     viewed as [G, B / G] inside and vmapped over the group's rows with its parameters unbatched, so each
     network layer is one matrix product per group rather than one small product per row (the Table II
-    batch: 5 configurations x 150 trials). The same values as the per-row form up to float rounding."""
+    batch: 5 configurations x 150 trials). The same values as the per-row form up to float rounding.
 
-    def init_one(params, m, key, man, op, sch):
-        es = env.reset(m, key, man, op, schedule=sch, yaw0=0.0)
+    fault_spec: a `faults.FaultSpec`: init takes a fifth row, each trial's fault kind id (`faults.KINDS`), and
+    draws the trial's fault from its key (`faults.draw`, the key folded with `faults.KEY_FOLD`)."""
+    from uasc_jax.envs import faults as flt
+
+    def init_one(params, m, key, man, op, sch, kind=None):
+        fault = None if kind is None else flt.draw(jax.random.fold_in(key, flt.KEY_FOLD), kind, fault_spec)
+        es = env.reset(m, key, man, op, schedule=sch, yaw0=0.0, fault=fault)
         state = (es, init_controller(env, ctrl, params, m, es))
         # strong-typed like the chunk's outputs (a weakly typed leaf would compile the chunk twice)
         return jax.tree_util.tree_map(lambda x: jax.lax.convert_element_type(x, x.dtype), state)
@@ -110,7 +116,7 @@ def make_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh=None, donate: bool 
     def chunk_one(params, m, es, cs):
         return rollout(env, ctrl, params, m, es, chunk_ticks, cs=cs)
 
-    init = batch_jit(_batched(init_one, m_axes, 4, groups), mesh)
+    init = batch_jit(_batched(init_one, m_axes, 4 if fault_spec is None else 5, groups), mesh)
     chunk = batch_jit(_batched(chunk_one, m_axes, 2, groups), mesh, donate_argnums=(2, 3) if donate else ())
     return init, chunk
 
@@ -160,7 +166,8 @@ _COMPILED: collections.OrderedDict = collections.OrderedDict()  # compiled_chunk
 MEMO_SIZE = 4  # compiled (init, chunk) pairs kept in this process
 
 
-def compiled_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh, params, m_b, inputs, groups: int | None = None):
+def compiled_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh, params, m_b, inputs, groups: int | None = None,
+                       fault_spec=None):
     """`compile_chunk_fns(*make_chunk_fns(..., donate=True, groups=groups))` (the chunk takes over the state it
     is given),
     memoised in this process: a later call with the same
@@ -171,12 +178,12 @@ def compiled_chunk_fns(env, ctrl, m_axes, chunk_ticks: int, mesh, params, m_b, i
     read besides their arguments is fixed by that key: the scene and operator pool by the configuration,
     the networks' structure by the controller's variant. `clear_compiled()` empties it (e.g. after changing
     how dots are lowered)."""
-    key = _memo_key(env, ctrl, m_axes, chunk_ticks, mesh, (params, m_b, inputs)) + (groups,)
+    key = _memo_key(env, ctrl, m_axes, chunk_ticks, mesh, (params, m_b, inputs)) + (groups, repr(fault_spec))
     if key in _COMPILED:
         _COMPILED.move_to_end(key)
         return _COMPILED[key]
-    fns = compile_chunk_fns(*make_chunk_fns(env, ctrl, m_axes, chunk_ticks, mesh, donate=True, groups=groups),
-                            params, m_b, inputs)
+    fns = compile_chunk_fns(*make_chunk_fns(env, ctrl, m_axes, chunk_ticks, mesh, donate=True, groups=groups,
+                                            fault_spec=fault_spec), params, m_b, inputs)
     _COMPILED[key] = fns
     while len(_COMPILED) > MEMO_SIZE:
         _COMPILED.popitem(last=False)
@@ -216,7 +223,7 @@ def _entry_params(name, model, baseline, fn):
 def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "heldout", seed: int = 0,
                 models=None, baseline=None, chunk_s: float = CHUNK_S, horizon_s: float | None = None,
                 progress=None, env_overrides=None, record_inputs: bool = False, tuning: bool = False,
-                grouped: bool = True, intent_data: bool = False) -> dict:
+                grouped: bool = True, intent_data: bool = False, faults=None, fault_spec=None) -> dict:
     """Runs every configuration on the same trials. Returns {config: Result}.
 
     models: {intent variant: IntentModel} (default: the shipped defaults, `checkpoint.load_default`);
@@ -233,7 +240,10 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
     test and OOD splits, on seeds no evaluation uses).
     grouped: each configuration's parameters once (`make_chunk_fns(groups=...)`, the default); False, one
     copy per batch row (the form before 2026-12-22: a single vmap, cheaper to trace, the same values up to
-    float rounding; `eval/benchmark.py`'s Table II child compares the two)."""
+    float rounding; `eval/benchmark.py`'s Table II child compares the two).
+    faults: per generated trial (in `scenarios.trial_set` order) a fault kind name (`faults.KINDS`, "none" for
+    a fault-free trial of the same batch): every configuration meets the same faults on the same trials, drawn
+    from `fault_spec` (default `faults.FaultSpec()`); rec gains `fault_on`."""
     import time
 
     from uasc_jax.models import checkpoint as ck
@@ -289,13 +299,22 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
         m_b, axes = sc.course_model(env, ts.take(np.tile(np.arange(n), len(worlds))), rows=gen_rows,
                                     courses=[w if w is not None else DEFAULT_COURSE for w in worlds for _ in range(n)])
     inputs = sc.trial_inputs(ts.take(rows))
+    if faults is not None:
+        from uasc_jax.envs import faults as flt
+
+        kinds = np.asarray(faults)
+        if kinds.shape != (n,):
+            raise ConfigError(f"faults: expected one fault kind per trial ({n}), got shape {kinds.shape}")
+        inputs = inputs + (flt.kind_ids(list(kinds))[np.asarray(rows)],)
+        fault_spec = flt.FaultSpec() if fault_spec is None else fault_spec
     if mesh.size > 1:  # the trial axis over the devices (uasc_jax.sharding), the parameters on every device
         params, m_b, inputs = (shd.shard_batch(params, mesh, None if grouped else 0), shd.shard_batch(m_b, mesh, axes),
                                shd.shard_batch(inputs, mesh))
     ctrl = sh.SharedController(env, "full", record_inputs=record_inputs)
     t0 = time.time()
     init, chunk = compiled_chunk_fns(env, ctrl, axes, chunk_ticks, mesh, params, m_b, inputs,
-                                     groups=len(names) if grouped else None)
+                                     groups=len(names) if grouped else None,
+                                     fault_spec=fault_spec if faults is not None else None)
     t_run = time.time()
     es, cs = init(params, m_b, *inputs)
     recs = []

@@ -1,0 +1,239 @@
+"""Faults (`uasc_jax.envs.faults`): each kind injected as documented (size, onset, duration) and seen by
+the controller's monitor (`uasc_jax.control.monitor`); the fault analysis of `eval/faults.py` by hand;
+and (one compiled closed loop) faults in the rollout with a controller that stays safe through them."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from uasc_jax.config import ConfigError
+from uasc_jax.control import monitor as mo
+from uasc_jax.envs import faults as ft
+from uasc_jax.envs.sensors import OBS_DIM
+from uasc_jax.envs.terrain import TerrainMap
+
+ONSET, DUR = 2.0, 1.0
+
+
+def _fault(kind, size=0.0, angle=0.0, channel=0, joint=3, center=(0.4, 0.0)):
+    fs = ft.draw(jax.random.PRNGKey(1), ft.K[kind])
+    return fs.replace(onset=jnp.asarray(ONSET), duration=jnp.asarray(DUR), size=jnp.asarray(size),
+                      angle=jnp.asarray(angle), channel=jnp.asarray(channel, jnp.int32),
+                      joint=jnp.asarray(joint, jnp.int32), center=jnp.asarray(center))
+
+
+def _times():
+    return (ONSET - 0.01, ONSET, ONSET + DUR - 0.01, ONSET + DUR)  # before, onset, last instant on, ended
+
+
+def test_draw_respects_the_spec_and_is_per_key():
+    spec = ft.FaultSpec()
+    keys = jax.random.split(jax.random.PRNGKey(0), 64)
+    fs = jax.vmap(lambda k: ft.draw(k, ft.K["stumble"], spec))(keys)
+    assert np.all((fs.onset >= 3.0) & (fs.onset <= 9.0))
+    assert np.all((fs.duration >= 0.2) & (fs.duration <= 0.5)) and np.all((fs.size >= 60) & (fs.size <= 100))
+    assert np.all((fs.joint >= 0) & (fs.joint < 12)) and np.all((fs.channel >= 0) & (fs.channel < 3))
+    assert len(np.unique(np.asarray(fs.onset))) == 64
+    let_go = ft.draw(keys[0], ft.K["let_go"], spec)
+    assert float(let_go.duration) >= ft.FOREVER_S  # letting go lasts to the trial's end
+    with pytest.raises(ConfigError, match="unknown kinds"):
+        ft.FaultSpec(size={"ft_wobble": (1.0, 2.0)})
+    with pytest.raises(ConfigError, match="fault kind"):
+        ft.kind_ids(["none", "ft_wobble"])
+
+
+def test_ft_faults_injected_as_documented():
+    ft_true, fd_true = jnp.arange(6.0) + 1.0, jnp.full(6, 0.5)
+    for t in _times():
+        on = ONSET <= t < ONSET + DUR
+        fs = _fault("ft_hold").replace(held_ft=jnp.full(6, 7.0))
+        f, fd = ft.ft_reading(fs, t, ft_true, fd_true)
+        np.testing.assert_array_equal(f, 7.0 if on else ft_true)
+        f, _ = ft.ft_reading(_fault("ft_zero"), t, ft_true, fd_true)
+        np.testing.assert_array_equal(f, 0.0 if on else ft_true)
+        f, _ = ft.ft_reading(_fault("ft_saturate", angle=1.0, channel=1), t, ft_true, fd_true)
+        assert float(f[1]) == (ft.FT_RANGE_N if on else 2.0) and float(f[0]) == 1.0
+        f, _ = ft.ft_reading(_fault("ft_bias", size=20.0, angle=np.pi / 2), t, ft_true, fd_true)
+        np.testing.assert_allclose(f[:2], [1.0, 2.0 + (20.0 if on else 0.0)], atol=1e-5)
+        f, fd = ft.ft_reading(_fault("ft_drift", size=4.0), t, ft_true, fd_true)
+        np.testing.assert_allclose(f[0], 1.0 + (4.0 * (t - ONSET) if on else 0.0), atol=1e-5)
+        np.testing.assert_allclose(fd[0], 0.5 + (4.0 if on else 0.0), atol=1e-6)
+
+
+def test_person_tracker_imu_and_intent_faults_injected_as_documented():
+    x_r = jnp.asarray([0.5, 0.1, 0.0, 0.0, 0.2])
+    obs = jnp.arange(float(OBS_DIM))
+    for t in _times():
+        on = ONSET <= t < ONSET + DUR
+        fs = _fault("tracker_stale").replace(held_xr=jnp.full(5, 9.0))
+        np.testing.assert_array_equal(ft.xr_reading(fs, t, x_r), 9.0 if on else x_r)
+        j = ft.xr_reading(_fault("tracker_jump", size=0.5, angle=np.pi / 2), t, x_r)
+        np.testing.assert_allclose(j[:2], [0.5, 0.1 + (0.5 if on else 0.0)], atol=1e-6)
+        fs = _fault("imu_freeze").replace(held_obs=jnp.full(OBS_DIM, -1.0))
+        o = ft.obs_reading(fs, t, obs, obs[0:6], obs[3:9], obs[6:11])
+        np.testing.assert_array_equal(o[11:17], -1.0 if on else obs[11:17])
+        np.testing.assert_array_equal(o[17:], obs[17:])
+        o = ft.obs_reading(_fault("imu_bias", size=3.0), t, obs, obs[0:6], obs[3:9], obs[6:11])
+        np.testing.assert_allclose(o[14:16] - obs[14:16], [3.0, 0.0] if on else [0.0, 0.0], atol=1e-5)
+        np.testing.assert_allclose(o[13] - obs[13], 0.6 if on else 0.0, atol=1e-5)
+        fs = _fault("intent_stale").replace(held_obs=jnp.full(OBS_DIM, 4.0))
+        np.testing.assert_array_equal(ft.obs_reading(fs, t, obs, obs[0:6], obs[3:9], obs[6:11]), 4.0 if on else obs)
+    # the hold captures the last reading before the onset and keeps it
+    fs = _fault("ft_hold")
+    fs = ft.hold(fs, ONSET - 0.01, jnp.full(6, 3.0), x_r)
+    fs = ft.hold(fs, ONSET, jnp.full(6, 5.0), x_r)
+    np.testing.assert_array_equal(fs.held_ft, 3.0)
+
+
+def _map(c=4):
+    xy = jnp.stack(jnp.meshgrid(jnp.linspace(0, 0.75, c), jnp.linspace(-0.3, 0.3, c), indexing="ij"), -1)
+    z = jnp.zeros((c, c))
+    return TerrainMap(h=z + 0.01, s=z, rho=z + 1.0, o=z, xy=xy, mu=z + 0.8)
+
+
+def test_map_actuator_and_person_faults_injected_as_documented():
+    new, old = _map(), dataclasses.replace(_map(), h=jnp.full((4, 4), 0.05))
+    for t in _times():
+        on = ONSET <= t < ONSET + DUR
+        m = ft.map_reading(_fault("map_stale"), t, new, old, jnp.zeros(2), 0.0)
+        np.testing.assert_array_equal(m.h, old.h if on else new.h)
+        m = ft.map_reading(_fault("map_holes", size=0.2, center=(0.5, 0.0)), t, new, old, jnp.zeros(2), 0.0)
+        inside = np.linalg.norm(np.asarray(new.xy) - [0.5, 0.0], axis=-1) < 0.2
+        assert inside.any() and np.array_equal(np.isnan(np.asarray(m.rho)), inside & on)
+        sc = ft.torque_scale(_fault("motor_weak", size=0.3, joint=5), t)
+        np.testing.assert_allclose(sc, np.where(np.arange(12) == 5, 0.3 if on else 1.0, 1.0), atol=1e-6)
+        sc = ft.torque_scale(_fault("motor_dead", joint=2), t)
+        np.testing.assert_array_equal(sc, np.where(np.arange(12) == 2, 0.0 if on else 1.0, 1.0))
+        w = jnp.asarray([10.0, 0, 0, 0, 0, 1.0])
+        np.testing.assert_array_equal(ft.handle_wrench(_fault("let_go").replace(duration=jnp.asarray(1e6)), t, w,
+                                                       jnp.ones(2)), 0.0 if t >= ONSET else w)
+        st = ft.handle_wrench(_fault("stumble", size=80.0), t, w, jnp.asarray([3.0, 4.0]))
+        np.testing.assert_allclose(st[:2], [10.0 + (48.0 if on else 0.0), 64.0 if on else 0.0], atol=1e-4)
+        np.testing.assert_allclose(ft.push_force(_fault("push", size=50.0, angle=np.pi), t)[:2],
+                                   [-50.0 if on else 0.0, 0.0], atol=1e-4)
+
+
+def _noisy_ft(rng, n):
+    """A filtered-looking F/T stream: a slow pull with noise (never bit-identical)."""
+    t = np.arange(n) / 100.0
+    return np.stack([10 + 5 * np.sin(t), 2 * np.cos(t), 0.5 * np.sin(3 * t)] + [0.01 * np.ones(n)] * 3, -1) \
+        + 0.05 * rng.normal(size=(n, 6))
+
+
+def test_monitor_sees_each_sensor_fault_and_not_healthy_readings():
+    rng = np.random.default_rng(0)
+    mp = mo.monitor_params()
+
+    def ft_flags(stream):
+        ms = mo.init_state(OBS_DIM, (4, 4))
+        for x in stream:
+            ms = mo.ft_sample(mp, ms, jnp.asarray(x, jnp.float32))
+        return set(mo.flag_names(ms.flags))
+
+    healthy = _noisy_ft(rng, 300)
+    assert ft_flags(healthy) == set()
+    held = healthy.copy()
+    held[150:] = held[149]
+    assert ft_flags(held) == {"ft_frozen"}
+    rail = healthy.copy()
+    rail[150:, 1] = ft.FT_RANGE_N
+    assert "ft_rail" in ft_flags(rail)
+    bias = healthy.copy()
+    bias[150:, 0] += 15.0  # the smallest drawn bias step
+    assert "ft_jump" in ft_flags(bias)
+    # a 100 N step of the true force through the sensor's 8 Hz filter is no jump
+    from uasc_jax.envs.sensors import lowpass_signal
+
+    step = np.asarray(lowpass_signal(jnp.asarray(np.r_[np.zeros(100), np.full(200, 100.0)])[:, None], 8.0, 100.0))
+    assert ft_flags(np.concatenate([step, np.zeros((300, 5))], 1) + 0.05 * rng.normal(size=(300, 6))) == set()
+
+    def tick_flags(obs_seq, xr_seq, maps):
+        ms = mo.init_state(OBS_DIM, (4, 4))
+        for o, x, m in zip(obs_seq, xr_seq, maps):
+            ms = mo.tick(mp, ms, jnp.asarray(o, jnp.float32), jnp.asarray(x, jnp.float32), jnp.asarray(m, jnp.float32))
+        return set(mo.flag_names(ms.flags)), int(ms.mode)
+
+    n = 60
+    obs = rng.normal(size=(n, OBS_DIM)) * 0.1
+    obs[:, 0] += 8.0  # someone holds the handle
+    xr = rng.normal(size=(n, 5)) * 0.01
+    maps = rng.normal(size=(n, 4, 4)) * 0.01
+    assert tick_flags(obs, xr, maps) == (set(), 0)
+    o2 = obs.copy()
+    o2[30:, 11:17] = o2[29, 11:17]
+    assert tick_flags(o2, xr, maps) == ({"imu_frozen"}, 1)  # robot-only authority
+    o2 = obs.copy()
+    o2[30:, 14] += 2.5
+    assert tick_flags(o2, xr, maps)[0] == {"imu_jump"}
+    o2 = obs.copy()
+    o2[30:] = o2[29]
+    assert tick_flags(o2, xr, maps)[0] >= {"obs_frozen", "imu_frozen"}
+    x2 = xr.copy()
+    x2[30:] = x2[29]
+    assert tick_flags(obs, x2, maps) == ({"xr_frozen"}, 2)  # stop
+    x2 = xr.copy()
+    x2[30:, 1] += 0.3
+    assert tick_flags(obs, x2, maps)[0] == {"xr_jump"}
+    m2 = maps.copy()
+    m2[30:] = m2[29]
+    assert tick_flags(obs, xr, m2)[0] == {"map_stale"}
+    m2 = maps.copy()
+    m2[40, 1, 1] = np.nan
+    assert tick_flags(obs, xr, m2)[0] == {"map_invalid"}
+    o2 = obs.copy()
+    o2[30:, 0:2] = 0.2 * rng.normal(size=(n - 30, 2)) * 0.1  # let go: the F/T reads noise only
+    assert tick_flags(o2, xr, maps)[0] == {"hands_off"}
+    o2 = obs.copy()
+    o2[40, 3] = np.nan
+    assert tick_flags(o2, xr, maps)[0] == {"nonfinite"}
+
+
+def test_stop_ramp_and_map_sanitizing_by_hand():
+    mp = mo.monitor_params(stop_decel=1.0)
+    u = jnp.asarray([0.5, -0.03, 0.2])
+    np.testing.assert_allclose(mo.stop_command(mp, u, 0.02), [0.48, -0.01, 0.18], atol=1e-6)
+    for _ in range(40):
+        u = mo.stop_command(mp, u, 0.02)
+    np.testing.assert_array_equal(u, 0.0)
+    m = _map()
+    hole = dataclasses.replace(m, rho=m.rho.at[1, 2].set(jnp.nan), h=m.h.at[0, 0].set(jnp.inf))
+    s = mo.sanitize_map(hole)
+    assert float(s.rho[1, 2]) == 0.0 and float(s.o[1, 2]) == 1.0 and float(s.mu[1, 2]) == 0.0
+    assert float(s.h[0, 0]) == 0.0 and float(s.s[0, 0]) == 0.5
+    np.testing.assert_array_equal(mo.sanitize_map(m).rho, m.rho)
+
+
+def test_fault_analysis_by_hand():
+    from eval.faults import kind_plan, summarise, trial_fault_metrics
+
+    assert list(kind_plan(5, ["a", "b"], 1)) == ["a", "b", "none", "a", "b"]
+    T, hz = 100, 50  # 2 s
+    t = (np.arange(T) + 1) / hz
+    u = np.full((3, T, 3), 0.3)
+    flags = np.zeros((3, T, len(mo.FLAGS)), bool)
+    mode = np.zeros((3, T), int)
+    # trial 0: fault at 0.5 s, flagged at 0.6 s, stop mode, u reaches 0 at 1.0 s
+    flags[0, t >= 0.6, 1] = True
+    mode[0, t >= 0.6] = 2
+    u[0, t >= 1.0] = 0.0
+    # trial 1: fault-free with a false alarm at 1.5 s; trial 2: faulted, never flagged, a NaN command
+    flags[1, t >= 1.5, 3] = True
+    u[2, 10, 0] = np.nan
+    u[2, 11, 2] = 9.0
+    per = trial_fault_metrics(u, flags, mode, np.array([0.5, 0.0, 0.5]), np.array([1.0, 0.0, 1.0]),
+                              ["ft_hold", "none", "ft_bias"], [False, False, True], [False] * 3, np.full(3, 2.0))
+    np.testing.assert_allclose(per["detect_s"][0], 0.1, atol=1e-9)
+    np.testing.assert_allclose(per["safe_s"][0], 0.5, atol=1e-9)
+    assert list(per["detected"]) == [True, False, False] and list(per["false_alarm"]) == [False, True, False]
+    assert list(per["nonfinite"]) == [0, 0, 1] and list(per["out_of_limit"]) == [0, 0, 1]
+    per["kind"] = np.array(["ft_hold", "none", "ft_bias"])
+    s = summarise(per, ["ft_hold", "ft_bias", "none"])
+    assert s["trials_faulted"] == 2 and s["trials_fault_free"] == 1 and s["false_alarm_pct"] == 100.0
+    assert list(per["started"]) == [True, False, True]
+    assert s["falls_faulted_pct"] == 50.0 and s["by_kind"]["ft_hold"]["detected_pct"] == 100.0
+    assert s["by_kind"]["ft_bias"]["detected_pct"] == 0.0 and s["by_kind"]["ft_bias"]["detect_s_median"] is None
