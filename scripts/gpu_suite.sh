@@ -46,6 +46,10 @@
 #                                         by 0.1, Ours and the readings, 1000 paired trials a point, for each of
 #                                         ${OPERATORS:-heldout ood} (OUT/authority/, OUT/authority_ood/; 246 + 220 s
 #                                         on one H100 at 22ede02)
+#   bash scripts/gpu_suite.sh faults OUT  faults in the loop (eval/faults.py): every method, 17 fault kinds x ${TRIALS:-24}
+#                                         trials a kind and scenario plus 2 fault-free slots a cycle (10 200 faulted
+#                                         trials over the five methods), seed ${SEED:-0}; OUT/faults/ (commit as
+#                                         eval/results/faults_gpu/)
 #   bash scripts/gpu_suite.sh eval OUT    the baselines' sweep on tuning seeds (exported to
 #                                         uasc_jax/control/baseline_params.json, copied to OUT), then the
 #                                         full Table II/III protocol (30 trials per scenario); OUT/eval.tgz
@@ -65,8 +69,8 @@
 # every GPU run before 2026-12-21 did: e.g. the bench part both ways for the cost of the precision.
 # Needs a CUDA jax and mujoco==4.0.1, mujoco-mjx==3.17.0, brax==0.14.2 installed with pip (docs/gpu.md).
 set -euo pipefail
-part=${1:?usage: gpu_suite.sh calibrate|world|authority|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
-out=${2:?usage: gpu_suite.sh calibrate|world|authority|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
+part=${1:?usage: gpu_suite.sh calibrate|world|authority|faults|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
+out=${2:?usage: gpu_suite.sh calibrate|world|authority|faults|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 # The results' meta records `git rev-parse HEAD` unless UASC_COMMIT is set: a lent machine's copy of the tree
@@ -150,6 +154,11 @@ case "$part" in
         | grep -v Deprec | tr '\r' '\n' | grep -v 'chunk/s' | grep -v '%|' || true
       test -f "$out/$sub/authority_sweep.json"
     done ;;
+  faults)
+    nvidia-smi -L || true
+    python -m eval.faults --out "$out/faults" --seed "${SEED:-0}" --trials-per-kind "${TRIALS:-24}" 2>&1 \
+      | grep -v Deprec | tr '\r' '\n' | grep -v 'chunk/s' | grep -v '%|' || true
+    test -f "$out/faults/faults.json" ;;
   eval)
     python -m train.tune_baselines --out "$out/tune" --trials-per-scenario 8 --export 2>&1 | grep -v Deprec
     cp uasc_jax/control/baseline_params.json "$out/baseline_params.json"

@@ -128,11 +128,12 @@ def _noisy_ft(rng, n):
 def test_monitor_sees_each_sensor_fault_and_not_healthy_readings():
     rng = np.random.default_rng(0)
     mp = mo.monitor_params()
+    ft_sample, tick = jax.jit(mo.ft_sample), jax.jit(mo.tick)
 
     def ft_flags(stream):
         ms = mo.init_state(OBS_DIM, (4, 4))
         for x in stream:
-            ms = mo.ft_sample(mp, ms, jnp.asarray(x, jnp.float32))
+            ms = ft_sample(mp, ms, jnp.asarray(x, jnp.float32))
         return set(mo.flag_names(ms.flags))
 
     healthy = _noisy_ft(rng, 300)
@@ -155,7 +156,7 @@ def test_monitor_sees_each_sensor_fault_and_not_healthy_readings():
     def tick_flags(obs_seq, xr_seq, maps):
         ms = mo.init_state(OBS_DIM, (4, 4))
         for o, x, m in zip(obs_seq, xr_seq, maps):
-            ms = mo.tick(mp, ms, jnp.asarray(o, jnp.float32), jnp.asarray(x, jnp.float32), jnp.asarray(m, jnp.float32))
+            ms = tick(mp, ms, jnp.asarray(o, jnp.float32), jnp.asarray(x, jnp.float32), jnp.asarray(m, jnp.float32))
         return set(mo.flag_names(ms.flags)), int(ms.mode)
 
     n = 60
@@ -237,3 +238,41 @@ def test_fault_analysis_by_hand():
     assert list(per["started"]) == [True, False, True]
     assert s["falls_faulted_pct"] == 50.0 and s["by_kind"]["ft_hold"]["detected_pct"] == 100.0
     assert s["by_kind"]["ft_bias"]["detected_pct"] == 0.0 and s["by_kind"]["ft_bias"]["detect_s_median"] is None
+
+
+SENSOR_RUN = ("ft_hold", "ft_zero", "ft_saturate", "ft_bias", "imu_freeze", "imu_bias", "tracker_stale",
+              "tracker_jump", "map_holes", "map_stale", "intent_stale", "let_go", "motor_dead", "stumble")
+
+
+@pytest.fixture(scope="module")
+def fault_run(tmp_path_factory):
+    """`python -m eval.faults --quick` for Ours on every detectable kind, a dead motor and a stumble (one
+    compiled closed loop with fault state: 14 faulted and 2 fault-free trials of 8 s)."""
+    from eval import faults as ev
+
+    out = tmp_path_factory.mktemp("faults")
+    assert ev.main(["--out", str(out), "--quick", "--methods", "Ours", "--kinds", ",".join(SENSOR_RUN)]) == 0
+    import json
+
+    return out, json.loads((out / "faults.json").read_text())
+
+
+def test_faults_in_the_loop_are_seen_and_the_commands_stay_safe(fault_run):
+    """In the closed loop every injected sensor fault (and letting go) raises a monitor flag within 0.6 s of
+    its onset, the fault-free trials raise none, and no command is non-finite or outside the limits, a
+    map with NaN holes and a dead motor included."""
+    out, res = fault_run
+    ours = res["methods"]["Ours"]
+    assert ours["nonfinite_commands"] == 0 and ours["out_of_limit_commands"] == 0
+    assert ours["trials_fault_free"] == 2 and ours["false_alarm_pct"] == 0.0
+    assert ours["false_alarm_before_onset_pct"] == 0.0
+    for k in SENSOR_RUN[:12]:
+        b = ours["by_kind"][k]
+        assert b["trials"] == 1 and b["detected_pct"] == 100.0, (k, b)
+        assert b["detect_s_median"] <= 0.6, (k, b)  # hands off: 25 ticks; the others a few
+        assert b["safe_s_median"] is not None and b["safe_s_median"] <= 1.5, (k, b)  # stop ramp from <= 0.8 m/s
+    assert (out / "faults.md").read_text().startswith("# Faults in the loop")
+    with pytest.raises(ConfigError, match="fault kind"):
+        from eval import faults as ev
+
+        ev.main(["--out", str(out), "--kinds", "ft_wobble"])
