@@ -155,8 +155,9 @@ def test_shipped_defaults_reproduce_their_recorded_heldout_metrics(heldout):
             assert m[k] == pytest.approx(rec[k], abs=1e-3), (variant, k)
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (calibration): the force-only model reads 73.1 % on the held-out "
-                   "operators (2026-12-23, retrained with the course episodes; 75.0 % before), 2.2 below Table III's "
+@pytest.mark.xfail(strict=True, reason="known gap (calibration): the force-only model reads 72.8 % on the held-out "
+                   "operators (2026-12-24 regeneration; 73.1 % on 2026-12-23, 75.0 % before the course episodes), 2.5 "
+                   "below Table III's "
                    "79.3 - 4: the person leads a lagging robot only beyond 0.1 m and walks less readably on uneven "
                    "ground; the population needs recalibrating on today's data (train.calibrate_intent)")
 def test_shipped_force_only_model_meets_table3():
