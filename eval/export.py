@@ -28,6 +28,7 @@ import numpy as np
 from uasc_jax.cli import meta, run
 from uasc_jax.config import MANEUVERS
 from uasc_jax.control import authority as au
+from uasc_jax.control import monitor as mon
 from uasc_jax.control import shared as sh
 from uasc_jax.control.guidance import COMMAND_LIMITS
 from uasc_jax.deploy.runtime import SCHEMA_VERSION, sha256
@@ -69,6 +70,8 @@ def controller_parameters(p: sh.SharedParams) -> dict:
         # the locomotion layer's gains of the same law (eq. 40 K_a = k_a gamma (1 - eta)); the Go2's
         # sport-mode velocity interface takes the command only, its own controller realises it
         "locomotion": {"k_a": _f(p.loco.k_a), "d_a": _f(p.loco.d_a)},
+        # the fault monitor's thresholds (control.monitor) and the controlled stop's tick
+        "monitor": dict(_group(p.monitor), control_dt=1.0 / CONTROL_HZ),
     }
 
 
@@ -105,6 +108,8 @@ OUTPUTS = {
     "fault_reason": "list of why the tick faulted", "out_of_range": "inputs outside their range",
     "u_h": "human-oriented command (eq. 17)", "u_r": "robot-safe command (eqs. 18-19)",
     "v_d": "intended speed (m/s)", "w_d": "intended yaw rate (rad/s)", "mu": "maneuver posterior [5]",
+    "mode": "the fault monitor's degraded mode: 0 nominal, 1 robot-only authority, 2 controlled stop",
+    "monitor_flags": "the fault monitor's raised (latched) flags by name (docs/faults.md)",
 }
 
 
@@ -151,6 +156,8 @@ def export(out: str, checkpoint: str | None = None, tuned: str | None = None, me
         "normalization": {"mean": mean.tolist(), "std": std.tolist()},
         "observation": observation,
         "parameters": controller_parameters(params),
+        "monitor_flags": list(mon.FLAGS),
+        "robot_only_flags": list(mon.ROBOT_ONLY_FLAGS),
         "tuned": tuned_values,
         "map": {"cells": TerrainConfig().map_cells, "res_m": TerrainConfig().map_res_m,
                 "ahead_m": TerrainConfig().map_ahead_m},

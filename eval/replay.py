@@ -26,8 +26,8 @@ from uasc_jax.cli import Progress, meta, run, write_json
 
 TOLERANCE = 1e-5  # float32 parity of the issue: runtime and ONNX vs JAX
 INPUT_KEYS = ("obs", "ft", "x_r", "map_h", "map_slope", "map_rho", "map_occupancy", "map_xy", "d_stab")
-COMPARED = ("gamma", "eta", "alpha", "alpha_eff", "v_d", "w_d", "mu")
-_JAX_KEY = {"command": "u"}
+COMPARED = ("gamma", "eta", "alpha", "alpha_eff", "v_d", "w_d", "mu", "mode")
+_JAX_KEY = {"command": "u", "mode": "mon_mode"}
 
 
 def record(method: str, scenarios, trials: int, seconds: float, seed: int, progress=None) -> dict:
@@ -49,6 +49,8 @@ def replay_runtime(rt, crec: dict, progress=None) -> dict:
         rt.reset()
         for t in range(n_ticks):
             inputs = {k: crec[f"in_{k}"][b, t] for k in INPUT_KEYS}
+            # the F/T samples the monitor took since the last tick (recorded at its end; none before the first)
+            inputs["ft_samples"] = crec["mon_ft_samples"][b, t - 1] if t else np.zeros((0, 6), np.float32)
             t0 = time.perf_counter()
             out = rt.step(inputs)
             times.append(time.perf_counter() - t0)

@@ -233,3 +233,26 @@ def test_export_applies_tuned_values_and_refuses_unknown_ones(tmp_path):
     with pytest.raises(ConfigError, match="risk_wieghts"):
         export(str(tmp_path / "b"), tuned=str(tuned))
     assert not (tmp_path / "b").exists()
+
+
+def test_runtime_monitor_stops_on_a_frozen_tracker_and_survives_map_holes(artifact, ours):
+    """The runtime's fault monitor (schema 4): recorded inputs with the tracker's x_r frozen from tick 40
+    raise xr_frozen after 3 ticks and the command ramps to zero at 1 m/s^2; a NaN map cell raises
+    map_invalid and the command stays finite."""
+    rt = SharedControlRuntime(artifact)
+    us, modes = [], []
+    for t in range(120):
+        inp = {k: ours[f"in_{k}"][0, t] for k in replay.INPUT_KEYS}
+        if t >= 40:
+            inp["x_r"] = ours["in_x_r"][0, 40]
+        out = rt.step(inp)
+        us.append(out["command"])
+        modes.append(out["mode"])
+    assert modes[42] == 0 and modes[43] == 2 and out["monitor_flags"] == ["xr_frozen"]
+    us = np.asarray(us)
+    steps = np.abs(np.diff(us[42:], axis=0)).max(1)
+    assert steps.max() <= 0.02 + 1e-6 and np.all(us[-1] == 0.0)
+    rt.reset()
+    inp = {k: ours[f"in_{k}"][0, 5] for k in replay.INPUT_KEYS}
+    out = rt.step(dict(inp, map_h=np.where(np.eye(inp["map_h"].shape[0], dtype=bool), np.nan, inp["map_h"])))
+    assert "map_invalid" in out["monitor_flags"] and np.all(np.isfinite(out["command"])) and out["mode"] == 2

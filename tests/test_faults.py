@@ -276,3 +276,46 @@ def test_faults_in_the_loop_are_seen_and_the_commands_stay_safe(fault_run):
         from eval import faults as ev
 
         ev.main(["--out", str(out), "--kinds", "ft_wobble"])
+
+
+def test_numpy_runtime_monitor_matches_jax_step_by_step():
+    """The deployment runtime's Monitor (NumPy) raises the same flags and mode as control.monitor at every
+    F/T sample and tick of streams that hold each fault signature (frozen, rail, jump, stale, NaN map cell,
+    hands off) and of healthy ones."""
+    from uasc_jax.deploy.runtime import Monitor
+
+    mp = mo.monitor_params()
+    params = {k: float(getattr(mp, k)) for k in mp.__dataclass_fields__}
+    ft_sample, tick = jax.jit(mo.ft_sample), jax.jit(mo.tick)
+    rng = np.random.default_rng(1)
+    n = 60
+    ft_stream = _noisy_ft(rng, 2 * n)
+    ft_stream[80:90] = ft_stream[79]
+    ft_stream[100:, 0] += 20.0
+    obs = rng.normal(size=(n, OBS_DIM)).astype(np.float32) * 0.1
+    obs[:, 0] += 8.0
+    obs[25:, 0:2] *= 0.01  # hands off from tick 25
+    obs[40:, 11:17] = obs[39, 11:17]
+    xr = (rng.normal(size=(n, 5)) * 0.01).astype(np.float32)
+    xr[50:, 1] += 0.3
+    maps = (rng.normal(size=(n, 4, 4)) * 0.01).astype(np.float32)
+    maps[30:45] = maps[29]
+    maps[55, 2, 2] = np.nan
+    ms = mo.init_state(OBS_DIM, (4, 4))
+    nm = Monitor(params, mo.FLAGS, mo.ROBOT_ONLY_FLAGS)
+    modes = []
+    for k in range(n):
+        for x in ft_stream[2 * k: 2 * k + 2]:
+            ms = ft_sample(mp, ms, jnp.asarray(x, jnp.float32))
+            nm.ft_sample(x)
+            assert list(np.asarray(ms.flags)) == list(nm.flags), (k, mo.flag_names(ms.flags), nm.raised())
+        ok = bool(np.isfinite(maps[k]).all())
+        ms = tick(mp, ms, jnp.asarray(obs[k]), jnp.asarray(xr[k]), jnp.asarray(maps[k]), jnp.asarray(ok))
+        nm.tick(obs[k], xr[k], maps[k], ok)
+        assert list(np.asarray(ms.flags)) == list(nm.flags), (k, mo.flag_names(ms.flags), nm.raised())
+        assert int(ms.mode) == nm.mode
+        modes.append(nm.mode)
+    assert set(nm.raised()) == {"ft_frozen", "ft_jump", "hands_off", "imu_frozen", "map_stale", "xr_jump",
+                                "map_invalid"} and modes[-1] == 2
+    u = np.asarray([0.5, -0.2, 0.1], np.float32)
+    np.testing.assert_allclose(nm.stop_command(u, 0.02), mo.stop_command(mp, jnp.asarray(u), 0.02), atol=1e-7)

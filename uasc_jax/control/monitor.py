@@ -30,7 +30,7 @@ hands_off     |f_xy| below `hands_off_n` for `hands_off_ticks` ticks once the ha
 Flags latch for the rest of the trial (a sensor that misbehaved once is not trusted again without a
 reset). Modes: `robot_only`, the human authority 0 (u = u_r*, eq. 27 with alpha_eff = 0; the critical set
 still applies); `stop`, a controlled stop: the command ramps to 0 at `stop_decel` (m/s^2, rad/s^2) and
-stays there. The deployment runtime (`uasc_jax.deploy`) does not run these checks yet.
+stays there. The deployment runtime (`uasc_jax.deploy.runtime.Monitor`) runs the same checks in NumPy.
 """
 
 from __future__ import annotations

@@ -449,4 +449,5 @@ class SharedController:
                  mon_flags=cs.mon.flags, mon_mode=cs.mon.mode)
         if self.record_inputs:
             r.update({f"in_{f.name}": getattr(cs.inputs, f.name) for f in dataclasses.fields(cs.inputs)})
+            r["mon_ft_samples"] = jnp.stack([cs.mon.ft2, cs.mon.ft1])  # this tick's two 100 Hz F/T samples
         return r

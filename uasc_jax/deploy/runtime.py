@@ -16,8 +16,9 @@ import os
 
 import numpy as np
 
-SCHEMA_VERSION = 3  # 2: the terrain cues weigh the map by risk_window (parameters.risk_ramp_m); 3: Phi's shrink,
-# J_prog's prog_to_uh and yaw_opt (refused unless 0), the method's admittance_gamma
+SCHEMA_VERSION = 4  # 2: the terrain cues weigh the map by risk_window (parameters.risk_ramp_m); 3: Phi's shrink,
+# J_prog's prog_to_uh and yaw_opt (refused unless 0), the method's admittance_gamma; 4: the fault monitor
+# (parameters.monitor, monitor_flags, robot_only_flags)
 F = np.float32
 
 
@@ -383,6 +384,97 @@ def _tree(npz, prefix):
 FAULT_ON_RANGE = ("ft",)
 
 
+class Monitor:
+    """The fault monitor of `uasc_jax.control.monitor` in NumPy (the same checks, counters and latched flags;
+    docs/faults.md): `ft_sample` for each 100 Hz F/T sample, `tick` once per 50 Hz tick; `mode` 0 nominal,
+    1 robot-only authority, 2 the controlled stop."""
+
+    def __init__(self, params: dict, flags, robot_only):
+        self.p = {k: F(v) for k, v in params.items()}
+        self.names = list(flags)
+        self.idx = {k: i for i, k in enumerate(self.names)}
+        self.ro = np.asarray([f in robot_only for f in self.names])
+        self.stop = ~self.ro & (np.asarray(self.names) != "nonfinite")
+        self.reset(None)
+
+    def reset(self, map_shape):
+        self.ft1 = np.zeros(6, F)
+        self.ft2 = np.zeros(6, F)
+        self.n_ft = 0
+        self.ft_same = 0.0
+        self.obs1 = None
+        self.xr1 = np.zeros(5, F)
+        self.map1 = None if map_shape is None else np.zeros(map_shape, F)
+        self.n_tick = 0
+        self.xr_same = self.imu_same = self.obs_same = self.map_same = self.low_force = 0.0
+        self.gripped = False
+        self.flags = np.zeros(len(self.names), bool)
+        self.mode = 0
+
+    def _raise(self, name, on):
+        if on:
+            self.flags[self.idx[name]] = True
+
+    def ft_sample(self, ft):
+        ft = np.asarray(ft, F)
+        ok = bool(np.isfinite(ft).all())
+        f = np.where(np.isfinite(ft), ft, F(0.0)).astype(F)
+        same = bool((f == self.ft1).all()) and self.n_ft >= 1
+        self.ft_same = self.ft_same + 1.0 if same else 0.0
+        d2 = float(np.abs(f[:3] - F(2) * self.ft1[:3] + self.ft2[:3]).max())
+        self._raise("ft_frozen", self.ft_same >= self.p["frozen_ticks"])
+        self._raise("ft_rail", bool((np.abs(f[:3]) >= self.p["ft_rail_n"]).any()))
+        self._raise("ft_jump", self.n_ft >= 2 and d2 > self.p["ft_jerk_n"])
+        self._raise("nonfinite", not ok)
+        self.ft2, self.ft1, self.n_ft = self.ft1, f, min(self.n_ft + 1, 2)
+
+    def tick(self, obs, x_r, map_h, map_ok: bool):
+        p = self.p
+        ok = bool(np.isfinite(obs).all() and np.isfinite(x_r).all())
+        o = np.where(np.isfinite(obs), obs, F(0.0)).astype(F)
+        xr = np.where(np.isfinite(x_r), x_r, F(0.0)).astype(F)
+        mh = np.where(np.isfinite(map_h), map_h, F(0.0)).astype(F)
+        if self.obs1 is None:
+            self.obs1 = np.zeros_like(o)
+        if self.map1 is None or self.map1.shape != mh.shape:
+            self.map1 = np.zeros_like(mh)
+        seen = self.n_tick >= 1
+
+        def count(same, c):
+            return c + 1.0 if same else 0.0
+
+        self.xr_same = count(seen and bool((xr == self.xr1).all()), self.xr_same)
+        self.imu_same = count(seen and bool((o[11:17] == self.obs1[11:17]).all()), self.imu_same)
+        self.obs_same = count(seen and bool((o == self.obs1).all()), self.obs_same)
+        self.map_same = count(seen and bool((mh == self.map1).all()), self.map_same)
+        f_xy = float(np.sqrt(np.sum(o[:2].astype(F) ** 2)))
+        self.gripped = self.gripped or f_xy > p["grip_n"]
+        self.low_force = count(f_xy < p["hands_off_n"] and self.gripped, self.low_force)
+        d_r = float(np.sqrt(np.sum((xr[:2] - self.xr1[:2]) ** 2)))
+        imu_jump = seen and (float(np.abs(o[14:16] - self.obs1[14:16]).max()) > p["imu_jump_ms2"]
+                             or abs(float(o[13] - self.obs1[13])) > p["gyro_jump_rads"])
+        self._raise("nonfinite", not ok)
+        self._raise("xr_frozen", self.xr_same >= p["frozen_ticks"])
+        self._raise("xr_jump", seen and d_r > p["xr_jump_m"])
+        self._raise("imu_frozen", self.imu_same >= p["frozen_ticks"])
+        self._raise("imu_jump", imu_jump)
+        self._raise("obs_frozen", self.obs_same >= p["frozen_ticks"])
+        self._raise("map_invalid", not map_ok)
+        self._raise("map_stale", self.map_same >= p["map_stale_ticks"])
+        self._raise("hands_off", self.low_force >= p["hands_off_ticks"])
+        self.obs1, self.xr1, self.map1, self.n_tick = o, xr, mh, 1
+        mode = 2 if (self.flags & self.stop).any() else 1 if (self.flags & self.ro).any() else 0
+        self.mode = mode if p["enabled"] > 0.5 else 0
+        return self.mode
+
+    def stop_command(self, u_prev, dt: float):
+        step = F(self.p["stop_decel"] * F(dt))
+        return (u_prev - np.clip(u_prev, -step, step)).astype(F)
+
+    def raised(self) -> list:
+        return [n for n, on in zip(self.names, self.flags) if on]
+
+
 def member_shapes(intent: dict, n_classes: int) -> dict:
     """{key: shape} every member's parameters must have, from the manifest's intent description."""
     u, h = int(intent["encoder_units"]), int(intent["gru_units"])
@@ -421,9 +513,12 @@ class SharedControlRuntime:
     Inputs (names, shapes, units and ranges in the manifest's `inputs`): `obs` [26] o_k, `ft` [6] the
     filtered handle wrench, `x_r` [5] the tracker's relative state, `map_h`, `map_slope`, `map_rho`,
     `map_occupancy` [C, C] and `map_xy` [C, C, 2] the local map and its cell centres in the robot yaw
-    frame, `d_stab` the support margin (m). Returns `command` [vx, vy, wz] (m/s, m/s, rad/s, robot
-    yaw frame) and the diagnostics `gamma`, `eta`, `alpha`, `alpha_eff`, `critical`, `fault`
-    (a non-finite reading: the conservative safe command), `u_h`, `u_r`, `v_d`, `w_d`, `mu`."""
+    frame, `d_stab` the support margin (m); optionally `ft_samples` [n, 6], the 100 Hz F/T samples since the
+    last tick, oldest first (the fault monitor's F/T checks run on each; default: `ft` alone). Returns
+    `command` [vx, vy, wz] (m/s, m/s, rad/s, robot yaw frame) and the diagnostics `gamma`, `eta`, `alpha`,
+    `alpha_eff`, `critical`, `fault` (a non-finite reading: the conservative safe command), `u_h`, `u_r`,
+    `v_d`, `w_d`, `mu`, `mode` (the monitor's: 0 nominal, 1 robot-only, 2 stop) and `monitor_flags` (the
+    raised flags' names, `uasc_jax.control.monitor`)."""
 
     def __init__(self, artifact_dir: str, verify: bool = True):
         path = os.path.join(artifact_dir, "manifest.json")
@@ -462,6 +557,7 @@ class SharedControlRuntime:
                 raise ArtifactError(f"{path}: parameters.robot_safe.yaw_opt = {p['robot_safe']['yaw_opt']}: this "
                                     "runtime implements the planar robot-safe command (yaw_opt 0) only")
             self.pc = p  # JSON numbers: Python floats and lists of them
+            self.monitor = Monitor(p["monitor"], man["monitor_flags"], man["robot_only_flags"])
             for group in ("confidence", "authority", "human_command", "force_follow", "method", "safe_command"):
                 if not isinstance(p[group], dict):
                     raise TypeError(f"parameters.{group} is not a mapping")
@@ -486,6 +582,8 @@ class SharedControlRuntime:
         self.u_prev = np.zeros(3, F)
         if hasattr(self, "ensemble"):
             self.ensemble.reset()
+        if hasattr(self, "monitor"):
+            self.monitor.reset(None)
 
     def _check(self, inputs):
         """(the inputs as float32 arrays of the manifest's shapes, the names of those with a finite value
@@ -525,7 +623,8 @@ class SharedControlRuntime:
         return {"command": u.copy(), "gamma": F(0.0), "eta": F(np.nan), "alpha": F(np.nan), "alpha_eff": F(np.nan),
                 "critical": True, "fault": True, "fault_reason": list(reasons), "out_of_range": outside,
                 "u_h": nan3, "u_r": nan3.copy(), "v_d": F(np.nan), "w_d": F(np.nan),
-                "mu": np.full(self.n_classes, np.nan, F)}
+                "mu": np.full(self.n_classes, np.nan, F), "mode": int(self.monitor.mode),
+                "monitor_flags": self.monitor.raised()}
 
     def intent(self):
         """(v_d, w_d, mu [5] list, gamma) of the ensemble over the window (eqs. 7-16)."""
@@ -555,6 +654,25 @@ class SharedControlRuntime:
         pc = self.pc
         mp, ap = pc["method"], pc["authority"]
         obs = inp["obs"]
+        # the fault monitor on the raw readings: the 100 Hz F/T samples since the last tick (default: this
+        # tick's reading), then the tick's checks; unknown map cells become the worst ground
+        samples = inputs.get("ft_samples")
+        if samples is not None:
+            try:
+                samples = np.asarray(samples, F).reshape(-1, 6)
+            except (TypeError, ValueError):
+                return self._fault_tick(["input 'ft_samples' is not an [n, 6] array of F/T samples"], outside)
+        for x in ([inp["ft"]] if samples is None else samples):
+            self.monitor.ft_sample(x)
+        cell_ok = (np.isfinite(inp["map_h"]) & np.isfinite(inp["map_slope"]) & np.isfinite(inp["map_rho"])
+                   & np.isfinite(inp["map_occupancy"]))
+        mode = self.monitor.tick(obs, inp["x_r"], inp["map_h"], bool(cell_ok.all()))
+        if not cell_ok.all():
+            bad = ~cell_ok
+            inp = dict(inp, map_h=np.where(bad, F(0.0), inp["map_h"]).astype(F),
+                       map_slope=np.where(bad, F(0.5), inp["map_slope"]).astype(F),
+                       map_rho=np.where(bad, F(0.0), inp["map_rho"]).astype(F),
+                       map_occupancy=np.where(bad, F(1.0), inp["map_occupancy"]).astype(F))
         ft_l, x_r_l = inp["ft"].tolist(), inp["x_r"].tolist()
         fault = not (np.isfinite(obs).all() and all(math.isfinite(x) for x in ft_l + x_r_l))
         if fault:
@@ -587,13 +705,21 @@ class SharedControlRuntime:
         u_safe = safe_command(pc["safe_command"], ft_l)
         u, self.alpha_bar, alpha, alpha_eff, crit = shared_command(
             ap, mp, u_h, u_r, u_safe, gamma, eta, self.alpha_bar, f_norm, d_stab)
+        u = u_safe if fault else u
+        if mode == 2:  # the controlled stop from the last command
+            u = self.monitor.stop_command(self.u_prev, float(pc["monitor"]["control_dt"])).tolist()
+        elif mode == 1:  # robot-only authority: u_r*, or u_safe in the critical set
+            u = u_safe if crit else u_r
+        if mode > 0:
+            alpha_eff = 0.0
         crit = crit or fault
         lim = pc["command_limits"]
-        u = np.asarray([_clip(x, -lv, lv) for x, lv in zip(u_safe if fault else u, lim)], F)
+        u = np.asarray([_clip(x, -lv, lv) for x, lv in zip(u, lim)], F)
         self.u_prev = u
         reason = ["a non-finite reading (obs, ft or x_r)"] if fault else []
         return {"command": u.copy(), "gamma": F(gamma), "eta": F(eta), "alpha": F(alpha), "alpha_eff": F(alpha_eff),
                 "critical": bool(crit), "fault": bool(fault), "fault_reason": reason, "out_of_range": outside,
                 "u_h": np.asarray(u_h, F),
                 "u_r": np.asarray(u_r, F), "v_d": F(ic * v_d + (1.0 - ic) * fv), "w_d": F(ic * w_d + (1.0 - ic) * fw),
-                "mu": np.asarray([ic * a + (1.0 - ic) * b for a, b in zip(mu_m, fmu)], F)}
+                "mu": np.asarray([ic * a + (1.0 - ic) * b for a, b in zip(mu_m, fmu)], F),
+                "mode": int(mode), "monitor_flags": self.monitor.raised()}
