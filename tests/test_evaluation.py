@@ -525,7 +525,7 @@ def test_ungrouped_protocol_gives_every_row_its_configurations_parameters(monkey
     class Captured(Exception):
         pass
 
-    def capture(env, ctrl, m_axes, chunk_ticks, mesh, params, m_b, inputs, groups=None):
+    def capture(env, ctrl, m_axes, chunk_ticks, mesh, params, m_b, inputs, groups=None, fault_spec=None):
         seen[groups] = (params, len(inputs[0]))
         raise Captured
 

@@ -195,17 +195,18 @@ def test_turn_body_is_the_sensors_reading_of_a_turned_robot():
     (r, r_dot, Delta psi), rotates every robot-frame pair by -theta by hand, and leaves the rest."""
     rng = np.random.default_rng(0)
     waist, wvel, base, bvel = (jnp.asarray(rng.normal(size=2)) for _ in range(4))
-    heading, yaw, theta = 2.9, -0.4, 0.6  # heading - yaw - theta crosses +-pi: the wrap matters
+    heading, yaw, theta = jnp.asarray(2.9), jnp.asarray(-0.4), 0.6  # heading - yaw - theta crosses +-pi
     x_r = sensors.relative_state(waist, wvel, heading, base, bvel, yaw)
     x_r_turned = sensors.relative_state(waist, wvel, heading, base, bvel, yaw + theta)
     obs = jnp.asarray(rng.normal(size=sensors.OBS_DIM)).at[6:11].set(x_r)
-    out = sensors.turn_body(obs, theta)
+    out = np.asarray(sensors.turn_body(obs, theta))
+    obs = np.asarray(obs)
     np.testing.assert_allclose(out[6:11], x_r_turned, atol=1e-6)
     c, s = np.cos(theta), np.sin(theta)
     for i, j in sensors.TURN_PAIRS:
         np.testing.assert_allclose(out[[i, j]], [c * obs[i] + s * obs[j], -s * obs[i] + c * obs[j]], atol=1e-6)
     turned = {k for p in sensors.TURN_PAIRS for k in p} | {sensors.DELTA_PSI}
     rest = [k for k in range(sensors.OBS_DIM) if k not in turned]
-    np.testing.assert_array_equal(out[jnp.asarray(rest)], obs[jnp.asarray(rest)])
+    np.testing.assert_array_equal(out[rest], obs[rest])
     f = jnp.zeros(sensors.OBS_DIM).at[0].set(1.0)  # a pull straight ahead, robot turned 90 deg left
     np.testing.assert_allclose(sensors.turn_body(f, np.pi / 2)[:2], [0.0, -1.0], atol=1e-6)
