@@ -271,6 +271,8 @@ def test_faults_in_the_loop_are_seen_and_the_commands_stay_safe(fault_run):
         assert b["trials"] == 1 and b["detected_pct"] == 100.0, (k, b)
         assert b["detect_s_median"] <= 0.6, (k, b)  # hands off: 25 ticks; the others a few
         assert b["safe_s_median"] is not None and b["safe_s_median"] <= 1.5, (k, b)  # stop ramp from <= 0.8 m/s
+    # a channel railed at the range: the locomotion layer gets no phantom 200 N (shared.loco_view), no fall
+    assert ours["by_kind"]["ft_saturate"]["falls_pct"] == 0.0
     assert (out / "faults.md").read_text().startswith("# Faults in the loop")
     with pytest.raises(ConfigError, match="fault kind"):
         from eval import faults as ev
@@ -319,3 +321,19 @@ def test_numpy_runtime_monitor_matches_jax_step_by_step():
                                 "map_invalid"} and modes[-1] == 2
     u = np.asarray([0.5, -0.2, 0.1], np.float32)
     np.testing.assert_allclose(nm.stop_command(u, 0.02), mo.stop_command(mp, jnp.asarray(u), 0.02), atol=1e-7)
+
+
+def test_locomotion_gets_no_handle_wrench_once_the_ft_is_distrusted():
+    from uasc_jax.control import shared as sh
+    from uasc_jax.envs.guidance_env import SensorView
+
+    v = SensorView(robot=None, ft=jnp.arange(6.0) + 1, ft_dot=jnp.ones(6), x_r=jnp.zeros(5), obs=jnp.zeros(OBS_DIM),
+                   tmap=None)
+    ms = mo.init_state(OBS_DIM, (4, 4))
+    same = sh.loco_view(ms, v)
+    np.testing.assert_array_equal(same.ft, v.ft)
+    np.testing.assert_array_equal(same.ft_dot, v.ft_dot)
+    for flag, zeroed in (("ft_rail", True), ("ft_frozen", True), ("ft_jump", True), ("imu_jump", False),
+                         ("xr_frozen", False)):
+        out = sh.loco_view(ms.replace(flags=ms.flags.at[mo.FLAGS.index(flag)].set(True)), v)
+        np.testing.assert_array_equal(out.ft, 0.0 if zeroed else v.ft)

@@ -64,6 +64,7 @@ from uasc_jax.models.intent import (
 from uasc_jax.numerics import real, safe_norm, to_heading
 
 BASELINE_PARAMS_JSON = os.path.join(os.path.dirname(__file__), "baseline_params.json")
+_FT_DISTRUSTED = jnp.asarray([f in ("ft_frozen", "ft_rail", "ft_jump") for f in mon.FLAGS])
 SAFE_SPEED_MS = 0.5  # |v| cap of the conservative safe command (m/s): the rough-terrain speed limit
 K_YIELD = 0.015  # safe command's compliance to the handle force (m/s per N): 33 N -> 0.5 m/s
 
@@ -274,6 +275,14 @@ def plan_inputs(view, d_stab) -> PlanInputs:
                       map_occupancy=mp.o, map_xy=cells, d_stab=jnp.asarray(d_stab, real()))
 
 
+def loco_view(ms: mon.MonitorState, view):
+    """The view the locomotion layer gets: once the monitor distrusts the F/T (frozen, railed, jumping),
+    no handle wrench (its gait, footholds, brace and interaction feedforward would answer a phantom force:
+    a channel railed at 200 N felled the robot); otherwise exactly the sensors' view."""
+    bad = jnp.any(ms.flags & _FT_DISTRUSTED)
+    return view.replace(ft=jnp.where(bad, 0.0, view.ft), ft_dot=jnp.where(bad, 0.0, view.ft_dot))
+
+
 def sanitize_inputs(inp: PlanInputs, map_ok) -> PlanInputs:
     """The tick's inputs with the map cells that are not finite in every layer (`map_ok` False: no sensor
     return) as unknown ground, the worst the risk cues and u_r* can see: height 0, slope 0.5 rad,
@@ -434,11 +443,11 @@ class SharedController:
     def update(self, params: SharedParams, m, cs: SharedState, view) -> SharedState:
         """100 Hz: the monitor's F/T checks, the locomotion layer on the map with unknown cells as worst ground."""
         ms = mon.ft_sample(params.monitor, cs.mon, view.ft)
-        view = view.replace(tmap=mon.sanitize_map(view.tmap))
+        view = loco_view(ms, view).replace(tmap=mon.sanitize_map(view.tmap))
         return cs.replace(loco=self.loco.update(params.loco, m, cs.loco, view), mon=ms)
 
     def act(self, params: SharedParams, m, cs: SharedState, view):
-        tau, loco = self.loco.act(params.loco, m, cs.loco, view)
+        tau, loco = self.loco.act(params.loco, m, cs.loco, loco_view(cs.mon, view))
         return tau, cs.replace(loco=loco)
 
     def record(self, cs: SharedState) -> dict:
