@@ -163,15 +163,17 @@ def stop_command(mp: MonitorParams, u_prev, dt: float):
     return u_prev - jnp.clip(u_prev, -step, step)
 
 
+# an unknown map cell (no sensor return) as the worst ground the risk cues, u_r* and the foothold costs can see
+UNKNOWN_CELL = {"h": 0.0, "s": 0.5, "rho": 0.0, "o": 1.0, "mu": 0.0}
+
+
 def sanitize_map(tmap):
     """The local map with its non-finite cells (no sensor return) as unknown ground: height 0, slope
     0.5 rad, traversability 0, occupied, friction 0 (what the risk cues and foothold costs treat as worst);
     finite cells exactly as they were."""
     bad = ~(jnp.isfinite(tmap.h) & jnp.isfinite(tmap.s) & jnp.isfinite(tmap.rho) & jnp.isfinite(tmap.o)
             & jnp.isfinite(tmap.mu))
-    return dataclasses.replace(tmap, h=jnp.where(bad, 0.0, tmap.h), s=jnp.where(bad, 0.5, tmap.s),
-                        rho=jnp.where(bad, 0.0, tmap.rho), o=jnp.where(bad, 1.0, tmap.o),
-                        mu=jnp.where(bad, 0.0, tmap.mu))
+    return dataclasses.replace(tmap, **{k: jnp.where(bad, v, getattr(tmap, k)) for k, v in UNKNOWN_CELL.items()})
 
 
 def flag_names(flags) -> list:
@@ -179,12 +181,3 @@ def flag_names(flags) -> list:
     return [f for f, on in zip(FLAGS, list(flags)) if bool(on)]
 
 
-def first_true_s(x, dt: float):
-    """Seconds to the first True along the last axis (NaN where none), for records [..., T]."""
-    idx = jnp.argmax(x, axis=-1)
-    return jnp.where(jnp.any(x, axis=-1), idx * dt, jnp.nan)
-
-
-__all__ = ["FLAGS", "MODES", "MonitorParams", "MonitorState", "monitor_params", "init_state", "ft_sample", "tick",
-           "stop_command", "sanitize_map", "flag_names", "first_true_s"]
-_ = jax  # jax.Array annotations

@@ -286,10 +286,11 @@ def loco_view(ms: mon.MonitorState, view):
 def sanitize_inputs(inp: PlanInputs, map_ok) -> PlanInputs:
     """The tick's inputs with the map cells that are not finite in every layer (`map_ok` False: no sensor
     return) as unknown ground, the worst the risk cues and u_r* can see: height 0, slope 0.5 rad,
-    traversability 0, occupied. Finite maps pass exactly as they were."""
-    bad = ~map_ok
-    return inp.replace(map_h=jnp.where(bad, 0.0, inp.map_h), map_slope=jnp.where(bad, 0.5, inp.map_slope),
-                       map_rho=jnp.where(bad, 0.0, inp.map_rho), map_occupancy=jnp.where(bad, 1.0, inp.map_occupancy))
+    traversability 0, occupied (`monitor.UNKNOWN_CELL`). Finite maps pass exactly as they were."""
+    bad, u = ~map_ok, mon.UNKNOWN_CELL
+    return inp.replace(map_h=jnp.where(bad, u["h"], inp.map_h), map_slope=jnp.where(bad, u["s"], inp.map_slope),
+                       map_rho=jnp.where(bad, u["rho"], inp.map_rho),
+                       map_occupancy=jnp.where(bad, u["o"], inp.map_occupancy))
 
 
 def map_risk_inputs(inp: PlanInputs) -> jax.Array:

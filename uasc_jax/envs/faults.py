@@ -48,14 +48,9 @@ from uasc_jax.numerics import real
 KINDS = ("none", "ft_hold", "ft_zero", "ft_saturate", "ft_bias", "ft_drift", "imu_freeze", "imu_bias",
          "tracker_stale", "tracker_jump", "map_holes", "map_stale", "intent_stale", "motor_weak", "motor_dead",
          "let_go", "push", "stumble")
-SENSOR_KINDS = ("ft_hold", "ft_zero", "ft_saturate", "ft_bias", "ft_drift", "imu_freeze", "imu_bias",
-                "tracker_stale", "tracker_jump", "map_holes", "map_stale", "intent_stale")
-ACTUATOR_KINDS = ("motor_weak", "motor_dead")
-PERSON_KINDS = ("let_go", "push", "stumble")
 K = {k: i for i, k in enumerate(KINDS)}
 FT_RANGE_N = 200.0  # force range of the handle's 6-axis F/T (N per axis; an assumption, a typical mid-size sensor)
-O_FT = slice(0, 6)  # o_k's F/T part (f_int, f_dot_int), its tracker part and its waist-IMU part (sensors.OBS_LAYOUT)
-O_XR = slice(6, 11)
+O_XR = slice(6, 11)  # o_k's tracker part and its waist-IMU part (sensors.OBS_LAYOUT)
 O_IMU = slice(11, 17)
 FOREVER_S = 1e6
 KEY_FOLD = 0xFA17  # a trial's fault is drawn from its key folded with this (its other streams stay as they were)
@@ -121,7 +116,6 @@ def draw(key, kind, spec: FaultSpec = FaultSpec()) -> FaultState:
     dur = jnp.asarray([spec.duration_s.get(k, (0.0, 0.0)) for k in KINDS], real())
     siz = jnp.asarray([spec.size.get(k, (0.0, 0.0)) for k in KINDS], real())
     lo, hi = spec.onset_s
-    z = jnp.zeros(())
     return FaultState(
         kind=jnp.asarray(kind, jnp.int32), onset=lo + (hi - lo) * u[0],
         duration=dur[kind, 0] + (dur[kind, 1] - dur[kind, 0]) * u[1],
@@ -130,12 +124,7 @@ def draw(key, kind, spec: FaultSpec = FaultSpec()) -> FaultState:
         channel=jax.random.randint(kk[2], (), 0, 3), joint=jax.random.randint(kk[3], (), 0, 12),
         center=jnp.stack([jax.random.uniform(kk[4], (), minval=0.2, maxval=0.6),
                           jax.random.uniform(kk[5], (), minval=-0.3, maxval=0.3)]),
-        held_ft=jnp.zeros(6) + z, held_xr=jnp.zeros(5), held_obs=jnp.zeros(OBS_DIM))
-
-
-def none_state() -> FaultState:
-    """A fault-free row (kind "none") of a batch that carries fault state."""
-    return draw(jax.random.PRNGKey(0), 0)
+        held_ft=jnp.zeros(6), held_xr=jnp.zeros(5), held_obs=jnp.zeros(OBS_DIM))
 
 
 def active(fs: FaultState, t, kind: str):
