@@ -56,11 +56,14 @@
 #   bash scripts/gpu_suite.sh push OUT    the push-recovery table: falls under 25/35/50/70 N handle pulls, lateral,
 #                                         forward, backward, asphalt and rough, both foothold modes, 64 envs each,
 #                                         and the 2 s / 38 N sustained pull (eval/push_recovery.py)
-#   bash scripts/gpu_suite.sh tune OUT    the tuning at GPU size (issue 18): ${ENVS:-256} envs per gradient iteration,
-#                                         ES with ${PAIRS:-256} antithetic pairs at sigma ${SIGMA:-0.5} (the objective's only
-#                                         slope, k_a, shows at steps of 0.5-1: scripts/theta_scan.py), then Ours
-#                                         and Ours (tuned) through the full protocol; OUT/tune.tgz. Not yet run on
-#                                         a GPU: the reverse-mode compile took 7 minutes on the CPU
+#   bash scripts/gpu_suite.sh tune OUT    the tuning at GPU size: ${ENVS:-256} envs per gradient iteration, ES with
+#                                         ${PAIRS:-256} antithetic pairs at sigma ${SIGMA:-0.5}, random search at the same
+#                                         budget, the float64 check beside it (TUNE_ARGS: more train.tune flags, e.g.
+#                                         --operator K --population DIR); cut at TUNE_S (540 s), resumed by the same
+#                                         part with RESUME=<previous OUT>/tune; OUT/tune/ (commit tune.json as
+#                                         eval/results/tune_gpu/)
+#   bash scripts/gpu_suite.sh tune_judge OUT  TUNED=DIR: Ours against Ours (tuned) on 1000 paired trials a method
+#                                         (OUT/evaluation_tuned/; commit as eval/results/evaluation_tuned_gpu/)
 #   bash scripts/gpu_suite.sh loco OUT    64 envs x 20 s on every terrain (both foothold modes), and
 #                                         the 25 N / 0.5 s lateral handle pull on asphalt (64 envs x 6 s:
 #                                         3.5 s after the pull, as in eval/results/)
@@ -69,8 +72,8 @@
 # every GPU run before 2026-12-21 did: e.g. the bench part both ways for the cost of the precision.
 # Needs a CUDA jax and mujoco==4.0.1, mujoco-mjx==3.17.0, brax==0.14.2 installed with pip (docs/gpu.md).
 set -euo pipefail
-part=${1:?usage: gpu_suite.sh calibrate|world|authority|faults|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
-out=${2:?usage: gpu_suite.sh calibrate|world|authority|faults|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|push|loco OUT}
+part=${1:?usage: gpu_suite.sh calibrate|world|authority|faults|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|tune_judge|push|loco OUT}
+out=${2:?usage: gpu_suite.sh calibrate|world|authority|faults|bench|targets|grouping|precision|coldstart|wall|multigpu|variants|tables|eval|tune|tune_judge|push|loco OUT}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 # The results' meta records `git rev-parse HEAD` unless UASC_COMMIT is set: a lent machine's copy of the tree
@@ -165,15 +168,22 @@ case "$part" in
     python -m eval.evaluate --out "$out/eval" --trials-per-scenario "${TRIALS:-30}" 2>&1 | grep -v Deprec
     tar czf "$out/eval.tgz" -C "$out" eval tune ;;
   tune)
-    python -m train.tune --out "$out/tune" --envs "${ENVS:-256}" --es-pairs "${PAIRS:-256}" --sigma "${SIGMA:-0.5}" \
-      2>&1 | grep -v Deprec
-    python -m eval.evaluate --out "$out/eval_tuned" --methods Ours --variants none --params "$out/tune" \
-      --trials-per-scenario "${TRIALS:-30}" 2>&1 | grep -v Deprec
-    tar czf "$out/tune.tgz" -C "$out" tune eval_tuned ;;
+    # resumable (train.tune keeps its stages and loop checkpoints in its DIR): RESUME=DIR, a previous call's
+    # OUT/tune carried in the working tree, continues that run; a call cut off by TUNE_S leaves OUT/tune to resume
+    if [ -n "${RESUME:-}" ]; then rm -rf "$out/tune"; cp -r "$RESUME" "$out/tune"; fi
+    rc=0; timeout "${TUNE_S:-540}" python -m train.tune --out "$out/tune" --envs "${ENVS:-256}" \
+      --es-pairs "${PAIRS:-256}" --sigma "${SIGMA:-0.5}" ${TUNE_ARGS:-} 2>&1 | grep -v Deprec || rc=$?
+    [ -f "$out/tune/tune.json" ] || echo "train.tune not finished (rc $rc): rerun with RESUME=<this OUT>/tune" ;;
+  tune_judge)
+    # the held-out judgement of a finished tuning (TUNED=DIR with tune.json): Ours and Ours (tuned) on
+    # ${TRIALS:-200} paired trials a scenario (1000 a method); OUT/evaluation_tuned (commit as
+    # eval/results/evaluation_tuned_gpu/: table2.json's tuned_vs_nominal)
+    python -m eval.evaluate --out "$out/evaluation_tuned" --methods Ours --variants none --params "${TUNED:?TUNED=DIR}" \
+      --trials-per-scenario "${TRIALS:-200}" --seed "${SEED:-0}" 2>&1 | grep -v Deprec ;;
   push)
     python -m eval.push_recovery --out "$out/push" --envs 64 2>&1 | grep -v Deprec ;;
   loco)
     python -m eval.locomotion --envs 64 --seconds 20 --out "$out/loco" 2>&1 | grep -v Deprec
     python -m eval.locomotion --terrain asphalt --pull 25 --envs 64 --seconds 6 --out "$out/pull" 2>&1 | grep -v Deprec ;;
-  *) echo "unknown part $part: expected calibrate, world, authority, bench, targets, grouping, precision, coldstart, wall, multigpu, variants, tables, eval, tune, push or loco" >&2; exit 2 ;;
+  *) echo "unknown part $part: expected calibrate, world, authority, bench, targets, grouping, precision, coldstart, wall, multigpu, variants, tables, eval, tune, tune_judge, push or loco" >&2; exit 2 ;;
 esac

@@ -158,12 +158,102 @@ def test_tuned_values_file_is_checked(tmp_path, p0):
 
 
 @pytest.mark.parametrize("args, msg", [(["--iters", "0"], "--iters 0 must be >= 1"),
-                                       (["--horizon-s", "0.25"], "multiple of the 0.1 s")])
+                                       (["--horizon-s", "0.25"], "multiple of the 0.1 s"),
+                                       (["--rs-sigma", "0"], "--rs-sigma 0.0 must be a positive number"),
+                                       (["--population", "x"], "--population DIR needs --operator K"),
+                                       (["--states", "x.npz"], "--states is the child's check input"),
+                                       (["--operator", "20"], "--operator 20: expected an operator id in 0..19")])
 def test_tune_cli_refuses_bad_settings(tmp_path, args, msg):
     from train import tune
 
     with pytest.raises(ValueError, match=msg):
         tune.main(["--out", str(tmp_path / "o")] + args)
+
+
+def test_gradient_cosines_by_hand():
+    """Per group: the cosine of the [S, group] blocks flattened; per parameter: of the [S] columns; a column
+    that is 0 in float64 has no direction (None); the group pass mark is COSINE_MIN."""
+    g64 = np.array([[1.0, 0, 0, 0, 0, 2.0, 0, 0, 1.0, 3.0], [0, 1.0, 0, 0, 0, 0, 2.0, 0, -1.0, 1.0]])
+    g32 = g64.copy()
+    g32[:, 9] = [1.0, 3.0]  # k_a: (3, 1) against (1, 3): cos = 6 / 10
+    g32[0, 8] = -1.0  # beta: (-1, -1) against (1, -1): cos = 0
+    c = tn.gradient_cosines(g32, g64)
+    assert c["states"] == 2 and c["threshold"] == tn.COSINE_MIN
+    assert c["groups"]["risk_weights"] == pytest.approx(1.0) and c["groups"]["lambda_gains"] == pytest.approx(1.0)
+    assert c["groups"]["k_a"] == pytest.approx(0.6) and c["groups"]["beta"] == pytest.approx(0.0, abs=1e-12)
+    assert c["per_parameter"]["k_a"] == pytest.approx(0.6) and c["per_parameter"]["w_o"] is None
+    assert c["passed"] == {"risk_weights": True, "lambda_gains": True, "beta": False, "k_a": False}
+    with pytest.raises(ValueError, match=r"two \[S, 10\] arrays"):
+        tn.gradient_cosines(g32[:, :9], g64[:, :9])
+
+
+def test_x64_check_summary_by_hand():
+    ga = np.ones(10)
+    gf = np.ones(10)
+    gf[3] = 1.01  # 0.0099 relative: fails 1e-3
+    gf[7] = 1.0 + 5e-4  # passes
+    s = tn.x64_check_summary(ga, gf, 1e-6)
+    assert s["relative_error"]["w_f"] == pytest.approx(0.01 / 1.01) and not s["passed"]["w_f"]
+    assert s["passed"]["lambda_delta"] and s["relative_error"]["lambda_delta"] == pytest.approx(5e-4 / (1 + 5e-4))
+    assert sum(s["passed"].values()) == 9 and s["fd_step"] == 1e-6 and s["threshold"] == 1e-3
+
+
+def test_random_search_candidates_are_reproducible_and_have_the_stated_scale():
+    t0 = np.arange(10.0)
+    a = tn.random_candidates(t0, 0.5, 4000, 777)
+    np.testing.assert_array_equal(a, tn.random_candidates(t0, 0.5, 4000, 777))  # a resumed run draws the same
+    assert not np.allclose(a, tn.random_candidates(t0, 0.5, 4000, 908))
+    assert a.shape == (4000, 10)
+    np.testing.assert_allclose((a - t0).std(0), 0.5, rtol=0.05)
+    np.testing.assert_allclose((a - t0).mean(0), 0.0, atol=0.05)
+    with pytest.raises(ValueError, match="sigma=0"):
+        tn.random_candidates(t0, 0, 3, 1)
+
+
+def test_a_persons_tuning_walk_is_never_an_evaluation_trial():
+    """train.tune --operator K tunes on K alone at seed PERSONAL_SEEDS[K]; the evaluation refuses those seeds
+    (and the population's 777), any id of the pool and the OOD people is accepted, others are refused."""
+    from uasc_jax.evaluation import protocol
+    from uasc_jax.intent_data import TRAIN_OPERATORS
+
+    assert tn.operator_trials(None, 20) == (tuple(TRAIN_OPERATORS), 777)
+    seeds = set()
+    for k in range(20):
+        ops, seed = tn.operator_trials(k, 20)
+        assert ops == (k,) and seed not in protocol.TUNING_SEEDS + protocol.INTENT_DATA_SEEDS
+        seeds.add(seed)
+    assert len(seeds) == 20 and seeds == set(protocol.PERSONAL_SEEDS)
+    for bad in (-1, 20):
+        with pytest.raises(ConfigError, match="expected an operator id in 0..19"):
+            tn.operator_trials(bad, 20)
+    with pytest.raises(ConfigError, match="a person's tuning seed"):
+        protocol.run_configs(["Ours"], ["forward"], 1, "heldout", seed=protocol.PERSONAL_SEEDS[9])
+
+
+def test_tuning_run_store_resumes_and_refuses_other_settings(tmp_path):
+    s = tn.RunStore(str(tmp_path), {"iters": 3, "lr": 0.05})
+    assert not s.resumed and s.load("random_search") is None
+    s.save("random_search", {"j": [1.5, 2.0]})
+    s2 = tn.RunStore(str(tmp_path), {"iters": 3, "lr": 0.05})
+    assert s2.resumed and s2.load("random_search") == {"j": [1.5, 2.0]}
+    with pytest.raises(ConfigError, match=r"other settings \(lr\)"):
+        tn.RunStore(str(tmp_path), {"iters": 3, "lr": 0.1})
+    (tmp_path / "stages" / "heldout.json").write_text("{ half")
+    with pytest.raises(ConfigError, match="heldout.json: corrupt"):
+        s2.load("heldout")
+
+
+def test_check_states_round_trip_onto_a_template_and_refuse_another_structure(tmp_path):
+    tree = {"q": jnp.arange(6.0, dtype=jnp.float32).reshape(2, 3), "n": jnp.asarray([1, 2], jnp.int32)}
+    path = str(tmp_path / "s.npz")
+    tn.save_states(path, tree)
+    back = tn.load_states(path, tree)
+    np.testing.assert_array_equal(np.asarray(back["q"]), np.asarray(tree["q"]))
+    assert back["n"].dtype == jnp.int32
+    with pytest.raises(ConfigError, match=r"array 1 has shape \(2, 3\), the states here \(3, 2\)"):
+        tn.load_states(path, {"q": jnp.zeros((3, 2)), "n": jnp.zeros(2, jnp.int32)})
+    with pytest.raises(ConfigError, match="2 arrays, the states here have 3"):
+        tn.load_states(path, {"q": tree["q"], "n": tree["n"], "m": tree["n"]})
 
 
 def test_sensitivity_cli_refuses_bad_factors(tmp_path):

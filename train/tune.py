@@ -2,7 +2,8 @@
 evolution-strategies run at the same simulation budget as the gradient-free reference.
 
     python -m train.tune --out DIR [--quick] [--iters N] [--envs N] [--horizon-s H] [--lr LR]
-                         [--es-pairs K] [--sigma S] [--heldout-trials N] [--heldout-s T] [--x64] [--diagnose]
+                         [--es-pairs K] [--sigma S] [--rs-sigma S] [--heldout-trials N] [--heldout-s T]
+                         [--operator K [--population DIR]] [--x64-check on|off] [--x64] [--diagnose]
 
 Tuned (`uasc_jax.tuning`): the five risk weights of eq. (21) (a softmax keeps them on the simplex),
 lambda_H and lambda_sigma (eq. 16), lambda_delta (eq. 26), the filter beta (eq. 24) and the
@@ -12,18 +13,28 @@ rules, over H-second closed-loop segments.
 
 1. A pool of start states: a forward rollout of the nominal controller on the course, training
    operators (0-7) and the tuning seed (777, never an evaluation seed), cut every H seconds after the
-   standing start.
+   standing start. `--operator K`: operator K alone on seed `protocol.PERSONAL_SEEDS[K]` (a few minutes of
+   that person's own walking, which the evaluation refuses as a seed), judged in step 6 on K's held-out
+   trials; `--population DIR` adds that population run's tuned set to the judgement.
 2. Gradient tuning (optax Adam): each iteration differentiates J over H seconds from `--envs` pool
    states (MJX reverse mode with one solver iteration and the smooth foothold choice; per-environment
    gradients, the non-finite ones dropped and counted), an orbax checkpoint of theta and the
    optimiser state every iteration (DIR/checkpoints). `--grad-sigma S`: each environment's gradient at
    theta + S N(0, I), the first-order estimate of the gradient of the Gaussian-smoothed objective.
-3. The gradient check (run first): on one pool state, the autodiff gradient of J against central
-   finite differences of the same function (step `--fd-step` in theta), relative error per parameter
-   (|g_auto - g_fd| / max(|g_fd|, 1e-3 max|g_fd|)). `--x64 --check-only` runs it alone in float64
-   (DIR/grad_check.json); float32 differences of a 1 s contact-rich rollout are noise-limited.
+3. The gradient checks (run first), on `--envs` check states (distinct pool entries): `grad_check`, the
+   float32 autodiff gradient of J against central finite differences of the same function on the first of
+   them (step `--fd-step` in theta), relative error per parameter (|g_auto - g_fd| / max(|g_fd|, 1e-3
+   max|g_fd|)); float32 differences of a 1 s contact-rich rollout are noise-limited. So a child process
+   (`--x64 --check-only --states DIR/grad_states.npz`, beside the loops; DIR/x64_check/) differentiates the
+   same function in float64 on the same states: `grad_check_x64`, the same check at `--x64-fd-step` (1e-6,
+   where J is smooth) against 1e-3, and `grad_cosine_f32_f64`, the cosine between the float32 and float64
+   gradients over the check states per parameter group (risk weights, lambda gains, beta, k_a; >= 0.9 passes)
+   and per parameter.
 4. ES (antithetic, `tuning.es_step`) with Adam on its estimate, on the evaluation's own physics and
    foothold settings, at the same number of simulated physics steps as the gradient run.
+   Random search, the floor any tuner must beat: `--rs-sigma` Gaussian candidates around theta0, each on
+   `--envs` pool states of its own, as many as the gradient loop's simulated steps allow; its best four (by
+   their own J) go to the selection.
 5. Selection on tuning data: the snapshots of each run (nominal start, 1/4, 1/2, 3/4, end) on nine fixed
    pool states with the evaluation's settings; a snapshot can replace the nominal start only if its mean
    paired change of J is below zero by more than SELECT_Z = 2 standard errors (the closed loop is chaotic:
@@ -34,22 +45,32 @@ rules, over H-second closed-loop segments.
    iteration's -gradient (unit length) and -sign(gradient) (Adam's first step) at s = 0.01-0.3: the paired
    change of J on every pool state (evaluation settings) and on the validation states (reverse-mode
    settings) beside the first-order prediction s g.d (`diagnostics`; their simulation in `sim_steps.diagnostic`).
-6. Held-out: nominal, gradient-tuned and ES-tuned parameters run `--heldout-s` seconds from the course
-   start on held-out operators (8, 9) and seed 778 (not tuning trials), evaluation settings; J over the
-   walk (after the standing start) for each.
+6. Held-out: nominal, gradient-tuned, ES-tuned and random-search parameters (and `population`) run
+   `--heldout-s` seconds from the course start on held-out operators (8, 9; or operator K) and seed 778 (not
+   tuning trials), evaluation settings; J over the walk (after the standing start) for each.
 
-Writes DIR/tune.json (`objective_trace`, `tuned`, `nominal`, `grad_check`, `finite_fraction`,
+Resumable: DIR/stages/ keeps each finished stage and the settings the run began with (another setting is
+refused); the gradient and ES loops checkpoint every iteration with orbax (DIR/checkpoints/gradient, /es:
+theta, Adam's state, every iterate, J), so the same command after a cut-off call continues where it stopped
+with the same draws (the pool is re-simulated from the same trials).
+
+Writes DIR/tune.json (`objective_trace`, `tuned`, `nominal`, `checks` (which check is which), `grad_check`,
+`grad_check_x64`, `grad_cosine_f32_f64`, `random_search`, `finite_fraction`,
 `objective_nominal_heldout`, `objective_tuned_heldout`, `heldout_summary` {set: J's mean with its interval over the
 held-out trials; gradient_minus_nominal, es_minus_nominal: paired differences with interval and p}, `es` {the same
 for the ES run}, `sim_steps`
-{"gradient": n, "es": n}, `meta`), DIR/tune.png, and DIR/checkpoints/. `eval/evaluate.py --params DIR`
+{"gradient": n, "es": n, "random_search": n}, `meta`), DIR/tune.png, and DIR/checkpoints/. `eval/evaluate.py --params DIR`
 and `eval/export.py --tuned DIR` take the tuned values. `--quick`: a CPU run of about 10 minutes.
 """
 
 from __future__ import annotations
 
+import atexit
+import json
 import math
 import os
+import signal
+import subprocess
 import sys
 import time
 
@@ -58,6 +79,7 @@ FULL = dict(iters=30, envs=3, es_pairs=4, heldout_trials=6, heldout_s=8.0, pool_
 TUNE_SEED = 777
 HELDOUT_SEED = 778
 VAL_STATES = 9  # pool states of the snapshot selection
+RS_KEEP = 4  # random search: its best candidates (by their own J) that go to the selection
 SELECT_Z = 2.0  # a snapshot replaces the nominal start only if its paired gain exceeds SELECT_Z standard errors
 
 
@@ -66,7 +88,7 @@ def main(argv=None) -> int:
     from uasc_jax.cli import parser
 
     ap = parser("train.tune", __doc__)
-    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--out", required=True, help="output directory (an existing run there is resumed)")
     ap.add_argument("--quick", action="store_true", help="CPU-sized: 10 iterations, 3 envs, 4 s held-out rollouts")
     ap.add_argument("--iters", type=int, default=None, help="gradient iterations (default 30; quick 10)")
     ap.add_argument("--envs", type=int, default=None, help="environments per gradient iteration (default 3)")
@@ -74,12 +96,29 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=0.05, help="Adam step size in theta (default 0.05)")
     ap.add_argument("--es-pairs", type=int, default=None, help="ES antithetic pairs per iteration (default 4)")
     ap.add_argument("--sigma", type=float, default=0.1, help="ES perturbation scale in theta (default 0.1)")
+    ap.add_argument("--rs-sigma", type=float, default=0.5,
+                    help="random search: candidates theta0 + rs_sigma N(0, I) (default 0.5: the scale at which the "
+                         "objective's scan shows a slope)")
     ap.add_argument("--fd-step", type=float, default=0.05, help="finite-difference step in theta (default 0.05)")
+    ap.add_argument("--x64-fd-step", type=float, default=1e-6,
+                    help="the float64 check's finite-difference step (default 1e-6: where J is smooth)")
+    ap.add_argument("--x64-check", choices=("on", "off"), default="on",
+                    help="the float64 gradient check and the float32/float64 cosine, in a child process on the float32 "
+                         "run's own check states (default on)")
     ap.add_argument("--heldout-trials", type=int, default=None, help="held-out trials (default 6; quick 3)")
     ap.add_argument("--heldout-s", type=float, default=None, help="held-out rollout length (s, default 8; quick 4)")
+    ap.add_argument("--operator", type=int, default=None,
+                    help="tune on operator K's own walk only (seed protocol.PERSONAL_SEEDS[K], never an evaluation "
+                         "seed) and judge on K's held-out trials; any id 0-19")
+    ap.add_argument("--population", default=None,
+                    help="with --operator: a population run's DIR, whose tuned set joins the held-out judgement as "
+                         "`population` (personal_minus_population in heldout_summary)")
     ap.add_argument("--x64", action="store_true", help="float64 throughout (the gradient check's precision)")
     ap.add_argument("--check-only", action="store_true",
                     help="only the gradient check (DIR/grad_check.json): with --x64, the float64 check")
+    ap.add_argument("--states", default=None,
+                    help="with --check-only: check on these states (an npz the float32 run writes for its child; "
+                         "autodiff per state added to grad_check.json)")
     ap.add_argument("--grad-sigma", type=float, default=0.0,
                     help="gradient run: each environment's gradient at theta + grad_sigma x N(0, I) (the first-order "
                          "estimate of the Gaussian-smoothed objective's gradient; default 0: at theta)")
@@ -97,6 +136,15 @@ def main(argv=None) -> int:
         raise ValueError(f"--horizon-s {H}: expected a positive multiple of the 0.1 s map period")
     if not (args.grad_sigma >= 0 and math.isfinite(args.grad_sigma)):
         raise ValueError(f"--grad-sigma {args.grad_sigma} must be a finite number >= 0")
+    for k in ("rs_sigma", "x64_fd_step", "fd_step", "sigma"):
+        v = getattr(args, k)
+        if not (v > 0 and math.isfinite(v)):
+            raise ValueError(f"--{k.replace('_', '-')} {v} must be a positive number")
+    if args.population is not None and args.operator is None:
+        raise ValueError("--population DIR needs --operator K (it is the population set a person's tuning is judged "
+                         "against)")
+    if args.states is not None and not args.check_only:
+        raise ValueError("--states is the child's check input: it needs --check-only")
     if cfg["pool_s"] < 1.0 + 2 * H:
         cfg["pool_s"] = 1.0 + 2 * H
 
@@ -112,12 +160,15 @@ def main(argv=None) -> int:
     from uasc_jax.cli import Progress, meta, write_json
     from uasc_jax.config import TerrainConfig
     from uasc_jax.control import shared as sh
+    from uasc_jax.envs import operator as opm
     from uasc_jax.evaluation import protocol
     from uasc_jax.evaluation import scenarios as sc
-    from uasc_jax.intent_data import TEST_OPERATORS, TRAIN_OPERATORS
+    from uasc_jax.intent_data import TEST_OPERATORS
     from uasc_jax.models import checkpoint as ck
     from uasc_jax.rollout import rollout
 
+    pool_ops, pool_seed = tn.operator_trials(args.operator, opm.N_POOL)
+    held_ops = TEST_OPERATORS if args.operator is None else (args.operator,)
     cache.enable_compilation_cache()
     t0 = time.time()
     out_dir = os.path.abspath(args.out)
@@ -133,6 +184,9 @@ def main(argv=None) -> int:
         jax.config.update("jax_enable_x64", True)
     p0 = cast(sh.shared_params("Ours", model))
     theta0 = tn.nominal_theta(p0).astype(fdt)
+    theta_pop = None
+    if args.population is not None:
+        theta_pop = tn.nominal_theta(tn.apply_tuned(sh.shared_params("Ours", model), args.population)[0]).astype(fdt)
     P = theta0.shape[0]
     n_es = 2 * cfg["es_pairs"] + 1  # the forward batch: ES members, FD points, held-out configurations
     ticks = int(round(H * 10))
@@ -141,11 +195,18 @@ def main(argv=None) -> int:
     ctrl = sh.SharedController(env)
     ctrl_g = sh.SharedController(env_g, smooth=True)
     physics_per_segment = ticks * env.cfg.rates.physics_per_map
+    store = None
+    if not args.check_only:  # the settings a resumed run must share (the check-only child keeps no stages)
+        store = tn.RunStore(out_dir, {"cfg": cfg, **{k: v for k, v in vars(args).items()
+                                                      if k not in ("out", "states", "check_only", "diagnose")}})
+        if store.resumed:
+            print(f"tune: resuming the run in {out_dir} (stages done are read back, loops continue from their "
+                  "checkpoints)", file=sys.stderr, flush=True)
 
-    # 1. pool of start states (forward, nominal, training operators, tuning seed): n_es trials
+    # 1. pool of start states (forward, nominal, the pool's operators and seed): n_es trials
     scen = list(sc.SCENARIOS)
     k_per = int(np.ceil(n_es / len(scen)))
-    ts = sc.trial_set(scen, k_per, TRAIN_OPERATORS, TUNE_SEED).take(np.arange(n_es) % (k_per * len(scen)))
+    ts = sc.trial_set(scen, k_per, pool_ops, pool_seed).take(np.arange(n_es) % (k_per * len(scen)))
     m_b, axes = sc.course_model(env, ts)
     m_g, axes_g = sc.course_model(env_g, ts)
     m_b, m_g = cast(m_b), cast(m_g)
@@ -187,79 +248,143 @@ def main(argv=None) -> int:
 
     vg = shd.sharded(jax.jit(jax.vmap(jax.value_and_grad(env_objective), in_axes=(0, axes_g, 0, 0))), (0, axes_g, 0, 0))
     nE = cfg["envs"]
-    # 3. (first) the gradient check on the first pool state, the same function (reverse-mode settings)
-    print("tune: gradient check (central differences of the same function) ...", file=sys.stderr, flush=True)
-    es_c, cs_c, m_c = gather([0] * nE, m_g, axes_g)
-    _, g_auto = vg(jnp.broadcast_to(theta0, (nE, P)), m_c, es_c, cs_c)
-    g_auto = np.asarray(g_auto)[0]
+    # 3. (first) the gradient checks. The check states: nE distinct pool entries (the float32/float64 cosine),
+    # the first of them repeated (the central differences, on one state). The float64 child gets these very
+    # states (DIR/grad_states.npz), so both precisions differentiate the same function at the same points.
+    cos_idx = [i % n_pool for i in range(nE)]
+    es_q, cs_q, m_q = gather(cos_idx, m_g, axes_g)
+    if args.states is not None:
+        es_q, cs_q = tn.load_states(args.states, (es_q, cs_q))
+    es_c, cs_c = tn.take_envs(es_q, [0] * nE), tn.take_envs(cs_q, [0] * nE)
+    m_c = tn.take_envs(m_q, [0] * nE, axes_g)
+    child = None
+    chk = store.load("grad_check") if store is not None else None
+    if chk is None:
+        print("tune: gradient check (central differences of the same function) ...", file=sys.stderr, flush=True)
+        _, g_q = vg(jnp.broadcast_to(theta0, (nE, P)), m_q, es_q, cs_q)
+        g_q = np.asarray(g_q)
+        _, g_auto = vg(jnp.broadcast_to(theta0, (nE, P)), m_c, es_c, cs_c)
+        g_auto = np.asarray(g_auto)[0]
 
-    def fd_values(points):
-        vals = []
-        for s in range(0, len(points), nE):
-            chunk_pts = points[s:s + nE]
-            pad = nE - len(chunk_pts)
-            th = jnp.concatenate([chunk_pts, jnp.broadcast_to(chunk_pts[-1:], (pad, P))]) if pad else chunk_pts
-            j, _ = vg(th, m_c, es_c, cs_c)
-            vals.extend(np.asarray(j)[:len(chunk_pts)].tolist())
-        return np.asarray(vals)
+        def fd_values(points):
+            vals = []
+            for s in range(0, len(points), nE):
+                chunk_pts = points[s:s + nE]
+                pad = nE - len(chunk_pts)
+                th = jnp.concatenate([chunk_pts, jnp.broadcast_to(chunk_pts[-1:], (pad, P))]) if pad else chunk_pts
+                j, _ = vg(th, m_c, es_c, cs_c)
+                vals.extend(np.asarray(j)[:len(chunk_pts)].tolist())
+            return np.asarray(vals)
 
-    _, g_fd = tn.central_differences(fd_values, theta0, args.fd_step)
-    g_fd = np.asarray(g_fd)
+        fd_step = args.x64_fd_step if (args.x64 and args.states is not None) else args.fd_step
+        _, g_fd = tn.central_differences(fd_values, theta0, fd_step)
+        chk = {"autodiff": np.asarray(g_auto).tolist(), "finite_difference": np.asarray(g_fd).tolist(),
+               "fd_step": fd_step, "autodiff_per_state": g_q.tolist()}
+        if store is not None:
+            store.save("grad_check", chk)
+    g_auto, g_fd = np.asarray(chk["autodiff"]), np.asarray(chk["finite_difference"])
     scale = np.maximum(np.abs(g_fd), 1e-3 * np.max(np.abs(g_fd)) + 1e-12)
     rel = np.abs(g_auto - g_fd) / scale
     grad_check = {name: float(rel[i]) for i, name in enumerate(tn.TUNED)}
 
     if args.check_only:
-        chk = {"grad_check": grad_check, "grad_check_detail": {"autodiff": g_auto.tolist(), "finite_difference": g_fd.tolist(),
-               "fd_step": args.fd_step, "dtype": "float64" if args.x64 else "float32"},
-               "meta": meta(["train.tune"] + argv, seed=TUNE_SEED, wall_s=time.time() - t0)}
-        write_json(os.path.join(out_dir, "grad_check.json"), chk)
+        out = {"grad_check": grad_check, "grad_check_detail": {"autodiff": chk["autodiff"],
+               "finite_difference": chk["finite_difference"], "fd_step": chk["fd_step"],
+               "dtype": "float64" if args.x64 else "float32"},
+               "meta": meta(["train.tune"] + argv, seed=pool_seed, wall_s=time.time() - t0)}
+        if args.states is not None:
+            out["autodiff_per_state"] = chk["autodiff_per_state"]
+        write_json(os.path.join(out_dir, "grad_check.json"), out)
         print("\n".join(f"{k:>14} autodiff {a_: .4e}  fd {f_: .4e}  rel {grad_check[k]:.3g}"
                         for k, a_, f_ in zip(tn.TUNED, g_auto, g_fd)))
         return 0
 
+    x64_dir = os.path.join(out_dir, "x64_check")
+    done64 = os.path.isfile(os.path.join(x64_dir, "grad_check.json"))  # a cut-off call's child may have finished
+    if args.x64_check == "on" and store.load("grad_check_x64") is None and not done64:
+        states_path = os.path.join(out_dir, "grad_states.npz")
+        tn.save_states(states_path, (es_q, cs_q))
+        cmd = [sys.executable, "-m", "train.tune", "--out", x64_dir, "--x64", "--check-only", "--states", states_path,
+               "--x64-fd-step", repr(args.x64_fd_step), "--horizon-s", repr(H), "--envs", str(nE),
+               "--es-pairs", str(cfg["es_pairs"])] + (["--quick"] if args.quick else []) + \
+              (["--operator", str(args.operator)] if args.operator is not None else [])
+        print("tune: the float64 check runs beside the tuning: " + " ".join(cmd[1:]), file=sys.stderr, flush=True)
+        log = open(os.path.join(out_dir, "x64_check.log"), "w")
+        # on a GPU this process holds JAX's default 75 % of the memory: the child takes a fifth, allocated as needed
+        env_child = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", XLA_PYTHON_CLIENT_MEM_FRACTION="0.2")
+        child = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env_child,
+                                 cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        # a call cut off (timeout's SIGTERM, an error) takes its child along: the resumed run starts its own
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+        atexit.register(lambda: child.poll() is None and child.terminate())
+
     opt = optax.adam(args.lr)
-    rng = np.random.default_rng(TUNE_SEED)
-    theta = theta0
-    st = opt.init(theta)
-    ckptr = ocp.StandardCheckpointer()
-    ck_dir = os.path.join(out_dir, "checkpoints")
-    trace, finite, grad_steps = [], [], 0
-    print(f"tune: gradient tuning ({cfg['iters']} iterations x {nE} envs x {H:g} s; the reverse-mode compile takes "
-          "several minutes on a 2-core CPU) ...", file=sys.stderr, flush=True)
-    bar = Progress(cfg["iters"], "gradient", unit="iter")
-    snaps_g = {0: theta0}
-    keep = {max(1, round(cfg["iters"] * q)) for q in (0.25, 0.5, 0.75, 1.0)}
-    for it in range(cfg["iters"]):
-        idx = rng.choice(n_pool, nE, replace=nE > n_pool)
+    # the gradient loop's checkpoint (orbax, every iteration): theta, Adam's state, every iterate, J, the finite
+    # flags, the simulated steps; a cut-off call resumes at the next iteration with the same draws (each
+    # iteration's pool states come from a generator of its own: default_rng([seed, 1, it]))
+    iters = cfg["iters"]
+
+    def loop_state(theta, st, n_iter):
+        return {"theta": theta, "opt": jax.tree_util.tree_leaves(st), "iteration": np.asarray(0, np.int64),
+                "thetas": np.zeros((n_iter + 1, P)), "trace": np.full(n_iter, np.nan),
+                "finite": np.zeros((n_iter, nE)), "steps": np.asarray(0, np.int64), "first": np.zeros(P)}
+
+    def restore(name, template, st_template):
+        mngr = ocp.CheckpointManager(os.path.join(out_dir, "checkpoints", name),
+                                     options=ocp.CheckpointManagerOptions(max_to_keep=2))
+        if mngr.latest_step() is None:
+            return mngr, None, None
+        try:
+            got = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(template))
+        except Exception as e:
+            raise tn.ConfigError(f"{out_dir}/checkpoints/{name} cannot be resumed ({type(e).__name__}: {e}); remove "
+                                 "it to redo that loop") from None
+        st = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(st_template),
+                                          [jnp.asarray(x) for x in got["opt"]])
+        return mngr, got, st
+
+    st0 = opt.init(theta0)
+    tmpl = loop_state(theta0, st0, iters)
+    mngr, got, st = restore("gradient", tmpl, st0)
+    ls = got if got is not None else tmpl
+    theta = jnp.asarray(ls["theta"], fdt) if got is not None else theta0
+    st = st if got is not None else st0
+    ls = {k: np.array(v) for k, v in ls.items() if k not in ("theta", "opt")}
+    ls["thetas"][0] = np.asarray(theta0)
+    start = int(ls["iteration"])
+    print(f"tune: gradient tuning ({iters} iterations x {nE} envs x {H:g} s; the reverse-mode compile takes "
+          "several minutes on a 2-core CPU)" + (f", from iteration {start}" if start else "") + " ...",
+          file=sys.stderr, flush=True)
+    bar = Progress(iters, "gradient", unit="iter")
+    bar.update(start)
+    for it in range(start, iters):
+        rng_i = np.random.default_rng([pool_seed, 1, it])
+        idx = rng_i.choice(n_pool, nE, replace=nE > n_pool)
         es_i, cs_i, m_i = gather(idx, m_g, axes_g)
         th_i = jnp.broadcast_to(theta, (nE, P))
         if args.grad_sigma > 0:
-            th_i = th_i + jnp.asarray(args.grad_sigma * rng.standard_normal((nE, P)), fdt)
+            th_i = th_i + jnp.asarray(args.grad_sigma * rng_i.standard_normal((nE, P)), fdt)
         j, g = vg(th_i, m_i, es_i, cs_i)
         ok = np.all(np.isfinite(np.asarray(g)), axis=1) & np.isfinite(np.asarray(j))
-        finite.append(ok)
-        grad_steps += nE * physics_per_segment
+        ls["finite"][it] = ok
+        ls["steps"] += nE * physics_per_segment
         gm = jnp.asarray(np.asarray(g)[ok].mean(0) if ok.any() else np.zeros(P), fdt)
         if it == 0:
-            g_first = np.asarray(gm)
+            ls["first"] = np.asarray(gm)
         upd, st = opt.update(gm, st, theta)
         theta = optax.apply_updates(theta, upd)
-        trace.append(float(np.asarray(j)[ok].mean()) if ok.any() else None)
-        ckptr.save(os.path.join(ck_dir, f"step_{it + 1:04d}"), {"theta": theta, "opt_state": st, "iteration": it + 1},
-                   force=True)
-        bar.update(it + 1, f"J {trace[-1]:.4f}" if trace[-1] is not None else "J nan")
-        if it + 1 in keep:
-            snaps_g[it + 1] = theta
+        ls["trace"][it] = float(np.asarray(j)[ok].mean()) if ok.any() else np.nan
+        ls["thetas"][it + 1] = np.asarray(theta)
+        ls["iteration"] = np.asarray(it + 1, np.int64)
+        mngr.save(it + 1, args=ocp.args.StandardSave({"theta": theta, "opt": jax.tree_util.tree_leaves(st), **ls}))
+        mngr.wait_until_finished()
+        bar.update(it + 1, f"J {ls['trace'][it]:.4f}")
     bar.close()
-    ckptr.wait_until_finished()
-
-    # 4. ES at the same number of simulated physics steps, evaluation settings
-    es_iters = max(1, int(round(grad_steps / (n_es * physics_per_segment))))
-    key = jax.random.PRNGKey(TUNE_SEED)
-    theta = theta0
-    st = opt.init(theta)
-    es_trace, es_steps = [], 0
+    trace = [None if not np.isfinite(x) else float(x) for x in ls["trace"]]
+    finite = ls["finite"].astype(bool)
+    grad_steps, g_first = int(ls["steps"]), ls["first"]
+    keep = {max(1, round(iters * q)) for q in (0.25, 0.5, 0.75, 1.0)}
+    snaps_g = {0: theta0, **{k: jnp.asarray(ls["thetas"][k], fdt) for k in sorted(keep)}}
 
     diag_steps = [0]
 
@@ -291,29 +416,60 @@ def main(argv=None) -> int:
             diag_steps[0] += nE * physics_per_segment
         return np.asarray(js)
 
-    def fitness(cands, i):  # the n_es ES members on pool state i
-        return j_eval(list(cands), [i] * n_es)[0]
-
+    # 4. ES at the same number of simulated physics steps, evaluation settings (checkpointed like the gradient loop)
+    es_iters = max(1, int(round(grad_steps / (n_es * physics_per_segment))))
+    tmpl = loop_state(theta0, st0, es_iters)
+    mngr, got, st = restore("es", tmpl, st0)
+    ls = got if got is not None else tmpl
+    theta = jnp.asarray(ls["theta"], fdt) if got is not None else theta0
+    st = st if got is not None else st0
+    ls = {k: np.array(v) for k, v in ls.items() if k not in ("theta", "opt")}
+    ls["thetas"][0] = np.asarray(theta0)
     bar = Progress(es_iters, "ES", unit="iter")
-    snaps_es = {0: theta0}
-    keep_es = {max(1, round(es_iters * q)) for q in (0.25, 0.5, 0.75, 1.0)}
-    for it in range(es_iters):
-        key, k1 = jax.random.split(key)
-        i = int(rng.integers(n_pool))
-        gest, _, jv = tn.es_step(k1, theta, args.sigma, lambda c: fitness(c, i), cfg["es_pairs"])
-        es_steps += n_es * physics_per_segment
+    bar.update(int(ls["iteration"]))
+    for it in range(int(ls["iteration"]), es_iters):
+        i = int(np.random.default_rng([pool_seed, 3, it]).integers(n_pool))
+        gest, _, jv = tn.es_step(jax.random.fold_in(jax.random.PRNGKey(pool_seed), it), theta, args.sigma,
+                                 lambda c: j_eval(list(c), [i] * n_es)[0], cfg["es_pairs"])
+        ls["steps"] += n_es * physics_per_segment
         upd, st = opt.update(gest.astype(fdt), st, theta)
         theta = optax.apply_updates(theta, upd)
-        es_trace.append(float(np.asarray(jv)[-1]))
-        bar.update(it + 1, f"J {es_trace[-1]:.4f}")
-        if it + 1 in keep_es:
-            snaps_es[it + 1] = theta
+        ls["trace"][it] = float(np.asarray(jv)[-1])
+        ls["thetas"][it + 1] = np.asarray(theta)
+        ls["iteration"] = np.asarray(it + 1, np.int64)
+        mngr.save(it + 1, args=ocp.args.StandardSave({"theta": theta, "opt": jax.tree_util.tree_leaves(st), **ls}))
+        mngr.wait_until_finished()
+        bar.update(it + 1, f"J {ls['trace'][it]:.4f}")
     bar.close()
+    es_trace, es_steps = [float(x) for x in ls["trace"]], int(ls["steps"])
+    keep_es = {max(1, round(es_iters * q)) for q in (0.25, 0.5, 0.75, 1.0)}
+    snaps_es = {0: theta0, **{k: jnp.asarray(ls["thetas"][k], fdt) for k in sorted(keep_es)}}
+
+    # 5. random search at the gradient loop's budget: candidates theta0 + rs_sigma N(0, I), each on nE pool states
+    # drawn for it (the gradient iteration's share); its best RS_KEEP by their own J go to the same selection
+    n_rs = max(1, int(round(grad_steps / (nE * physics_per_segment))))
+    cands = tn.random_candidates(np.asarray(theta0), args.rs_sigma, n_rs, pool_seed)
+    rs_idx = np.random.default_rng([pool_seed, 4]).choice(n_pool, (n_rs, nE))
+    rs = store.load("random_search") or {"j": []}
+    per_call = max(1, n_es // nE)
+    bar = Progress(n_rs, "random search", unit="candidate")
+    bar.update(len(rs["j"]))
+    for c0 in range(len(rs["j"]), n_rs, per_call):
+        cs_ = list(range(c0, min(n_rs, c0 + per_call)))
+        js, _ = j_eval([jnp.asarray(cands[c], fdt) for c in cs_ for _ in range(nE)],
+                       [int(v) for c in cs_ for v in rs_idx[c]])
+        rs["j"] += js.reshape(len(cs_), nE).mean(1).tolist()
+        store.save("random_search", rs)
+        bar.update(len(rs["j"]))
+    bar.close()
+    rs_steps = n_rs * nE * physics_per_segment
+    order = np.argsort(np.asarray(rs["j"]))[:RS_KEEP]
+    snaps_rs = {0: theta0, **{r + 1: jnp.asarray(cands[c], fdt) for r, c in enumerate(order)}}
 
     # model selection on tuning data: every snapshot (the nominal start among them) on VAL_STATES fixed
     # pool states with the evaluation settings; a snapshot must beat the nominal start by SELECT_Z paired
     # standard errors (so a run whose steps do not help returns the nominal values). Its simulation is
-    # counted in both methods' budgets.
+    # counted in each method's budget.
     val = [int(v) for v in np.linspace(0, n_pool - 1, VAL_STATES)]
 
     def select(snaps):
@@ -325,8 +481,8 @@ def main(argv=None) -> int:
         # paired against the nominal start on the same states: mean change of J and its standard error
         d = {k: per_state[k] - per_state[0] for k in per_state if k != 0}
         se = {k: float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("inf") for k, v in d.items()}
-        cands = [k for k in d if per[k] - per[0] + SELECT_Z * se[k] < 0.0]
-        best = min(cands, key=per.get) if cands else 0
+        cands_ = [k for k in d if per[k] - per[0] + SELECT_Z * se[k] < 0.0]
+        best = min(cands_, key=per.get) if cands_ else 0
         sel = {"validation_objective": {str(k): v for k, v in per.items()}, "chosen_iteration": best,
                "validation_se_vs_nominal": {str(k): v for k, v in se.items()},
                "rule": f"the lowest mean J among the snapshots whose mean paired change against the nominal start, "
@@ -336,7 +492,7 @@ def main(argv=None) -> int:
             jr = j_reverse([snaps[k] for k, _ in slots], [v for _, v in slots])
             sel["validation_objective_reverse_mode"] = {
                 str(k): float(jr[i * len(val):(i + 1) * len(val)].mean()) for i, k in enumerate(keys)}
-        return snaps[best], sel, steps
+        return sel, steps
 
     def line_scan(direction, steps):
         """Paired changes of J along theta0 + s d on every pool state, evaluation settings (forward) and on
@@ -362,29 +518,38 @@ def main(argv=None) -> int:
         print("tune: line scans along the first step's directions (--diagnose) ...", file=sys.stderr, flush=True)
         steps = np.asarray([0.0, 0.01, 0.03, 0.1, 0.3])
         gn = g_first / (np.linalg.norm(g_first) + 1e-30)
-        diagnostics = {"gradient_first": g_first.tolist(),
+        diagnostics = {"gradient_first": np.asarray(g_first).tolist(),
                        "along_minus_gradient": line_scan(-jnp.asarray(gn, fdt), steps),  # unit length
                        "along_minus_sign": line_scan(-jnp.asarray(np.sign(g_first), fdt), steps)}  # Adam's first step
 
     print("tune: selecting among snapshots on tuning validation states ...", file=sys.stderr, flush=True)
-    theta_g, sel_g, steps_sel_g = select(snaps_g)
-    theta_es, sel_es, steps_sel_es = select(snaps_es)
-    grad_steps += steps_sel_g
-    es_steps += steps_sel_es
+    sels = store.load("selection") or {}
+    for name, snaps in (("gradient", snaps_g), ("es", snaps_es), ("random_search", snaps_rs)):
+        if name not in sels:
+            sels[name], sels[name + "_steps"] = select(snaps)
+            store.save("selection", sels)
+    theta_g = snaps_g[sels["gradient"]["chosen_iteration"]]
+    theta_es = snaps_es[sels["es"]["chosen_iteration"]]
+    theta_rs = snaps_rs[sels["random_search"]["chosen_iteration"]]
+    grad_steps += sels["gradient_steps"]
+    es_steps += sels["es_steps"]
+    rs_steps += sels["random_search_steps"]
 
-    # 5. held-out: nominal, gradient-tuned, ES-tuned from the course start, evaluation settings
+    # 6. held-out: every set from the course start, evaluation settings, on the held-out operators (or operator K)
     nh = cfg["heldout_trials"]
-    print(f"tune: held-out rollouts ({nh} trials x 3 parameter sets x {cfg['heldout_s']:g} s) ...", file=sys.stderr,
-          flush=True)
-    hts = sc.trial_set(scen, int(np.ceil(nh / len(scen))), TEST_OPERATORS, HELDOUT_SEED)
+    sets = {"nominal": theta0, "gradient": theta_g, "es": theta_es, "random_search": theta_rs}
+    if theta_pop is not None:
+        sets["population"] = theta_pop
+    print(f"tune: held-out rollouts ({nh} trials x {len(sets)} parameter sets x {cfg['heldout_s']:g} s) ...",
+          file=sys.stderr, flush=True)
+    hts = sc.trial_set(scen, int(np.ceil(nh / len(scen))), held_ops, HELDOUT_SEED)
     hts = hts.take(np.arange(nh) % len(hts))
-    sets = {"nominal": theta0, "gradient": theta_g, "es": theta_es}
-    obj_h = {k: [] for k in sets}
+    held = store.load("heldout") or {"trials_done": 0, "J": {k: [] for k in sets}}
     per_batch = max(1, n_es // len(sets))
     n_h_chunks = int(round(cfg["heldout_s"] / H))
-    bar = Progress(int(np.ceil(nh / per_batch)) * n_h_chunks, "held-out", unit="segment")
-    done = 0
-    for s in range(0, nh, per_batch):
+    bar = Progress(int(np.ceil(nh / per_batch)), "held-out", unit="batch")
+    bar.update(int(np.ceil(held["trials_done"] / per_batch)))
+    for s in range(held["trials_done"], nh, per_batch):
         tr = list(range(s, min(nh, s + per_batch)))
         # n_es slots: each parameter set on each trial of this batch, the rest padding (repeats)
         slots = [(name, t) for name in sets for t in tr]
@@ -397,8 +562,6 @@ def main(argv=None) -> int:
         for _ in range(n_h_chunks):
             e_h, c_h, r = chunk(pb, mh, e_h, c_h)
             recs.append(r)
-            done += 1
-            bar.update(done)
         rec, crec = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x, axis=1), *recs)
         walk = int(round(sc.STAND_S * 50))
         rec = jax.tree_util.tree_map(lambda x: x[:, walk:], rec)
@@ -408,61 +571,122 @@ def main(argv=None) -> int:
         for q, (name, t) in enumerate(slots):
             if (name, t) not in seen:
                 seen.add((name, t))
-                obj_h[name].append(float(j[q]))
+                held["J"][name].append(float(j[q]))
+        held["trials_done"] = tr[-1] + 1
+        store.save("heldout", held)
+        bar.update(int(np.ceil(held["trials_done"] / per_batch)))
     bar.close()
+    obj_h = held["J"]
+
+    # 7. the float64 check's answer (the child ran beside the loops)
+    x64, cosine = None, None
+    if args.x64_check == "on":
+        x64 = store.load("grad_check_x64")
+        if x64 is None:
+            rc = child.wait() if child is not None else None
+            path = os.path.join(x64_dir, "grad_check.json")
+            if rc == 0 and os.path.isfile(path):
+                with open(path) as f:
+                    c64 = json.load(f)
+                d = c64["grad_check_detail"]
+                x64 = {**tn.x64_check_summary(d["autodiff"], d["finite_difference"], d["fd_step"]),
+                       "autodiff_per_state": c64["autodiff_per_state"]}
+                store.save("grad_check_x64", x64)
+            else:
+                x64 = {"error": f"the float64 check's child process ended with {rc}; its log: "
+                                f"{os.path.join(out_dir, 'x64_check.log')}"}
+        if "error" not in x64:
+            cosine = tn.gradient_cosines(chk["autodiff_per_state"], x64["autodiff_per_state"])
+
     mean = lambda v: float(np.mean(v))  # noqa: E731
     p_nom = sh.shared_params("Ours", model)  # as stored (float32): the values written for the nominal start
 
     def nat(th):  # the nominal start exactly (tn.params_values), any other theta through its mapping
         return tn.params_values(p_nom) if th is theta0 else tn.tuned_values(th)
-    finite_all = np.concatenate(finite)
+    summ = tn.heldout_summary(obj_h)
+    if theta_pop is not None:
+        summ["gradient_minus_population"] = tn.paired_j_diff(obj_h["gradient"], obj_h["population"])
     res = {
         "objective_trace": trace,
         "tuned": nat(theta_g), "nominal": nat(theta0),
+        "checks": {"grad_check": "float32: autodiff against central differences (step --fd-step) of the same "
+                                 "float32 function on one check state; noise-limited, a smoke check",
+                   "grad_check_x64": "float64 (a child process on the same check state): autodiff against central "
+                                     "differences at --x64-fd-step, relative error per parameter against "
+                                     f"{tn.X64_REL_TOL:g}",
+                   "grad_cosine_f32_f64": f"the cosine between this run's float32 gradients and the float64 ones on the "
+                                          f"same {nE} check states, per parameter group (pass: >= {tn.COSINE_MIN:g}) "
+                                          "and per parameter"},
         "grad_check": grad_check,
         "grad_check_detail": {"autodiff": g_auto.tolist(), "finite_difference": g_fd.tolist(), "fd_step": args.fd_step,
                               "dtype": "float64" if args.x64 else "float32"},
-        "finite_fraction": float(finite_all.mean()),
-        "selection": sel_g,
+        **({"grad_check_x64": x64} if x64 is not None else {}),
+        **({"grad_cosine_f32_f64": cosine} if cosine is not None else {}),
+        "finite_fraction": float(finite.mean()),
+        "selection": sels["gradient"],
         "objective_nominal_heldout": mean(obj_h["nominal"]),
         "objective_tuned_heldout": mean(obj_h["gradient"]),
         "heldout_per_trial": obj_h,
-        "heldout_summary": tn.heldout_summary(obj_h),
+        "heldout_summary": summ,
         "es": {"objective_trace": es_trace, "tuned": nat(theta_es), "iterations": es_iters, "pairs": cfg["es_pairs"],
-               "sigma": args.sigma, "objective_tuned_heldout": mean(obj_h["es"]), "selection": sel_es,
+               "sigma": args.sigma, "objective_tuned_heldout": mean(obj_h["es"]), "selection": sels["es"],
                "objective_nominal_heldout": mean(obj_h["nominal"])},
-        "sim_steps": {"gradient": int(grad_steps), "es": int(es_steps), "diagnostic": int(diag_steps[0])},
+        "random_search": {"tuned": nat(theta_rs), "candidates": n_rs, "states_per_candidate": nE,
+                          "sigma": args.rs_sigma, "candidate_objective": rs["j"],
+                          "objective_tuned_heldout": mean(obj_h["random_search"]), "selection": sels["random_search"]},
+        **({"population": {"from": os.path.abspath(args.population), "tuned": nat(theta_pop),
+                           "objective_heldout": mean(obj_h["population"])}} if theta_pop is not None else {}),
+        "sim_steps": {"gradient": int(grad_steps), "es": int(es_steps), "random_search": int(rs_steps),
+                      "diagnostic": int(diag_steps[0])},
         **({"diagnostics": diagnostics} if diagnostics is not None else {}),
-        "settings": {"horizon_s": H, "iters": cfg["iters"], "envs": nE, "lr": args.lr, "pool_states": n_pool,
-                     "grad_sigma": args.grad_sigma,
+        "settings": {"horizon_s": H, "iters": iters, "envs": nE, "lr": args.lr, "pool_states": n_pool,
+                     "grad_sigma": args.grad_sigma, "operator": args.operator, "pool_operators": list(pool_ops),
+                     "heldout_operators": list(held_ops),
                      "grad_solver_iterations": tn.GRAD_SOLVER_ITERATIONS, "eval_solver_iterations":
                      int(env.cfg.terrain.solver_iterations), "heldout_trials": nh, "heldout_s": cfg["heldout_s"],
-                     "objective_weights": tn.OBJECTIVE_WEIGHTS, "tune_seed": TUNE_SEED, "heldout_seed": HELDOUT_SEED},
+                     "objective_weights": tn.OBJECTIVE_WEIGHTS, "tune_seed": pool_seed, "heldout_seed": HELDOUT_SEED},
         "units": {"objective": "1 (J, uasc_jax.tuning)", "k_a": "m/s per N", "lambda_sigma": "s^2/m^2",
                   "beta": "1 per 50 Hz tick", "sim_steps": "physics steps (500 Hz) simulated forward"},
     }
-    res["meta"] = meta(["train.tune"] + argv, seed=TUNE_SEED, wall_s=time.time() - t0, quick=bool(args.quick))
+    res["meta"] = meta(["train.tune"] + argv, seed=pool_seed, wall_s=time.time() - t0, quick=bool(args.quick),
+                       resumed=bool(store.resumed))
     write_json(os.path.join(out_dir, "tune.json"), res)
     _plot(os.path.join(out_dir, "tune.png"), res)
     print(_summary(res))
     print(f"wrote {os.path.join(out_dir, 'tune.json')} ({res['meta']['wall_s']:.0f} s)", file=sys.stderr)
+    if x64 is not None and "error" in x64:
+        print(f"tune: {x64['error']}", file=sys.stderr)
+        return 1
     return 0
 
 
 def _summary(r) -> str:
-    lines = [f"{'parameter':>14} {'nominal':>10} {'gradient':>10} {'ES':>10} {'grad check rel err':>20}"]
+    rs = r.get("random_search")
+    lines = [f"{'parameter':>14} {'nominal':>10} {'gradient':>10} {'ES':>10} {'random':>10} {'f32 check':>10} "
+             f"{'f64 check':>10} {'cos f32/64':>10}"]
     flat = lambda d: dict(zip(r["grad_check"], d["risk_weights"] + [d[k] for k in list(d)[1:]]))  # noqa: E731
     nom, gr, es = flat(r["nominal"]), flat(r["tuned"]), flat(r["es"]["tuned"])
+    rnd = flat(rs["tuned"]) if rs else {}
+    x64 = (r.get("grad_check_x64") or {}).get("relative_error", {})
+    cos = (r.get("grad_cosine_f32_f64") or {}).get("per_parameter", {})
+    fmt = lambda v, f: f"{v:{f}}" if v is not None else "-"  # noqa: E731
     for k in r["grad_check"]:
-        lines.append(f"{k:>14} {nom[k]:10.4g} {gr[k]:10.4g} {es[k]:10.4g} {r['grad_check'][k]:20.3g}")
+        lines.append(f"{k:>14} {nom[k]:10.4g} {gr[k]:10.4g} {es[k]:10.4g} {fmt(rnd.get(k), '10.4g'):>10} "
+                     f"{r['grad_check'][k]:10.3g} {fmt(x64.get(k), '10.3g'):>10} {fmt(cos.get(k), '10.3f'):>10}")
+    groups = (r.get("grad_cosine_f32_f64") or {}).get("groups")
+    if groups:
+        lines.append("f32/f64 gradient cosine by group: " + ", ".join(f"{g} {fmt(c, '.3f')}" for g, c in groups.items()))
     hs = r.get("heldout_summary", {})
-    for k in ("gradient_minus_nominal", "es_minus_nominal"):
+    for k in ("gradient_minus_nominal", "es_minus_nominal", "random_search_minus_nominal", "gradient_minus_population"):
         if k in hs and hs[k]["ci"][0] is not None:
             lines.append(f"held-out J {k.replace('_', ' ')}: {hs[k]['diff']:+.4f} [{hs[k]['ci'][0]:+.4f}, "
                          f"{hs[k]['ci'][1]:+.4f}] ({hs['nominal']['n']} trials)")
     lines.append(f"held-out J: nominal {r['objective_nominal_heldout']:.4f}, gradient {r['objective_tuned_heldout']:.4f}, "
-                 f"ES {r['es']['objective_tuned_heldout']:.4f}; finite gradients {100 * r['finite_fraction']:.1f} %; "
-                 f"sim steps gradient {r['sim_steps']['gradient']:,} ES {r['sim_steps']['es']:,}")
+                 f"ES {r['es']['objective_tuned_heldout']:.4f}"
+                 + (f", random search {rs['objective_tuned_heldout']:.4f}" if rs else "")
+                 + f"; finite gradients {100 * r['finite_fraction']:.1f} %; sim steps gradient "
+                 f"{r['sim_steps']['gradient']:,} ES {r['sim_steps']['es']:,}"
+                 + (f" random search {r['sim_steps']['random_search']:,}" if rs else ""))
     return "\n".join(lines)
 
 
@@ -483,7 +707,10 @@ def _plot(path, r):
     ax[0].legend(fontsize=8)
     names = ["nominal", "gradient", "es"]
     vals = [r["objective_nominal_heldout"], r["objective_tuned_heldout"], r["es"]["objective_tuned_heldout"]]
-    ax[1].bar(names, vals, color=["gray", "tab:blue", "tab:orange"])
+    if "random_search" in r:
+        names.append("random search")
+        vals.append(r["random_search"]["objective_tuned_heldout"])
+    ax[1].bar(names, vals, color=["gray", "tab:blue", "tab:orange", "tab:green"][:len(names)])
     ax[1].set(ylabel="held-out J (walk, evaluation settings)", title="held-out operators and seeds")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -212,3 +212,146 @@ def heldout_summary(per_trial_j: dict) -> dict:
             out[f"{k}_minus_nominal"] = st.paired_diff(per[k], per["nominal"], "J",
                                                        mt.wilcoxon_p(per[k]["J"], per["nominal"]["J"]))
     return out
+
+
+# --- the gradient checks' summaries, random search, per-operator tuning, resumable runs (train/tune.py) ---
+
+GROUPS = {"risk_weights": slice(0, 5), "lambda_gains": slice(5, 8), "beta": slice(8, 9), "k_a": slice(9, 10)}
+X64_REL_TOL = 1e-3  # the float64 check's bound on |g_auto - g_fd| / |g_fd| per parameter
+COSINE_MIN = 0.9  # the float32 gradient's cosine with the float64 one, per parameter group
+
+
+def gradient_cosines(g32, g64) -> dict:
+    """The cosine between float32 and float64 gradients of J on the same states ([S, P] each, TUNED order):
+    per parameter group (`GROUPS`: the [S, group] blocks flattened) and per parameter (the [S] columns), with
+    the groups' pass mark COSINE_MIN. A parameter whose float64 gradient is 0 on every state has no direction
+    to agree with: its cosine is None."""
+    a, b = np.asarray(g32, np.float64), np.asarray(g64, np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != len(TUNED):
+        raise ValueError(f"gradient_cosines: expected two [S, {len(TUNED)}] arrays; got {a.shape} and {b.shape}")
+
+    def cos(x, y):
+        nx, ny = float(np.linalg.norm(x)), float(np.linalg.norm(y))
+        return None if ny == 0.0 or nx == 0.0 else float(np.dot(x, y) / (nx * ny))
+
+    groups = {g: cos(a[:, s].ravel(), b[:, s].ravel()) for g, s in GROUPS.items()}
+    return {"groups": groups, "per_parameter": {k: cos(a[:, i], b[:, i]) for i, k in enumerate(TUNED)},
+            "states": int(a.shape[0]), "threshold": COSINE_MIN,
+            "passed": {g: (c is not None and c >= COSINE_MIN) for g, c in groups.items()}}
+
+
+def x64_check_summary(g_auto, g_fd, fd_step: float) -> dict:
+    """The float64 check: relative error |g_auto - g_fd| / max(|g_fd|, 1e-3 max|g_fd|) per parameter against
+    X64_REL_TOL (the same scale as the float32 check's)."""
+    ga, gf = np.asarray(g_auto, np.float64), np.asarray(g_fd, np.float64)
+    scale = np.maximum(np.abs(gf), 1e-3 * np.max(np.abs(gf)) + 1e-300)
+    rel = np.abs(ga - gf) / scale
+    return {"relative_error": {k: float(rel[i]) for i, k in enumerate(TUNED)}, "threshold": X64_REL_TOL,
+            "passed": {k: bool(rel[i] <= X64_REL_TOL) for i, k in enumerate(TUNED)}, "fd_step": float(fd_step),
+            "autodiff": ga.tolist(), "finite_difference": gf.tolist()}
+
+
+def random_candidates(theta0, sigma: float, n: int, seed: int) -> np.ndarray:
+    """[n, P] random-search candidates theta0 + sigma N(0, I) (the floor a tuner must beat: no gradient, no
+    adaptation), drawn from their own generator so a resumed run draws the same ones."""
+    if not (n >= 1 and sigma > 0 and np.isfinite(sigma)):
+        raise ValueError(f"random_candidates: n={n} must be >= 1 and sigma={sigma} a positive number")
+    t0 = np.asarray(theta0, np.float64)
+    return t0[None] + sigma * np.random.default_rng([seed, 2]).standard_normal((n, t0.shape[0]))
+
+
+def operator_trials(operator: int | None, n_operators: int):
+    """(operators, seed) of the tuning pool: the population (TRAIN_OPERATORS, the tuning seed 777) or one
+    person's calibration trials (operator K alone, seed `protocol.PERSONAL_SEEDS[K]`, which the evaluation
+    refuses as it refuses 777: a person's calibration walk is never one of their evaluation trials)."""
+    from uasc_jax.evaluation.protocol import PERSONAL_SEEDS, TUNING_SEEDS
+    from uasc_jax.intent_data import TRAIN_OPERATORS
+
+    if operator is None:
+        return tuple(TRAIN_OPERATORS), TUNING_SEEDS[0]
+    if not (isinstance(operator, int) and 0 <= operator < min(n_operators, len(PERSONAL_SEEDS))):
+        raise ConfigError(f"--operator {operator!r}: expected an operator id in 0..{n_operators - 1} "
+                          "(0-7 training, 8-9 held-out, 10-19 out-of-distribution)")
+    return (operator,), PERSONAL_SEEDS[operator]
+
+
+class RunStore:
+    """A tuning run's resumable state in DIR/stages/: each finished stage (or a loop's latest iteration) as a
+    JSON file written atomically, so a call cut off loses at most the iteration in flight. DIR/stages/settings.json
+    pins the settings a run was started with: resuming under other settings is refused (a mixed run would be
+    a silent wrong answer)."""
+
+    def __init__(self, out_dir: str, settings: dict):
+        self.dir = os.path.join(out_dir, "stages")
+        os.makedirs(self.dir, exist_ok=True)
+        path = os.path.join(self.dir, "settings.json")
+        settings = json.loads(json.dumps(settings))
+        if os.path.isfile(path):
+            try:
+                with open(path) as f:
+                    old = json.load(f)
+            except json.JSONDecodeError as e:
+                raise ConfigError(f"{path}: corrupt ({e}); remove {self.dir} to start the run again") from None
+            if old != settings:
+                diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+                raise ConfigError(f"{out_dir!r} holds a tuning run with other settings ({', '.join(diff)}): use "
+                                  f"another --out, or remove {self.dir} to start again")
+            self.resumed = True
+        else:
+            self._write(path, settings)
+            self.resumed = False
+
+    @staticmethod
+    def _write(path, obj):
+        from uasc_jax.cli import write_json
+
+        write_json(path, obj)
+
+    def load(self, name: str):
+        path = os.path.join(self.dir, f"{name}.json")
+        if not os.path.isfile(path):
+            return None
+        try:
+            with open(path) as f:
+                return json.load(f)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{path}: corrupt ({e}); remove it to redo that stage") from None
+
+    def save(self, name: str, obj) -> None:
+        self._write(os.path.join(self.dir, f"{name}.json"), obj)
+
+
+def save_states(path: str, tree) -> None:
+    """The leaves of a pytree of states (the gradient checks' EnvState, ControllerState) as an npz, in
+    tree_leaves order (`load_states` reads them back onto a template of the same structure)."""
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, *leaves)
+    os.replace(tmp, path)
+
+
+def load_states(path: str, template):
+    """The states `save_states` wrote, on `template`'s structure and dtypes (float leaves cast: the float64
+    child reads the float32 run's states). A file of another structure is refused, naming the first mismatch."""
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    try:
+        with np.load(path) as z:
+            got = [z[f"arr_{i}"] for i in range(len(z.files))]
+    except (OSError, ValueError, KeyError) as e:
+        raise ConfigError(f"{path}: not a states file of train/tune.py ({type(e).__name__}: {e})") from None
+    if len(got) != len(leaves):
+        raise ConfigError(f"{path}: {len(got)} arrays, the states here have {len(leaves)} (another run's settings?)")
+    for i, (a, b) in enumerate(zip(got, leaves)):
+        if a.shape != tuple(b.shape):
+            raise ConfigError(f"{path}: array {i} has shape {a.shape}, the states here {tuple(b.shape)}")
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a).astype(b.dtype) for a, b in zip(got, leaves)])
+
+
+def paired_j_diff(a, b) -> dict:
+    """J of set a minus J of set b on the same held-out trials: {"diff", "ci", "p"} (paired bootstrap interval,
+    Wilcoxon's p), as heldout_summary's {set}_minus_nominal."""
+    from uasc_jax.evaluation import metrics as mt
+    from uasc_jax.evaluation import stats as st
+
+    pa, pb = {"J": np.asarray(a, float)}, {"J": np.asarray(b, float)}
+    return st.paired_diff(pa, pb, "J", mt.wilcoxon_p(pa["J"], pb["J"]))

@@ -35,6 +35,7 @@ from uasc_jax.rollout import init_controller, rollout
 CHUNK_S = 2.0  # simulated seconds per compiled chunk
 OPERATOR_SETS = {"heldout": TEST_OPERATORS, "ood": OOD_OPERATORS}
 TUNING_SEEDS = (777,)  # train/tune_baselines.TUNE_SEED: never an evaluation seed
+PERSONAL_SEEDS = tuple(range(900, 920))  # operator K's own tuning walk (`train.tune --operator K`): never evaluation
 INTENT_DATA_SEEDS = (4242,)  # the intent models' course episodes (`intent_data.generate_course`): never evaluation
 
 
@@ -266,6 +267,9 @@ def run_configs(configs, scenarios, trials_per_scenario: int, operators: str = "
             raise ConfigError(f"seed={seed} is the baselines' tuning seed: evaluation trials must not be tuning trials")
         if seed in INTENT_DATA_SEEDS:
             raise ConfigError(f"seed={seed} is the intent models' data seed: evaluation trials must not be training data")
+        if seed in PERSONAL_SEEDS:
+            raise ConfigError(f"seed={seed} is a person's tuning seed (train.tune --operator): evaluation trials must "
+                              "not be tuning trials")
         ops = operator_set(operators)
     ts = sc.trial_set(scenarios, trials_per_scenario, ops, seed)
     limits = np.asarray([sc.SCENARIOS[s].time_limit_s for s in ts.scenarios])
