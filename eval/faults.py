@@ -68,7 +68,14 @@ def trial_fault_metrics(u, flags, mode, onset, end, kinds, fall, collided, time_
     window = after & (t[None, :] < (np.asarray(end) + DETECT_GRACE_S)[:, None])
     hit = any_flag & window
     detected = hit.any(1)
-    t_det = np.where(detected, t[np.argmax(hit, axis=1)], np.nan)
+    i_det = np.argmax(hit, axis=1)
+    t_det = np.where(detected, t[i_det], np.nan)
+    during = (any_flag & after & (t[None, :] < np.asarray(end)[:, None])).any(1)  # while the fault acts
+    fl = np.asarray(flags, bool)
+    rows = np.arange(len(u))
+    # the flag that fired first (the lowest index among those up at that tick; -1: none)
+    first = lambda i, ok: np.where(ok & fl[rows, i].any(-1), np.argmax(fl[rows, i], axis=-1), -1)  # noqa: E731
+    i_fa = np.argmax(before, axis=1)
     mode = np.asarray(mode)
     stopped = np.abs(u).max(-1) < SAFE_U
     safe = ((mode == 1) | ((mode == 2) & stopped)) & (t[None, :] >= np.nan_to_num(t_det, nan=np.inf)[:, None]) & inside
@@ -79,6 +86,8 @@ def trial_fault_metrics(u, flags, mode, onset, end, kinds, fall, collided, time_
     started = faulted & (onset < np.asarray(time_limits, float))
     return {"faulted": faulted, "started": started, "detected": detected & faulted, "detect_s": t_det - np.where(faulted, onset, 0.0),
             "safe_s": t_safe - np.where(faulted, onset, 0.0), "false_alarm": before.any(1),
+            "detected_during": during & faulted, "detect_flag": first(i_det, detected & faulted),
+            "false_alarm_flag": first(i_fa, before.any(1)),
             "nonfinite": bad.sum(1), "out_of_limit": out.sum(1), "fall": np.asarray(fall, bool),
             "collided": np.asarray(collided, bool)}
 
@@ -92,6 +101,14 @@ def _q(x, q):
     x = np.asarray(x, float)
     x = x[np.isfinite(x)]
     return float(np.percentile(x, q)) if x.size else None
+
+
+def _flag_counts(idx) -> dict:
+    """{flag name: trials} of the first flags idx (-1: none fired), the monitor's names."""
+    from uasc_jax.control.monitor import FLAGS
+
+    idx = np.asarray(idx, int)
+    return {FLAGS[i]: int((idx == i).sum()) for i in np.unique(idx[idx >= 0])}
 
 
 def summarise(per: dict, kinds) -> dict:
@@ -111,7 +128,8 @@ def summarise(per: dict, kinds) -> dict:
          "nonfinite_commands": int(per["nonfinite"].sum()), "out_of_limit_commands": int(per["out_of_limit"].sum()),
          "false_alarm_pct": _pct(per["false_alarm"][free]),
          "false_alarm_ci": wilson_ci(int(per["false_alarm"][free].sum()), int(free.sum())),
-         "false_alarm_before_onset_pct": _pct(per["false_alarm"][f]), "by_kind": {}}
+         "false_alarm_before_onset_pct": _pct(per["false_alarm"][f]),
+         "false_alarm_flags": _flag_counts(per["false_alarm_flag"][free]), "by_kind": {}}
     for k in kinds:
         sel = (per["kind"] == k) & (f if k != "none" else free)
         if not sel.any():
@@ -119,12 +137,18 @@ def summarise(per: dict, kinds) -> dict:
         det = per["detected"][sel]
         d["by_kind"][k] = {"trials": int(sel.sum()), "detected_pct": _pct(det),
                            "detected_ci": wilson_ci(int(det.sum()), int(sel.sum())),
+                           "detected_during_pct": _pct(per["detected_during"][sel]),
+                           "detected_by": _flag_counts(per["detect_flag"][sel]),
                            "detect_s_median": _q(per["detect_s"][sel][det], 50),
                            "detect_s_p95": _q(per["detect_s"][sel][det], 95),
                            "safe_s_median": _q(per["safe_s"][sel][det], 50), "falls_pct": _pct(per["fall"][sel]),
                            "falls_ci": wilson_ci(int(per["fall"][sel].sum()), int(sel.sum())),
                            "obstacle_pct": _pct(per["collided"][sel])}
     return d
+
+
+def _counts(c) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted((c or {}).items(), key=lambda kv: -kv[1]))
 
 
 def markdown(out: dict) -> str:
@@ -137,15 +161,20 @@ def markdown(out: dict) -> str:
                   f"{d['falls_faulted_pct']:.1f} [{lo:.1f}, {hi:.1f}] % faulted vs {d['falls_fault_free_pct']:.1f} "
                   f"[{lo0:.1f}, {hi0:.1f}] % fault-free; non-finite commands {d['nonfinite_commands']}, outside the "
                   f"limits {d['out_of_limit_commands']}; false alarms {d['false_alarm_pct']:.1f} % of fault-free "
-                  f"trials ({d['false_alarm_before_onset_pct']:.1f} % of faulted ones before the onset)", "",
-                  "| kind | trials | detected % | detect s (median / p95) | safe s (median) | falls % | obstacle % |",
-                  "|---|---|---|---|---|---|---|"]
+                  f"trials ({d['false_alarm_before_onset_pct']:.1f} % of faulted ones before the onset)"
+                  + (f"; false alarms' first flags: {_counts(d.get('false_alarm_flags'))}"
+                     if d.get("false_alarm_flags") else ""), "",
+                  "| kind | trials | detected % | while acting % | first flag | detect s (median / p95) | safe s (median) "
+                  "| falls % | obstacle % |",
+                  "|---|---|---|---|---|---|---|---|---|"]
 
         def s(x):
             return "-" if x is None else f"{x:.2f}"
 
         for k, b in d["by_kind"].items():
-            lines.append(f"| {k} | {b['trials']} | {b['detected_pct']:.1f} | {s(b['detect_s_median'])} / "
+            during = b.get("detected_during_pct")
+            lines.append(f"| {k} | {b['trials']} | {b['detected_pct']:.1f} | {'-' if during is None else f'{during:.1f}'} | "
+                         f"{_counts(b.get('detected_by')) or '-'} | {s(b['detect_s_median'])} / "
                          f"{s(b['detect_s_p95'])} | {s(b['safe_s_median'])} | {b['falls_pct']:.1f} | "
                          f"{b['obstacle_pct']:.1f} |")
         lines.append("")

@@ -238,6 +238,19 @@ def test_fault_analysis_by_hand():
     assert list(per["started"]) == [True, False, True]
     assert s["falls_faulted_pct"] == 50.0 and s["by_kind"]["ft_hold"]["detected_pct"] == 100.0
     assert s["by_kind"]["ft_bias"]["detected_pct"] == 0.0 and s["by_kind"]["ft_bias"]["detect_s_median"] is None
+    # which flag fired first, and whether while the fault acted: trial 0's ft_frozen at 0.6 s (inside 0.5-1.0 s),
+    # trial 1's false alarm ft_jump; a flag only after a fault's end (inside the 1 s grace) is detected, not during
+    assert list(per["detect_flag"]) == [1, -1, -1] and list(per["false_alarm_flag"]) == [-1, 3, -1]
+    assert list(per["detected_during"]) == [True, False, False]
+    assert s["false_alarm_flags"] == {"ft_jump": 1} and s["by_kind"]["ft_hold"]["detected_by"] == {"ft_frozen": 1}
+    assert s["by_kind"]["ft_hold"]["detected_during_pct"] == 100.0 and s["by_kind"]["ft_bias"]["detected_by"] == {}
+    late = flags[:1].copy()
+    late[0] = False
+    late[0, t >= 1.3, 3] = True
+    p2 = trial_fault_metrics(u[:1], late, mode[:1], np.array([0.5]), np.array([1.0]), ["ft_drift"], [False], [False],
+                             np.full(1, 2.0))
+    assert bool(p2["detected"][0]) and not bool(p2["detected_during"][0]) and int(p2["detect_flag"][0]) == 3
+    np.testing.assert_allclose(p2["detect_s"][0], 0.8, atol=1e-9)
 
 
 SENSOR_RUN = ("ft_hold", "ft_zero", "ft_saturate", "ft_bias", "imu_freeze", "imu_bias", "tracker_stale",
