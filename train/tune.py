@@ -329,28 +329,34 @@ def main(argv=None) -> int:
                 "thetas": np.zeros((n_iter + 1, P)), "trace": np.full(n_iter, np.nan),
                 "finite": np.zeros((n_iter, nE)), "steps": np.asarray(0, np.int64), "first": np.zeros(P)}
 
-    def restore(name, template, st_template):
+    st0 = opt.init(theta0)
+
+    def resume_loop(name, n_iter):
+        """(checkpoint manager, theta, Adam state, the loop's records) of loop `name`: the latest checkpoint's, or
+        a fresh start at theta0."""
+        tmpl = loop_state(theta0, st0, n_iter)
         mngr = ocp.CheckpointManager(os.path.join(out_dir, "checkpoints", name),
                                      options=ocp.CheckpointManagerOptions(max_to_keep=2))
-        if mngr.latest_step() is None:
-            return mngr, None, None
-        try:
-            got = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(template))
-        except Exception as e:
-            raise tn.ConfigError(f"{out_dir}/checkpoints/{name} cannot be resumed ({type(e).__name__}: {e}); remove "
-                                 "it to redo that loop") from None
-        st = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(st_template),
-                                          [jnp.asarray(x) for x in got["opt"]])
-        return mngr, got, st
+        theta, st, got = theta0, st0, tmpl
+        if mngr.latest_step() is not None:
+            try:
+                got = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(tmpl))
+            except Exception as e:
+                raise tn.ConfigError(f"{out_dir}/checkpoints/{name} cannot be resumed ({type(e).__name__}: {e}); "
+                                     "remove it to redo that loop") from None
+            theta = jnp.asarray(got["theta"], fdt)
+            st = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(st0), [jnp.asarray(x) for x in got["opt"]])
+        ls = {k: np.array(v) for k, v in got.items() if k not in ("theta", "opt")}
+        ls["thetas"][0] = np.asarray(theta0)
+        return mngr, theta, st, ls
 
-    st0 = opt.init(theta0)
-    tmpl = loop_state(theta0, st0, iters)
-    mngr, got, st = restore("gradient", tmpl, st0)
-    ls = got if got is not None else tmpl
-    theta = jnp.asarray(ls["theta"], fdt) if got is not None else theta0
-    st = st if got is not None else st0
-    ls = {k: np.array(v) for k, v in ls.items() if k not in ("theta", "opt")}
-    ls["thetas"][0] = np.asarray(theta0)
+    def save_loop(mngr, it, theta, st, ls):
+        ls["thetas"][it + 1] = np.asarray(theta)
+        ls["iteration"] = np.asarray(it + 1, np.int64)
+        mngr.save(it + 1, args=ocp.args.StandardSave({"theta": theta, "opt": jax.tree_util.tree_leaves(st), **ls}))
+        mngr.wait_until_finished()
+
+    mngr, theta, st, ls = resume_loop("gradient", iters)
     start = int(ls["iteration"])
     print(f"tune: gradient tuning ({iters} iterations x {nE} envs x {H:g} s; the reverse-mode compile takes "
           "several minutes on a 2-core CPU)" + (f", from iteration {start}" if start else "") + " ...",
@@ -374,10 +380,7 @@ def main(argv=None) -> int:
         upd, st = opt.update(gm, st, theta)
         theta = optax.apply_updates(theta, upd)
         ls["trace"][it] = float(np.asarray(j)[ok].mean()) if ok.any() else np.nan
-        ls["thetas"][it + 1] = np.asarray(theta)
-        ls["iteration"] = np.asarray(it + 1, np.int64)
-        mngr.save(it + 1, args=ocp.args.StandardSave({"theta": theta, "opt": jax.tree_util.tree_leaves(st), **ls}))
-        mngr.wait_until_finished()
+        save_loop(mngr, it, theta, st, ls)
         bar.update(it + 1, f"J {ls['trace'][it]:.4f}")
     bar.close()
     trace = [None if not np.isfinite(x) else float(x) for x in ls["trace"]]
@@ -418,13 +421,7 @@ def main(argv=None) -> int:
 
     # 4. ES at the same number of simulated physics steps, evaluation settings (checkpointed like the gradient loop)
     es_iters = max(1, int(round(grad_steps / (n_es * physics_per_segment))))
-    tmpl = loop_state(theta0, st0, es_iters)
-    mngr, got, st = restore("es", tmpl, st0)
-    ls = got if got is not None else tmpl
-    theta = jnp.asarray(ls["theta"], fdt) if got is not None else theta0
-    st = st if got is not None else st0
-    ls = {k: np.array(v) for k, v in ls.items() if k not in ("theta", "opt")}
-    ls["thetas"][0] = np.asarray(theta0)
+    mngr, theta, st, ls = resume_loop("es", es_iters)
     bar = Progress(es_iters, "ES", unit="iter")
     bar.update(int(ls["iteration"]))
     for it in range(int(ls["iteration"]), es_iters):
@@ -435,10 +432,7 @@ def main(argv=None) -> int:
         upd, st = opt.update(gest.astype(fdt), st, theta)
         theta = optax.apply_updates(theta, upd)
         ls["trace"][it] = float(np.asarray(jv)[-1])
-        ls["thetas"][it + 1] = np.asarray(theta)
-        ls["iteration"] = np.asarray(it + 1, np.int64)
-        mngr.save(it + 1, args=ocp.args.StandardSave({"theta": theta, "opt": jax.tree_util.tree_leaves(st), **ls}))
-        mngr.wait_until_finished()
+        save_loop(mngr, it, theta, st, ls)
         bar.update(it + 1, f"J {ls['trace'][it]:.4f}")
     bar.close()
     es_trace, es_steps = [float(x) for x in ls["trace"]], int(ls["steps"])
