@@ -62,19 +62,19 @@ def trace_results():
     return {"res": res, "probe": probe_res, "methods": sh.METHODS, "variants": TRACE_VARIANTS}
 
 
-# Approximate seconds of each test group in a fresh clone under two workers (2026-12-24, commit 600b065: the SOLO_S
-# tests' own durations, the groups' sums of their slowest tests, rounded; test_faults' from its fixture's setup):
-# groups are handed out longest first (longest-processing-time scheduling keeps the two workers' ends close; a
-# group missing here counts 0 and runs last). Tests here by name compile alone (no compiled fixture shared with
-# another test) and form their own group.
+# Approximate seconds of each test group in a fresh clone under two workers (2026-12-17, commit e6964f8;
+# test_env's after its compiles became compile_fast, a2fcdaf, estimated from its 250 s alone: the SOLO_S
+# tests' own durations, the groups' sums of their slowest tests, rounded): groups are handed out
+# longest first (longest-processing-time scheduling keeps the two workers' ends close). Tests here by name
+# compile alone (no compiled fixture shared with another test) and form their own group.
 SOLO_S = {
-    "test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains_is_finite": 463,
-    "test_benchmark_quick_runs_and_writes_json": 245,
-    "test_rollout_gradient_wrt_controller_params_is_finite": 99,
-    "test_locomotion_eval_short_run_forward_walks": 145,
-    "test_stays_up_under_50n_lateral_handle_pulls_and_steps_with_them": 70,
+    "test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains_is_finite": 503,
+    "test_benchmark_quick_runs_and_writes_json": 356,
+    "test_rollout_gradient_wrt_controller_params_is_finite": 120,
+    "test_locomotion_eval_short_run_forward_walks": 172,
+    "test_stays_up_under_50n_lateral_handle_pulls_and_steps_with_them": 100,
 }
-GROUP_S = {"trace": 450, "test_intent": 420, "test_faults": 170, "test_sharding": 140, "test_env": 250, "test_model": 100,
+GROUP_S = {"trace": 450, "test_intent": 420, "test_sharding": 140, "test_env": 250, "test_model": 100,
            "test_shared": 80, "test_terrain_sensors": 60, "test_operator": 45, "test_authority": 40}
 
 
