@@ -283,8 +283,7 @@ def main(argv=None) -> int:
         if store is not None:
             store.save("grad_check", chk)
     g_auto, g_fd = np.asarray(chk["autodiff"]), np.asarray(chk["finite_difference"])
-    scale = np.maximum(np.abs(g_fd), 1e-3 * np.max(np.abs(g_fd)) + 1e-12)
-    rel = np.abs(g_auto - g_fd) / scale
+    rel = tn.relative_errors(g_auto, g_fd)
     grad_check = {name: float(rel[i]) for i, name in enumerate(tn.TUNED)}
 
     if args.check_only:

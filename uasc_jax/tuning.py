@@ -198,7 +198,6 @@ def heldout_summary(per_trial_j: dict) -> dict:
     ({"nominal": [N], "gradient": [N], ...}, the same trials in the same order): {set: {"mean", "std", "ci",
     "n"}} (a bootstrap interval over trials, `stats.summary`) and {set}_minus_nominal: the paired difference of
     J (negative: the tuned set is better) with its interval and Wilcoxon's p (`stats.paired_diff`)."""
-    from uasc_jax.evaluation import metrics as mt
     from uasc_jax.evaluation import stats as st
 
     per = {k: {"J": np.asarray(v, float)} for k, v in per_trial_j.items()}
@@ -209,8 +208,7 @@ def heldout_summary(per_trial_j: dict) -> dict:
     out = {k: st.summary(v, "J") for k, v in per.items()}
     for k in per:
         if k != "nominal":
-            out[f"{k}_minus_nominal"] = st.paired_diff(per[k], per["nominal"], "J",
-                                                       mt.wilcoxon_p(per[k]["J"], per["nominal"]["J"]))
+            out[f"{k}_minus_nominal"] = paired_j_diff(per[k]["J"], per["nominal"]["J"])
     return out
 
 
@@ -240,12 +238,17 @@ def gradient_cosines(g32, g64) -> dict:
             "passed": {g: (c is not None and c >= COSINE_MIN) for g, c in groups.items()}}
 
 
+def relative_errors(g_auto, g_fd) -> np.ndarray:
+    """[P] |g_auto - g_fd| / max(|g_fd|, 1e-3 max|g_fd|): every gradient check's error per parameter."""
+    ga, gf = np.asarray(g_auto, np.float64), np.asarray(g_fd, np.float64)
+    return np.abs(ga - gf) / np.maximum(np.abs(gf), 1e-3 * np.max(np.abs(gf)) + 1e-12)
+
+
 def x64_check_summary(g_auto, g_fd, fd_step: float) -> dict:
     """The float64 check: relative error |g_auto - g_fd| / max(|g_fd|, 1e-3 max|g_fd|) per parameter against
     X64_REL_TOL (the same scale as the float32 check's)."""
     ga, gf = np.asarray(g_auto, np.float64), np.asarray(g_fd, np.float64)
-    scale = np.maximum(np.abs(gf), 1e-3 * np.max(np.abs(gf)) + 1e-300)
-    rel = np.abs(ga - gf) / scale
+    rel = relative_errors(ga, gf)
     return {"relative_error": {k: float(rel[i]) for i, k in enumerate(TUNED)}, "threshold": X64_REL_TOL,
             "passed": {k: bool(rel[i] <= X64_REL_TOL) for i, k in enumerate(TUNED)}, "fd_step": float(fd_step),
             "autodiff": ga.tolist(), "finite_difference": gf.tolist()}
