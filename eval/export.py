@@ -39,6 +39,7 @@ from uasc_jax.models.onnx_export import flat_member_params, intent_onnx
 from uasc_jax.tuning import apply_tuned
 
 CONTROL_HZ = 50
+SENSOR_HZ = 100  # the F/T's sample rate (EnvConfig.rates.sensor_hz): the ft_dynamics EMA's sample period
 def _f(x):
     a = np.asarray(x, np.float64)
     return float(a) if a.ndim == 0 else a.tolist()
@@ -71,7 +72,7 @@ def controller_parameters(p: sh.SharedParams) -> dict:
         # sport-mode velocity interface takes the command only, its own controller realises it
         "locomotion": {"k_a": _f(p.loco.k_a), "d_a": _f(p.loco.d_a)},
         # the fault monitor's thresholds (control.monitor) and the controlled stop's tick
-        "monitor": dict(_group(p.monitor), control_dt=1.0 / CONTROL_HZ),
+        "monitor": dict(_group(p.monitor), control_dt=1.0 / CONTROL_HZ, sensor_dt=1.0 / SENSOR_HZ),
     }
 
 

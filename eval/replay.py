@@ -51,6 +51,7 @@ def replay_runtime(rt, crec: dict, progress=None) -> dict:
             inputs = {k: crec[f"in_{k}"][b, t] for k in INPUT_KEYS}
             # the F/T samples the monitor took since the last tick (recorded at its end; none before the first)
             inputs["ft_samples"] = crec["mon_ft_samples"][b, t - 1] if t else np.zeros((0, 6), np.float32)
+            inputs["dyn_samples"] = crec["mon_dyn_samples"][b, t - 1] if t else np.zeros((0, 3), np.float32)
             t0 = time.perf_counter()
             out = rt.step(inputs)
             times.append(time.perf_counter() - t0)

@@ -57,7 +57,7 @@ def test_manifest_describes_everything_the_runtime_needs(artifact):
     from uasc_jax.deploy.runtime import sha256
 
     man = json.load(open(os.path.join(artifact, "manifest.json")))
-    assert man["schema_version"] == 4 and man["control_hz"] == 50 and man["window"] == 16
+    assert man["schema_version"] == 5 and man["control_hz"] == 50 and man["window"] == 16
     from uasc_jax.control import monitor as mo
 
     assert man["monitor_flags"] == list(mo.FLAGS) and man["robot_only_flags"] == list(mo.ROBOT_ONLY_FLAGS)

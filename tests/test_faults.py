@@ -254,13 +254,13 @@ def test_fault_analysis_by_hand():
 
 
 SENSOR_RUN = ("ft_hold", "ft_zero", "ft_saturate", "ft_bias", "imu_freeze", "imu_bias", "tracker_stale",
-              "tracker_jump", "map_holes", "map_stale", "intent_stale", "let_go", "motor_dead", "stumble")
+              "tracker_jump", "map_holes", "map_stale", "intent_stale", "let_go", "ft_drift", "motor_dead", "stumble")
 
 
 @pytest.fixture(scope="module")
 def fault_run(tmp_path_factory):
     """`python -m eval.faults --quick` for Ours on every detectable kind, a dead motor and a stumble (one
-    compiled closed loop with fault state: 14 faulted and 2 fault-free trials of 8 s)."""
+    compiled closed loop with fault state: 15 faulted and 2 fault-free trials of 8 s)."""
     from eval import faults as ev
 
     out = tmp_path_factory.mktemp("faults")
@@ -272,7 +272,7 @@ def fault_run(tmp_path_factory):
 
 def test_faults_in_the_loop_are_seen_and_the_commands_stay_safe(fault_run):
     """In the closed loop every injected sensor fault (and letting go) raises a monitor flag within 0.6 s of
-    its onset, the fault-free trials raise none, and no command is non-finite or outside the limits, a
+    its onset (the drift within 3 s, while it acts), the fault-free trials raise none, and no command is non-finite or outside the limits, a
     map with NaN holes and a dead motor included."""
     out, res = fault_run
     ours = res["methods"]["Ours"]
@@ -284,6 +284,10 @@ def test_faults_in_the_loop_are_seen_and_the_commands_stay_safe(fault_run):
         assert b["trials"] == 1 and b["detected_pct"] == 100.0, (k, b)
         assert b["detect_s_median"] <= 0.6, (k, b)  # hands off: 25 ticks; the others a few
         assert b["safe_s_median"] is not None and b["safe_s_median"] <= 1.5, (k, b)  # stop ramp from <= 0.8 m/s
+    # the drift (3-8 N/s) has no jump: the F/T against the robot's dynamics sees it while it acts, within 3 s
+    b = ours["by_kind"]["ft_drift"]
+    assert b["detected_pct"] == 100.0 and b["detected_during_pct"] == 100.0, b
+    assert b["detected_by"] == {"ft_dynamics": 1} and b["detect_s_median"] <= 3.0, b
     # a channel railed at the range: the locomotion layer gets no phantom 200 N (shared.loco_view), no fall
     assert ours["by_kind"]["ft_saturate"]["falls_pct"] == 0.0
     assert (out / "faults.md").read_text().startswith("# Faults in the loop")
@@ -300,11 +304,14 @@ def test_numpy_runtime_monitor_matches_jax_step_by_step():
     from uasc_jax.deploy.runtime import Monitor
 
     mp = mo.monitor_params()
-    params = {k: float(getattr(mp, k)) for k in mp.__dataclass_fields__}
-    ft_sample, tick = jax.jit(mo.ft_sample), jax.jit(mo.tick)
+    params = dict({k: float(getattr(mp, k)) for k in mp.__dataclass_fields__}, sensor_dt=0.01)
+    ft_sample, tick = jax.jit(lambda mp, ms, f, fd: mo.ft_sample(mp, ms, f, fd, 0.01)), jax.jit(mo.tick)
     rng = np.random.default_rng(1)
     n = 60
     ft_stream = _noisy_ft(rng, 2 * n)
+    # the dynamics' handle force: the F/T's less its noise, then (from sample 5) a 20 N/s drift on the F/T
+    dyn_stream = ft_stream[:, :3] + rng.normal(size=(2 * n, 3)).astype(np.float32)
+    ft_stream[5:, 1] += 20.0 * np.arange(2 * n - 5, dtype=np.float32) / 100.0
     ft_stream[80:90] = ft_stream[79]
     ft_stream[100:, 0] += 20.0
     obs = rng.normal(size=(n, OBS_DIM)).astype(np.float32) * 0.1
@@ -320,9 +327,10 @@ def test_numpy_runtime_monitor_matches_jax_step_by_step():
     nm = Monitor(params, mo.FLAGS, mo.ROBOT_ONLY_FLAGS)
     modes = []
     for k in range(n):
-        for x in ft_stream[2 * k: 2 * k + 2]:
-            ms = ft_sample(mp, ms, jnp.asarray(x, jnp.float32))
-            nm.ft_sample(x)
+        for x, fd in zip(ft_stream[2 * k: 2 * k + 2], dyn_stream[2 * k: 2 * k + 2]):
+            ms = ft_sample(mp, ms, jnp.asarray(x, jnp.float32), jnp.asarray(fd, jnp.float32))
+            nm.ft_sample(x, fd)
+            np.testing.assert_allclose(nm.dyn_ema, np.asarray(ms.dyn_ema), atol=1e-4)
             assert list(np.asarray(ms.flags)) == list(nm.flags), (k, mo.flag_names(ms.flags), nm.raised())
         ok = bool(np.isfinite(maps[k]).all())
         ms = tick(mp, ms, jnp.asarray(obs[k]), jnp.asarray(xr[k]), jnp.asarray(maps[k]), jnp.asarray(ok))
@@ -331,7 +339,7 @@ def test_numpy_runtime_monitor_matches_jax_step_by_step():
         assert int(ms.mode) == nm.mode
         modes.append(nm.mode)
     assert set(nm.raised()) == {"ft_frozen", "ft_jump", "hands_off", "imu_frozen", "map_stale", "xr_jump",
-                                "map_invalid"} and modes[-1] == 2
+                                "map_invalid", "ft_dynamics"} and modes[-1] == 2
     u = np.asarray([0.5, -0.2, 0.1], np.float32)
     np.testing.assert_allclose(nm.stop_command(u, 0.02), mo.stop_command(mp, jnp.asarray(u), 0.02), atol=1e-7)
 
@@ -350,3 +358,88 @@ def test_locomotion_gets_no_handle_wrench_once_the_ft_is_distrusted():
                          ("xr_frozen", False)):
         out = sh.loco_view(ms.replace(flags=ms.flags.at[mo.FLAGS.index(flag)].set(True)), v)
         np.testing.assert_array_equal(out.ft, 0.0 if zeroed else v.ft)
+
+
+def test_dynamics_base_force_agrees_with_mujoco_c_and_recovers_the_applied_force():
+    """`robot.dynamics_base_force` (MJX) equals the same equation evaluated with MuJoCo C (mj_mulM, mj_jac)
+    on a stepped standing Go2 under a known trunk force, and with the joints' friction loss zeroed the
+    equation recovers that force exactly (the only unknowns then are the feet's contacts and the trunk's
+    force, which the leg rows and base rows separate)."""
+    import mujoco
+    from mujoco import mjx
+
+    from uasc_jax.config import EnvConfig
+    from uasc_jax.constants import ids_from_model
+    from uasc_jax.envs import robot
+    from uasc_jax.envs.scene import compile_scene
+
+    mm = compile_scene(EnvConfig().terrain, 0.002)
+    ids = ids_from_model(mm)
+    est = jax.jit(lambda m, d: robot.dynamics_base_force(m, d, ids))
+
+    def run(model, steps=400):
+        d = mujoco.MjData(model)
+        d.qpos[:] = ids.home_qpos
+        mujoco.mj_forward(model, d)
+        q0 = d.qpos[ids.qpos_joints].copy()
+        force = np.array([20.0, -10.0, 0.0])
+        for k in range(steps):
+            d.ctrl[:] = 60.0 * (q0 - d.qpos[ids.qpos_joints]) - 2.0 * d.qvel[ids.qvel_joints]
+            d.xfrc_applied[:] = 0.0
+            d.xfrc_applied[ids.base_body, :3] = force * (1.0 + 0.5 * np.sin(0.03 * k))
+            mujoco.mj_step(model, d)  # qacc, qM, the bias forces and the kinematics: of the pre-step state
+        return d
+
+    def c_estimate(model, d):
+        Mq = np.zeros(model.nv)
+        mujoco.mj_mulM(model, d, Mq, d.qacc)
+        fric = -model.dof_frictionloss * np.tanh(d.qvel / robot.FRICTION_VEL_RADS)
+        r = Mq + d.qfrc_bias - d.qfrc_actuator - d.qfrc_passive - fric
+        f = np.zeros(3)
+        for i in range(4):
+            p = d.site_xpos[ids.foot_sites[i]] - np.array([0.0, 0.0, ids.foot_radius])
+            jp = np.zeros((3, model.nv))
+            mujoco.mj_jac(model, d, jp, None, p, ids.foot_bodies[i])
+            dofs = ids.qvel_joints.reshape(4, 3)[i]
+            f += np.linalg.solve(jp[:, dofs] @ jp[:, dofs].T, jp[:, dofs] @ r[dofs])
+        return r[:3] - f
+
+    d = run(mm)
+    mx = mjx.put_model(mm)
+    got = np.asarray(est(mx, mjx.put_data(mm, d)))
+    np.testing.assert_allclose(got, c_estimate(mm, d), atol=0.05)
+    assert abs(got[0] - d.xfrc_applied[ids.base_body, 0]) < 5.0  # resting joints' friction: a few N at most
+    mm.dof_frictionloss[:] = 0.0
+    d0 = run(mm)
+    np.testing.assert_allclose(c_estimate(mm, d0), d0.xfrc_applied[ids.base_body, :3], atol=0.2)
+    np.testing.assert_allclose(np.asarray(est(mjx.put_model(mm), mjx.put_data(mm, d0))),
+                               d0.xfrc_applied[ids.base_body, :3], atol=0.2)
+
+
+def test_ft_dynamics_check_by_hand():
+    """The F/T-against-dynamics check (monitor.dynamics_residual): a constant 10 N residual fills the 1 s EMA
+    to 6 N after ceil(ln 0.4 / ln 0.99) = 92 samples at 100 Hz, so the flag rises at sample 92 with a 0.5 s
+    warm-up and at sample 100 with a 1 s one; a 100 N push of 0.3 s (the dynamics see it, the F/T not) is
+    clipped to 15 N a sample and peaks the EMA at 15 (1 - 0.99^30) = 3.89 N: no flag; a drift of 3 N/s
+    (the slowest drawn) is flagged within 3 s; a non-finite F/T sample leaves the EMA as it was."""
+    step = jax.jit(lambda mp, ms, f, fd: mo.ft_sample(mp, ms, f, fd, 0.01))
+
+    def first_flag(mp, res, n):
+        ms = mo.init_state(OBS_DIM, (4, 4))
+        for k in range(n):
+            ms = step(mp, ms, jnp.zeros(6).at[0].set(res(k)), jnp.zeros(3))
+            if bool(ms.flags[mo.F["ft_dynamics"]]):
+                return k + 1, ms
+        return None, ms
+
+    assert first_flag(mo.monitor_params(ft_dyn_warmup_s=0.5), lambda k: 10.0, 200)[0] == 92
+    assert first_flag(mo.monitor_params(), lambda k: 10.0, 200)[0] == 100
+    none, ms = first_flag(mo.monitor_params(), lambda k: -100.0 if 150 <= k < 180 else 0.0, 180)
+    assert none is None
+    np.testing.assert_allclose(float(jnp.linalg.norm(ms.dyn_ema)), 15.0 * (1 - 0.99**30), rtol=1e-4)
+    k_drift, _ = first_flag(mo.monitor_params(), lambda k: 3.0 * max(k - 100, 0) / 100.0, 500)
+    assert k_drift is not None and (k_drift - 100) / 100.0 <= 3.0
+    ms = mo.init_state(OBS_DIM, (4, 4))
+    ms = step(mo.monitor_params(), ms, jnp.zeros(6).at[0].set(10.0), jnp.zeros(3))
+    ms2 = step(mo.monitor_params(), ms, jnp.full(6, jnp.nan), jnp.zeros(3))
+    np.testing.assert_array_equal(ms2.dyn_ema, ms.dyn_ema)

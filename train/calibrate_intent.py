@@ -58,7 +58,7 @@ def main(argv=None) -> int:
     from uasc_jax.cache import enable_compilation_cache
 
     enable_compilation_cache()
-    from uasc_jax.cli import write_json
+    from uasc_jax.cli import meta, write_json
     from uasc_jax.intent_data import DataConfig, generate
     from uasc_jax.models.baselines import evaluate_baselines, fit_baselines
     from uasc_jax.models.checkpoint import IntentModel
@@ -67,6 +67,8 @@ def main(argv=None) -> int:
     variants = ["force_only", "force_motion"] + (["full"] if args.full else [])
     os.makedirs(args.out, exist_ok=True)
     results = {}
+    t_start = time.time()
+    argv_l = ["train.calibrate_intent"] + (sys.argv[1:] if argv is None else list(argv))
     for name, overrides in settings:
         t0 = time.time()
         env_ov = tuple(o for o in overrides if not o.startswith("data."))
@@ -95,7 +97,9 @@ def main(argv=None) -> int:
         results[name] = row
         write_json(os.path.join(args.out, "calibration.json"), {"targets": TARGETS, "tolerance": TOLERANCE,
                                                              "epochs": args.epochs, "members": args.members,
-                                                             "settings": results})
+                                                             "settings": results,
+                                                             "meta": meta(argv_l, seed=args.seed,
+                                                                          wall_s=time.time() - t_start)})
         print(_line(name, row, variants), flush=True)
     print(f"wrote {os.path.join(args.out, 'calibration.json')}", file=sys.stderr)
     return 0

@@ -26,6 +26,11 @@ map_invalid   a non-finite cell in the local map (the cell is treated as unknown
 map_stale     the map bit-identical for `map_stale_ticks` ticks (it updates every 5)         stop
 hands_off     |f_xy| below `hands_off_n` for `hands_off_ticks` ticks once the handle was held  stop
               (|f_xy| above `grip_n` once): nobody holds it
+ft_dynamics   the F/T's planar force against the handle force the robot's own dynamics imply  stop
+              (`robot.dynamics_base_force`, through the F/T's own low-pass): the residual,
+              each 100 Hz sample clipped to `ft_dyn_clip_n` (a push or a bump is brief), in an
+              EMA of `ft_dyn_tau_s`, beyond `ft_dyn_n` once `ft_dyn_warmup_s` have passed: an
+              offset that grows too slowly for `ft_jump` (a drift)
 
 Flags latch for the rest of the trial (a sensor that misbehaved once is not trusted again without a
 reset). Modes: `robot_only`, the human authority 0 (u = u_r*, eq. 27 with alpha_eff = 0; the critical set
@@ -44,7 +49,7 @@ from flax import struct
 from uasc_jax.numerics import real
 
 FLAGS = ("nonfinite", "ft_frozen", "ft_rail", "ft_jump", "xr_frozen", "xr_jump", "imu_frozen", "imu_jump",
-         "obs_frozen", "map_invalid", "map_stale", "hands_off")
+         "obs_frozen", "map_invalid", "map_stale", "hands_off", "ft_dynamics")
 F = {k: i for i, k in enumerate(FLAGS)}
 ROBOT_ONLY_FLAGS = ("imu_frozen", "imu_jump", "obs_frozen")
 MODES = ("nominal", "robot_only", "stop")
@@ -66,13 +71,17 @@ class MonitorParams:
     hands_off_ticks: jax.Array  # ... for this many 50 Hz ticks: nobody holds the handle
     grip_n: jax.Array  # |f_xy| above this once: the handle has been held (the hands-off check arms)
     stop_decel: jax.Array  # the controlled stop's ramp (m/s^2 and rad/s^2)
+    ft_dyn_n: jax.Array  # |EMA of the F/T-minus-dynamics planar residual| beyond this (N): ft_dynamics
+    ft_dyn_tau_s: jax.Array  # that EMA's time constant (s)
+    ft_dyn_clip_n: jax.Array  # each sample's residual clipped to this norm first (N)
+    ft_dyn_warmup_s: jax.Array  # the check arms after this long (s of F/T samples)
     enabled: jax.Array  # 1: the flags act on the command; 0: they are only recorded
 
 
 def monitor_params(**kw) -> MonitorParams:
     d = dict(frozen_ticks=3.0, ft_rail_n=199.0, ft_jerk_n=12.0, xr_jump_m=0.15, imu_jump_ms2=2.0,
              gyro_jump_rads=0.4, map_stale_ticks=8.0, hands_off_n=1.0, hands_off_ticks=25.0, grip_n=3.0, stop_decel=1.0,
-             enabled=1.0)
+             ft_dyn_n=6.0, ft_dyn_tau_s=1.0, ft_dyn_clip_n=15.0, ft_dyn_warmup_s=1.0, enabled=1.0)
     d.update(kw)
     return MonitorParams(**{k: jnp.asarray(v, real()) for k, v in d.items()})
 
@@ -82,6 +91,11 @@ class MonitorState:
     ft1: jax.Array  # [6] the last F/T sample (100 Hz)
     ft2: jax.Array  # [6] the one before
     n_ft: jax.Array  # F/T samples seen (the second difference needs three)
+    dyn_z: jax.Array  # [3, 2] the F/T low-pass's state on the dynamics' handle force (the controller's)
+    dyn1: jax.Array  # [3] the last f_dyn sample (the replay's record)
+    dyn2: jax.Array  # [3] the one before
+    dyn_ema: jax.Array  # [2] EMA of the clipped planar residual F/T - dynamics (N)
+    n_dyn: jax.Array  # residual samples seen (the ft_dynamics check's warm-up)
     ft_same: jax.Array  # consecutive bit-identical F/T samples
     obs1: jax.Array  # [OBS_DIM] the last o_k
     xr1: jax.Array  # [5] the last x_r
@@ -100,6 +114,7 @@ class MonitorState:
 def init_state(obs_dim: int, map_shape) -> MonitorState:
     z = jnp.zeros((), real())
     return MonitorState(ft1=jnp.zeros(6), ft2=jnp.zeros(6), n_ft=jnp.zeros((), jnp.int32), ft_same=z,
+                        dyn_z=jnp.zeros((3, 2)), dyn1=jnp.zeros(3), dyn2=jnp.zeros(3), dyn_ema=jnp.zeros(2), n_dyn=z,
                         obs1=jnp.zeros(obs_dim), xr1=jnp.zeros(5), map1=jnp.zeros(map_shape),
                         n_tick=jnp.zeros((), jnp.int32), xr_same=z, imu_same=z, obs_same=z, map_same=z,
                         low_force=z, gripped=jnp.zeros((), bool), flags=jnp.zeros(len(FLAGS), bool), mode=jnp.zeros((), jnp.int32))
@@ -109,9 +124,25 @@ def _count(same, c):
     return jnp.where(same, c + 1.0, 0.0)
 
 
-def ft_sample(mp: MonitorParams, ms: MonitorState, ft) -> MonitorState:
+def dynamics_residual(mp: MonitorParams, ms: MonitorState, f, f_dyn, ok, dt: float):
+    """(EMA [2], samples seen, ft_dynamics raised) after one sample: the planar residual of the F/T force
+    f [>= 2] against the dynamics' handle force f_dyn [>= 2] (both sensor frame, N), clipped to
+    ft_dyn_clip_n, into the EMA of time constant ft_dyn_tau_s (dt: the sample period, s); a non-finite
+    F/T sample (ok False) leaves it as it was."""
+    e = f[:2] - f_dyn[:2]
+    n = jnp.sqrt(jnp.sum(e * e))
+    e = e * jnp.minimum(1.0, mp.ft_dyn_clip_n / jnp.maximum(n, 1e-9))
+    a = jnp.minimum(dt / mp.ft_dyn_tau_s, 1.0)
+    ema = jnp.where(ok & jnp.all(jnp.isfinite(f_dyn[:2])), ms.dyn_ema + a * (e - ms.dyn_ema), ms.dyn_ema)
+    n_dyn = ms.n_dyn + 1.0
+    raised = (n_dyn * dt >= mp.ft_dyn_warmup_s) & (jnp.sqrt(jnp.sum(ema * ema)) > mp.ft_dyn_n)
+    return ema, n_dyn, raised
+
+
+def ft_sample(mp: MonitorParams, ms: MonitorState, ft, f_dyn=None, dt: float = 0.01) -> MonitorState:
     """The 100 Hz checks on one F/T sample [6]: frozen, at the rail, a second difference no filtered
-    force can have."""
+    force can have; with f_dyn [3] (the handle force the robot's dynamics imply, sensor frame, through the
+    F/T's low-pass; dt its sample period, s) also the F/T against it (ft_dynamics)."""
     ok = jnp.all(jnp.isfinite(ft))
     f = jnp.where(jnp.isfinite(ft), ft, 0.0)
     same = jnp.all(f == ms.ft1) & (ms.n_ft >= 1)
@@ -121,7 +152,11 @@ def ft_sample(mp: MonitorParams, ms: MonitorState, ft) -> MonitorState:
     rail = jnp.any(jnp.abs(f[:3]) >= mp.ft_rail_n)
     new = (jnp.zeros(len(FLAGS), bool).at[F["ft_frozen"]].set(ft_same >= mp.frozen_ticks)
            .at[F["ft_rail"]].set(rail).at[F["ft_jump"]].set(jump).at[F["nonfinite"]].set(~ok))
-    return ms.replace(ft2=ms.ft1, ft1=f, n_ft=jnp.minimum(ms.n_ft + 1, 2), ft_same=ft_same, flags=ms.flags | new)
+    ms = ms.replace(ft2=ms.ft1, ft1=f, n_ft=jnp.minimum(ms.n_ft + 1, 2), ft_same=ft_same, flags=ms.flags | new)
+    if f_dyn is None:
+        return ms
+    ema, n_dyn, raised = dynamics_residual(mp, ms, f, f_dyn, ok, dt)
+    return ms.replace(dyn2=ms.dyn1, dyn1=f_dyn, dyn_ema=ema, n_dyn=n_dyn, flags=ms.flags.at[F["ft_dynamics"]].set(ms.flags[F["ft_dynamics"]] | raised))
 
 
 def tick(mp: MonitorParams, ms: MonitorState, obs, x_r, map_h, map_ok=None) -> MonitorState:

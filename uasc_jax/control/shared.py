@@ -51,7 +51,7 @@ from uasc_jax.control import robot_safe as rs
 from uasc_jax.control.guidance import COMMAND_LIMITS, ForceFollowParams, force_follow_params, force_following
 from uasc_jax.control.locomotion import LocomotionController, LocoParams, LocoState, loco_params
 from uasc_jax.envs import robot
-from uasc_jax.envs.sensors import OBS_DIM, NormStats, normalize
+from uasc_jax.envs.sensors import OBS_DIM, NormStats, biquad_step, butterworth2, normalize
 from uasc_jax.models.baselines import axis_class
 from uasc_jax.models.confidence import ConfidenceParams, confidence_params, ensemble_intent
 from uasc_jax.models.intent import (
@@ -64,7 +64,7 @@ from uasc_jax.models.intent import (
 from uasc_jax.numerics import real, safe_norm, to_heading
 
 BASELINE_PARAMS_JSON = os.path.join(os.path.dirname(__file__), "baseline_params.json")
-_FT_DISTRUSTED = jnp.asarray([f in ("ft_frozen", "ft_rail", "ft_jump") for f in mon.FLAGS])
+_FT_DISTRUSTED = jnp.asarray([f in ("ft_frozen", "ft_rail", "ft_jump", "ft_dynamics") for f in mon.FLAGS])
 SAFE_SPEED_MS = 0.5  # |v| cap of the conservative safe command (m/s): the rough-terrain speed limit
 K_YIELD = 0.015  # safe command's compliance to the handle force (m/s per N): 33 N -> 0.5 m/s
 
@@ -339,6 +339,10 @@ class SharedController:
         self.record_inputs = record_inputs
         self.net = IntentNet(modalities=variant_modalities(variant))
         self.control_hz = float(env.cfg.rates.control_hz)
+        # the F/T's own low-pass (the sensor's datasheet filter), run on the dynamics' handle force so the
+        # monitor compares like with like (ft_dynamics)
+        self.sensor_dt = 1.0 / float(env.cfg.rates.sensor_hz)
+        self.ft_filter = butterworth2(env.cfg.sensors.ft_cutoff_hz, float(env.cfg.rates.sensor_hz))
         # smooth: the soft-argmin foothold selection (differentiable through the footholds)
         self.loco = LocomotionController(env, terrain_aware=True, smooth=smooth)
 
@@ -441,9 +445,19 @@ class SharedController:
             fault=fault, v_d=v_est, w_d=w_est, mu=mu, cues=cues, f_norm=safe_norm(ft[:3]), d_stab=inp.d_stab,
         )
 
+    def dynamics_reading(self, m, ms: mon.MonitorState, view):
+        """(f_dyn [3], the low-pass state): the handle force the robot's dynamics imply
+        (`robot.dynamics_base_force`), in the F/T's frame, through the F/T's own low-pass."""
+        d = view.robot
+        R = d.xmat[self.env.ids.base_body]  # the kinematics of the same forward pass as qacc
+        b, a = self.ft_filter
+        return biquad_step(b, a, ms.dyn_z, R.T @ robot.dynamics_base_force(m, d, self.env.ids))
+
     def update(self, params: SharedParams, m, cs: SharedState, view) -> SharedState:
-        """100 Hz: the monitor's F/T checks, the locomotion layer on the map with unknown cells as worst ground."""
-        ms = mon.ft_sample(params.monitor, cs.mon, view.ft)
+        """100 Hz: the monitor's F/T checks (the F/T against the robot's dynamics included), the locomotion
+        layer on the map with unknown cells as worst ground."""
+        f_dyn, dyn_z = self.dynamics_reading(m, cs.mon, view)
+        ms = mon.ft_sample(params.monitor, cs.mon.replace(dyn_z=dyn_z), view.ft, f_dyn, self.sensor_dt)
         view = loco_view(ms, view).replace(tmap=mon.sanitize_map(view.tmap))
         return cs.replace(loco=self.loco.update(params.loco, m, cs.loco, view), mon=ms)
 
@@ -456,8 +470,9 @@ class SharedController:
         r.update(u_h=cs.u_h, u_r=cs.u_r, gamma=cs.gamma, eta=cs.eta, alpha=cs.alpha, alpha_eff=cs.alpha_eff,
                  critical=cs.critical, fault=cs.fault, v_d=cs.v_d, w_d=cs.w_d, mu=cs.mu, cues=cs.cues,
                  max_tau=cs.loco.max_tau, u=cs.u_prev, f_norm=cs.f_norm, d_stab_seen=cs.d_stab,
-                 mon_flags=cs.mon.flags, mon_mode=cs.mon.mode)
+                 mon_flags=cs.mon.flags, mon_mode=cs.mon.mode, mon_dyn_ema=cs.mon.dyn_ema)
         if self.record_inputs:
             r.update({f"in_{f.name}": getattr(cs.inputs, f.name) for f in dataclasses.fields(cs.inputs)})
             r["mon_ft_samples"] = jnp.stack([cs.mon.ft2, cs.mon.ft1])  # this tick's two 100 Hz F/T samples
+            r["mon_dyn_samples"] = jnp.stack([cs.mon.dyn2, cs.mon.dyn1])  # ... and the dynamics' handle force
         return r

@@ -16,9 +16,10 @@ import os
 
 import numpy as np
 
-SCHEMA_VERSION = 4  # 2: the terrain cues weigh the map by risk_window (parameters.risk_ramp_m); 3: Phi's shrink,
+SCHEMA_VERSION = 5  # 2: the terrain cues weigh the map by risk_window (parameters.risk_ramp_m); 3: Phi's shrink,
 # J_prog's prog_to_uh and yaw_opt (refused unless 0), the method's admittance_gamma; 4: the fault monitor
-# (parameters.monitor, monitor_flags, robot_only_flags)
+# (parameters.monitor, monitor_flags, robot_only_flags); 5: the F/T against the robot's dynamics
+# (parameters.monitor's ft_dyn_* and sensor_dt, the optional input dyn_samples, the flag ft_dynamics)
 F = np.float32
 
 
@@ -387,7 +388,9 @@ FAULT_ON_RANGE = ("ft",)
 class Monitor:
     """The fault monitor of `uasc_jax.control.monitor` in NumPy (the same checks, counters and latched flags;
     docs/faults.md): `ft_sample` for each 100 Hz F/T sample, `tick` once per 50 Hz tick; `mode` 0 nominal,
-    1 robot-only authority, 2 the controlled stop."""
+    1 robot-only authority, 2 the controlled stop. `ft_sample(ft, f_dyn)` with the dynamics' handle force
+    f_dyn [3] (sensor frame, through the F/T's low-pass) also runs the ft_dynamics check; without it that
+    check does not run (a robot without a momentum observer)."""
 
     def __init__(self, params: dict, flags, robot_only):
         self.p = {k: F(v) for k, v in params.items()}
@@ -402,6 +405,8 @@ class Monitor:
         self.ft2 = np.zeros(6, F)
         self.n_ft = 0
         self.ft_same = 0.0
+        self.dyn_ema = np.zeros(2, F)
+        self.n_dyn = 0.0
         self.obs1 = None
         self.xr1 = np.zeros(5, F)
         self.map1 = None if map_shape is None else np.zeros(map_shape, F)
@@ -415,7 +420,7 @@ class Monitor:
         if on:
             self.flags[self.idx[name]] = True
 
-    def ft_sample(self, ft):
+    def ft_sample(self, ft, f_dyn=None):
         ft = np.asarray(ft, F)
         ok = bool(np.isfinite(ft).all())
         f = np.where(np.isfinite(ft), ft, F(0.0)).astype(F)
@@ -427,6 +432,21 @@ class Monitor:
         self._raise("ft_jump", self.n_ft >= 2 and d2 > self.p["ft_jerk_n"])
         self._raise("nonfinite", not ok)
         self.ft2, self.ft1, self.n_ft = self.ft1, f, min(self.n_ft + 1, 2)
+        if f_dyn is not None:
+            self._dynamics(f, np.asarray(f_dyn, F), ok)
+
+    def _dynamics(self, f, f_dyn, ok: bool):
+        """ft_dynamics: the clipped planar residual F/T - dynamics into its EMA (control.monitor.dynamics_residual)."""
+        p, dt = self.p, F(self.p["sensor_dt"])
+        e = (f[:2] - f_dyn[:2]).astype(F)
+        n = F(np.sqrt(np.sum(e * e)))
+        e = (e * min(F(1.0), F(p["ft_dyn_clip_n"] / max(n, F(1e-9))))).astype(F)
+        a = min(F(dt / p["ft_dyn_tau_s"]), F(1.0))
+        if ok and np.isfinite(f_dyn[:2]).all():
+            self.dyn_ema = (self.dyn_ema + a * (e - self.dyn_ema)).astype(F)
+        self.n_dyn += 1.0
+        self._raise("ft_dynamics", self.n_dyn * dt >= p["ft_dyn_warmup_s"]
+                    and float(np.sqrt(np.sum(self.dyn_ema * self.dyn_ema))) > p["ft_dyn_n"])
 
     def tick(self, obs, x_r, map_h, map_ok: bool):
         p = self.p
@@ -514,7 +534,9 @@ class SharedControlRuntime:
     filtered handle wrench, `x_r` [5] the tracker's relative state, `map_h`, `map_slope`, `map_rho`,
     `map_occupancy` [C, C] and `map_xy` [C, C, 2] the local map and its cell centres in the robot yaw
     frame, `d_stab` the support margin (m); optionally `ft_samples` [n, 6], the 100 Hz F/T samples since the
-    last tick, oldest first (the fault monitor's F/T checks run on each; default: `ft` alone). Returns
+    last tick, oldest first (the fault monitor's F/T checks run on each; default: `ft` alone), and
+    `dyn_samples` [n, 3], the handle force the robot's dynamics imply at the same samples (sensor frame,
+    through the F/T's low-pass; `robot.dynamics_base_force`), without which ft_dynamics does not run. Returns
     `command` [vx, vy, wz] (m/s, m/s, rad/s, robot yaw frame) and the diagnostics `gamma`, `eta`, `alpha`,
     `alpha_eff`, `critical`, `fault` (a non-finite reading: the conservative safe command), `u_h`, `u_r`,
     `v_d`, `w_d`, `mu`, `mode` (the monitor's: 0 nominal, 1 robot-only, 2 stop) and `monitor_flags` (the
@@ -662,8 +684,17 @@ class SharedControlRuntime:
                 samples = np.asarray(samples, F).reshape(-1, 6)
             except (TypeError, ValueError):
                 return self._fault_tick(["input 'ft_samples' is not an [n, 6] array of F/T samples"], outside)
-        for x in ([inp["ft"]] if samples is None else samples):
-            self.monitor.ft_sample(x)
+        dyn = inputs.get("dyn_samples")
+        if dyn is not None:
+            try:
+                dyn = np.asarray(dyn, F).reshape(-1, 3)
+            except (TypeError, ValueError):
+                return self._fault_tick(["input 'dyn_samples' is not an [n, 3] array of forces"], outside)
+            if len(dyn) != (1 if samples is None else len(samples)):
+                return self._fault_tick([f"input 'dyn_samples' has {len(dyn)} samples, the F/T "
+                                         f"{1 if samples is None else len(samples)}"], outside)
+        for i, x in enumerate([inp["ft"]] if samples is None else samples):
+            self.monitor.ft_sample(x, None if dyn is None else dyn[i])
         cell_ok = (np.isfinite(inp["map_h"]) & np.isfinite(inp["map_slope"]) & np.isfinite(inp["map_rho"])
                    & np.isfinite(inp["map_occupancy"]))
         mode = self.monitor.tick(obs, inp["x_r"], inp["map_h"], bool(cell_ok.all()))
