@@ -26,6 +26,7 @@ import numpy as np
 CPU_TRIALS, GPU_TRIALS = 1, 24  # trials a kind and scenario (GPU: 17 kinds x 24 x 5 scenarios = 2040 faulted a method)
 SAFE_U = 0.05  # |u| (inf-norm, m/s and rad/s) below which a stopping robot counts as stopped
 DETECT_GRACE_S = 1.0  # a flag up to this long after a fault ends still counts as its detection
+CONTACT_WINDOW_S = 1.0  # a false alarm this soon after the trunk or head met an obstacle is counted as after it
 QUICK_ONSET_S = (1.5, 4.0)  # --quick's onsets (its trials last 8 s)
 
 
@@ -50,10 +51,13 @@ def fault_timing(seeds, kinds, spec=None):
     return onset, onset + np.asarray(fs.duration, float)
 
 
-def trial_fault_metrics(u, flags, mode, onset, end, kinds, fall, collided, time_limits, control_hz: int = 50):
+def trial_fault_metrics(u, flags, mode, onset, end, kinds, fall, collided, time_limits, control_hz: int = 50,
+                        contact=None):
     """Per trial [B] from the 50 Hz records (u [B, T, 3], monitor flags [B, T, F], mode [B, T]) and each
     trial's fault (onset, end s; kind names, "none" fault-free): detected, detect_s, safe_s, false_alarm,
-    nonfinite and out-of-limit command counts (up to each trial's time limit), fall, collided."""
+    nonfinite and out-of-limit command counts (up to each trial's time limit), fall, collided; with contact
+    [B, T] (the trunk or head against an obstacle, latched: the environment's record) also
+    false_alarm_after_contact, a false alarm within CONTACT_WINDOW_S after the first such contact."""
     from uasc_jax.control.guidance import COMMAND_LIMITS
 
     u = np.asarray(u, float)
@@ -84,10 +88,17 @@ def trial_fault_metrics(u, flags, mode, onset, end, kinds, fall, collided, time_
     lim = np.asarray(COMMAND_LIMITS, float) * (1 + 1e-6)
     out = (np.abs(np.nan_to_num(u)) > lim).any(-1) & inside
     started = faulted & (onset < np.asarray(time_limits, float))
+    t_fa = np.where(before.any(1), t[i_fa], np.nan)
+    if contact is not None:
+        c = np.asarray(contact, bool)
+        t_c = np.where(c.any(1), t[np.argmax(c, axis=1)], np.nan)
+        after_contact = before.any(1) & (t_fa >= t_c) & (t_fa - t_c <= CONTACT_WINDOW_S)
+    else:
+        after_contact = np.zeros(len(u), bool)
     return {"faulted": faulted, "started": started, "detected": detected & faulted, "detect_s": t_det - np.where(faulted, onset, 0.0),
             "safe_s": t_safe - np.where(faulted, onset, 0.0), "false_alarm": before.any(1),
             "detected_during": during & faulted, "detect_flag": first(i_det, detected & faulted),
-            "false_alarm_flag": first(i_fa, before.any(1)),
+            "false_alarm_flag": first(i_fa, before.any(1)), "false_alarm_after_contact": after_contact,
             "nonfinite": bad.sum(1), "out_of_limit": out.sum(1), "fall": np.asarray(fall, bool),
             "collided": np.asarray(collided, bool)}
 
@@ -129,7 +140,9 @@ def summarise(per: dict, kinds) -> dict:
          "false_alarm_pct": _pct(per["false_alarm"][free]),
          "false_alarm_ci": wilson_ci(int(per["false_alarm"][free].sum()), int(free.sum())),
          "false_alarm_before_onset_pct": _pct(per["false_alarm"][f]),
-         "false_alarm_flags": _flag_counts(per["false_alarm_flag"][free]), "by_kind": {}}
+         "false_alarm_flags": _flag_counts(per["false_alarm_flag"][free]),
+         "false_alarm_after_contact": int(per["false_alarm_after_contact"][free].sum()), "by_kind": {}}
+    dyn = per.get("dyn_max")  # each trial's largest |EMA| of the F/T-minus-dynamics residual (ft_dynamics), N
     for k in kinds:
         sel = (per["kind"] == k) & (f if k != "none" else free)
         if not sel.any():
@@ -144,7 +157,19 @@ def summarise(per: dict, kinds) -> dict:
                            "safe_s_median": _q(per["safe_s"][sel][det], 50), "falls_pct": _pct(per["fall"][sel]),
                            "falls_ci": wilson_ci(int(per["fall"][sel].sum()), int(sel.sum())),
                            "obstacle_pct": _pct(per["collided"][sel])}
+        if dyn is not None:
+            d["by_kind"][k]["dyn_residual_max_n"] = {"p50": _q(dyn[sel], 50), "p95": _q(dyn[sel], 95),
+                                                     "max": _q(dyn[sel], 100)}
     return d
+
+
+def dyn_residual_max(ema, time_limits, warmup_s: float, control_hz: int = 50):
+    """[B] each trial's largest |EMA| of the ft_dynamics residual (ema [B, T, 2], N) after the check's
+    warm-up and within the trial's time limit."""
+    ema = np.linalg.norm(np.asarray(ema, float), axis=-1)
+    t = (np.arange(ema.shape[1]) + 1) / control_hz
+    ok = (t[None, :] >= warmup_s) & (t[None, :] <= np.asarray(time_limits, float)[:, None])
+    return np.where(ok, ema, -np.inf).max(1)
 
 
 def _counts(c) -> str:
@@ -163,7 +188,9 @@ def markdown(out: dict) -> str:
                   f"limits {d['out_of_limit_commands']}; false alarms {d['false_alarm_pct']:.1f} % of fault-free "
                   f"trials ({d['false_alarm_before_onset_pct']:.1f} % of faulted ones before the onset)"
                   + (f"; false alarms' first flags: {_counts(d.get('false_alarm_flags'))}"
-                     if d.get("false_alarm_flags") else ""), "",
+                     if d.get("false_alarm_flags") else "")
+                  + (f", {d['false_alarm_after_contact']} of them within {CONTACT_WINDOW_S:g} s after the trunk or head "
+                     "met an obstacle" if d.get("false_alarm_after_contact") else ""), "",
                   "| kind | trials | detected % | while acting % | first flag | detect s (median / p95) | safe s (median) "
                   "| falls % | obstacle % |",
                   "|---|---|---|---|---|---|---|---|---|"]
@@ -227,6 +254,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from uasc_jax.cli import trials_per_scenario
     from uasc_jax.config import ConfigError, check_names
+    from uasc_jax.control import monitor as mon
     from uasc_jax.control import shared as sh
     from uasc_jax.envs import faults as ft
     from uasc_jax.evaluation.protocol import operator_set
@@ -275,8 +303,10 @@ def main(argv=None) -> int:
         r = res[m]
         oc = mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits)
         per = trial_fault_metrics(r.crec["u"], r.crec["mon_flags"], r.crec["mon_mode"], onset, end, kinds_b,
-                                  oc["fall"], oc["obstacle"], r.time_limits)
+                                  oc["fall"], oc["obstacle"], r.time_limits, contact=r.rec.collided)
         per["kind"] = kinds_b
+        per["dyn_max"] = dyn_residual_max(r.crec["mon_dyn_ema"], r.time_limits,
+                                          float(mon.monitor_params().ft_dyn_warmup_s))
         out["methods"][m] = summarise(per, kinds + ["none"])
     out["meta"] = meta(["eval.faults"] + argv, seed=args.seed, wall_s=time.time() - t0, phase_s=first.phase_s)
     write_json(os.path.join(args.out, "faults.json"), out)

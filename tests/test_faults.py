@@ -443,3 +443,34 @@ def test_ft_dynamics_check_by_hand():
     ms = step(mo.monitor_params(), ms, jnp.zeros(6).at[0].set(10.0), jnp.zeros(3))
     ms2 = step(mo.monitor_params(), ms, jnp.full(6, jnp.nan), jnp.zeros(3))
     np.testing.assert_array_equal(ms2.dyn_ema, ms.dyn_ema)
+
+
+def test_dyn_residual_max_by_hand():
+    """faults.json's dyn_residual_max_n: each trial's largest |EMA| after the warm-up and within its time
+    limit (a 3-4-5 triangle's 5 N counts, the 9 N before the warm-up and the 7 N after the limit do not)."""
+    from eval.faults import dyn_residual_max
+
+    ema = np.zeros((2, 100, 2))
+    ema[0, 10] = (9.0, 0.0)  # t = 0.22 s: inside the 1 s warm-up
+    ema[0, 60] = (3.0, 4.0)  # t = 1.22 s
+    ema[1, 90] = (7.0, 0.0)  # t = 1.82 s: after trial 1's 1.5 s limit
+    ema[1, 70] = (0.0, -2.0)
+    np.testing.assert_allclose(dyn_residual_max(ema, [2.0, 1.5], 1.0), [5.0, 2.0])
+
+
+def test_false_alarm_after_contact_by_hand():
+    """false_alarm_after_contact: a fault-free trial's first flag 0.6 s after its trunk met an obstacle counts,
+    one 1.4 s after it (beyond CONTACT_WINDOW_S) and one before any contact do not."""
+    from eval.faults import trial_fault_metrics
+
+    T = 200
+    t = (np.arange(T) + 1) / 50.0
+    flags = np.zeros((3, T, len(mo.FLAGS)), bool)
+    contact = np.zeros((3, T), bool)
+    for b, (tc, tf) in enumerate([(2.0, 2.6), (2.0, 3.4), (3.0, 2.0)]):
+        contact[b, t >= tc] = True
+        flags[b, t >= tf, mo.F["ft_dynamics"]] = True
+    per = trial_fault_metrics(np.zeros((3, T, 3)), flags, np.zeros((3, T), int), np.zeros(3), np.zeros(3),
+                              ["none"] * 3, [False] * 3, [True] * 3, np.full(3, 4.0), contact=contact)
+    assert list(per["false_alarm"]) == [True, True, True]
+    assert list(per["false_alarm_after_contact"]) == [True, False, False]
