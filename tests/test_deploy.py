@@ -133,7 +133,11 @@ def test_runtime_faults_to_the_safe_command_and_rejects_bad_inputs(artifact, our
     for bad, why in ((dict(inp, ft=np.zeros(5)), "'ft' has shape [5]"),
                      ({k: v for k, v in inp.items() if k != "d_stab"}, "'d_stab' is missing"),
                      (dict(inp, x_r="five"), "'x_r' is not numeric"),
-                     (dict(inp, ft=np.asarray([900.0, 0, 0, 0, 0, 0])), "'ft' outside the sensor's range")):
+                     (dict(inp, ft=np.asarray([900.0, 0, 0, 0, 0, 0])), "'ft' outside the sensor's range"),
+                     (dict(inp, ft_samples=np.zeros(5)), "'ft_samples' is not an [n, 6] array"),
+                     (dict(inp, dyn_samples="three"), "'dyn_samples' is not an [n, 3] array"),
+                     (dict(inp, ft_samples=np.zeros((2, 6)), dyn_samples=np.zeros((1, 3))),
+                      "'dyn_samples' has 1 samples, the F/T 2")):
         out = rt.step(bad)
         assert out["fault"] and out["critical"] and any(why in r for r in out["fault_reason"]), out["fault_reason"]
         np.testing.assert_array_equal(out["command"], np.zeros(3))

@@ -307,11 +307,13 @@ def test_numpy_runtime_monitor_matches_jax_step_by_step():
     params = dict({k: float(getattr(mp, k)) for k in mp.__dataclass_fields__}, sensor_dt=0.01)
     ft_sample, tick = jax.jit(lambda mp, ms, f, fd: mo.ft_sample(mp, ms, f, fd, 0.01)), jax.jit(mo.tick)
     rng = np.random.default_rng(1)
-    n = 60
+    n = 80
     ft_stream = _noisy_ft(rng, 2 * n)
-    # the dynamics' handle force: the F/T's less its noise, then (from sample 5) a 20 N/s drift on the F/T
-    dyn_stream = ft_stream[:, :3] + rng.normal(size=(2 * n, 3)).astype(np.float32)
-    ft_stream[5:, 1] += 20.0 * np.arange(2 * n - 5, dtype=np.float32) / 100.0
+    # the dynamics' handle force: the F/T's less its noise (and with the F/T's step at sample 100 below); the
+    # F/T drifts by 2 N + 7 N/s, so its 1 s EMA crosses 6 N about 1 s after the short EMA passed 3 N: a drift
+    dyn_stream = ft_stream[:, :3] + rng.normal(size=(2 * n, 3)).astype(np.float32) * 0.3
+    dyn_stream[100:, 0] += 20.0
+    ft_stream[:, 1] += 2.0 + 7.0 * np.arange(2 * n, dtype=np.float32) / 100.0
     ft_stream[80:90] = ft_stream[79]
     ft_stream[100:, 0] += 20.0
     obs = rng.normal(size=(n, OBS_DIM)).astype(np.float32) * 0.1
@@ -418,9 +420,10 @@ def test_dynamics_base_force_agrees_with_mujoco_c_and_recovers_the_applied_force
 
 def test_ft_dynamics_check_by_hand():
     """The F/T-against-dynamics check (monitor.dynamics_residual): a constant 10 N residual fills the 1 s EMA
-    to 6 N after ceil(ln 0.4 / ln 0.99) = 92 samples at 100 Hz, so the flag rises at sample 92 with a 0.5 s
-    warm-up and at sample 100 with a 1 s one; a 100 N push of 0.3 s (the dynamics see it, the F/T not) is
-    clipped to 15 N a sample and peaks the EMA at 15 (1 - 0.99^30) = 3.89 N: no flag; a drift of 3 N/s
+    to 6 N after ceil(ln 0.4 / ln 0.99) = 92 samples at 100 Hz; with ft_dyn_ramp_s 0.5 and a 0.5 s warm-up the
+    flag rises there, but with the default 1 s ramp that rise was abrupt (92 samples high < 100): an external
+    contact, held while the residual stays high, no flag. A 100 N push of 0.3 s (the dynamics see it, the F/T
+    not) is clipped to 15 N a sample and peaks the EMA at 15 (1 - 0.99^30) = 3.89 N: no flag; a drift of 3 N/s
     (the slowest drawn) is flagged within 3 s; a non-finite F/T sample leaves the EMA as it was."""
     step = jax.jit(lambda mp, ms, f, fd: mo.ft_sample(mp, ms, f, fd, 0.01))
 
@@ -432,8 +435,9 @@ def test_ft_dynamics_check_by_hand():
                 return k + 1, ms
         return None, ms
 
-    assert first_flag(mo.monitor_params(ft_dyn_warmup_s=0.5), lambda k: 10.0, 200)[0] == 92
-    assert first_flag(mo.monitor_params(), lambda k: 10.0, 200)[0] == 100
+    assert first_flag(mo.monitor_params(ft_dyn_warmup_s=0.5, ft_dyn_ramp_s=0.5), lambda k: 10.0, 200)[0] == 92
+    held, ms = first_flag(mo.monitor_params(ft_dyn_warmup_s=0.5), lambda k: 10.0, 300)
+    assert held is None and bool(ms.dyn_contact) and float(jnp.linalg.norm(ms.dyn_ema)) > 9.0
     none, ms = first_flag(mo.monitor_params(), lambda k: -100.0 if 150 <= k < 180 else 0.0, 180)
     assert none is None
     np.testing.assert_allclose(float(jnp.linalg.norm(ms.dyn_ema)), 15.0 * (1 - 0.99**30), rtol=1e-4)

@@ -30,7 +30,11 @@ ft_dynamics   the F/T's planar force against the handle force the robot's own dy
               (`robot.dynamics_base_force`, through the F/T's own low-pass): the residual,
               each 100 Hz sample clipped to `ft_dyn_clip_n` (a push or a bump is brief), in an
               EMA of `ft_dyn_tau_s`, beyond `ft_dyn_n` once `ft_dyn_warmup_s` have passed: an
-              offset that grows too slowly for `ft_jump` (a drift)
+              offset that grows too slowly for `ft_jump` (a drift). Not when the residual rose
+              abruptly: if it crosses with the instantaneous residual above `ft_dyn_low_n` for less
+              than `ft_dyn_ramp_s`, the episode is an external contact (an obstacle against the
+              trunk: a force the F/T rightly does not see) and the check holds until the residual
+              is below `ft_dyn_low_n` again
 
 Flags latch for the rest of the trial (a sensor that misbehaved once is not trusted again without a
 reset). Modes: `robot_only`, the human authority 0 (u = u_r*, eq. 27 with alpha_eff = 0; the critical set
@@ -75,13 +79,17 @@ class MonitorParams:
     ft_dyn_tau_s: jax.Array  # that EMA's time constant (s)
     ft_dyn_clip_n: jax.Array  # each sample's residual clipped to this norm first (N)
     ft_dyn_warmup_s: jax.Array  # the check arms after this long (s of F/T samples)
+    ft_dyn_low_n: jax.Array  # |residual| in a ft_dyn_fast_s EMA below this (N): no external force
+    ft_dyn_fast_s: jax.Array  # that short EMA's time constant (s; the sample's own noise would break a ramp)
+    ft_dyn_ramp_s: jax.Array  # a crossing less than this long after the residual left ft_dyn_low_n: a contact
     enabled: jax.Array  # 1: the flags act on the command; 0: they are only recorded
 
 
 def monitor_params(**kw) -> MonitorParams:
     d = dict(frozen_ticks=3.0, ft_rail_n=199.0, ft_jerk_n=12.0, xr_jump_m=0.15, imu_jump_ms2=2.0,
              gyro_jump_rads=0.4, map_stale_ticks=8.0, hands_off_n=1.0, hands_off_ticks=25.0, grip_n=3.0, stop_decel=1.0,
-             ft_dyn_n=6.0, ft_dyn_tau_s=1.0, ft_dyn_clip_n=15.0, ft_dyn_warmup_s=1.0, enabled=1.0)
+             ft_dyn_n=6.0, ft_dyn_tau_s=1.0, ft_dyn_clip_n=15.0, ft_dyn_warmup_s=1.0, ft_dyn_low_n=3.0,
+             ft_dyn_fast_s=0.1, ft_dyn_ramp_s=1.0, enabled=1.0)
     d.update(kw)
     return MonitorParams(**{k: jnp.asarray(v, real()) for k, v in d.items()})
 
@@ -95,7 +103,10 @@ class MonitorState:
     dyn1: jax.Array  # [3] the last f_dyn sample (the replay's record)
     dyn2: jax.Array  # [3] the one before
     dyn_ema: jax.Array  # [2] EMA of the clipped planar residual F/T - dynamics (N)
+    dyn_fast: jax.Array  # [2] its short EMA (ft_dyn_fast_s): what the contact test reads
     n_dyn: jax.Array  # residual samples seen (the ft_dynamics check's warm-up)
+    dyn_high: jax.Array  # samples since the instantaneous residual was last below ft_dyn_low_n
+    dyn_contact: jax.Array  # bool: the residual's present episode rose abruptly (an external contact)
     ft_same: jax.Array  # consecutive bit-identical F/T samples
     obs1: jax.Array  # [OBS_DIM] the last o_k
     xr1: jax.Array  # [5] the last x_r
@@ -114,7 +125,8 @@ class MonitorState:
 def init_state(obs_dim: int, map_shape) -> MonitorState:
     z = jnp.zeros((), real())
     return MonitorState(ft1=jnp.zeros(6), ft2=jnp.zeros(6), n_ft=jnp.zeros((), jnp.int32), ft_same=z,
-                        dyn_z=jnp.zeros((3, 2)), dyn1=jnp.zeros(3), dyn2=jnp.zeros(3), dyn_ema=jnp.zeros(2), n_dyn=z,
+                        dyn_z=jnp.zeros((3, 2)), dyn1=jnp.zeros(3), dyn2=jnp.zeros(3), dyn_ema=jnp.zeros(2), dyn_fast=jnp.zeros(2), n_dyn=z, dyn_high=z,
+                        dyn_contact=jnp.zeros((), bool),
                         obs1=jnp.zeros(obs_dim), xr1=jnp.zeros(5), map1=jnp.zeros(map_shape),
                         n_tick=jnp.zeros((), jnp.int32), xr_same=z, imu_same=z, obs_same=z, map_same=z,
                         low_force=z, gripped=jnp.zeros((), bool), flags=jnp.zeros(len(FLAGS), bool), mode=jnp.zeros((), jnp.int32))
@@ -125,18 +137,27 @@ def _count(same, c):
 
 
 def dynamics_residual(mp: MonitorParams, ms: MonitorState, f, f_dyn, ok, dt: float):
-    """(EMA [2], samples seen, ft_dynamics raised) after one sample: the planar residual of the F/T force
-    f [>= 2] against the dynamics' handle force f_dyn [>= 2] (both sensor frame, N), clipped to
-    ft_dyn_clip_n, into the EMA of time constant ft_dyn_tau_s (dt: the sample period, s); a non-finite
-    F/T sample (ok False) leaves it as it was."""
+    """(EMA [2], samples seen, samples high, contact episode, ft_dynamics raised) after one sample: the planar
+    residual of the F/T force f [>= 2] against the dynamics' handle force f_dyn [>= 2] (both sensor frame, N),
+    clipped to ft_dyn_clip_n, into the EMA of time constant ft_dyn_tau_s (dt: the sample period, s); a
+    non-finite F/T sample (ok False) leaves it as it was. An EMA beyond ft_dyn_n raises the flag unless the
+    residual rose abruptly (above ft_dyn_low_n for less than ft_dyn_ramp_s when it crossed): that episode is
+    an external contact, and it lasts until the residual is below ft_dyn_low_n again."""
     e = f[:2] - f_dyn[:2]
     n = jnp.sqrt(jnp.sum(e * e))
     e = e * jnp.minimum(1.0, mp.ft_dyn_clip_n / jnp.maximum(n, 1e-9))
     a = jnp.minimum(dt / mp.ft_dyn_tau_s, 1.0)
-    ema = jnp.where(ok & jnp.all(jnp.isfinite(f_dyn[:2])), ms.dyn_ema + a * (e - ms.dyn_ema), ms.dyn_ema)
+    use = ok & jnp.all(jnp.isfinite(f_dyn[:2]))
+    ema = jnp.where(use, ms.dyn_ema + a * (e - ms.dyn_ema), ms.dyn_ema)
     n_dyn = ms.n_dyn + 1.0
-    raised = (n_dyn * dt >= mp.ft_dyn_warmup_s) & (jnp.sqrt(jnp.sum(ema * ema)) > mp.ft_dyn_n)
-    return ema, n_dyn, raised
+    fast = jnp.where(use, ms.dyn_fast + jnp.minimum(dt / mp.ft_dyn_fast_s, 1.0) * (e - ms.dyn_fast), ms.dyn_fast)
+    low = use & (jnp.sqrt(jnp.sum(fast * fast)) < mp.ft_dyn_low_n)
+    high = jnp.where(low, 0.0, ms.dyn_high + 1.0)
+    over = (n_dyn * dt >= mp.ft_dyn_warmup_s) & (jnp.sqrt(jnp.sum(ema * ema)) > mp.ft_dyn_n)
+    slow = high * dt >= mp.ft_dyn_ramp_s
+    contact = ~low & (ms.dyn_contact | (over & ~slow))
+    # a flag needs the residual high for ft_dyn_ramp_s without a break (so not at a contact's dip either)
+    return ema, fast, n_dyn, high, contact, over & ~contact & slow
 
 
 def ft_sample(mp: MonitorParams, ms: MonitorState, ft, f_dyn=None, dt: float = 0.01) -> MonitorState:
@@ -155,8 +176,8 @@ def ft_sample(mp: MonitorParams, ms: MonitorState, ft, f_dyn=None, dt: float = 0
     ms = ms.replace(ft2=ms.ft1, ft1=f, n_ft=jnp.minimum(ms.n_ft + 1, 2), ft_same=ft_same, flags=ms.flags | new)
     if f_dyn is None:
         return ms
-    ema, n_dyn, raised = dynamics_residual(mp, ms, f, f_dyn, ok, dt)
-    return ms.replace(dyn2=ms.dyn1, dyn1=f_dyn, dyn_ema=ema, n_dyn=n_dyn, flags=ms.flags.at[F["ft_dynamics"]].set(ms.flags[F["ft_dynamics"]] | raised))
+    ema, fast, n_dyn, high, contact, raised = dynamics_residual(mp, ms, f, f_dyn, ok, dt)
+    return ms.replace(dyn2=ms.dyn1, dyn1=f_dyn, dyn_ema=ema, dyn_fast=fast, n_dyn=n_dyn, dyn_high=high, dyn_contact=contact, flags=ms.flags.at[F["ft_dynamics"]].set(ms.flags[F["ft_dynamics"]] | raised))
 
 
 def tick(mp: MonitorParams, ms: MonitorState, obs, x_r, map_h, map_ok=None) -> MonitorState:

@@ -406,7 +406,10 @@ class Monitor:
         self.n_ft = 0
         self.ft_same = 0.0
         self.dyn_ema = np.zeros(2, F)
+        self.dyn_fast = np.zeros(2, F)
         self.n_dyn = 0.0
+        self.dyn_high = 0.0
+        self.dyn_contact = False
         self.obs1 = None
         self.xr1 = np.zeros(5, F)
         self.map1 = None if map_shape is None else np.zeros(map_shape, F)
@@ -442,11 +445,20 @@ class Monitor:
         n = F(np.sqrt(np.sum(e * e)))
         e = (e * min(F(1.0), F(p["ft_dyn_clip_n"] / max(n, F(1e-9))))).astype(F)
         a = min(F(dt / p["ft_dyn_tau_s"]), F(1.0))
-        if ok and np.isfinite(f_dyn[:2]).all():
+        use = ok and bool(np.isfinite(f_dyn[:2]).all())
+        if use:
             self.dyn_ema = (self.dyn_ema + a * (e - self.dyn_ema)).astype(F)
+            a_f = min(F(dt / p["ft_dyn_fast_s"]), F(1.0))
+            self.dyn_fast = (self.dyn_fast + a_f * (e - self.dyn_fast)).astype(F)
         self.n_dyn += 1.0
-        self._raise("ft_dynamics", self.n_dyn * dt >= p["ft_dyn_warmup_s"]
-                    and float(np.sqrt(np.sum(self.dyn_ema * self.dyn_ema))) > p["ft_dyn_n"])
+        low = use and float(np.sqrt(np.sum(self.dyn_fast * self.dyn_fast))) < p["ft_dyn_low_n"]
+        self.dyn_high = 0.0 if low else self.dyn_high + 1.0
+        over = (self.n_dyn * dt >= p["ft_dyn_warmup_s"]
+                and float(np.sqrt(np.sum(self.dyn_ema * self.dyn_ema))) > p["ft_dyn_n"])
+        # an abrupt rise is an external contact, not a drifting sensor: held until the residual is low again
+        slow = F(self.dyn_high) * dt >= p["ft_dyn_ramp_s"]
+        self.dyn_contact = not low and (self.dyn_contact or (over and not slow))
+        self._raise("ft_dynamics", over and not self.dyn_contact and slow)
 
     def tick(self, obs, x_r, map_h, map_ok: bool):
         p = self.p
@@ -524,6 +536,17 @@ def check_params_file(path: str, npz, intent: dict, n_classes: int) -> None:
             if tuple(npz[k].shape) != shape:
                 raise ArtifactError(f"{path}: array {k!r} has shape {list(npz[k].shape)}, the manifest's "
                                     f"intent description needs {list(shape)}")
+
+
+def _samples(inputs: dict, name: str, width: int, what: str):
+    """(the optional input `name` as an [n, width] float32 array or None, None) or (None, why it is unusable)."""
+    x = inputs.get(name)
+    if x is None:
+        return None, None
+    try:
+        return np.asarray(x, F).reshape(-1, width), None
+    except (TypeError, ValueError):
+        return None, f"input {name!r} is not an [n, {width}] array of {what}"
 
 
 class SharedControlRuntime:
@@ -678,21 +701,13 @@ class SharedControlRuntime:
         obs = inp["obs"]
         # the fault monitor on the raw readings: the 100 Hz F/T samples since the last tick (default: this
         # tick's reading), then the tick's checks; unknown map cells become the worst ground
-        samples = inputs.get("ft_samples")
-        if samples is not None:
-            try:
-                samples = np.asarray(samples, F).reshape(-1, 6)
-            except (TypeError, ValueError):
-                return self._fault_tick(["input 'ft_samples' is not an [n, 6] array of F/T samples"], outside)
-        dyn = inputs.get("dyn_samples")
-        if dyn is not None:
-            try:
-                dyn = np.asarray(dyn, F).reshape(-1, 3)
-            except (TypeError, ValueError):
-                return self._fault_tick(["input 'dyn_samples' is not an [n, 3] array of forces"], outside)
-            if len(dyn) != (1 if samples is None else len(samples)):
-                return self._fault_tick([f"input 'dyn_samples' has {len(dyn)} samples, the F/T "
-                                         f"{1 if samples is None else len(samples)}"], outside)
+        samples, why = _samples(inputs, "ft_samples", 6, "F/T samples")
+        dyn, why_d = _samples(inputs, "dyn_samples", 3, "forces")
+        n_ft = 1 if samples is None else len(samples)
+        if why or why_d:
+            return self._fault_tick([why or why_d], outside)
+        if dyn is not None and len(dyn) != n_ft:
+            return self._fault_tick([f"input 'dyn_samples' has {len(dyn)} samples, the F/T {n_ft}"], outside)
         for i, x in enumerate([inp["ft"]] if samples is None else samples):
             self.monitor.ft_sample(x, None if dyn is None else dyn[i])
         cell_ok = (np.isfinite(inp["map_h"]) & np.isfinite(inp["map_slope"]) & np.isfinite(inp["map_rho"])
