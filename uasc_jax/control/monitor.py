@@ -31,10 +31,10 @@ ft_dynamics   the F/T's planar force against the handle force the robot's own dy
               each 100 Hz sample clipped to `ft_dyn_clip_n` (a push or a bump is brief), in an
               EMA of `ft_dyn_tau_s`, beyond `ft_dyn_n` once `ft_dyn_warmup_s` have passed: an
               offset that grows too slowly for `ft_jump` (a drift). Not when the residual rose
-              abruptly: if it crosses with the instantaneous residual above `ft_dyn_low_n` for less
-              than `ft_dyn_ramp_s`, the episode is an external contact (an obstacle against the
-              trunk: a force the F/T rightly does not see) and the check holds until the residual
-              is below `ft_dyn_low_n` again
+              abruptly: if it crosses with the residual's short EMA (`ft_dyn_fast_s`) above
+              `ft_dyn_low_n` for less than `ft_dyn_ramp_s`, the episode is an external contact (an
+              obstacle against the trunk: a force the F/T rightly does not see) and the check holds
+              until that short EMA is below `ft_dyn_low_n` again
 
 Flags latch for the rest of the trial (a sensor that misbehaved once is not trusted again without a
 reset). Modes: `robot_only`, the human authority 0 (u = u_r*, eq. 27 with alpha_eff = 0; the critical set
