@@ -363,7 +363,7 @@ def test_locomotion_gets_no_handle_wrench_once_the_ft_is_distrusted():
 
 
 def test_dynamics_base_force_agrees_with_mujoco_c_and_recovers_the_applied_force():
-    """`robot.dynamics_base_force` (MJX) equals the same equation evaluated with MuJoCo C (mj_mulM, mj_jac)
+    """`wbc.dynamics_base_force` (MJX) equals the same equation evaluated with MuJoCo C (mj_mulM, mj_jac)
     on a stepped standing Go2 under a known trunk force, and with the joints' friction loss zeroed the
     equation recovers that force exactly (the only unknowns then are the feet's contacts and the trunk's
     force, which the leg rows and base rows separate)."""
@@ -372,12 +372,12 @@ def test_dynamics_base_force_agrees_with_mujoco_c_and_recovers_the_applied_force
 
     from uasc_jax.config import EnvConfig
     from uasc_jax.constants import ids_from_model
-    from uasc_jax.envs import robot
+    from uasc_jax.control import wbc
     from uasc_jax.envs.scene import compile_scene
 
     mm = compile_scene(EnvConfig().terrain, 0.002)
     ids = ids_from_model(mm)
-    est = jax.jit(lambda m, d: robot.dynamics_base_force(m, d, ids))
+    est = jax.jit(lambda m, d: wbc.dynamics_base_force(m, d, ids))
 
     def run(model, steps=400):
         d = mujoco.MjData(model)
@@ -395,7 +395,7 @@ def test_dynamics_base_force_agrees_with_mujoco_c_and_recovers_the_applied_force
     def c_estimate(model, d):
         Mq = np.zeros(model.nv)
         mujoco.mj_mulM(model, d, Mq, d.qacc)
-        fric = -model.dof_frictionloss * np.tanh(d.qvel / robot.FRICTION_VEL_RADS)
+        fric = -model.dof_frictionloss * np.tanh(d.qvel / wbc.FRICTION_VEL_RADS)
         r = Mq + d.qfrc_bias - d.qfrc_actuator - d.qfrc_passive - fric
         f = np.zeros(3)
         for i in range(4):

@@ -27,7 +27,7 @@ map_stale     the map bit-identical for `map_stale_ticks` ticks (it updates ever
 hands_off     |f_xy| below `hands_off_n` for `hands_off_ticks` ticks once the handle was held  stop
               (|f_xy| above `grip_n` once): nobody holds it
 ft_dynamics   the F/T's planar force against the handle force the robot's own dynamics imply  stop
-              (`robot.dynamics_base_force`, through the F/T's own low-pass): the residual,
+              (`wbc.dynamics_base_force`, through the F/T's own low-pass): the residual,
               each 100 Hz sample clipped to `ft_dyn_clip_n` (a push or a bump is brief), in an
               EMA of `ft_dyn_tau_s`, beyond `ft_dyn_n` once `ft_dyn_warmup_s` have passed: an
               offset that grows too slowly for `ft_jump` (a drift). Not when the residual rose
@@ -105,7 +105,7 @@ class MonitorState:
     dyn_ema: jax.Array  # [2] EMA of the clipped planar residual F/T - dynamics (N)
     dyn_fast: jax.Array  # [2] its short EMA (ft_dyn_fast_s): what the contact test reads
     n_dyn: jax.Array  # residual samples seen (the ft_dynamics check's warm-up)
-    dyn_high: jax.Array  # samples since the instantaneous residual was last below ft_dyn_low_n
+    dyn_high: jax.Array  # samples since the residual's short EMA was last below ft_dyn_low_n
     dyn_contact: jax.Array  # bool: the residual's present episode rose abruptly (an external contact)
     ft_same: jax.Array  # consecutive bit-identical F/T samples
     obs1: jax.Array  # [OBS_DIM] the last o_k
@@ -141,8 +141,8 @@ def dynamics_residual(mp: MonitorParams, ms: MonitorState, f, f_dyn, ok, dt: flo
     residual of the F/T force f [>= 2] against the dynamics' handle force f_dyn [>= 2] (both sensor frame, N),
     clipped to ft_dyn_clip_n, into the EMA of time constant ft_dyn_tau_s (dt: the sample period, s); a
     non-finite F/T sample (ok False) leaves it as it was. An EMA beyond ft_dyn_n raises the flag unless the
-    residual rose abruptly (above ft_dyn_low_n for less than ft_dyn_ramp_s when it crossed): that episode is
-    an external contact, and it lasts until the residual is below ft_dyn_low_n again."""
+    residual rose abruptly (its short EMA above ft_dyn_low_n for less than ft_dyn_ramp_s when it crossed): that
+    episode is an external contact, and it lasts until the short EMA is below ft_dyn_low_n again."""
     e = f[:2] - f_dyn[:2]
     n = jnp.sqrt(jnp.sum(e * e))
     e = e * jnp.minimum(1.0, mp.ft_dyn_clip_n / jnp.maximum(n, 1e-9))

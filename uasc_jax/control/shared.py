@@ -48,6 +48,7 @@ from uasc_jax.config import MANEUVERS, ConfigError
 from uasc_jax.control import authority as au
 from uasc_jax.control import monitor as mon
 from uasc_jax.control import robot_safe as rs
+from uasc_jax.control import wbc
 from uasc_jax.control.guidance import COMMAND_LIMITS, ForceFollowParams, force_follow_params, force_following
 from uasc_jax.control.locomotion import LocomotionController, LocoParams, LocoState, loco_params
 from uasc_jax.envs import robot
@@ -447,11 +448,11 @@ class SharedController:
 
     def dynamics_reading(self, m, ms: mon.MonitorState, view):
         """(f_dyn [3], the low-pass state): the handle force the robot's dynamics imply
-        (`robot.dynamics_base_force`), in the F/T's frame, through the F/T's own low-pass."""
+        (`wbc.dynamics_base_force`), in the F/T's frame, through the F/T's own low-pass."""
         d = view.robot
         R = d.xmat[self.env.ids.base_body]  # the kinematics of the same forward pass as qacc
         b, a = self.ft_filter
-        return biquad_step(b, a, ms.dyn_z, R.T @ robot.dynamics_base_force(m, d, self.env.ids))
+        return biquad_step(b, a, ms.dyn_z, R.T @ wbc.dynamics_base_force(m, d, self.env.ids))
 
     def update(self, params: SharedParams, m, cs: SharedState, view) -> SharedState:
         """100 Hz: the monitor's F/T checks (the F/T against the robot's dynamics included), the locomotion

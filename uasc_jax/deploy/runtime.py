@@ -559,7 +559,7 @@ class SharedControlRuntime:
     frame, `d_stab` the support margin (m); optionally `ft_samples` [n, 6], the 100 Hz F/T samples since the
     last tick, oldest first (the fault monitor's F/T checks run on each; default: `ft` alone), and
     `dyn_samples` [n, 3], the handle force the robot's dynamics imply at the same samples (sensor frame,
-    through the F/T's low-pass; `robot.dynamics_base_force`), without which ft_dynamics does not run. Returns
+    through the F/T's low-pass; `wbc.dynamics_base_force`), without which ft_dynamics does not run. Returns
     `command` [vx, vy, wz] (m/s, m/s, rad/s, robot yaw frame) and the diagnostics `gamma`, `eta`, `alpha`,
     `alpha_eff`, `critical`, `fault` (a non-finite reading: the conservative safe command), `u_h`, `u_r`,
     `v_d`, `w_d`, `mu`, `mode` (the monitor's: 0 nominal, 1 robot-only, 2 stop) and `monitor_flags` (the

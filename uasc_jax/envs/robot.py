@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from uasc_jax.constants import Go2Ids
@@ -114,36 +113,3 @@ def motor_torque(tau, qdot, tau_max, w_max: float, knee_frac: float):
     out = jnp.clip(tau, -lim, lim)
     return out, jnp.mean((jnp.abs(tau) > lim).astype(out.dtype))
 
-
-FRICTION_VEL_RADS = 0.05  # the joint speed over which the friction loss is taken to reach its full value
-
-
-def dynamics_base_force(m, d, ids: Go2Ids) -> jnp.ndarray:
-    """The external force on the trunk [3] (world, N) that the robot's own dynamics imply: what a
-    momentum observer reads from the joint torques and the measured motion, independently of the F/T.
-
-    Not in the paper. With r = M(q) qdd + h(q, qd) - tau - tau_passive (the joints' and base's equation
-    of motion with the known forces moved to one side), r is the generalised force of the unknown
-    external forces: the feet's contact forces and whatever pushes the trunk (the handle). A leg's three
-    joint rows see only its own foot's force, r_leg = J_leg^T f_foot, so each f_foot follows from its 3x3
-    foot Jacobian (a swing foot gives f ~ 0); the base's translational rows see every force, so the
-    trunk's external force is r[0:3] - sum f_foot. The joints' friction loss (0.2 N m, a constraint force
-    in MuJoCo, opposing the joint's motion) is moved to the known side as -frictionloss tanh(qd / 0.05
-    rad/s): exact for a sliding joint, unknown within +-0.2 N m for a resting one. Contacts off the foot
-    points (a knee or the body on an obstacle) and that resting friction are the residual's errors. The fields used (qM,
-    qacc, the bias and actuator forces, the kinematics) all come from the same forward pass of the last
-    physics step, so they are mutually consistent; qacc is the encoders' and IMU's velocity difference
-    over that step (the SensorView's perfect proprioceptive estimator)."""
-    from mujoco import mjx  # local: robot.py's other readouts need no MJX
-
-    friction = -m.dof_frictionloss * jnp.tanh(d.qvel / FRICTION_VEL_RADS)
-    r = mjx.mul_m(m, d, d.qacc) + d.qfrc_bias - d.qfrc_actuator - d.qfrc_passive - friction
-    feet = d.site_xpos[ids.foot_sites] - jnp.array([0.0, 0.0, ids.foot_radius])  # the contact points
-    bodies = jnp.asarray(ids.foot_bodies)
-    jacp = jax.vmap(lambda p, b: mjx.jac(m, d, p, b)[0])(feet, bodies)  # [4, nv, 3]
-    dofs = jnp.asarray(ids.qvel_joints.reshape(4, 3))
-    A = jax.vmap(lambda J, di: J[di])(jacp, dofs)  # [4, 3 dofs, 3]: r_leg = A f
-    rl = r[dofs]  # [4, 3]
-    AtA = jnp.einsum("kdi,kdj->kij", A, A) + 1e-6 * jnp.eye(3)
-    f = jnp.linalg.solve(AtA, jnp.einsum("kdi,kd->ki", A, rl)[..., None])[..., 0]
-    return r[0:3] - jnp.sum(f, axis=0)
