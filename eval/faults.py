@@ -52,12 +52,15 @@ def fault_timing(seeds, kinds, spec=None):
 
 
 def trial_fault_metrics(u, flags, mode, onset, end, kinds, fall, collided, time_limits, control_hz: int = 50,
-                        contact=None):
+                        contact=None, fallen=None):
     """Per trial [B] from the 50 Hz records (u [B, T, 3], monitor flags [B, T, F], mode [B, T]) and each
     trial's fault (onset, end s; kind names, "none" fault-free): detected, detect_s, safe_s, false_alarm,
     nonfinite and out-of-limit command counts (up to each trial's time limit), fall, collided; with contact
     [B, T] (the trunk or head against an obstacle, latched: the environment's record) also
-    false_alarm_after_contact, a false alarm within CONTACT_WINDOW_S after the first such contact."""
+    false_alarm_after_contact, a false alarm within CONTACT_WINDOW_S after the first such contact; with
+    fallen [B, T] (the environment's latched fall record) also false_alarm_after_fall, a false alarm whose
+    first flag fired at or after the robot fell (the readings of a robot on its side are not a healthy
+    robot's: a tracker that sees the person jump as the body rolls is right)."""
     from uasc_jax.control.guidance import COMMAND_LIMITS
 
     u = np.asarray(u, float)
@@ -95,10 +98,17 @@ def trial_fault_metrics(u, flags, mode, onset, end, kinds, fall, collided, time_
         after_contact = before.any(1) & (t_fa >= t_c) & (t_fa - t_c <= CONTACT_WINDOW_S)
     else:
         after_contact = np.zeros(len(u), bool)
+    if fallen is not None:
+        fa = np.asarray(fallen, bool)
+        t_f = np.where(fa.any(1), t[np.argmax(fa, axis=1)], np.inf)
+        after_fall = before.any(1) & (t_fa >= t_f)
+    else:
+        after_fall = np.zeros(len(u), bool)
     return {"faulted": faulted, "started": started, "detected": detected & faulted, "detect_s": t_det - np.where(faulted, onset, 0.0),
             "safe_s": t_safe - np.where(faulted, onset, 0.0), "false_alarm": before.any(1),
             "detected_during": during & faulted, "detect_flag": first(i_det, detected & faulted),
             "false_alarm_flag": first(i_fa, before.any(1)), "false_alarm_after_contact": after_contact,
+            "false_alarm_after_fall": after_fall,
             "nonfinite": bad.sum(1), "out_of_limit": out.sum(1), "fall": np.asarray(fall, bool),
             "collided": np.asarray(collided, bool)}
 
@@ -141,7 +151,8 @@ def summarise(per: dict, kinds) -> dict:
          "false_alarm_ci": wilson_ci(int(per["false_alarm"][free].sum()), int(free.sum())),
          "false_alarm_before_onset_pct": _pct(per["false_alarm"][f]),
          "false_alarm_flags": _flag_counts(per["false_alarm_flag"][free]),
-         "false_alarm_after_contact": int(per["false_alarm_after_contact"][free].sum()), "by_kind": {}}
+         "false_alarm_after_contact": int(per["false_alarm_after_contact"][free].sum()),
+         "false_alarm_after_fall": int(per["false_alarm_after_fall"][free].sum()), "by_kind": {}}
     dyn = per.get("dyn_max")  # each trial's largest |EMA| of the F/T-minus-dynamics residual (ft_dynamics), N
     for k in kinds:
         sel = (per["kind"] == k) & (f if k != "none" else free)
@@ -190,7 +201,9 @@ def markdown(out: dict) -> str:
                   + (f"; false alarms' first flags: {_counts(d.get('false_alarm_flags'))}"
                      if d.get("false_alarm_flags") else "")
                   + (f", {d['false_alarm_after_contact']} of them within {CONTACT_WINDOW_S:g} s after the trunk or head "
-                     "met an obstacle" if d.get("false_alarm_after_contact") else ""), "",
+                     "met an obstacle" if d.get("false_alarm_after_contact") else "")
+                  + (f", {d['false_alarm_after_fall']} of them after the robot fell" if d.get("false_alarm_after_fall")
+                     else ""), "",
                   "| kind | trials | detected % | while acting % | first flag | detect s (median / p95) | safe s (median) "
                   "| falls % | obstacle % |",
                   "|---|---|---|---|---|---|---|---|---|"]
@@ -303,7 +316,8 @@ def main(argv=None) -> int:
         r = res[m]
         oc = mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits)
         per = trial_fault_metrics(r.crec["u"], r.crec["mon_flags"], r.crec["mon_mode"], onset, end, kinds_b,
-                                  oc["fall"], oc["obstacle"], r.time_limits, contact=r.rec.collided)
+                                  oc["fall"], oc["obstacle"], r.time_limits, contact=r.rec.collided,
+                                  fallen=r.rec.fallen)
         per["kind"] = kinds_b
         per["dyn_max"] = dyn_residual_max(r.crec["mon_dyn_ema"], r.time_limits,
                                           float(mon.monitor_params().ft_dyn_warmup_s))

@@ -478,3 +478,25 @@ def test_false_alarm_after_contact_by_hand():
                               ["none"] * 3, [False] * 3, [True] * 3, np.full(3, 4.0), contact=contact)
     assert list(per["false_alarm"]) == [True, True, True]
     assert list(per["false_alarm_after_contact"]) == [True, False, False]
+
+
+def test_false_alarm_after_fall_by_hand():
+    """false_alarm_after_fall: a fault-free trial's first flag at or after the robot fell counts, one before
+    the fall does not, nor one in a trial that never fell; the summary counts them."""
+    from eval.faults import summarise, trial_fault_metrics
+
+    T = 200
+    t = (np.arange(T) + 1) / 50.0
+    flags = np.zeros((3, T, len(mo.FLAGS)), bool)
+    fallen = np.zeros((3, T), bool)
+    for b, (tfall, tf) in enumerate([(2.0, 2.0), (3.0, 2.5), (None, 1.0)]):
+        if tfall is not None:
+            fallen[b, t >= tfall] = True
+        flags[b, t >= tf, mo.F["xr_jump"]] = True
+    per = trial_fault_metrics(np.zeros((3, T, 3)), flags, np.zeros((3, T), int), np.zeros(3), np.zeros(3),
+                              ["none"] * 3, fallen.any(1), [False] * 3, np.full(3, 4.0), fallen=fallen)
+    assert list(per["false_alarm"]) == [True, True, True]
+    assert list(per["false_alarm_after_fall"]) == [True, False, False]
+    per["kind"] = np.array(["none"] * 3)
+    d = summarise(per, ["none"])
+    assert d["false_alarm_after_fall"] == 1 and d["false_alarm_flags"] == {"xr_jump": 3}
