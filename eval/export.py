@@ -33,6 +33,7 @@ from uasc_jax.control import shared as sh
 from uasc_jax.control.guidance import COMMAND_LIMITS
 from uasc_jax.deploy.runtime import SCHEMA_VERSION, sha256
 from uasc_jax.envs.sensors import BRANCHES, OBS_DIM, OBS_LAYOUT
+from uasc_jax.envs.terrain import OBS_CLEAR_MAX_M
 from uasc_jax.models import checkpoint as ck
 from uasc_jax.models.intent import ENCODER_UNITS, GRU_UNITS, WINDOW, variant_modalities
 from uasc_jax.models.onnx_export import flat_member_params, intent_onnx
@@ -71,8 +72,10 @@ def controller_parameters(p: sh.SharedParams) -> dict:
         # the locomotion layer's gains of the same law (eq. 40 K_a = k_a gamma (1 - eta)); the Go2's
         # sport-mode velocity interface takes the command only, its own controller realises it
         "locomotion": {"k_a": _f(p.loco.k_a), "d_a": _f(p.loco.d_a)},
-        # the fault monitor's thresholds (control.monitor) and the controlled stop's tick
-        "monitor": dict(_group(p.monitor), control_dt=1.0 / CONTROL_HZ, sensor_dt=1.0 / SENSOR_HZ),
+        # the fault monitor's thresholds (control.monitor), the controlled stop's tick, the F/T's sample period
+        # and where o_k holds the obstacle detector's clearance (index, scale: the ft_dynamics contact hold)
+        "monitor": dict(_group(p.monitor), control_dt=1.0 / CONTROL_HZ, sensor_dt=1.0 / SENSOR_HZ,
+                        clearance_index=mon.CLEARANCE, clearance_scale_m=OBS_CLEAR_MAX_M),
     }
 
 

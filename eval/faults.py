@@ -99,18 +99,37 @@ def trial_fault_metrics(u, flags, mode, onset, end, kinds, fall, collided, time_
     else:
         after_contact = np.zeros(len(u), bool)
     if fallen is not None:
-        fa = np.asarray(fallen, bool)
+        fa = np.asarray(fallen, bool) & inside
         t_f = np.where(fa.any(1), t[np.argmax(fa, axis=1)], np.inf)
         after_fall = before.any(1) & (t_fa >= t_f)
     else:
+        t_f = np.full(len(u), np.inf)
         after_fall = np.zeros(len(u), bool)
     return {"faulted": faulted, "started": started, "detected": detected & faulted, "detect_s": t_det - np.where(faulted, onset, 0.0),
             "safe_s": t_safe - np.where(faulted, onset, 0.0), "false_alarm": before.any(1),
             "detected_during": during & faulted, "detect_flag": first(i_det, detected & faulted),
             "false_alarm_flag": first(i_fa, before.any(1)), "false_alarm_after_contact": after_contact,
-            "false_alarm_after_fall": after_fall,
+            "false_alarm_after_fall": after_fall, "t_false_alarm": t_fa, "t_fall": np.where(np.isfinite(t_f), t_f, np.nan),
             "nonfinite": bad.sum(1), "out_of_limit": out.sum(1), "fall": np.asarray(fall, bool),
             "collided": np.asarray(collided, bool)}
+
+
+PER_TRIAL_FIELDS = ("kind", "detected", "detect_s", "detect_flag", "false_alarm", "false_alarm_flag", "t_false_alarm",
+                    "fall", "t_fall", "t_complete", "collided", "dyn_max", "nonfinite", "out_of_limit")
+
+
+def save_per_trial(path: str, per_trial: dict, trials, onset, end) -> None:
+    """per_trial.npz: the trials (scenario, seed, operator) and each trial's fault (onset, end s), then per
+    method METHOD/FIELD for PER_TRIAL_FIELDS (times in s from the trial's start; detect_s from the onset; a
+    flag as its index in control.monitor.FLAGS, -1 none; t_fall the first fallen tick within the limit)."""
+    arrays = {"scenario": np.asarray(trials.scenarios), "seed": np.asarray(trials.seeds),
+              "operator": np.asarray(trials.operators), "onset_s": np.asarray(onset, float),
+              "end_s": np.asarray(end, float)}
+    for m, per in per_trial.items():
+        arrays.update({f"{m}/{k}": np.asarray(per[k]) for k in PER_TRIAL_FIELDS if k in per})
+    tmp = path + ".tmp.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
 
 
 def _pct(x):
@@ -153,6 +172,9 @@ def summarise(per: dict, kinds) -> dict:
          "false_alarm_flags": _flag_counts(per["false_alarm_flag"][free]),
          "false_alarm_after_contact": int(per["false_alarm_after_contact"][free].sum()),
          "false_alarm_after_fall": int(per["false_alarm_after_fall"][free].sum()), "by_kind": {}}
+    if "t_complete" in per:  # falls the failure rules do not see: after the robot reached the end region
+        late = np.isfinite(per["t_fall"]) & (per["t_fall"] > np.nan_to_num(per["t_complete"], nan=np.inf))
+        d["falls_after_completion"] = {"faulted": int(late[f].sum()), "fault_free": int(late[free].sum())}
     dyn = per.get("dyn_max")  # each trial's largest |EMA| of the F/T-minus-dynamics residual (ft_dynamics), N
     for k in kinds:
         sel = (per["kind"] == k) & (f if k != "none" else free)
@@ -203,7 +225,10 @@ def markdown(out: dict) -> str:
                   + (f", {d['false_alarm_after_contact']} of them within {CONTACT_WINDOW_S:g} s after the trunk or head "
                      "met an obstacle" if d.get("false_alarm_after_contact") else "")
                   + (f", {d['false_alarm_after_fall']} of them after the robot fell" if d.get("false_alarm_after_fall")
-                     else ""), "",
+                     else "")
+                  + ("; falls after the robot reached the end region (no failure rule sees them): "
+                     f"{d['falls_after_completion']['faulted']} faulted, {d['falls_after_completion']['fault_free']} "
+                     "fault-free" if sum(d.get("falls_after_completion", {}).values()) else ""), "",
                   "| kind | trials | detected % | while acting % | first flag | detect s (median / p95) | safe s (median) "
                   "| falls % | obstacle % |",
                   "|---|---|---|---|---|---|---|---|---|"]
@@ -312,6 +337,7 @@ def main(argv=None) -> int:
     onset, end = fault_timing(first.trials.seeds, kinds_b, spec)
     out = {"methods": {}, "kinds": kinds, "scenarios": scen, "trials_per_kind_and_scenario": per_kind,
            "free_share": args.free_share, "operators": args.operators}
+    per_trial = {}
     for m in methods:
         r = res[m]
         oc = mt.evaluate_trials(r.rec, r.crec, r.trials.directions, r.time_limits)
@@ -321,9 +347,12 @@ def main(argv=None) -> int:
         per["kind"] = kinds_b
         per["dyn_max"] = dyn_residual_max(r.crec["mon_dyn_ema"], r.time_limits,
                                           float(mon.monitor_params().ft_dyn_warmup_s))
+        per["t_complete"] = np.asarray(oc["t_complete"], float)
         out["methods"][m] = summarise(per, kinds + ["none"])
+        per_trial[m] = per
     out["meta"] = meta(["eval.faults"] + argv, seed=args.seed, wall_s=time.time() - t0, phase_s=first.phase_s)
     write_json(os.path.join(args.out, "faults.json"), out)
+    save_per_trial(os.path.join(args.out, "per_trial.npz"), per_trial, first.trials, onset, end)
     with open(os.path.join(args.out, "faults.md"), "w") as f:
         f.write(markdown(out) + "\n")
     _plot(out, os.path.join(args.out, "faults.png"))

@@ -57,12 +57,17 @@ def test_manifest_describes_everything_the_runtime_needs(artifact):
     from uasc_jax.deploy.runtime import sha256
 
     man = json.load(open(os.path.join(artifact, "manifest.json")))
-    assert man["schema_version"] == 5 and man["control_hz"] == 50 and man["window"] == 16
+    assert man["schema_version"] == 6 and man["control_hz"] == 50 and man["window"] == 16
     from uasc_jax.control import monitor as mo
 
     assert man["monitor_flags"] == list(mo.FLAGS) and man["robot_only_flags"] == list(mo.ROBOT_ONLY_FLAGS)
     assert man["parameters"]["monitor"]["control_dt"] == pytest.approx(0.02)
     assert man["parameters"]["monitor"]["ft_jerk_n"] == pytest.approx(float(mo.monitor_params().ft_jerk_n))
+    # the ft_dynamics contact hold reads the obstacle detector's clearance: where o_k holds it, and its scale
+    mon_p = man["parameters"]["monitor"]
+    assert man["observation"][mon_p["clearance_index"]]["name"] == "obstacle_clearance"
+    assert man["observation"][mon_p["clearance_index"]]["unit"] == f"1 (/ {mon_p['clearance_scale_m']:g} m)"
+    assert mon_p["ft_dyn_near_m"] == pytest.approx(0.5)
     assert (man["parameters"]["risk_ahead_m"], man["parameters"]["risk_ramp_m"]) == pytest.approx((0.45, 0.1))
     assert man["maneuvers"] == ["forward", "backward", "leftward", "rightward", "s_bend"]
     assert man["created"] and "git_commit" in man

@@ -291,6 +291,14 @@ def test_faults_in_the_loop_are_seen_and_the_commands_stay_safe(fault_run):
     # a channel railed at the range: the locomotion layer gets no phantom 200 N (shared.loco_view), no fall
     assert ours["by_kind"]["ft_saturate"]["falls_pct"] == 0.0
     assert (out / "faults.md").read_text().startswith("# Faults in the loop")
+    # per_trial.npz holds the trials faults.json summarises: the drift trial's detection time and first flag
+    pt = np.load(out / "per_trial.npz")
+    kind = pt["Ours/kind"]
+    assert len(kind) == ours["trials_faulted"] + ours["trials_fault_free"] and (kind == "none").sum() == 2
+    i = int(np.flatnonzero(kind == "ft_drift")[0])
+    assert pt["Ours/detect_s"][i] == pytest.approx(b["detect_s_median"])
+    assert mo.FLAGS[int(pt["Ours/detect_flag"][i])] == "ft_dynamics"
+    assert pt["onset_s"][i] < pt["end_s"][i] and set(pt["scenario"]) == {"forward"}
     with pytest.raises(ConfigError, match="fault kind"):
         from eval import faults as ev
 
@@ -304,7 +312,8 @@ def test_numpy_runtime_monitor_matches_jax_step_by_step():
     from uasc_jax.deploy.runtime import Monitor
 
     mp = mo.monitor_params()
-    params = dict({k: float(getattr(mp, k)) for k in mp.__dataclass_fields__}, sensor_dt=0.01)
+    params = dict({k: float(getattr(mp, k)) for k in mp.__dataclass_fields__}, sensor_dt=0.01,
+                  clearance_index=mo.CLEARANCE, clearance_scale_m=1.0)
     ft_sample, tick = jax.jit(lambda mp, ms, f, fd: mo.ft_sample(mp, ms, f, fd, 0.01)), jax.jit(mo.tick)
     rng = np.random.default_rng(1)
     n = 80
@@ -320,6 +329,7 @@ def test_numpy_runtime_monitor_matches_jax_step_by_step():
     obs[:, 0] += 8.0
     obs[25:, 0:2] *= 0.01  # hands off from tick 25
     obs[40:, 11:17] = obs[39, 11:17]
+    obs[:, mo.CLEARANCE] = np.where(np.arange(n) < 60, 1.0, 0.2)  # no obstacle near, then one 0.2 m away
     xr = (rng.normal(size=(n, 5)) * 0.01).astype(np.float32)
     xr[50:, 1] += 0.3
     maps = (rng.normal(size=(n, 4, 4)) * 0.01).astype(np.float32)
@@ -333,10 +343,12 @@ def test_numpy_runtime_monitor_matches_jax_step_by_step():
             ms = ft_sample(mp, ms, jnp.asarray(x, jnp.float32), jnp.asarray(fd, jnp.float32))
             nm.ft_sample(x, fd)
             np.testing.assert_allclose(nm.dyn_ema, np.asarray(ms.dyn_ema), atol=1e-4)
+            assert nm.dyn_contact == bool(ms.dyn_contact)
             assert list(np.asarray(ms.flags)) == list(nm.flags), (k, mo.flag_names(ms.flags), nm.raised())
         ok = bool(np.isfinite(maps[k]).all())
         ms = tick(mp, ms, jnp.asarray(obs[k]), jnp.asarray(xr[k]), jnp.asarray(maps[k]), jnp.asarray(ok))
         nm.tick(obs[k], xr[k], maps[k], ok)
+        assert nm.near == bool(ms.near) == (k >= 60)
         assert list(np.asarray(ms.flags)) == list(nm.flags), (k, mo.flag_names(ms.flags), nm.raised())
         assert int(ms.mode) == nm.mode
         modes.append(nm.mode)
@@ -421,14 +433,16 @@ def test_dynamics_base_force_agrees_with_mujoco_c_and_recovers_the_applied_force
 def test_ft_dynamics_check_by_hand():
     """The F/T-against-dynamics check (monitor.dynamics_residual): a constant 10 N residual fills the 1 s EMA
     to 6 N after ceil(ln 0.4 / ln 0.99) = 92 samples at 100 Hz; with ft_dyn_ramp_s 0.5 and a 0.5 s warm-up the
-    flag rises there, but with the default 1 s ramp that rise was abrupt (92 samples high < 100): an external
-    contact, held while the residual stays high, no flag. A 100 N push of 0.3 s (the dynamics see it, the F/T
+    flag rises there, but with the default 1 s ramp that rise was abrupt (92 samples high < 100): with an
+    obstacle near, an external contact, held while the residual stays high, no flag, until no obstacle is near
+    (the next sample flags); with none near the same rise is flagged once the 1 s warm-up has passed (sample
+    100: 10 (1 - 0.99^100) = 6.34 N). A 100 N push of 0.3 s (the dynamics see it, the F/T
     not) is clipped to 15 N a sample and peaks the EMA at 15 (1 - 0.99^30) = 3.89 N: no flag; a drift of 3 N/s
     (the slowest drawn) is flagged within 3 s; a non-finite F/T sample leaves the EMA as it was."""
     step = jax.jit(lambda mp, ms, f, fd: mo.ft_sample(mp, ms, f, fd, 0.01))
 
-    def first_flag(mp, res, n):
-        ms = mo.init_state(OBS_DIM, (4, 4))
+    def first_flag(mp, res, n, near=False, ms=None):
+        ms = mo.init_state(OBS_DIM, (4, 4)).replace(near=jnp.asarray(near)) if ms is None else ms
         for k in range(n):
             ms = step(mp, ms, jnp.zeros(6).at[0].set(res(k)), jnp.zeros(3))
             if bool(ms.flags[mo.F["ft_dynamics"]]):
@@ -436,8 +450,11 @@ def test_ft_dynamics_check_by_hand():
         return None, ms
 
     assert first_flag(mo.monitor_params(ft_dyn_warmup_s=0.5, ft_dyn_ramp_s=0.5), lambda k: 10.0, 200)[0] == 92
-    held, ms = first_flag(mo.monitor_params(ft_dyn_warmup_s=0.5), lambda k: 10.0, 300)
+    held, ms = first_flag(mo.monitor_params(ft_dyn_warmup_s=0.5), lambda k: 10.0, 300, near=True)
     assert held is None and bool(ms.dyn_contact) and float(jnp.linalg.norm(ms.dyn_ema)) > 9.0
+    gone, ms = first_flag(mo.monitor_params(ft_dyn_warmup_s=0.5), lambda k: 10.0, 5, ms=ms.replace(near=jnp.asarray(False)))
+    assert gone == 1 and not bool(ms.dyn_contact)
+    assert first_flag(mo.monitor_params(), lambda k: 10.0, 300)[0] in (100, 101)  # float32 n dt against 1 s
     none, ms = first_flag(mo.monitor_params(), lambda k: -100.0 if 150 <= k < 180 else 0.0, 180)
     assert none is None
     np.testing.assert_allclose(float(jnp.linalg.norm(ms.dyn_ema)), 15.0 * (1 - 0.99**30), rtol=1e-4)
@@ -482,7 +499,8 @@ def test_false_alarm_after_contact_by_hand():
 
 def test_false_alarm_after_fall_by_hand():
     """false_alarm_after_fall: a fault-free trial's first flag at or after the robot fell counts, one before
-    the fall does not, nor one in a trial that never fell; the summary counts them."""
+    the fall does not, nor one in a trial that never fell; the summary counts them, and the falls after the
+    trial reached the end region (which no failure rule judges)."""
     from eval.faults import summarise, trial_fault_metrics
 
     T = 200
@@ -497,6 +515,9 @@ def test_false_alarm_after_fall_by_hand():
                               ["none"] * 3, fallen.any(1), [False] * 3, np.full(3, 4.0), fallen=fallen)
     assert list(per["false_alarm"]) == [True, True, True]
     assert list(per["false_alarm_after_fall"]) == [True, False, False]
+    np.testing.assert_allclose(per["t_fall"], [2.0, 3.0, np.nan])
     per["kind"] = np.array(["none"] * 3)
+    per["t_complete"] = np.array([1.5, np.nan, 3.5])  # trial 0 fell after it reached the end, trial 1 never did
     d = summarise(per, ["none"])
     assert d["false_alarm_after_fall"] == 1 and d["false_alarm_flags"] == {"xr_jump": 3}
+    assert d["falls_after_completion"] == {"faulted": 0, "fault_free": 1}

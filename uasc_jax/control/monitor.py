@@ -34,7 +34,9 @@ ft_dynamics   the F/T's planar force against the handle force the robot's own dy
               abruptly: if it crosses with the residual's short EMA (`ft_dyn_fast_s`) above
               `ft_dyn_low_n` for less than `ft_dyn_ramp_s`, the episode is an external contact (an
               obstacle against the trunk: a force the F/T rightly does not see) and the check holds
-              until that short EMA is below `ft_dyn_low_n` again
+              until that short EMA is below `ft_dyn_low_n` again. The hold needs something to touch
+              the body: it applies only while the obstacle detector's clearance (o_k) is below
+              `ft_dyn_near_m`; away from obstacles an abrupt offset is flagged like a drift
 
 Flags latch for the rest of the trial (a sensor that misbehaved once is not trusted again without a
 reset). Modes: `robot_only`, the human authority 0 (u = u_r*, eq. 27 with alpha_eff = 0; the critical set
@@ -50,6 +52,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from uasc_jax.envs.sensors import OBS_LAYOUT
+from uasc_jax.envs.terrain import OBS_CLEAR_MAX_M
 from uasc_jax.numerics import real
 
 FLAGS = ("nonfinite", "ft_frozen", "ft_rail", "ft_jump", "xr_frozen", "xr_jump", "imu_frozen", "imu_jump",
@@ -60,6 +64,7 @@ MODES = ("nominal", "robot_only", "stop")
 _STOP_MASK = jnp.asarray([f not in ROBOT_ONLY_FLAGS + ("nonfinite",) for f in FLAGS])
 _RO_MASK = jnp.asarray([f in ROBOT_ONLY_FLAGS for f in FLAGS])
 IMU = slice(11, 17)
+CLEARANCE = [name for name, *_ in OBS_LAYOUT].index("obstacle_clearance")  # o_k's obstacle clearance (/ OBS_CLEAR_MAX_M)
 
 
 @struct.dataclass
@@ -82,6 +87,7 @@ class MonitorParams:
     ft_dyn_low_n: jax.Array  # |residual| in a ft_dyn_fast_s EMA below this (N): no external force
     ft_dyn_fast_s: jax.Array  # that short EMA's time constant (s; the sample's own noise would break a ramp)
     ft_dyn_ramp_s: jax.Array  # a crossing less than this long after the residual left ft_dyn_low_n: a contact
+    ft_dyn_near_m: jax.Array  # ... if the obstacle detector's clearance is below this (m): something can touch
     enabled: jax.Array  # 1: the flags act on the command; 0: they are only recorded
 
 
@@ -89,7 +95,7 @@ def monitor_params(**kw) -> MonitorParams:
     d = dict(frozen_ticks=3.0, ft_rail_n=199.0, ft_jerk_n=12.0, xr_jump_m=0.15, imu_jump_ms2=2.0,
              gyro_jump_rads=0.4, map_stale_ticks=8.0, hands_off_n=1.0, hands_off_ticks=25.0, grip_n=3.0, stop_decel=1.0,
              ft_dyn_n=6.0, ft_dyn_tau_s=1.0, ft_dyn_clip_n=15.0, ft_dyn_warmup_s=1.0, ft_dyn_low_n=3.0,
-             ft_dyn_fast_s=0.1, ft_dyn_ramp_s=1.0, enabled=1.0)
+             ft_dyn_fast_s=0.1, ft_dyn_ramp_s=1.0, ft_dyn_near_m=0.5, enabled=1.0)
     d.update(kw)
     return MonitorParams(**{k: jnp.asarray(v, real()) for k, v in d.items()})
 
@@ -107,6 +113,7 @@ class MonitorState:
     n_dyn: jax.Array  # residual samples seen (the ft_dynamics check's warm-up)
     dyn_high: jax.Array  # samples since the residual's short EMA was last below ft_dyn_low_n
     dyn_contact: jax.Array  # bool: the residual's present episode rose abruptly (an external contact)
+    near: jax.Array  # bool: the last tick's obstacle clearance was below ft_dyn_near_m (a contact is possible)
     ft_same: jax.Array  # consecutive bit-identical F/T samples
     obs1: jax.Array  # [OBS_DIM] the last o_k
     xr1: jax.Array  # [5] the last x_r
@@ -126,7 +133,7 @@ def init_state(obs_dim: int, map_shape) -> MonitorState:
     z = jnp.zeros((), real())
     return MonitorState(ft1=jnp.zeros(6), ft2=jnp.zeros(6), n_ft=jnp.zeros((), jnp.int32), ft_same=z,
                         dyn_z=jnp.zeros((3, 2)), dyn1=jnp.zeros(3), dyn2=jnp.zeros(3), dyn_ema=jnp.zeros(2), dyn_fast=jnp.zeros(2), n_dyn=z, dyn_high=z,
-                        dyn_contact=jnp.zeros((), bool),
+                        dyn_contact=jnp.zeros((), bool), near=jnp.zeros((), bool),
                         obs1=jnp.zeros(obs_dim), xr1=jnp.zeros(5), map1=jnp.zeros(map_shape),
                         n_tick=jnp.zeros((), jnp.int32), xr_same=z, imu_same=z, obs_same=z, map_same=z,
                         low_force=z, gripped=jnp.zeros((), bool), flags=jnp.zeros(len(FLAGS), bool), mode=jnp.zeros((), jnp.int32))
@@ -141,8 +148,9 @@ def dynamics_residual(mp: MonitorParams, ms: MonitorState, f, f_dyn, ok, dt: flo
     residual of the F/T force f [>= 2] against the dynamics' handle force f_dyn [>= 2] (both sensor frame, N),
     clipped to ft_dyn_clip_n, into the EMA of time constant ft_dyn_tau_s (dt: the sample period, s); a
     non-finite F/T sample (ok False) leaves it as it was. An EMA beyond ft_dyn_n raises the flag unless the
-    residual rose abruptly (its short EMA above ft_dyn_low_n for less than ft_dyn_ramp_s when it crossed): that
-    episode is an external contact, and it lasts until the short EMA is below ft_dyn_low_n again."""
+    residual rose abruptly (its short EMA above ft_dyn_low_n for less than ft_dyn_ramp_s when it crossed) while
+    an obstacle is near (ms.near, the last tick's): that episode is an external contact, and it lasts until
+    the short EMA is below ft_dyn_low_n again or no obstacle is near."""
     e = f[:2] - f_dyn[:2]
     n = jnp.sqrt(jnp.sum(e * e))
     e = e * jnp.minimum(1.0, mp.ft_dyn_clip_n / jnp.maximum(n, 1e-9))
@@ -155,9 +163,10 @@ def dynamics_residual(mp: MonitorParams, ms: MonitorState, f, f_dyn, ok, dt: flo
     high = jnp.where(low, 0.0, ms.dyn_high + 1.0)
     over = (n_dyn * dt >= mp.ft_dyn_warmup_s) & (jnp.sqrt(jnp.sum(ema * ema)) > mp.ft_dyn_n)
     slow = high * dt >= mp.ft_dyn_ramp_s
-    contact = ~low & (ms.dyn_contact | (over & ~slow))
-    # a flag needs the residual high for ft_dyn_ramp_s without a break (so not at a contact's dip either)
-    return ema, fast, n_dyn, high, contact, over & ~contact & slow
+    contact = ms.near & ~low & (ms.dyn_contact | (over & ~slow))
+    # near an obstacle a flag needs the residual high for ft_dyn_ramp_s without a break (so not at a contact's
+    # dip either); away from one nothing can press on the body, and the EMA alone decides
+    return ema, fast, n_dyn, high, contact, over & ~contact & (slow | ~ms.near)
 
 
 def ft_sample(mp: MonitorParams, ms: MonitorState, ft, f_dyn=None, dt: float = 0.01) -> MonitorState:
@@ -197,6 +206,7 @@ def tick(mp: MonitorParams, ms: MonitorState, obs, x_r, map_h, map_ok=None) -> M
     gripped = ms.gripped | (f_xy > mp.grip_n)
     low = _count((f_xy < mp.hands_off_n) & gripped, ms.low_force)
     xr_jump = seen & (jnp.linalg.norm(xr[:2] - ms.xr1[:2]) > mp.xr_jump_m)
+    near = o[CLEARANCE] * OBS_CLEAR_MAX_M < mp.ft_dyn_near_m
     imu_jump = seen & ((jnp.max(jnp.abs(o[14:16] - ms.obs1[14:16])) > mp.imu_jump_ms2)
                        | (jnp.abs(o[13] - ms.obs1[13]) > mp.gyro_jump_rads))
     new = (jnp.zeros(len(FLAGS), bool).at[F["nonfinite"]].set(~ok)
@@ -210,6 +220,7 @@ def tick(mp: MonitorParams, ms: MonitorState, obs, x_r, map_h, map_ok=None) -> M
     mode = jnp.where(jnp.any(flags & _STOP_MASK), 2, jnp.where(jnp.any(flags & _RO_MASK), 1, 0)).astype(jnp.int32)
     return ms.replace(obs1=o, xr1=xr, map1=mh, n_tick=jnp.minimum(ms.n_tick + 1, 1), xr_same=xr_same,
                       imu_same=imu_same, obs_same=obs_same, map_same=map_same, low_force=low, gripped=gripped, flags=flags,
+                      near=near,
                       mode=jnp.where(mp.enabled > 0.5, mode, 0))
 
 

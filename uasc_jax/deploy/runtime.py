@@ -16,10 +16,11 @@ import os
 
 import numpy as np
 
-SCHEMA_VERSION = 5  # 2: the terrain cues weigh the map by risk_window (parameters.risk_ramp_m); 3: Phi's shrink,
+SCHEMA_VERSION = 6  # 2: the terrain cues weigh the map by risk_window (parameters.risk_ramp_m); 3: Phi's shrink,
 # J_prog's prog_to_uh and yaw_opt (refused unless 0), the method's admittance_gamma; 4: the fault monitor
 # (parameters.monitor, monitor_flags, robot_only_flags); 5: the F/T against the robot's dynamics
-# (parameters.monitor's ft_dyn_* and sensor_dt, the optional input dyn_samples, the flag ft_dynamics)
+# (parameters.monitor's ft_dyn_* and sensor_dt, the optional input dyn_samples, the flag ft_dynamics); 6: its
+# contact hold only near an obstacle (parameters.monitor's ft_dyn_near_m, clearance_index, clearance_scale_m)
 F = np.float32
 
 
@@ -410,6 +411,7 @@ class Monitor:
         self.n_dyn = 0.0
         self.dyn_high = 0.0
         self.dyn_contact = False
+        self.near = False
         self.obs1 = None
         self.xr1 = np.zeros(5, F)
         self.map1 = None if map_shape is None else np.zeros(map_shape, F)
@@ -457,8 +459,9 @@ class Monitor:
                 and float(np.sqrt(np.sum(self.dyn_ema * self.dyn_ema))) > p["ft_dyn_n"])
         # an abrupt rise is an external contact, not a drifting sensor: held until the residual is low again
         slow = F(self.dyn_high) * dt >= p["ft_dyn_ramp_s"]
-        self.dyn_contact = not low and (self.dyn_contact or (over and not slow))
-        self._raise("ft_dynamics", over and not self.dyn_contact and slow)
+        # ... only while an obstacle is near (the last tick's clearance): away from one an abrupt offset is a fault
+        self.dyn_contact = self.near and not low and (self.dyn_contact or (over and not slow))
+        self._raise("ft_dynamics", over and not self.dyn_contact and (slow or not self.near))
 
     def tick(self, obs, x_r, map_h, map_ok: bool):
         p = self.p
@@ -494,6 +497,7 @@ class Monitor:
         self._raise("map_invalid", not map_ok)
         self._raise("map_stale", self.map_same >= p["map_stale_ticks"])
         self._raise("hands_off", self.low_force >= p["hands_off_ticks"])
+        self.near = float(o[int(p["clearance_index"])]) * p["clearance_scale_m"] < p["ft_dyn_near_m"]
         self.obs1, self.xr1, self.map1, self.n_tick = o, xr, mh, 1
         mode = 2 if (self.flags & self.stop).any() else 1 if (self.flags & self.ro).any() else 0
         self.mode = mode if p["enabled"] > 0.5 else 0
