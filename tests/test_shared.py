@@ -1,5 +1,5 @@
 """The shared controller (Algorithm 1) in the closed loop: sensors only, every method and variant,
-a trace on the course, the critical set under a handle pull, gradients through 1 s of it."""
+a trace on the course, the critical set under a handle pull, gradients through 0.5 s of it."""
 
 import jax
 import jax.numpy as jnp
@@ -189,13 +189,15 @@ def test_the_controllers_window_is_the_last_16_valid_readings(model):
 
 
 def test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains_is_finite(model):
-    """Reverse mode through 1 s of the closed loop of Ours (operator, sensors, intent ensemble, u_r*,
+    """Reverse mode through 0.5 s of the closed loop of Ours (operator, sensors, intent ensemble, u_r*,
     authority, gait, smooth footholds, WBC, admittance, MJX with one solver iteration) with respect
-    to the risk weights, lambda_H, lambda_sigma, lambda_delta, beta, k_a and the WBC gains."""
+    to the risk weights, lambda_H, lambda_sigma, lambda_delta, beta, k_a and the WBC gains. 0.5 s holds
+    the intent window's 16 ticks (0.32 s: before it fills gamma is 0 and lambda_H, lambda_sigma have no
+    gradient) and five map ticks; the scan's compile, most of the test, does not depend on the horizon."""
     from uasc_jax.config import TerrainConfig
     from uasc_jax.rollout import rollout
 
-    env = sc.course_env(1.0, with_obstacles=False, terrain=TerrainConfig(solver_iterations=1))
+    env = sc.course_env(0.5, with_obstacles=False, terrain=TerrainConfig(solver_iterations=1))
     ctrl = sh.SharedController(env, smooth=True)
     m = env.mx
     es = env.reset(m, jax.random.PRNGKey(0), 0, 8, schedule=sc.scenario_schedule("forward"), yaw0=0.0)
