@@ -244,12 +244,12 @@ def write_per_trial(path, per, trials) -> None:
     with the trials' scenario, section, operator and seed: the tables can be recomputed from it."""
     import numpy as np
 
+    from uasc_jax.cli import write_npz
+
     arrays = {f"{c}/{k}": np.asarray(v) for c, d in per.items() for k, v in d.items()}
     arrays.update({"trials/scenario": np.asarray(trials.scenarios), "trials/section": np.asarray(trials.sections),
                    "trials/operator": np.asarray(trials.operators), "trials/seed": np.asarray(trials.seeds)})
-    tmp = path + ".tmp.npz"
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    write_npz(path, arrays)
 
 
 def read_per_trial(path) -> tuple:

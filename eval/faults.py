@@ -51,6 +51,12 @@ def fault_timing(seeds, kinds, spec=None):
     return onset, onset + np.asarray(fs.duration, float)
 
 
+def _first_t(mask, t):
+    """[B] the time t of each row's first True in mask [B, T] (nan where none)."""
+    mask = np.asarray(mask, bool)
+    return np.where(mask.any(1), t[np.argmax(mask, axis=1)], np.nan)
+
+
 def trial_fault_metrics(u, flags, mode, onset, end, kinds, fall, collided, time_limits, control_hz: int = 50,
                         contact=None, fallen=None):
     """Per trial [B] from the 50 Hz records (u [B, T, 3], monitor flags [B, T, F], mode [B, T]) and each
@@ -76,7 +82,7 @@ def trial_fault_metrics(u, flags, mode, onset, end, kinds, fall, collided, time_
     hit = any_flag & window
     detected = hit.any(1)
     i_det = np.argmax(hit, axis=1)
-    t_det = np.where(detected, t[i_det], np.nan)
+    t_det = _first_t(hit, t)
     during = (any_flag & after & (t[None, :] < np.asarray(end)[:, None])).any(1)  # while the fault acts
     fl = np.asarray(flags, bool)
     rows = np.arange(len(u))
@@ -86,30 +92,24 @@ def trial_fault_metrics(u, flags, mode, onset, end, kinds, fall, collided, time_
     mode = np.asarray(mode)
     stopped = np.abs(u).max(-1) < SAFE_U
     safe = ((mode == 1) | ((mode == 2) & stopped)) & (t[None, :] >= np.nan_to_num(t_det, nan=np.inf)[:, None]) & inside
-    t_safe = np.where(safe.any(1), t[np.argmax(safe, axis=1)], np.nan)
+    t_safe = _first_t(safe, t)
     bad = ~np.isfinite(u).all(-1) & inside
     lim = np.asarray(COMMAND_LIMITS, float) * (1 + 1e-6)
     out = (np.abs(np.nan_to_num(u)) > lim).any(-1) & inside
     started = faulted & (onset < np.asarray(time_limits, float))
-    t_fa = np.where(before.any(1), t[i_fa], np.nan)
+    t_fa = _first_t(before, t)
     if contact is not None:
-        c = np.asarray(contact, bool)
-        t_c = np.where(c.any(1), t[np.argmax(c, axis=1)], np.nan)
+        t_c = _first_t(contact, t)
         after_contact = before.any(1) & (t_fa >= t_c) & (t_fa - t_c <= CONTACT_WINDOW_S)
     else:
         after_contact = np.zeros(len(u), bool)
-    if fallen is not None:
-        fa = np.asarray(fallen, bool) & inside
-        t_f = np.where(fa.any(1), t[np.argmax(fa, axis=1)], np.inf)
-        after_fall = before.any(1) & (t_fa >= t_f)
-    else:
-        t_f = np.full(len(u), np.inf)
-        after_fall = np.zeros(len(u), bool)
+    t_f = np.full(len(u), np.nan) if fallen is None else _first_t(np.asarray(fallen, bool) & inside, t)
+    after_fall = before.any(1) & (t_fa >= t_f)  # nan (no false alarm, or no fall) compares False
     return {"faulted": faulted, "started": started, "detected": detected & faulted, "detect_s": t_det - np.where(faulted, onset, 0.0),
             "safe_s": t_safe - np.where(faulted, onset, 0.0), "false_alarm": before.any(1),
             "detected_during": during & faulted, "detect_flag": first(i_det, detected & faulted),
             "false_alarm_flag": first(i_fa, before.any(1)), "false_alarm_after_contact": after_contact,
-            "false_alarm_after_fall": after_fall, "t_false_alarm": t_fa, "t_fall": np.where(np.isfinite(t_f), t_f, np.nan),
+            "false_alarm_after_fall": after_fall, "t_false_alarm": t_fa, "t_fall": t_f,
             "nonfinite": bad.sum(1), "out_of_limit": out.sum(1), "fall": np.asarray(fall, bool),
             "collided": np.asarray(collided, bool)}
 
@@ -127,9 +127,9 @@ def save_per_trial(path: str, per_trial: dict, trials, onset, end) -> None:
               "end_s": np.asarray(end, float)}
     for m, per in per_trial.items():
         arrays.update({f"{m}/{k}": np.asarray(per[k]) for k in PER_TRIAL_FIELDS if k in per})
-    tmp = path + ".tmp.npz"
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    from uasc_jax.cli import write_npz
+
+    write_npz(path, arrays)
 
 
 def _pct(x):

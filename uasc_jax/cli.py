@@ -121,6 +121,17 @@ def write_json(path: str, obj) -> None:
     os.replace(tmp, path)
 
 
+def write_npz(path: str, arrays: dict) -> None:
+    """Writes arrays into a compressed .npz atomically (a temporary file, then a rename), as write_json."""
+    import os
+
+    import numpy as np
+
+    tmp = path + ".tmp.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
 _COMMIT: list = []  # HEAD as first read by this process
 
 

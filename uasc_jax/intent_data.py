@@ -111,11 +111,11 @@ class IntentData:
     fingerprint: str = ""  # data_fingerprint() of the code and config that generated it
 
     def save(self, path: str) -> None:
-        tmp = path + ".tmp.npz"
+        from uasc_jax.cli import write_npz
+
         d = dataclasses.asdict(self)
         d["fingerprint"] = np.asarray(self.fingerprint)
-        np.savez_compressed(tmp, **d)
-        os.replace(tmp, path)
+        write_npz(path, d)
 
     @staticmethod
     def load(path: str) -> IntentData:
