@@ -48,8 +48,8 @@ def test_the_pre_calibration_course_is_the_terrain_specs_course_and_the_default_
     for name in ("rough", "blocks"):
         assert pre.spec(name) == terrain.TERRAIN_SPECS[name]
     assert pre.clearance_m == terrain.COURSE_CLEARANCE_M and pre.asphalt_slick_frac == 0.0
-    d = terrain.DEFAULT_COURSE  # sweep 4's candidate in all three FOG bands (docs/human_and_world.md)
-    assert (d.slick_frac, d.slick_friction, d.asphalt_slick_frac, d.clearance_m) == (0.45, 0.1, 0.35, (0.1, 0.25))
+    d = terrain.DEFAULT_COURSE  # sweep 9's candidate in all three FOG bands (docs/human_and_world.md)
+    assert (d.slick_frac, d.slick_friction, d.asphalt_slick_frac, d.clearance_m) == (0.4, 0.1, 0.4, (0.04, 0.15))
     _, a = _course()
     _, b = _course(terrain.CourseConfig())
     for f in ("heights", "friction", "obstacle_pos"):

@@ -35,7 +35,7 @@ Calibrated, not from the literature (no published figures found): the habitual h
 (lead_s), together with the data walker's force-following gain (`intent_data.DataConfig.follow_gain`).
 They were scaled from first guesses by `python -m train.calibrate_intent` until the force-only and
 force + motion models landed on Table III's real-people accuracies (79.3 %, 86.5 %, +-4) on the held-out
-operators: x2.5 posture, x3 balance-correction rate, x1.8 its excursion, x2 jerk rate, x0.5 lead
+operators: x1.75 posture, x3 balance-correction rate, x1.8 its excursion, x2 jerk rate, x0.5 lead
 (the quick 10-epoch, 3-member sweep measured force only 81.9 % / force + motion 90.4 % at x0.6 lead;
 x0.5 was the final step). docs/human_and_world.md lists the sweep.
 """
@@ -99,7 +99,7 @@ POPULATION = {
     "conflict_rate": Dist(0.03, 0.015, 0.0, 0.08),
     "conflict_s": Dist(0.45, 0.08, 0.3, 0.6),
     "wait_gain": Dist(8.0, 1.0, 6.0, 10.5),
-    "posture_m": Dist(0.0875, 0.02, 0.05, 0.125),  # habitual hand offset (grip posture), calibrated (x2.5)
+    "posture_m": Dist(0.06125, 0.014, 0.035, 0.0875),  # habitual hand offset (grip posture), calibrated (x1.75)
     "grip_side_m": Dist(0.06, 0.02, 0.02, 0.10),  # |lateral offset| of the gripping hand from the body axis
     "trans_tau_s": Dist(0.35, 0.08, 0.2, 0.6),  # how quickly the person changes gait between segments
     "imu_tilt_rad": Dist(0.008, 0.002, 0.004, 0.013),  # waist-IMU attitude error (how it is worn)

@@ -276,15 +276,15 @@ class CourseConfig:
     clearance_m                  lateral gap between the robot's side and an obstacle on a straight pass
     """
 
-    # the defaults: the world calibrated on Table II's FOG row (`train.calibrate_world`, sweep 4 of
+    # the defaults: the world calibrated on Table II's FOG row (`train.calibrate_world`, sweep 9 of
     # eval/results/calibrate_world_gpu/, docs/human_and_world.md); PRE_CALIBRATION_COURSE is the course before
-    slick_frac: float = 0.45
+    slick_frac: float = 0.4
     slick_friction: float = 0.1
-    asphalt_slick_frac: float = 0.35
+    asphalt_slick_frac: float = 0.4
     asphalt_slick_friction: float = SLICK_FRICTION
     rough_sigma_m: float = 0.015
     block_max_m: float = 0.04
-    clearance_m: tuple = (0.1, 0.25)
+    clearance_m: tuple = (0.04, 0.15)
 
     def __post_init__(self):
         for f in ("slick_frac", "asphalt_slick_frac"):
