@@ -30,7 +30,7 @@ from uasc_jax.models.intent import (
     ensemble_gate_inputs,
     init_ensemble,
 )
-from uasc_jax.models.training import TrainConfig, evaluate_model, fit
+from uasc_jax.models.training import StaleCheckpointError, TrainConfig, evaluate_model, fit
 
 HELDOUT = os.path.join(ck.DEFAULTS_DIR, "heldout.npz")
 
@@ -155,11 +155,6 @@ def test_shipped_defaults_reproduce_their_recorded_heldout_metrics(heldout):
             assert m[k] == pytest.approx(rec[k], abs=1e-3), (variant, k)
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (calibration): the force-only model reads 72.8 % on the held-out "
-                   "operators (2026-12-24 regeneration; 73.1 % on 2026-12-23, 75.0 % before the course episodes), 2.5 "
-                   "below Table III's "
-                   "79.3 - 4: the person leads a lagging robot only beyond 0.1 m and walks less readably on uneven "
-                   "ground; the population needs recalibrating on today's data (train.calibrate_intent)")
 def test_shipped_force_only_model_meets_table3():
     """Table III calibration: force only 79.3 +- 4 on the held-out operators."""
     fo = ck.load_default("force_only").info["test_metrics"]
@@ -319,6 +314,12 @@ def test_training_learns_is_deterministic_and_resumes(heldout, tmp_path):
         fit(data, cfg, stride=4, ckpt_dir=str(tmp_path / "ckpt"), progress=stop_after_two)
     resumed = fit(data, cfg, stride=4, ckpt_dir=str(tmp_path / "ckpt"))
     assert [r["epoch"] for r in resumed.history] == [0, 1, 2]
+    # a finished checkpoint of other settings or other data is refused, not returned as this run's model
+    with pytest.raises(StaleCheckpointError, match="other data or training settings"):
+        fit(data, dataclasses.replace(cfg, seed=4), stride=4, ckpt_dir=str(tmp_path / "ckpt"))
+    other = dataclasses.replace(data, v_d=data.v_d + 0.01)
+    with pytest.raises(StaleCheckpointError, match="other data or training settings"):
+        fit(other, cfg, stride=4, ckpt_dir=str(tmp_path / "ckpt"))
     for a, b in zip(jax.tree_util.tree_leaves(ref.params), jax.tree_util.tree_leaves(resumed.params)):
         np.testing.assert_allclose(a, b, atol=1e-6)
     # save / load round trip gives the same predictions
@@ -384,6 +385,12 @@ def test_train_and_eval_commands(heldout, tmp_path):
     # rerunning the finished command resumes from its checkpoint and trains nothing more
     assert train_intent.main(argv) == 0
     assert len(open(out / "history.jsonl").read().splitlines()) == 1
+    # the same directory on other data: the old checkpoint is set aside and the model trained afresh on it
+    d.v_d = d.v_d + 0.01
+    d.save(str(tmp_path / "small.npz"))
+    assert train_intent.main(argv) == 0
+    assert (out / "ckpt.stale").is_dir() and len(open(out / "history.jsonl").read().splitlines()) == 1
+    assert json.loads((out / "intent.json").read_text())["e_v"] != rec["e_v"]
 
 
 def test_course_episodes_cut_trials_and_split_by_operator():

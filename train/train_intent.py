@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     from uasc_jax.intent_data import DataConfig, IntentData, data_fingerprint, generate, summary
     from uasc_jax.models.baselines import fit_baselines
     from uasc_jax.models.checkpoint import IntentModel, save_model
-    from uasc_jax.models.training import TrainConfig, fit, heldout_report
+    from uasc_jax.models.training import StaleCheckpointError, TrainConfig, fit, heldout_report
 
     tcfg = TrainConfig(variant=args.modalities, seed=args.seed)
     dcfg = DataConfig(seed=args.seed)
@@ -121,7 +121,18 @@ def main(argv=None) -> int:
         bar.set_postfix(val_acc=f"{rec['val_acc_mu']:.1f}", e_v=f"{rec['val_e_v']:.3f}")
         bar.refresh()
 
-    res = fit(data, tcfg, ckpt_dir=os.path.join(args.out, "ckpt"), log=log, progress=progress)
+    ckpt_dir = os.path.join(args.out, "ckpt")
+    try:
+        res = fit(data, tcfg, ckpt_dir=ckpt_dir, log=log, progress=progress)
+    except StaleCheckpointError as e:
+        # a checkpoint of another run (other data or settings) is not resumed: set aside, trained afresh
+        stale = ckpt_dir + ".stale"
+        shutil.rmtree(stale, ignore_errors=True)
+        os.replace(ckpt_dir, stale)
+        if os.path.exists(hist_path):
+            os.replace(hist_path, hist_path + ".stale")
+        print(f"{e}; moved to {stale}, training afresh", file=sys.stderr)
+        res = fit(data, tcfg, ckpt_dir=ckpt_dir, log=log, progress=progress)
     bar.close()
     writer.close()
     train_s = time.time() - t1

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import os
 from typing import TYPE_CHECKING
 
@@ -311,6 +313,27 @@ def _leaves(tree):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
 
 
+class StaleCheckpointError(ValueError):
+    """A checkpoint directory holds a run on other data or other training settings: resuming it would
+    return that run's model as this one's."""
+
+
+RESUME_KEY_FILE = "resume_key.json"
+
+
+def resume_key(data: IntentData, cfg: TrainConfig, stride: int) -> str:
+    """What a resumed run must share with the run that wrote its checkpoint: the training settings, the
+    window stride and the episodes themselves (every array of `data`, hashed)."""
+    h = hashlib.sha256(json.dumps({"cfg": dataclasses.asdict(cfg), "stride": int(stride)}, sort_keys=True).encode())
+    for f in dataclasses.fields(data):
+        v = getattr(data, f.name)
+        if isinstance(v, np.ndarray):
+            h.update(f.name.encode())
+            h.update(str((v.shape, v.dtype.str)).encode())
+            h.update(np.ascontiguousarray(v).tobytes())
+    return h.hexdigest()[:16]
+
+
 def fit(data: IntentData, cfg: TrainConfig, stride: int = 2, ckpt_dir: str | None = None, log=None,
         progress=None) -> FitResult:
     """Trains the ensemble with validation-based model selection.
@@ -318,7 +341,8 @@ def fit(data: IntentData, cfg: TrainConfig, stride: int = 2, ckpt_dir: str | Non
     Args:
       data: episodes with a train/val split (test episodes are ignored here).
       stride: window stride of the training samples (validation uses the same).
-      ckpt_dir: if given, an orbax CheckpointManager directory; an existing one is resumed.
+      ckpt_dir: if given, an orbax CheckpointManager directory; an existing one is resumed when it was
+        written on the same data and settings (`resume_key`), else StaleCheckpointError.
       log: optional callable(epoch, {name: scalar}) for TensorBoard-style logging.
       progress: optional callable(epoch, n_epochs, record) after every epoch.
     """
@@ -336,8 +360,19 @@ def fit(data: IntentData, cfg: TrainConfig, stride: int = 2, ckpt_dir: str | Non
     treedef_p = jax.tree_util.tree_structure(params)
     mngr = None
     if ckpt_dir is not None:
+        key = resume_key(data, cfg, stride)
+        key_path = os.path.join(os.path.abspath(ckpt_dir), RESUME_KEY_FILE)
         mngr = ocp.CheckpointManager(os.path.abspath(ckpt_dir), options=ocp.CheckpointManagerOptions(max_to_keep=2))
         if mngr.latest_step() is not None:
+            try:
+                with open(key_path) as f:
+                    old_key = json.load(f)["resume_key"]
+            except (OSError, ValueError, KeyError, TypeError):
+                old_key = None
+            if old_key != key:
+                raise StaleCheckpointError(
+                    f"checkpoint directory {ckpt_dir!r} holds a run on other data or training settings "
+                    f"(its resume key {old_key!r}, this run's {key!r}): remove it or train into another directory")
             target = _ckpt_state(params, opt_state, best, 0.0, 0, [], cfg.epochs)
             try:
                 st = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(target))
@@ -351,6 +386,10 @@ def fit(data: IntentData, cfg: TrainConfig, stride: int = 2, ckpt_dir: str | Non
             best_epoch = int(st["best_epoch"])
             rows = np.asarray(st["history"])[:start].tolist()
             history = [dict(zip(_HIST_KEYS, row), epoch=int(row[0])) for row in rows]
+        else:
+            os.makedirs(os.path.dirname(key_path), exist_ok=True)
+            with open(key_path, "w") as f:
+                json.dump({"resume_key": key}, f)
     for ep in range(start, cfg.epochs):
         key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), ep)
         params, opt_state, terms = tr.epoch(params, opt_state, train_idx, key)
