@@ -507,7 +507,9 @@ def operator_step(
     rate = jnp.clip(1.0 - p.wait_gain * jnp.maximum(lag - 0.05, 0.0), 0.0, 1.0)
     f_arm = safe_norm(arm_stiffness(p, op.heading) @ (op.hand[:2] - grip_pos[:2]))
     rate = rate * jnp.clip(1.0 - (f_arm - F_COMFORT_N) / F_SPAN_N, 0.0, 1.0)
-    v_walk = rate * v_int_w + K_KEEP * e
+    # past the finish the person stands firm: following a displaced handle there would let a creeping
+    # robot (and the habitual hand offset, which displaces the grip) walk the pair off together
+    v_walk = rate * v_int_w + K_KEEP * e * jnp.where(finished, 0.0, 1.0)
     v_walk = v_walk * jnp.minimum(1.0, 1.0 / (safe_norm(v_walk) + 1e-9))
     body_vel = op.body_vel + dt / BODY_TAU_S * (v_walk - op.body_vel)
     walking = _smoothstep(safe_norm(body_vel) / WALKING_SPEED_MS)

@@ -360,7 +360,7 @@ def fit(data: IntentData, cfg: TrainConfig, stride: int = 2, ckpt_dir: str | Non
     treedef_p = jax.tree_util.tree_structure(params)
     mngr = None
     if ckpt_dir is not None:
-        key = resume_key(data, cfg, stride)
+        rkey = resume_key(data, cfg, stride)
         key_path = os.path.join(os.path.abspath(ckpt_dir), RESUME_KEY_FILE)
         mngr = ocp.CheckpointManager(os.path.abspath(ckpt_dir), options=ocp.CheckpointManagerOptions(max_to_keep=2))
         if mngr.latest_step() is not None:
@@ -369,10 +369,10 @@ def fit(data: IntentData, cfg: TrainConfig, stride: int = 2, ckpt_dir: str | Non
                     old_key = json.load(f)["resume_key"]
             except (OSError, ValueError, KeyError, TypeError):
                 old_key = None
-            if old_key != key:
+            if old_key != rkey:
                 raise StaleCheckpointError(
                     f"checkpoint directory {ckpt_dir!r} holds a run on other data or training settings "
-                    f"(its resume key {old_key!r}, this run's {key!r}): remove it or train into another directory")
+                    f"(its resume key {old_key!r}, this run's {rkey!r}): remove it or train into another directory")
             target = _ckpt_state(params, opt_state, best, 0.0, 0, [], cfg.epochs)
             try:
                 st = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(target))
@@ -389,7 +389,7 @@ def fit(data: IntentData, cfg: TrainConfig, stride: int = 2, ckpt_dir: str | Non
         else:
             os.makedirs(os.path.dirname(key_path), exist_ok=True)
             with open(key_path, "w") as f:
-                json.dump({"resume_key": key}, f)
+                json.dump({"resume_key": rkey}, f)
     for ep in range(start, cfg.epochs):
         key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), ep)
         params, opt_state, terms = tr.epoch(params, opt_state, train_idx, key)
