@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from uasc_jax.cli import Progress, meta, run, write_json
+from uasc_jax.cli import Progress, meta, recorded_path, run, write_json
 
 TOLERANCE = 1e-5  # float32 parity of the issue: runtime and ONNX vs JAX
 INPUT_KEYS = ("obs", "ft", "x_r", "map_h", "map_slope", "map_rho", "map_occupancy", "map_xy", "d_stab")
@@ -142,7 +142,7 @@ def main(argv=None):
         model = ck.load_model(rt.manifest["intent"]["checkpoint"])
     rep["max_abs_diff"].update(onnx_parity(artifact, windows_of(crec), model))
     rep["timing"] = step_timing(rt, crec, args.timing_steps)
-    rep.update(tolerance=TOLERANCE, scenarios=scen, method=method, artifact=os.path.abspath(artifact),
+    rep.update(tolerance=TOLERANCE, scenarios=scen, method=method, artifact=recorded_path(artifact),
                **{"pass": bool(max(rep["max_abs_diff"].values()) <= TOLERANCE and rep["critical_mismatches"] == 0)})
     rep["meta"] = meta(["eval.replay"] + list(sys.argv[1:] if argv is None else argv), seed=args.seed,
                        wall_s=time.time() - t0)

@@ -1,9 +1,10 @@
 """eval/results/ carries its provenance: every JSON has a top-level `meta` (command, commit, date), every file is
-named in eval/results/README.md, and scripts/merge_benchmarks.py writes a `meta` so a rerun keeps it. JSON only,
-no JAX."""
+named in eval/results/README.md, scripts/merge_benchmarks.py writes a `meta` so a rerun keeps it, and no result or
+shipped model records a path of the machine that wrote it."""
 
 import json
 import os
+import re
 import sys
 
 import pytest
@@ -84,3 +85,36 @@ def test_merge_writes_meta_with_the_inputs_commands(tmp_path):
         ("benchmark", "bench 16384"), ("extra_profile", "bench 768"), ("table2_child", "child 30")]
     assert m["inputs"][2]["input_meta_reconstructed"] is True
     assert "meta" not in d["table2_child"][0]  # the child's meta is summarised under meta.inputs, not copied
+
+
+def _json_strings(node):
+    if isinstance(node, str):
+        yield node
+    elif isinstance(node, dict):
+        for v in node.values():
+            yield from _json_strings(v)
+    elif isinstance(node, list):
+        for v in node:
+            yield from _json_strings(v)
+
+
+# an absolute path into some checkout of this repository (its top-level folders), e.g. /home/me/uasc/out/m
+IN_A_CHECKOUT = re.compile(r"^/\S*/(out|uasc_jax|eval|train|assets|scripts)/")
+
+
+def test_shipped_files_record_no_path_of_the_machine_that_wrote_them():
+    """A result or a shipped model records a file of the repository by its path inside the repository
+    (`cli.recorded_path`): an absolute path of the writer's checkout means nothing in another clone."""
+    from uasc_jax.cli import recorded_path
+
+    assert recorded_path(os.path.join(ROOT, "out", "x", "model")) == os.path.join("out", "x", "model")
+    assert recorded_path(os.path.dirname(ROOT)) == os.path.dirname(ROOT)  # outside: absolute
+    defaults = os.path.join(ROOT, "uasc_jax", "models", "defaults")
+    paths = [os.path.join(RESULTS, r) for r in JSONS]
+    paths += [os.path.join(d, n) for d, _, names in os.walk(defaults) for n in names if n.endswith(".json")]
+    bad = []
+    for p in paths:
+        with open(p) as f:
+            doc = json.load(f)
+        bad += [(os.path.relpath(p, ROOT), s) for s in _json_strings(doc) if IN_A_CHECKOUT.match(s)]
+    assert not bad, bad

@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     from uasc_jax.models.training import heldout_report
 
     cache.enable_compilation_cache()
-    from uasc_jax.cli import write_json
+    from uasc_jax.cli import recorded_path, write_json
 
     keys = ("acc_mu", "e_v", "e_omega", "gamma_ambiguous_mean", "gamma_steady_mean", "n_samples")
     rep_path = os.path.join(os.path.dirname(os.path.abspath(args.out)), "closed_loop.json")
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
         if np.any(merged.driver == DRIVERS.index("course")):
             ca = heldout_report(new, merged.subset(merged.driver == DRIVERS.index("course")))
             rep["course_after"] = {k: ca[k] for k in keys}
-        rep["after_model"] = os.path.abspath(args.after)
+        rep["after_model"] = recorded_path(args.after)
         write_json(rep_path, rep)
         print(json.dumps({k: rep[k] for k in ("before", "after", "course_before", "course_after") if k in rep}))
         return 0
@@ -95,7 +95,7 @@ def main(argv=None) -> int:
     gen_s = time.time() - t0
     merged = IntentData.concat(walker, cl)
     before = heldout_report(model, cl)
-    rep = {"model": os.path.abspath(args.model), "closed_loop_episodes": summary(cl), "generate_s": round(gen_s, 1),
+    rep = {"model": recorded_path(args.model), "closed_loop_episodes": summary(cl), "generate_s": round(gen_s, 1),
            "before": {k: before[k] for k in keys}}
     if cfg.course_reps > 0:
         t1 = time.time()

@@ -157,7 +157,7 @@ def main(argv=None) -> int:
     from uasc_jax import cache
     from uasc_jax import sharding as shd
     from uasc_jax import tuning as tn
-    from uasc_jax.cli import Progress, meta, write_json
+    from uasc_jax.cli import Progress, meta, recorded_path, write_json
     from uasc_jax.config import TerrainConfig
     from uasc_jax.control import shared as sh
     from uasc_jax.envs import operator as opm
@@ -627,7 +627,7 @@ def main(argv=None) -> int:
         "random_search": {"tuned": nat(theta_rs), "candidates": n_rs, "states_per_candidate": nE,
                           "sigma": args.rs_sigma, "candidate_objective": rs["j"],
                           "objective_tuned_heldout": mean(obj_h["random_search"]), "selection": sels["random_search"]},
-        **({"population": {"from": os.path.abspath(args.population), "tuned": nat(theta_pop),
+        **({"population": {"from": recorded_path(args.population), "tuned": nat(theta_pop),
                            "objective_heldout": mean(obj_h["population"])}} if theta_pop is not None else {}),
         "sim_steps": {"gradient": int(grad_steps), "es": int(es_steps), "random_search": int(rs_steps),
                       "diagnostic": int(diag_steps[0])},

@@ -132,6 +132,16 @@ def write_npz(path: str, arrays: dict) -> None:
     os.replace(tmp, path)
 
 
+def recorded_path(path: str) -> str:
+    """`path` as a result file records it: relative to the repository root when it lies inside it (a path
+    another clone of the repository also has), else absolute."""
+    import os
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    full = os.path.abspath(path)
+    return os.path.relpath(full, root) if os.path.commonpath([full, root]) == root else full
+
+
 _COMMIT: list = []  # HEAD as first read by this process
 
 
