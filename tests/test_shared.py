@@ -195,7 +195,7 @@ def test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains
     the intent window's 16 ticks (0.32 s: before it fills gamma is 0 and lambda_H, lambda_sigma have no
     gradient) and five map ticks; the scan's compile, most of the test, does not depend on the horizon."""
     from uasc_jax.config import TerrainConfig
-    from uasc_jax.rollout import rollout
+    from uasc_jax.rollout import rollout, value_and_grad_with_state_tangents
 
     env = sc.course_env(0.5, with_obstacles=False, terrain=TerrainConfig(solver_iterations=1))
     ctrl = sh.SharedController(env, smooth=True)
@@ -203,7 +203,7 @@ def test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains
     es = env.reset(m, jax.random.PRNGKey(0), 0, 8, schedule=sc.scenario_schedule("forward"), yaw0=0.0)
     p0 = sh.shared_params("Ours", model)
 
-    def objective(tuned):
+    def objective(tuned, es):
         p = p0.replace(auth=p0.auth.replace(risk_weights=tuned["w"], lambda_delta=tuned["l_d"], beta=tuned["beta"]),
                        conf=p0.conf.replace(lambda_h=tuned["l_h"], lambda_sigma=tuned["l_s"]),
                        loco=p0.loco.replace(k_a=tuned["k_a"], wbc=tuned["wbc"]))
@@ -213,7 +213,7 @@ def test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains
 
     x0 = {"w": p0.auth.risk_weights, "l_d": p0.auth.lambda_delta, "beta": p0.auth.beta, "l_h": p0.conf.lambda_h,
           "l_s": p0.conf.lambda_sigma, "k_a": p0.loco.k_a, "wbc": p0.loco.wbc}
-    j, g = compile_fast(jax.value_and_grad(objective), x0)(x0)
+    j, g = compile_fast(value_and_grad_with_state_tangents(objective, (0,)), x0, es)(x0, es)
     assert np.isfinite(float(j))
     for k, v in g.items():
         for leaf in jax.tree_util.tree_leaves(v):

@@ -349,3 +349,32 @@ def test_heldout_summary_judges_tuned_against_nominal_by_hand():
     g = r["heldout_summary"]["gradient_minus_nominal"]
     assert (f"held-out J gradient minus nominal: {g['diff']:+.4f} [{g['ci'][0]:+.4f}, {g['ci'][1]:+.4f}] ({n} trials)"
             in tune._summary(r))
+
+
+def test_gradient_with_state_tangents_is_the_plain_gradient():
+    """`rollout.value_and_grad_with_state_tangents` on two nested scans whose carry starts without tangents
+    (a dict state with an integer step counter): the value and the parameter gradient equal
+    `jax.value_and_grad`'s, and the state's gradient is not returned. (What it saves, the scans' fixpoint
+    passes in the trace, is measured in its docstring, not here.)"""
+    from uasc_jax.rollout import value_and_grad_with_state_tangents
+
+    def fun(theta, state):
+        def inner(c, _):
+            x, k = c
+            return (jnp.tanh(x * theta[0] + theta[1]), k + 1), None
+
+        def outer(c, _):
+            c2, _ = jax.lax.scan(inner, c, None, 3)
+            return c2, c2[0].sum()
+
+        (x, k), ys = jax.lax.scan(outer, (state["x"], state["k"]), None, 4)
+        return jnp.sum(ys) + jnp.sum(x ** 2) + 0.0 * k
+
+    theta = jnp.asarray([0.7, -0.2])
+    state = {"x": jnp.asarray([0.5, -1.0, 2.0]), "k": jnp.asarray(0)}
+    v0, g0 = jax.value_and_grad(fun)(theta, state)
+    v1, g1 = jax.jit(value_and_grad_with_state_tangents(fun, (0,)))(theta, state)
+    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-6)
+    assert np.asarray(g1).shape == theta.shape
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-5, atol=1e-7)
+    assert np.abs(np.asarray(g0)).sum() > 0

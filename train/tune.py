@@ -165,7 +165,7 @@ def main(argv=None) -> int:
     from uasc_jax.evaluation import scenarios as sc
     from uasc_jax.intent_data import TEST_OPERATORS
     from uasc_jax.models import checkpoint as ck
-    from uasc_jax.rollout import rollout
+    from uasc_jax.rollout import rollout, value_and_grad_with_state_tangents
 
     pool_ops, pool_seed = tn.operator_trials(args.operator, opm.N_POOL)
     held_ops = TEST_OPERATORS if args.operator is None else (args.operator,)
@@ -246,7 +246,8 @@ def main(argv=None) -> int:
         _, _, (rec, crec) = rollout(env_g, ctrl_g, p, m, es, ticks, cs=cs)
         return tn.segment_objective(rec, crec)
 
-    vg = shd.sharded(jax.jit(jax.vmap(jax.value_and_grad(env_objective), in_axes=(0, axes_g, 0, 0))), (0, axes_g, 0, 0))
+    vg = shd.sharded(jax.jit(jax.vmap(value_and_grad_with_state_tangents(env_objective, (1, 2)), in_axes=(0, axes_g, 0, 0))),
+                     (0, axes_g, 0, 0))
     nE = cfg["envs"]
     # 3. (first) the gradient checks. The check states: nE distinct pool entries (the float32/float64 cosine),
     # the first of them repeated (the central differences, on one state). The float64 child gets these very

@@ -85,6 +85,36 @@ def rollout(env: GuidanceEnv, ctrl, params, m, es, n_map_ticks: int, cs=None):
     return es, cs, recs
 
 
+def value_and_grad_with_state_tangents(fun, state_argnums: tuple[int, ...]):
+    """`jax.value_and_grad(fun)` (in its first argument), traced with tangents on every floating leaf of the
+    arguments `state_argnums` too (indices into the arguments after the first: the initial env / controller
+    states; their gradients are computed and dropped). Reverse mode finds which scan carries have tangents by a fixpoint at every `lax.scan`: from a
+    state without tangents (a reset, a pool state) each of `rollout`'s four nested levels processes its body
+    twice, so the innermost is processed 2^4 times; with tangents on the state every level converges at its
+    first pass. The same gradient, a shorter trace: tests/test_shared.py's closed-loop gradient traced in 63 s
+    instead of 121 s on the 2-core CPU (2026-12-24), its compile 280 s against 299 s."""
+    import jax.numpy as jnp
+
+    def wrapped(x, *args):
+        leaves, tdef = jax.tree_util.tree_flatten([args[i] for i in state_argnums])
+        floating = [jnp.issubdtype(jnp.result_type(leaf), jnp.floating) for leaf in leaves]
+
+        def inner(x, state_floats):
+            it = iter(state_floats)
+            states = jax.tree_util.tree_unflatten(tdef, [next(it) if f else leaf
+                                                         for leaf, f in zip(leaves, floating)])
+            full = list(args)
+            for i, st in zip(state_argnums, states):
+                full[i] = st
+            return fun(x, *full)
+
+        floats = [leaf for leaf, f in zip(leaves, floating) if f]
+        value, (grad, _) = jax.value_and_grad(inner, argnums=(0, 1))(x, floats)
+        return value, grad
+
+    return wrapped
+
+
 def make_batch_rollout(env: GuidanceEnv, ctrl, m_axes, n_map_ticks: int):
     """A jitted `(params, m_batched, rngs [B, 2]) -> (es, cs, records [B, T, ...])`.
 
