@@ -213,7 +213,7 @@ def test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains
 
     x0 = {"w": p0.auth.risk_weights, "l_d": p0.auth.lambda_delta, "beta": p0.auth.beta, "l_h": p0.conf.lambda_h,
           "l_s": p0.conf.lambda_sigma, "k_a": p0.loco.k_a, "wbc": p0.loco.wbc}
-    j, g = compile_fast(value_and_grad_with_state_tangents(objective, (0,)), x0, es)(x0, es)
+    j, g = compile_fast(value_and_grad_with_state_tangents(objective, (1,)), x0, es)(x0, es)
     assert np.isfinite(float(j))
     for k, v in g.items():
         for leaf in jax.tree_util.tree_leaves(v):

@@ -353,8 +353,9 @@ def test_heldout_summary_judges_tuned_against_nominal_by_hand():
 
 def test_gradient_with_state_tangents_is_the_plain_gradient():
     """`rollout.value_and_grad_with_state_tangents` on two nested scans whose carry starts without tangents
-    (a dict state with an integer step counter): the value and the parameter gradient equal
-    `jax.value_and_grad`'s, and the state's gradient is not returned. (What it saves, the scans' fixpoint
+    (a dict state with an integer step counter; positions counted as JAX's argnums): the value and the
+    parameter gradient equal `jax.value_and_grad`'s, the state's gradient is not returned, and position 0
+    (the differentiated argument) is refused as a state. (What it saves, the scans' fixpoint
     passes in the trace, is measured in its docstring, not here.)"""
     from uasc_jax.rollout import value_and_grad_with_state_tangents
 
@@ -373,8 +374,10 @@ def test_gradient_with_state_tangents_is_the_plain_gradient():
     theta = jnp.asarray([0.7, -0.2])
     state = {"x": jnp.asarray([0.5, -1.0, 2.0]), "k": jnp.asarray(0)}
     v0, g0 = jax.value_and_grad(fun)(theta, state)
-    v1, g1 = jax.jit(value_and_grad_with_state_tangents(fun, (0,)))(theta, state)
+    v1, g1 = jax.jit(value_and_grad_with_state_tangents(fun, (1,)))(theta, state)
     np.testing.assert_allclose(float(v1), float(v0), rtol=1e-6)
     assert np.asarray(g1).shape == theta.shape
     np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-5, atol=1e-7)
     assert np.abs(np.asarray(g0)).sum() > 0
+    with pytest.raises(ValueError, match="argument 0"):
+        value_and_grad_with_state_tangents(fun, (0,))

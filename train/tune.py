@@ -246,7 +246,7 @@ def main(argv=None) -> int:
         _, _, (rec, crec) = rollout(env_g, ctrl_g, p, m, es, ticks, cs=cs)
         return tn.segment_objective(rec, crec)
 
-    vg = shd.sharded(jax.jit(jax.vmap(value_and_grad_with_state_tangents(env_objective, (1, 2)), in_axes=(0, axes_g, 0, 0))),
+    vg = shd.sharded(jax.jit(jax.vmap(value_and_grad_with_state_tangents(env_objective, (2, 3)), in_axes=(0, axes_g, 0, 0))),
                      (0, axes_g, 0, 0))
     nE = cfg["envs"]
     # 3. (first) the gradient checks. The check states: nE distinct pool entries (the float32/float64 cosine),

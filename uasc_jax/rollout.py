@@ -86,16 +86,21 @@ def rollout(env: GuidanceEnv, ctrl, params, m, es, n_map_ticks: int, cs=None):
 
 
 def value_and_grad_with_state_tangents(fun, state_argnums: tuple[int, ...]):
-    """`jax.value_and_grad(fun)` (in its first argument), traced with tangents on every floating leaf of the
-    arguments `state_argnums` too (indices into the arguments after the first: the initial env / controller
-    states; their gradients are computed and dropped). Reverse mode finds which scan carries have tangents by a fixpoint at every `lax.scan`: from a
-    state without tangents (a reset, a pool state) each of `rollout`'s four nested levels processes its body
-    twice, so the innermost is processed 2^4 times; with tangents on the state every level converges at its
-    first pass. The same gradient, a shorter trace: tests/test_shared.py's closed-loop gradient traced in 63 s
-    instead of 121 s on the 2-core CPU (2026-12-24), its compile 280 s against 299 s."""
+    """`jax.value_and_grad(fun)` in its first argument, traced with tangents on every floating leaf of the
+    arguments at positions `state_argnums` too (as JAX's argnums count them: the initial env / controller
+    states, never 0); their gradients are computed and dropped.
+
+    Reverse mode finds which scan carries have tangents by a fixpoint at every `lax.scan`: a carry that starts
+    without tangents (a reset or pool state) and gains them in the body takes another pass over the body, at
+    each of `rollout`'s four nested levels. With tangents on the start state every level's first guess is
+    already its fixpoint. The same gradient, a shorter trace: tests/test_shared.py's closed-loop gradient
+    traced in 63 s instead of 121 s on the 2-core CPU (2026-12-24), its compile 280 s against 299 s."""
     import jax.numpy as jnp
 
-    def wrapped(x, *args):
+    if 0 in state_argnums:
+        raise ValueError("value_and_grad_with_state_tangents: argument 0 is the differentiated one, not a state")
+
+    def wrapped(*args):
         leaves, tdef = jax.tree_util.tree_flatten([args[i] for i in state_argnums])
         floating = [jnp.issubdtype(jnp.result_type(leaf), jnp.floating) for leaf in leaves]
 
@@ -103,13 +108,13 @@ def value_and_grad_with_state_tangents(fun, state_argnums: tuple[int, ...]):
             it = iter(state_floats)
             states = jax.tree_util.tree_unflatten(tdef, [next(it) if f else leaf
                                                          for leaf, f in zip(leaves, floating)])
-            full = list(args)
+            full = [x, *args[1:]]
             for i, st in zip(state_argnums, states):
                 full[i] = st
-            return fun(x, *full)
+            return fun(*full)
 
         floats = [leaf for leaf, f in zip(leaves, floating) if f]
-        value, (grad, _) = jax.value_and_grad(inner, argnums=(0, 1))(x, floats)
+        value, (grad, _) = jax.value_and_grad(inner, argnums=(0, 1))(args[0], floats)
         return value, grad
 
     return wrapped
