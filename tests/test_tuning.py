@@ -5,6 +5,7 @@ the tuned-values file."""
 
 import json
 import os
+import time
 
 import jax
 import jax.numpy as jnp
@@ -381,3 +382,40 @@ def test_gradient_with_state_tangents_is_the_plain_gradient():
     assert np.abs(np.asarray(g0)).sum() > 0
     with pytest.raises(ValueError, match="argument 0"):
         value_and_grad_with_state_tangents(fun, (0,))
+
+
+def test_reverse_mode_function_compiled_beside_the_caller_is_the_batched_gradient():
+    """`train.tune.reverse_mode_function`: its compile runs in a thread from an example batch while the caller
+    goes on; warm() returns the seconds it took, the later call on those shapes uses it (no new compile:
+    far under the compile's time), and its values and gradients are each environment's `jax.value_and_grad`
+    with the model along its batch axis; an example the objective cannot take is re-raised by warm()."""
+    from train.tune import reverse_mode_function
+
+    def objective(theta, m, es, cs):
+        def step(c, _):
+            return jnp.tanh(c * theta[0] + m["w"] * theta[1]) + cs, c.sum()
+
+        x, ys = jax.lax.scan(step, es, None, 5)
+        return jnp.sum(ys) + jnp.sum(x ** 2) + m["shared"] * theta[0]
+
+    n = 3
+    theta = jnp.asarray([[0.7, -0.2], [0.1, 0.4], [-0.3, 0.9]])
+    m = {"w": jnp.asarray([1.0, 2.0, -1.0]), "shared": jnp.asarray(0.5)}
+    axes = {"w": 0, "shared": None}
+    es = jnp.asarray([[0.5, -1.0], [2.0, 0.1], [0.0, 0.3]])
+    cs = jnp.asarray([0.1, -0.2, 0.3])
+    vg, warm = reverse_mode_function(objective, axes, (theta, m, es, cs))
+    lower_s, compile_s = warm()
+    assert 0 < lower_s <= compile_s
+    t = time.perf_counter()
+    j, g = vg(theta, m, es, cs)
+    np.asarray(g)
+    assert time.perf_counter() - t < max(0.5 * compile_s, 0.05)
+    for e in range(n):
+        m_e = {"w": m["w"][e], "shared": m["shared"]}
+        v0, g0 = jax.value_and_grad(objective)(theta[e], m_e, es[e], cs[e])
+        np.testing.assert_allclose(float(j[e]), float(v0), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(g[e]), np.asarray(g0), rtol=1e-5, atol=1e-7)
+    _, warm_bad = reverse_mode_function(objective, axes, (theta, {"w": m["w"][:2], "shared": m["shared"]}, es, cs))
+    with pytest.raises(ValueError, match="inconsistent sizes"):
+        warm_bad()

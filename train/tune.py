@@ -165,7 +165,7 @@ def main(argv=None) -> int:
     from uasc_jax.evaluation import scenarios as sc
     from uasc_jax.intent_data import TEST_OPERATORS
     from uasc_jax.models import checkpoint as ck
-    from uasc_jax.rollout import rollout, value_and_grad_with_state_tangents
+    from uasc_jax.rollout import rollout
 
     pool_ops, pool_seed = tn.operator_trials(args.operator, opm.N_POOL)
     held_ops = TEST_OPERATORS if args.operator is None else (args.operator,)
@@ -203,6 +203,12 @@ def main(argv=None) -> int:
             print(f"tune: resuming the run in {out_dir} (stages done are read back, loops continue from their "
                   "checkpoints)", file=sys.stderr, flush=True)
 
+    # 2. (the gradient tuning's objective) J of one environment over H seconds, reverse-mode settings
+    def env_objective(theta, m, es, cs):
+        p = tn.to_params(theta, p0)
+        _, _, (rec, crec) = rollout(env_g, ctrl_g, p, m, es, ticks, cs=cs)
+        return tn.segment_objective(rec, crec)
+
     # 1. pool of start states (forward, nominal, the pool's operators and seed): n_es trials
     scen = list(sc.SCENARIOS)
     k_per = int(np.ceil(n_es / len(scen)))
@@ -219,6 +225,13 @@ def main(argv=None) -> int:
           file=sys.stderr, flush=True)
     bar = Progress(n_pool_chunks, "pool", unit="segment")
     es_s, cs_s = cast(init(params_nom, m_b, *sc.trial_inputs(ts)))
+    nE = cfg["envs"]
+    # the reverse-mode function (step 2) is compiled beside the pool from its first states: on a GPU its compile
+    # is the longest single step of the run, and a call cut off before it finishes caches nothing
+    vg, warm = reverse_mode_function(env_objective, axes_g, (jnp.broadcast_to(theta0, (nE, P)),
+                                     tn.take_envs(m_g, [i % n_es for i in range(nE)], axes_g),
+                                     tn.take_envs(es_s, [i % n_es for i in range(nE)]),
+                                     tn.take_envs(cs_s, [i % n_es for i in range(nE)])))
     pool = []
     for k in range(n_pool_chunks):
         es_s, cs_s, _ = chunk(params_nom, m_b, es_s, cs_s)
@@ -240,15 +253,6 @@ def main(argv=None) -> int:
         envs = [pool_idx(i)[1] for i in idx]
         return cat(es_l), cat(cs_l), tn.take_envs(m_src, envs, ax)
 
-    # 2. gradient tuning
-    def env_objective(theta, m, es, cs):
-        p = tn.to_params(theta, p0)
-        _, _, (rec, crec) = rollout(env_g, ctrl_g, p, m, es, ticks, cs=cs)
-        return tn.segment_objective(rec, crec)
-
-    vg = shd.sharded(jax.jit(jax.vmap(value_and_grad_with_state_tangents(env_objective, (2, 3)), in_axes=(0, axes_g, 0, 0))),
-                     (0, axes_g, 0, 0))
-    nE = cfg["envs"]
     # 3. (first) the gradient checks. The check states: nE distinct pool entries (the float32/float64 cosine),
     # the first of them repeated (the central differences, on one state). The float64 child gets these very
     # states (DIR/grad_states.npz), so both precisions differentiate the same function at the same points.
@@ -259,6 +263,29 @@ def main(argv=None) -> int:
     es_c, cs_c = tn.take_envs(es_q, [0] * nE), tn.take_envs(cs_q, [0] * nE)
     m_c = tn.take_envs(m_q, [0] * nE, axes_g)
     child = None
+    # the float64 check's child starts before the float32 check: its own compile is as long
+    x64_dir = os.path.join(out_dir, "x64_check")
+    done64 = os.path.isfile(os.path.join(x64_dir, "grad_check.json"))  # a cut-off call's child may have finished
+    if not args.check_only and args.x64_check == "on" and store.load("grad_check_x64") is None and not done64:
+        states_path = os.path.join(out_dir, "grad_states.npz")
+        tn.save_states(states_path, (es_q, cs_q))
+        cmd = [sys.executable, "-m", "train.tune", "--out", x64_dir, "--x64", "--check-only", "--states", states_path,
+               "--x64-fd-step", repr(args.x64_fd_step), "--horizon-s", repr(H), "--envs", str(nE),
+               "--es-pairs", str(cfg["es_pairs"])] + (["--quick"] if args.quick else []) + \
+              (["--operator", str(args.operator)] if args.operator is not None else [])
+        print("tune: the float64 check runs beside the tuning: " + " ".join(cmd[1:]), file=sys.stderr, flush=True)
+        log = open(os.path.join(out_dir, "x64_check.log"), "w")
+        # on a GPU this process holds JAX's default 75 % of the memory: the child takes a fifth, allocated as needed
+        env_child = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", XLA_PYTHON_CLIENT_MEM_FRACTION="0.2")
+        child = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env_child,
+                                 cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        # a call cut off (timeout's SIGTERM, an error) takes its child along: the resumed run starts its own
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+        atexit.register(lambda: child.poll() is None and child.terminate())
+    warm_s = warm()
+    if warm_s is not None:
+        print(f"tune: the reverse-mode function compiled beside the pool: traced and lowered in {warm_s[0]:.0f} s, "
+              f"executable (or the compilation cache's) at {warm_s[1]:.0f} s", file=sys.stderr, flush=True)
     chk = store.load("grad_check") if store is not None else None
     if chk is None:
         print("tune: gradient check (central differences of the same function) ...", file=sys.stderr, flush=True)
@@ -299,24 +326,6 @@ def main(argv=None) -> int:
                         for k, a_, f_ in zip(tn.TUNED, g_auto, g_fd)))
         return 0
 
-    x64_dir = os.path.join(out_dir, "x64_check")
-    done64 = os.path.isfile(os.path.join(x64_dir, "grad_check.json"))  # a cut-off call's child may have finished
-    if args.x64_check == "on" and store.load("grad_check_x64") is None and not done64:
-        states_path = os.path.join(out_dir, "grad_states.npz")
-        tn.save_states(states_path, (es_q, cs_q))
-        cmd = [sys.executable, "-m", "train.tune", "--out", x64_dir, "--x64", "--check-only", "--states", states_path,
-               "--x64-fd-step", repr(args.x64_fd_step), "--horizon-s", repr(H), "--envs", str(nE),
-               "--es-pairs", str(cfg["es_pairs"])] + (["--quick"] if args.quick else []) + \
-              (["--operator", str(args.operator)] if args.operator is not None else [])
-        print("tune: the float64 check runs beside the tuning: " + " ".join(cmd[1:]), file=sys.stderr, flush=True)
-        log = open(os.path.join(out_dir, "x64_check.log"), "w")
-        # on a GPU this process holds JAX's default 75 % of the memory: the child takes a fifth, allocated as needed
-        env_child = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", XLA_PYTHON_CLIENT_MEM_FRACTION="0.2")
-        child = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env_child,
-                                 cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        # a call cut off (timeout's SIGTERM, an error) takes its child along: the resumed run starts its own
-        signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-        atexit.register(lambda: child.poll() is None and child.terminate())
 
     opt = optax.adam(args.lr)
     # the gradient loop's checkpoint (orbax, every iteration): theta, Adam's state, every iterate, J, the finite
@@ -653,6 +662,49 @@ def main(argv=None) -> int:
         return 1
     return 0
 
+
+
+def reverse_mode_function(objective, axes_m, example):
+    """(vg, warm): vg(theta [n, P], m, es, cs) -> (J [n], dJ/dtheta [n, P]), the per-environment value and gradient of
+    objective(theta, m, es, cs) (its start states given tangents, `rollout.value_and_grad_with_state_tangents`),
+    jitted and vmapped over the environments (m along `axes_m`), sharded over several devices; and warm(), which
+    waits for vg's trace and compile on `example` (arguments of the shapes it will be called with), started in a
+    thread now, and returns (seconds to the lowered program, seconds to the executable) (None where nothing was started: on several devices vg compiles at its
+    first call). The same process's later calls of vg on those shapes reuse that executable, and the persistent
+    compilation cache keeps it for the next process."""
+    import threading
+
+    import jax
+
+    from uasc_jax import sharding as shd
+    from uasc_jax.rollout import value_and_grad_with_state_tangents
+
+    f = jax.jit(jax.vmap(value_and_grad_with_state_tangents(objective, (2, 3)), in_axes=(0, axes_m, 0, 0)))
+    vg = shd.sharded(f, (0, axes_m, 0, 0))
+    if vg is not f:
+        return vg, lambda: None
+    box = {}
+
+    def work():
+        t = time.time()
+        try:
+            lowered = f.lower(*example)
+            box["lower_s"] = time.time() - t
+            lowered.compile()
+        except BaseException as e:  # re-raised by warm() in the caller's thread
+            box["error"] = e
+        box["s"] = time.time() - t
+
+    th = threading.Thread(target=work, name="reverse-mode compile", daemon=True)
+    th.start()
+
+    def warm():
+        th.join()
+        if "error" in box:
+            raise box["error"]
+        return box["lower_s"], box["s"]
+
+    return vg, warm
 
 def _summary(r) -> str:
     rs = r.get("random_search")
