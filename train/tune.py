@@ -227,11 +227,13 @@ def main(argv=None) -> int:
     es_s, cs_s = cast(init(params_nom, m_b, *sc.trial_inputs(ts)))
     nE = cfg["envs"]
     # the reverse-mode function (step 2) is compiled beside the pool from its first states: on a GPU its compile
-    # is the longest single step of the run, and a call cut off before it finishes caches nothing
-    vg, warm = reverse_mode_function(env_objective, axes_g, (jnp.broadcast_to(theta0, (nE, P)),
-                                     tn.take_envs(m_g, [i % n_es for i in range(nE)], axes_g),
-                                     tn.take_envs(es_s, [i % n_es for i in range(nE)]),
-                                     tn.take_envs(cs_s, [i % n_es for i in range(nE)])))
+    # is the longest single step of the run, and a call cut off before it finishes caches nothing. Not in the
+    # float64 child: there the check's first call compiled the function a second time (its check states, read
+    # from the parent's file, differ from the start states in some abstract value; which one is not identified),
+    # and the two compiles exhausted the 2-core machine's memory maps
+    vg, warm = reverse_mode_function(env_objective, axes_g, None if args.states is not None else (
+        jnp.broadcast_to(theta0, (nE, P)), tn.take_envs(m_g, [i % n_es for i in range(nE)], axes_g),
+        tn.take_envs(es_s, [i % n_es for i in range(nE)]), tn.take_envs(cs_s, [i % n_es for i in range(nE)])))
     pool = []
     for k in range(n_pool_chunks):
         es_s, cs_s, _ = chunk(params_nom, m_b, es_s, cs_s)
@@ -665,13 +667,14 @@ def main(argv=None) -> int:
 
 
 def reverse_mode_function(objective, axes_m, example):
-    """(vg, warm): vg(theta [n, P], m, es, cs) -> (J [n], dJ/dtheta [n, P]), the per-environment value and gradient of
-    objective(theta, m, es, cs) (its start states given tangents, `rollout.value_and_grad_with_state_tangents`),
-    jitted and vmapped over the environments (m along `axes_m`), sharded over several devices; and warm(), which
-    waits for vg's trace and compile on `example` (arguments of the shapes it will be called with), started in a
-    thread now, and returns (seconds to the lowered program, seconds to the executable) (None where nothing was started: on several devices vg compiles at its
-    first call). The same process's later calls of vg on those shapes reuse that executable, and the persistent
-    compilation cache keeps it for the next process."""
+    """(vg, warm): vg(theta [n, P], m, es, cs) -> (J [n], dJ/dtheta [n, P]), the per-environment value and
+    gradient of objective(theta, m, es, cs) (its start states given tangents,
+    `rollout.value_and_grad_with_state_tangents`), jitted and vmapped over the environments (m along `axes_m`),
+    sharded over several devices; and warm(), which waits for vg's trace and compile on `example` (arguments of
+    the shapes and dtypes it will be called with), started in a thread now, and returns (seconds to the lowered
+    program, seconds to the executable), or None where nothing was started (example None, or several devices:
+    vg then compiles at its first call). The same process's later calls of vg on those shapes reuse that
+    executable, and the persistent compilation cache keeps it for the next process."""
     import threading
 
     import jax
@@ -681,7 +684,7 @@ def reverse_mode_function(objective, axes_m, example):
 
     f = jax.jit(jax.vmap(value_and_grad_with_state_tangents(objective, (2, 3)), in_axes=(0, axes_m, 0, 0)))
     vg = shd.sharded(f, (0, axes_m, 0, 0))
-    if vg is not f:
+    if vg is not f or example is None:
         return vg, lambda: None
     box = {}
 
