@@ -62,20 +62,22 @@ def trace_results():
     return {"res": res, "probe": probe_res, "methods": sh.METHODS, "variants": TRACE_VARIANTS}
 
 
-# Approximate seconds of each test group in a fresh clone under two workers (2026-12-17, commit e6964f8;
-# test_env's after its compiles became compile_fast, a2fcdaf, estimated from its 250 s alone: the SOLO_S
-# tests' own durations, the groups' sums of their slowest tests, rounded): groups are handed out
-# longest first (longest-processing-time scheduling keeps the two workers' ends close). Tests here by name
-# compile alone (no compiled fixture shared with another test) and form their own group.
+# Approximate seconds of each test group in a fresh clone under two workers (the SOLO_S tests' own
+# durations from the fresh-clone suite at e2e4eca, 2026-12-24; GROUP_S the groups' sums of their slowest
+# tests, 2026-12-17 at e6964f8, trace, test_faults, test_sharding and test_shared from the e2e4eca suite's
+# 30 slowest; rounded):
+# groups are handed out longest first (longest-processing-time scheduling keeps the two workers' ends
+# close). Tests here by name compile alone (no compiled fixture shared with another test) and form their
+# own group.
 SOLO_S = {
-    "test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains_is_finite": 503,
-    "test_benchmark_quick_runs_and_writes_json": 356,
-    "test_rollout_gradient_wrt_controller_params_is_finite": 120,
-    "test_locomotion_eval_short_run_forward_walks": 172,
-    "test_stays_up_under_50n_lateral_handle_pulls_and_steps_with_them": 100,
+    "test_closed_loop_gradient_wrt_risk_weights_lambda_gains_and_locomotion_gains_is_finite": 470,
+    "test_benchmark_quick_runs_and_writes_json": 290,
+    "test_rollout_gradient_wrt_controller_params_is_finite": 135,
+    "test_locomotion_eval_short_run_forward_walks": 150,
+    "test_stays_up_under_50n_lateral_handle_pulls_and_steps_with_them": 95,
 }
-GROUP_S = {"trace": 450, "test_intent": 420, "test_sharding": 140, "test_env": 250, "test_model": 100,
-           "test_shared": 80, "test_terrain_sensors": 60, "test_operator": 45, "test_authority": 40}
+GROUP_S = {"trace": 600, "test_intent": 420, "test_faults": 250, "test_sharding": 160, "test_env": 250,
+           "test_model": 100, "test_shared": 100, "test_terrain_sensors": 60, "test_operator": 45, "test_authority": 40}
 
 
 def _group(item) -> str:
