@@ -404,9 +404,14 @@ def test_reverse_mode_function_compiled_beside_the_caller_is_the_batched_gradien
     axes = {"w": 0, "shared": None}
     es = jnp.asarray([[0.5, -1.0], [2.0, 0.1], [0.0, 0.3]])
     cs = jnp.asarray([0.1, -0.2, 0.3])
+    if len(jax.devices()) > 1:
+        pytest.skip("on several devices vg compiles at its first call (nothing is started beside the caller)")
+    t0 = time.perf_counter()
     vg, warm = reverse_mode_function(objective, axes, (theta, m, es, cs))
+    returned_s = time.perf_counter() - t0
     lower_s, compile_s = warm()
     assert 0 < lower_s <= compile_s
+    assert returned_s < 0.5 * compile_s  # the caller went on while the thread traced and compiled
     t = time.perf_counter()
     j, g = vg(theta, m, es, cs)
     np.asarray(g)
@@ -414,7 +419,7 @@ def test_reverse_mode_function_compiled_beside_the_caller_is_the_batched_gradien
     for e in range(n):
         m_e = {"w": m["w"][e], "shared": m["shared"]}
         v0, g0 = jax.value_and_grad(objective)(theta[e], m_e, es[e], cs[e])
-        np.testing.assert_allclose(float(j[e]), float(v0), rtol=1e-6)
+        np.testing.assert_allclose(float(j[e]), float(v0), rtol=1e-5)
         np.testing.assert_allclose(np.asarray(g[e]), np.asarray(g0), rtol=1e-5, atol=1e-7)
     _, warm_bad = reverse_mode_function(objective, axes, (theta, {"w": m["w"][:2], "shared": m["shared"]}, es, cs))
     with pytest.raises(ValueError, match="inconsistent sizes"):

@@ -17,7 +17,8 @@ rules, over H-second closed-loop segments.
    that person's own walking, which the evaluation refuses as a seed), judged in step 6 on K's held-out
    trials; `--population DIR` adds that population run's tuned set to the judgement.
 2. Gradient tuning (optax Adam): each iteration differentiates J over H seconds from `--envs` pool
-   states (MJX reverse mode with one solver iteration and the smooth foothold choice; per-environment
+   states (its function compiled first, in a thread beside the pool: `reverse_mode_function`;
+   MJX reverse mode with one solver iteration and the smooth foothold choice; per-environment
    gradients, the non-finite ones dropped and counted), an orbax checkpoint of theta and the
    optimiser state every iteration (DIR/checkpoints). `--grad-sigma S`: each environment's gradient at
    theta + S N(0, I), the first-order estimate of the gradient of the Gaussian-smoothed objective.
@@ -25,9 +26,9 @@ rules, over H-second closed-loop segments.
    float32 autodiff gradient of J against central finite differences of the same function on the first of
    them (step `--fd-step` in theta), relative error per parameter (|g_auto - g_fd| / max(|g_fd|, 1e-3
    max|g_fd|)); float32 differences of a 1 s contact-rich rollout are noise-limited. So a child process
-   (`--x64 --check-only --states DIR/grad_states.npz`, beside the loops; DIR/x64_check/) differentiates the
-   same function in float64 on the same states: `grad_check_x64`, the same check at `--x64-fd-step` (1e-6,
-   where J is smooth) against 1e-3, and `grad_cosine_f32_f64`, the cosine between the float32 and float64
+   (`--x64 --check-only --states DIR/grad_states.npz`, started before the float32 check and running beside it
+   and the loops; DIR/x64_check/) differentiates the same function in float64 on the same states:
+   `grad_check_x64`, the same check at `--x64-fd-step` (1e-6, where J is smooth) against 1e-3, and `grad_cosine_f32_f64`, the cosine between the float32 and float64
    gradients over the check states per parameter group (risk weights, lambda gains, beta, k_a; >= 0.9 passes)
    and per parameter.
 4. ES (antithetic, `tuning.es_step`) with Adam on its estimate, on the evaluation's own physics and
