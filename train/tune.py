@@ -28,8 +28,9 @@ rules, over H-second closed-loop segments.
    max|g_fd|)); float32 differences of a 1 s contact-rich rollout are noise-limited. So a child process
    (`--x64 --check-only --states DIR/grad_states.npz`, started before the float32 check and running beside it
    and the loops; DIR/x64_check/) differentiates the same function in float64 on the same states:
-   `grad_check_x64`, the same check at `--x64-fd-step` (1e-6, where J is smooth) against 1e-3, and `grad_cosine_f32_f64`, the cosine between the float32 and float64
-   gradients over the check states per parameter group (risk weights, lambda gains, beta, k_a; >= 0.9 passes)
+   `grad_check_x64`, the same check at `--x64-fd-step` (1e-6, where J is smooth) against 1e-3, and
+   `grad_cosine_f32_f64`, the cosine between the float32 and float64 gradients over the check states per
+   parameter group (risk weights, lambda gains, beta, k_a; >= 0.9 passes)
    and per parameter.
 4. ES (antithetic, `tuning.es_step`) with Adam on its estimate, on the evaluation's own physics and
    foothold settings, at the same number of simulated physics steps as the gradient run.
