@@ -233,9 +233,10 @@ def main(argv=None) -> int:
     # float64 child: there the check's first call compiled the function a second time (its check states, read
     # from the parent's file, differ from the start states in some abstract value; which one is not identified),
     # and the two compiles exhausted the 2-core machine's memory maps
+    first = [i % n_es for i in range(nE)]
     vg, warm = reverse_mode_function(env_objective, axes_g, None if args.states is not None else (
-        jnp.broadcast_to(theta0, (nE, P)), tn.take_envs(m_g, [i % n_es for i in range(nE)], axes_g),
-        tn.take_envs(es_s, [i % n_es for i in range(nE)]), tn.take_envs(cs_s, [i % n_es for i in range(nE)])))
+        jnp.broadcast_to(theta0, (nE, P)), tn.take_envs(m_g, first, axes_g), tn.take_envs(es_s, first),
+        tn.take_envs(cs_s, first)))
     pool = []
     for k in range(n_pool_chunks):
         es_s, cs_s, _ = chunk(params_nom, m_b, es_s, cs_s)
@@ -329,7 +330,6 @@ def main(argv=None) -> int:
         print("\n".join(f"{k:>14} autodiff {a_: .4e}  fd {f_: .4e}  rel {grad_check[k]:.3g}"
                         for k, a_, f_ in zip(tn.TUNED, g_auto, g_fd)))
         return 0
-
 
     opt = optax.adam(args.lr)
     # the gradient loop's checkpoint (orbax, every iteration): theta, Adam's state, every iterate, J, the finite
@@ -665,7 +665,6 @@ def main(argv=None) -> int:
         print(f"tune: {x64['error']}", file=sys.stderr)
         return 1
     return 0
-
 
 
 def reverse_mode_function(objective, axes_m, example):
