@@ -66,10 +66,11 @@
 #   bash scripts/gpu_suite.sh tune_compile OUT  the reverse-mode function's compile alone (`train.tune --compile-only`,
 #                                         ${ENVS:-256} envs) under several variants at once, one process each (XLA
 #                                         compiles on one host core a process): VARIANTS, ';'-separated
-#                                         "tag|remat|XLA_FLAGS" (default: plain; while-loop unrolling off, alone
-#                                         and with command buffers off, forced compile parallelism, priority fusion
-#                                         off, every compile-time flag, remat; a flag this XLA lacks ends only
-#                                         its own variant);
+#                                         "tag|remat|XLA_FLAGS[|grad path]" (default: plain; while-loop unrolling
+#                                         off; the tick-wise reverse mode (--grad-path ticks) with and without
+#                                         it; unrolling off with command buffers off, forced compile parallelism,
+#                                         priority fusion off, every compile-time flag, remat; a flag this XLA
+#                                         lacks ends only its own variant);
 #                                         cut at COMPILE_S (540 s); OUT/compile_<tag>.json for each that finished
 #   bash scripts/gpu_suite.sh tune_judge OUT  TUNED=DIR: Ours against Ours (tuned) on 1000 paired trials a method
 #                                         (OUT/evaluation_tuned/; commit as eval/results/evaluation_tuned_gpu/)
@@ -203,22 +204,22 @@ case "$part" in
   tune_compile)
     nvidia-smi -L || true
     NOUNROLL=--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_NO_UNROLL
-    IFS=';' read -r -a variants <<< "${VARIANTS:-plain|none|;nounroll|none|$NOUNROLL;nounroll_nocmdbuf|none|$NOUNROLL --xla_gpu_enable_command_buffer=;nounroll_parallel|none|$NOUNROLL --xla_gpu_force_compilation_parallelism=16;nounroll_nopriority|none|$NOUNROLL --xla_gpu_enable_priority_fusion=false;nounroll_fast|none|$NOUNROLL --xla_gpu_autotune_level=0 --xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0 --xla_gpu_enable_triton_gemm=false;remat_nounroll|tick|$NOUNROLL}"
+    IFS=';' read -r -a variants <<< "${VARIANTS:-plain|none|;nounroll|none|$NOUNROLL;ticks|none||ticks;ticks_nounroll|none|$NOUNROLL|ticks;nounroll_nocmdbuf|none|$NOUNROLL --xla_gpu_enable_command_buffer=;nounroll_parallel|none|$NOUNROLL --xla_gpu_force_compilation_parallelism=16;nounroll_nopriority|none|$NOUNROLL --xla_gpu_enable_priority_fusion=false;nounroll_fast|none|$NOUNROLL --xla_gpu_autotune_level=0 --xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0 --xla_gpu_enable_triton_gemm=false;remat_nounroll|tick|$NOUNROLL}"
     pids=()
     for v in "${variants[@]}"; do
-      IFS='|' read -r tag remat flags <<< "$v"
+      IFS='|' read -r tag remat flags path <<< "$v"
       d="$out/.compile_$tag"; mkdir -p "$d"
       # a cache of its own (each compile from nothing) and no preallocation (the processes share the card)
       ( XLA_FLAGS="$flags" XLA_PYTHON_CLIENT_PREALLOCATE=false UASC_JAX_CACHE="$d/cache" timeout "${COMPILE_S:-540}" \
-          python -m train.tune --out "$d" --compile-only --envs "${ENVS:-256}" --remat "$remat" > "$d/log" 2>&1 ) &
+          python -m train.tune --out "$d" --compile-only --envs "${ENVS:-256}" --remat "$remat" --grad-path "${path:-scan}" > "$d/log" 2>&1 ) &
       pids+=($!)
     done
     wait "${pids[@]}" || true
     for v in "${variants[@]}"; do
-      IFS='|' read -r tag remat flags <<< "$v"
+      IFS='|' read -r tag remat flags path <<< "$v"
       d="$out/.compile_$tag"
       if [ -f "$d/compile.json" ]; then cp "$d/compile.json" "$out/compile_$tag.json"
-        python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(f'{sys.argv[2]:16s} lower {r[\"lower_s\"]:7.1f} s  XLA {r[\"xla_s\"]:7.1f} s  StableHLO {r[\"stablehlo_chars\"]} chars')" "$d/compile.json" "$tag"
+        python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(f'{sys.argv[2]:16s} lower {r[\"lower_s\"]:7.1f} s  XLA {r[\"xla_s\"]:7.1f} s  StableHLO {r[\"stablehlo_chars\"]} chars' + ''.join(f'  {k} {v[\"xla_s\"]:.0f} s' for k, v in r.get('pieces', {}).items()))" "$d/compile.json" "$tag"
       else printf '%-16s unfinished: %s\n' "$tag" "$(grep -v Deprec "$d/log" | tr '\r' '\n' | grep . | tail -1 | cut -c1-150)"; fi
     done
     rm -rf "$out"/.compile_* ;;

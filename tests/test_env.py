@@ -169,11 +169,9 @@ def test_brax_wrappers_apply(setup):
     assert benv.observation_size == OBS_DIM and benv.action_size == 3
 
 
-def test_rollout_remat_ticks_give_the_same_value_and_gradient():
-    """`rollout(..., remat=True)` puts each 50 Hz tick under `jax.checkpoint` (the jaxpr holds a checkpoint
-    primitive, the plain rollout none) and changes nothing else: the same records, value and gradient in the
-    controller's parameters. A toy environment and controller with rollout's interface (no MJX: only the
-    composition of the scans is under test)."""
+def _toy_env_and_ctrl():
+    """A toy environment and controller with rollout's interface (no MJX: only the composition of the
+    scans is under test)."""
     from types import SimpleNamespace
 
     rates = SimpleNamespace(physics_per_sensor=2, sensor_per_control=2, control_per_map=5)
@@ -194,7 +192,7 @@ def test_rollout_remat_ticks_give_the_same_value_and_gradient():
             return es
 
         def perceive(self, m, es):
-            return {**es, "y": es["y"] * 0.99}
+            return {**es, "y": es["y"] * 0.99 + 0.05 * jnp.cos(es["x"] * m)}
 
         def record(self, es):
             return es["x"]
@@ -212,7 +210,15 @@ def test_rollout_remat_ticks_give_the_same_value_and_gradient():
         def record(self, cs):
             return cs
 
-    env, ctrl = ToyEnv(), ToyCtrl()
+    return ToyEnv(), ToyCtrl()
+
+
+def test_rollout_remat_ticks_give_the_same_value_and_gradient():
+    """`rollout(..., remat=True)` puts each 50 Hz tick under `jax.checkpoint` (the jaxpr holds a checkpoint
+    primitive, the plain rollout none) and changes nothing else: the same records, value and gradient in the
+    controller's parameters. A toy environment and controller with rollout's interface (no MJX: only the
+    composition of the scans is under test)."""
+    env, ctrl = _toy_env_and_ctrl()
     es = {"x": jnp.asarray([0.3, -0.7, 1.1]), "y": jnp.asarray([0.0, 0.2, -0.1]), "rng": jax.random.PRNGKey(0)}
     cs = jnp.zeros(3)
     params = {"k": jnp.asarray(0.8), "b": jnp.asarray(-0.3)}
@@ -232,3 +238,31 @@ def test_rollout_remat_ticks_give_the_same_value_and_gradient():
     for k in params:
         assert abs(float(g0[k])) > 1e-6
         np.testing.assert_allclose(float(g1[k]), float(g0[k]), rtol=1e-5)
+
+
+def test_tickwise_reverse_mode_is_the_gradient_through_the_nested_scans():
+    """`rollout.TickwiseGrad` (reverse mode a 50 Hz tick at a time, the time loop in Python; train.tune
+    --grad-path ticks) gives each environment's value and gradient of the objective over `rollout`'s records
+    as `jax.value_and_grad` through the nested scans does, with the model along a batch axis, an integer leaf
+    (a PRNG key) in the state, and perceive's state dependence on the way back; it lowers five programs."""
+    from uasc_jax.rollout import TickwiseGrad
+
+    env, ctrl = _toy_env_and_ctrl()
+    es = {"x": jnp.asarray([[0.3, -0.7, 1.1], [0.5, 0.1, -0.2]]), "y": jnp.asarray([[0.0, 0.2, -0.1], [0.1, 0.1, 0.3]]),
+          "rng": jax.random.split(jax.random.PRNGKey(0), 2)}
+    cs, m = jnp.zeros((2, 3)), jnp.asarray([1.3, 0.7])
+    theta = jnp.asarray([[0.8, -0.3], [0.6, 0.2]])
+    params_of = lambda th: {"k": th[0], "b": th[1]}  # noqa: E731
+    objective = lambda rx, rc: jnp.sum(rx ** 2) + jnp.sum(jnp.cos(rc))  # noqa: E731
+
+    def one(th, m, es, cs):
+        _, _, recs = rollout(env, ctrl, params_of(th), m, es, 3, cs=cs)
+        return objective(*recs)
+
+    j0, g0 = jax.vmap(jax.value_and_grad(one))(theta, m, es, cs)
+    tw = TickwiseGrad(env, ctrl, params_of, objective, 3, m_axes=0)
+    j1, g1 = tw(theta, m, es, cs)
+    np.testing.assert_allclose(np.asarray(j1), np.asarray(j0), rtol=1e-6)
+    assert np.abs(np.asarray(g0)).min() > 1e-3
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-5, atol=1e-6)
+    assert set(tw.lower(theta, m, es, cs)) == {"tick", "tick_vjp", "perceive", "perceive_vjp", "objective_grad"}

@@ -133,6 +133,10 @@ def main(argv=None) -> int:
     ap.add_argument("--remat", choices=("none", "tick"), default="none",
                     help="the gradient path's rollout: 'tick' puts each 50 Hz tick under jax.checkpoint (the same "
                          "gradient; a differentiated program whose outer scans carry only the ticks' states)")
+    ap.add_argument("--grad-path", choices=("scan", "ticks"), default="scan",
+                    help="how reverse mode runs the segment: 'scan' (default) one program through the nested scans; "
+                         "'ticks' a 50 Hz tick at a time, the time loop in Python (rollout.TickwiseGrad: the same "
+                         "gradient from five small programs; one device)")
     ap.add_argument("--compile-only", action="store_true",
                     help="trace, lower and compile the reverse-mode function at --envs on the course's start states, "
                          "write DIR/compile.json (seconds, the program's size) and stop: what a GPU call's compile "
@@ -161,6 +165,8 @@ def main(argv=None) -> int:
     if args.compile_only and (args.check_only or args.x64):
         raise ValueError("--compile-only compiles the float32 tuning's reverse-mode function: not with --check-only "
                          "or --x64")
+    if args.grad_path == "ticks" and args.remat != "none":
+        raise ValueError("--grad-path ticks recomputes each tick in its backward pass already: not with --remat")
     if args.states is not None and not args.check_only:
         raise ValueError("--states is the child's check input: it needs --check-only")
     if cfg["pool_s"] < 1.0 + 2 * H:
@@ -183,7 +189,7 @@ def main(argv=None) -> int:
     from uasc_jax.evaluation import scenarios as sc
     from uasc_jax.intent_data import TEST_OPERATORS
     from uasc_jax.models import checkpoint as ck
-    from uasc_jax.rollout import rollout
+    from uasc_jax.rollout import TickwiseGrad, rollout
 
     pool_ops, pool_seed = tn.operator_trials(args.operator, opm.N_POOL)
     held_ops = TEST_OPERATORS if args.operator is None else (args.operator,)
@@ -256,11 +262,17 @@ def main(argv=None) -> int:
     # from the parent's file, differ from the start states in some abstract value; which one is not identified),
     # and the two compiles exhausted the 2-core machine's memory maps
     first = [i % n_es for i in range(nE)]
-    vg, warm = reverse_mode_function(env_objective, axes_g, None if args.states is not None else (
+    example = None if args.states is not None else (
         jnp.broadcast_to(theta0, (nE, P)), tn.take_envs(m_g, first, axes_g), tn.take_envs(es_s, first),
-        tn.take_envs(cs_s, first)))
+        tn.take_envs(cs_s, first))
+    if args.grad_path == "ticks":
+        vg, warm = tickwise_function(TickwiseGrad(env_g, ctrl_g, lambda th: tn.to_params(th, p0),
+                                                  tn.segment_objective, ticks, axes_g), example)
+    else:
+        vg, warm = reverse_mode_function(env_objective, axes_g, example)
     if args.compile_only:
-        return _compile_report(out_dir, argv, warm, nE, args.remat, t0)
+        return _compile_report(out_dir, argv, warm, nE, args.remat, t0, args.grad_path,
+                               getattr(vg, "compile_s", None))
     pool = []
     for k in range(n_pool_chunks):
         es_s, cs_s, _ = chunk(params_nom, m_b, es_s, cs_s)
@@ -300,7 +312,8 @@ def main(argv=None) -> int:
         tn.save_states(states_path, (es_q, cs_q))
         cmd = [sys.executable, "-m", "train.tune", "--out", x64_dir, "--x64", "--check-only", "--states", states_path,
                "--x64-fd-step", repr(args.x64_fd_step), "--horizon-s", repr(H), "--envs", str(nE),
-               "--es-pairs", str(cfg["es_pairs"])] + (["--quick"] if args.quick else []) + \
+               "--es-pairs", str(cfg["es_pairs"]), "--grad-path", args.grad_path] + \
+              (["--quick"] if args.quick else []) + \
               (["--operator", str(args.operator)] if args.operator is not None else [])
         print("tune: the float64 check runs beside the tuning: " + " ".join(cmd[1:]), file=sys.stderr, flush=True)
         log = open(os.path.join(out_dir, "x64_check.log"), "w")
@@ -691,20 +704,25 @@ def main(argv=None) -> int:
     return 0
 
 
-def _compile_report(out_dir, argv, warm, n_envs, remat, t0) -> int:
-    """--compile-only: waits for the reverse-mode compile started by `reverse_mode_function` and writes
-    DIR/compile.json (its trace-and-lower and XLA seconds, the lowered program's size, the XLA flags)."""
+def _compile_report(out_dir, argv, warm, n_envs, remat, t0, grad_path="scan", pieces=None) -> int:
+    """--compile-only: waits for the reverse-mode compile started by `reverse_mode_function` (or
+    `tickwise_function`) and writes DIR/compile.json (its trace-and-lower and XLA seconds, the lowered programs'
+    size, the XLA flags; `pieces` {piece: [lower s, XLA s]} for --grad-path ticks)."""
     from uasc_jax.cli import meta, write_json
 
     w = warm()
     if w is None:
         raise ValueError("--compile-only: on several devices the function compiles at its first call; run it on one")
     lower_s, total_s, lowered = w
-    n_chars = len(lowered.as_text())  # only here: printing the program is not part of a tuning run
+    progs = lowered if isinstance(lowered, dict) else {"reverse_mode": lowered}
+    chars = {k: len(v.as_text()) for k, v in progs.items()}  # only here: a tuning run never prints its programs
+    n_chars = sum(chars.values())
     rep = {"lower_s": round(lower_s, 1), "xla_s": round(total_s - lower_s, 1), "total_s": round(total_s, 1),
-           "stablehlo_chars": n_chars, "envs": n_envs, "remat": remat,
+           "stablehlo_chars": n_chars, "envs": n_envs, "remat": remat, "grad_path": grad_path,
            "xla_flags": os.environ.get("XLA_FLAGS", ""),
            "meta": meta(["train.tune"] + list(argv), wall_s=round(time.time() - t0, 1))}
+    if pieces is not None:
+        rep["pieces"] = {k: {"xla_s": v[1], "stablehlo_chars": chars.get(k)} for k, v in pieces.items()}
     write_json(os.path.join(out_dir, "compile.json"), rep)
     print(f"tune: compile only: traced and lowered in {lower_s:.0f} s ({n_chars} characters of StableHLO), XLA "
           f"{total_s - lower_s:.0f} s; wrote {os.path.join(out_dir, 'compile.json')}", file=sys.stderr, flush=True)
@@ -721,8 +739,6 @@ def reverse_mode_function(objective, axes_m, example):
     started (example None, or several devices: vg then compiles at its first call). The same process's later
     calls of vg on those shapes reuse that executable, and the persistent compilation cache keeps it for the next
     process."""
-    import threading
-
     import jax
 
     from uasc_jax import sharding as shd
@@ -732,17 +748,47 @@ def reverse_mode_function(objective, axes_m, example):
     vg = shd.sharded(f, (0, axes_m, 0, 0))
     if vg is not f or example is None:
         return vg, lambda: None
+    warm = _compile_in_thread(lambda: {"reverse_mode": f.lower(*example)})
+    return vg, lambda: (lambda w: (w[0], w[1], w[2]["reverse_mode"]))(warm())
+
+
+def tickwise_function(tw, example):
+    """(vg, warm) as `reverse_mode_function`'s, for `--grad-path ticks`: vg is `rollout.TickwiseGrad` `tw` (reverse
+    mode a 50 Hz tick at a time) and warm() waits for its five programs, lowered and compiled in a thread on
+    `example`'s shapes, and returns (seconds to the last lowered program, seconds to the last executable,
+    {piece: Lowered}) with each piece's seconds in `tw.compile_s` ({piece: [lower s, XLA s]}). One device only."""
+    import jax
+
+    if len(jax.devices()) > 1:
+        raise ValueError("--grad-path ticks runs on one device (its pieces are not sharded)")
+    if example is None:
+        return tw, lambda: None
+    tw.compile_s = {}
+    return tw, _compile_in_thread(lambda: tw.lower(*example), tw.compile_s)
+
+
+def _compile_in_thread(lower_all, piece_s=None):
+    """Starts a thread that lowers the programs `lower_all()` returns ({name: Lowered}) and compiles each; returns
+    warm(), which waits for it and gives (seconds to the lowered programs, seconds to the executables, {name:
+    Lowered}) or re-raises the thread's error. piece_s, a dict, gets {name: [lower s (the whole lowering's
+    share: all are lowered at once), XLA s]}."""
+    import threading
+
     box = {}
 
     def work():
         t = time.time()
         try:
-            lowered = f.lower(*example)
+            lowered = lower_all()
             box["lower_s"] = time.time() - t
             # told now: a call cut off in the XLA compile that follows still says how long the trace took
             print(f"tune: the reverse-mode function traced and lowered in {box['lower_s']:.0f} s; XLA compiles it "
                   "...", file=sys.stderr, flush=True)
-            lowered.compile()
+            for name, low in lowered.items():
+                t1 = time.time()
+                low.compile()
+                if piece_s is not None:
+                    piece_s[name] = [round(box["lower_s"], 1), round(time.time() - t1, 1)]
             box["s"], box["lowered"] = time.time() - t, lowered
         except BaseException as e:  # re-raised by warm() in the caller's thread
             box["error"] = e
@@ -756,7 +802,7 @@ def reverse_mode_function(objective, axes_m, example):
             raise box["error"]
         return box["lower_s"], box["s"], box["lowered"]
 
-    return vg, warm
+    return warm
 
 
 def _summary(r) -> str:

@@ -130,6 +130,114 @@ def value_and_grad_with_state_tangents(fun, state_argnums: tuple[int, ...]):
     return wrapped
 
 
+def _float_split(tree):
+    """(floating leaves, other leaves, spec) of a pytree: reverse mode's cotangents live on the floating leaves."""
+    import jax.numpy as jnp
+
+    leaves, tdef = jax.tree_util.tree_flatten(tree)
+    isf = tuple(bool(jnp.issubdtype(jnp.result_type(x), jnp.floating)) for x in leaves)
+    return [x for x, f in zip(leaves, isf) if f], [x for x, f in zip(leaves, isf) if not f], (tdef, isf)
+
+
+def _float_merge(floats, others, spec):
+    tdef, isf = spec
+    fi, oi = iter(floats), iter(others)
+    return jax.tree_util.tree_unflatten(tdef, [next(fi) if f else next(oi) for f in isf])
+
+
+class TickwiseGrad:
+    """`vg(theta [n, P], m, es, cs) -> (J [n], dJ/dtheta [n, P])`: the value and gradient of
+    `objective(*records)` over `rollout(env, ctrl, params_of(theta), m, es, n_map_ticks, cs=cs)` for each of n
+    environments (m along `m_axes`), by reverse mode one 50 Hz tick at a time: a forward pass in Python over
+    the ticks (each `control_tick` and `env.perceive` a jitted function of its own, keeping every tick's
+    start state), then the backward pass over them in reverse order, each tick's vector-Jacobian product
+    recomputing that tick from its start state (`jax.vjp`, jitted). The same gradient as reverse mode through
+    the nested scans (up to the order of float sums; tests/test_env.py); five small programs are compiled
+    instead of one that holds the whole segment's reverse pass: the forward tick, its vector-Jacobian
+    product, perceive and its product, and the objective's gradient in the records (`lower` gives them).
+    The start states carry no gradient (the pool's states do not depend on theta), as in train.tune."""
+
+    def __init__(self, env: GuidanceEnv, ctrl, params_of, objective, n_map_ticks: int, m_axes=None):
+        import jax.numpy as jnp
+
+        self.n_map_ticks, self.per_map = int(n_map_ticks), int(env.cfg.rates.control_per_map)
+
+        def tick(theta, m, es, cs):
+            es2, cs2 = control_tick(env, ctrl, params_of(theta), m, es, cs)
+            es2, cs2 = _like((es2, cs2), (es, cs))
+            return es2, cs2, (env.record(es2), ctrl.record(cs2))
+
+        def perceive(m, es, cs):
+            return _like(env.perceive(m, es), es), cs
+
+        def tick_vjp(theta, m, es, cs, g_state, g_rec):
+            fl, others, spec = _float_split((es, cs))
+
+            def f(theta, fl):
+                es2, cs2, rec = tick(theta, m, *_float_merge(fl, others, spec))
+                return _float_split((es2, cs2))[0], _float_split(rec)[0]
+
+            _, pull = jax.vjp(f, theta, fl)
+            return pull((g_state, g_rec))
+
+        def perceive_vjp(m, es, cs, g_state):
+            fl, others, spec = _float_split((es, cs))
+            _, pull = jax.vjp(lambda fl: _float_split(perceive(m, *_float_merge(fl, others, spec)))[0], fl)
+            return pull(g_state)[0]
+
+        def objective_grad(recs):  # recs: one (env record, controller record) a tick
+            fl, others, spec = _float_split(recs)
+            stack = lambda ticks: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ticks)  # noqa: E731
+            return jax.value_and_grad(lambda fl: objective(*stack(_float_merge(fl, others, spec))))(fl)
+
+        v = functools.partial(jax.vmap, in_axes=(0, m_axes, 0, 0))
+        self.tick = jax.jit(v(tick))
+        self.perceive = jax.jit(jax.vmap(perceive, in_axes=(m_axes, 0, 0)))
+        self.tick_vjp = jax.jit(jax.vmap(tick_vjp, in_axes=(0, m_axes, 0, 0, 0, 0)))
+        self.perceive_vjp = jax.jit(jax.vmap(perceive_vjp, in_axes=(m_axes, 0, 0, 0)))
+        self.objective_grad = jax.jit(jax.vmap(objective_grad))
+        self._zeros = lambda tree: [jnp.zeros_like(x) for x in _float_split(tree)[0]]
+
+    def _forward(self, theta, m, es, cs):
+        starts, recs = [], []
+        for _ in range(self.n_map_ticks):
+            starts.append(("perceive", es, cs))
+            es, cs = self.perceive(m, es, cs)
+            for _ in range(self.per_map):
+                starts.append(("tick", es, cs))
+                es, cs, rec = self.tick(theta, m, es, cs)
+                recs.append(rec)
+        return es, cs, starts, recs
+
+    def __call__(self, theta, m, es, cs):
+        es_T, cs_T, starts, recs = self._forward(theta, m, es, cs)
+        import jax.numpy as jnp
+
+        j, g_recs = self.objective_grad(recs)
+        k = len(_float_split(recs[0])[0])  # the records' floating leaves come tick after tick
+        per_tick = [g_recs[t * k:(t + 1) * k] for t in range(len(recs))]
+        g_state, g_theta, t = self._zeros((es_T, cs_T)), jnp.zeros_like(theta), len(recs)
+        for kind, es_k, cs_k in reversed(starts):
+            if kind == "tick":
+                t -= 1
+                g_th, g_state = self.tick_vjp(theta, m, es_k, cs_k, g_state, per_tick[t])
+                g_theta = g_theta + g_th
+            else:
+                g_state = self.perceive_vjp(m, es_k, cs_k, g_state)
+        return j, g_theta
+
+    def lower(self, theta, m, es, cs) -> dict:
+        """{piece: jax.stages.Lowered} at these arguments' shapes (the five programs `__call__` runs)."""
+        es1, cs1 = jax.eval_shape(self.perceive, m, es, cs)
+        es2, cs2, rec = jax.eval_shape(self.tick, theta, m, es1, cs1)
+        g_state = _float_split((es2, cs2))[0]
+        recs = [rec] * (self.n_map_ticks * self.per_map)
+        return {"tick": self.tick.lower(theta, m, es1, cs1), "perceive": self.perceive.lower(m, es, cs),
+                "tick_vjp": self.tick_vjp.lower(theta, m, es1, cs1, g_state, _float_split(rec)[0]),
+                "perceive_vjp": self.perceive_vjp.lower(m, es, cs, g_state),
+                "objective_grad": self.objective_grad.lower(recs)}
+
+
 def make_batch_rollout(env: GuidanceEnv, ctrl, m_axes, n_map_ticks: int):
     """A jitted `(params, m_batched, rngs [B, 2]) -> (es, cs, records [B, T, ...])`.
 
