@@ -163,6 +163,7 @@ def test_tuned_values_file_is_checked(tmp_path, p0):
                                        (["--rs-sigma", "0"], "--rs-sigma 0.0 must be a positive number"),
                                        (["--population", "x"], "--population DIR needs --operator K"),
                                        (["--states", "x.npz"], "--states is the child's check input"),
+                                       (["--grad-path", "ticks", "--remat", "tick"], "recomputes each tick"),
                                        (["--operator", "20"], "--operator 20: expected an operator id in 0..19")])
 def test_tune_cli_refuses_bad_settings(tmp_path, args, msg):
     from train import tune

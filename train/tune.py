@@ -4,7 +4,7 @@ evolution-strategies run at the same simulation budget as the gradient-free refe
     python -m train.tune --out DIR [--quick] [--iters N] [--envs N] [--horizon-s H] [--lr LR]
                          [--es-pairs K] [--sigma S] [--rs-sigma S] [--heldout-trials N] [--heldout-s T]
                          [--operator K [--population DIR]] [--x64-check on|off] [--x64] [--diagnose]
-                         [--remat none|tick] [--compile-only]
+                         [--remat none|tick] [--grad-path scan|ticks] [--compile-only]
 
 Tuned (`uasc_jax.tuning`): the five risk weights of eq. (21) (a softmax keeps them on the simplex),
 lambda_H and lambda_sigma (eq. 16), lambda_delta (eq. 26), the filter beta (eq. 24) and the
@@ -53,9 +53,12 @@ rules, over H-second closed-loop segments.
    tuning trials), evaluation settings; J over the walk (after the standing start) for each.
 
 `--remat tick`: the gradient path's rollout with each 50 Hz tick under `jax.checkpoint` (the same gradient; the
-reverse pass recomputes a tick from its start state). `--compile-only`: only step 2's function traced, lowered and
-compiled on the course's start states at `--envs`, DIR/compile.json (seconds, StableHLO size, XLA_FLAGS), then stop:
-the measurement a GPU call's compile budget needs (`bash scripts/gpu_suite.sh tune_compile OUT` runs variants at once).
+reverse pass recomputes a tick from its start state). `--grad-path ticks`: reverse mode one 50 Hz tick at a time
+with the time loop in Python (`rollout.TickwiseGrad`: the same gradient from five small programs, which XLA:GPU
+compiled in 258 s against 452 s for the scan path's one at 256 envs; XLA:CPU the other way round; docs/tuning.md).
+`--compile-only`: only step 2's function traced, lowered and compiled on the course's start states at `--envs`,
+DIR/compile.json (seconds, StableHLO size, XLA_FLAGS), then stop: the measurement a GPU call's compile budget needs
+(`bash scripts/gpu_suite.sh tune_compile OUT` runs variants at once).
 
 Resumable: DIR/stages/ keeps each finished stage and the settings the run began with (another setting is
 refused); the gradient and ES loops checkpoint every iteration with orbax (DIR/checkpoints/gradient, /es:
@@ -88,6 +91,13 @@ TUNE_SEED = 777
 HELDOUT_SEED = 778
 VAL_STATES = 9  # pool states of the snapshot selection
 RS_KEEP = 4  # random search: its best candidates (by their own J) that go to the selection
+_T0 = time.time()  # the process's start, near enough: every progress line says how far into the run it is
+
+
+def _clock() -> str:
+    return f"tune [{time.time() - _T0:.0f} s]"
+
+
 SELECT_Z = 2.0  # a snapshot replaces the nominal start only if its paired gain exceeds SELECT_Z standard errors
 
 
@@ -226,7 +236,7 @@ def main(argv=None) -> int:
                                                       if k not in ("out", "states", "check_only", "diagnose",
                                                                    "compile_only")}})
         if store.resumed:
-            print(f"tune: resuming the run in {out_dir} (stages done are read back, loops continue from their "
+            print(f"{_clock()}: resuming the run in {out_dir} (stages done are read back, loops continue from their "
                   "checkpoints)", file=sys.stderr, flush=True)
 
     # 2. (the gradient tuning's objective) J of one environment over H seconds, reverse-mode settings
@@ -245,13 +255,13 @@ def main(argv=None) -> int:
     init, chunk = protocol.make_chunk_fns(env, ctrl, axes, ticks)
     # several devices: the env axis of every batched call over them (uasc_jax.sharding)
     init, chunk = shd.sharded(init, (0, axes, 0, 0, 0, 0)), shd.sharded(chunk, (0, axes, 0, 0))
-    params_nom = sh.stack_params([p0] * n_es)
+    params_nom = sh.stack_params([p0], rows=np.zeros(n_es, np.int32))  # one pytree taken n_es times: a small program
     n_pool_chunks = int(round(cfg["pool_s"] / H))
     if args.compile_only:
-        print(f"tune: compile only: the reverse-mode function at {cfg['envs']} envs on the course's start states ...",
+        print(f"{_clock()}: compile only: the reverse-mode function at {cfg['envs']} envs on the course's start states ...",
               file=sys.stderr, flush=True)
     else:
-        print(f"tune: pool of start states ({n_es} trials x {cfg['pool_s']:g} s, forward; compiles first) ...",
+        print(f"{_clock()}: pool of start states ({n_es} trials x {cfg['pool_s']:g} s, forward; compiles first) ...",
               file=sys.stderr, flush=True)
         bar = Progress(n_pool_chunks, "pool", unit="segment")
     es_s, cs_s = cast(init(params_nom, m_b, *sc.trial_inputs(ts)))
@@ -281,18 +291,16 @@ def main(argv=None) -> int:
         bar.update(k + 1)
     bar.close()
     n_pool = len(pool) * n_es
-    pool_idx = lambda i: (int(i) // n_es, int(i) % n_es)  # noqa: E731
+    # the pool as one batch (flat index i = segment i // n_es, trial i % n_es): a gather is then one indexing
+    # program over the state's leaves, not an eager take a leaf and state followed by a concatenate a leaf
+    pool_es, pool_cs = jax.jit(lambda p: jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *p))(pool)
+    del pool
+    take = jax.jit(lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree))
 
     def gather(idx, m_src, ax):
         """States and models of the pool entries idx (a list of flat indices)."""
-        es_l, cs_l = [], []
-        for i in idx:
-            c, e = pool_idx(i)
-            es_l.append(tn.take_envs(pool[c][0], [e]))
-            cs_l.append(tn.take_envs(pool[c][1], [e]))
-        cat = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *xs)  # noqa: E731
-        envs = [pool_idx(i)[1] for i in idx]
-        return cat(es_l), cat(cs_l), tn.take_envs(m_src, envs, ax)
+        idx = np.asarray(idx, np.int32)
+        return take(pool_es, idx), take(pool_cs, idx), tn.take_envs(m_src, idx % n_es, ax)
 
     # 3. (first) the gradient checks. The check states: nE distinct pool entries (the float32/float64 cosine),
     # the first of them repeated (the central differences, on one state). The float64 child gets these very
@@ -303,6 +311,7 @@ def main(argv=None) -> int:
         es_q, cs_q = tn.load_states(args.states, (es_q, cs_q))
     es_c, cs_c = tn.take_envs(es_q, [0] * nE), tn.take_envs(cs_q, [0] * nE)
     m_c = tn.take_envs(m_q, [0] * nE, axes_g)
+    print(f"{_clock()}: {nE} check states gathered from the pool of {n_pool}", file=sys.stderr, flush=True)
     child = None
     # the float64 check's child starts before the float32 check: its own compile is as long
     x64_dir = os.path.join(out_dir, "x64_check")
@@ -315,7 +324,7 @@ def main(argv=None) -> int:
                "--es-pairs", str(cfg["es_pairs"]), "--grad-path", args.grad_path] + \
               (["--quick"] if args.quick else []) + \
               (["--operator", str(args.operator)] if args.operator is not None else [])
-        print("tune: the float64 check runs beside the tuning: " + " ".join(cmd[1:]), file=sys.stderr, flush=True)
+        print(f"{_clock()}: the float64 check runs beside the tuning: " + " ".join(cmd[1:]), file=sys.stderr, flush=True)
         log = open(os.path.join(out_dir, "x64_check.log"), "w")
         # on a GPU this process holds JAX's default 75 % of the memory: the child takes a fifth, allocated as needed
         env_child = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", XLA_PYTHON_CLIENT_MEM_FRACTION="0.2")
@@ -326,11 +335,11 @@ def main(argv=None) -> int:
         atexit.register(lambda: child.poll() is None and child.terminate())
     warm_s = warm()
     if warm_s is not None:  # (lower s, executable s, the lowered program)
-        print(f"tune: the reverse-mode function compiled beside the pool: traced and lowered in {warm_s[0]:.0f} s, "
+        print(f"{_clock()}: the reverse-mode function compiled beside the pool: traced and lowered in {warm_s[0]:.0f} s, "
               f"executable (or the compilation cache's) at {warm_s[1]:.0f} s", file=sys.stderr, flush=True)
     chk = store.load("grad_check") if store is not None else None
     if chk is None:
-        print("tune: gradient check (central differences of the same function) ...", file=sys.stderr, flush=True)
+        print(f"{_clock()}: gradient check (central differences of the same function) ...", file=sys.stderr, flush=True)
         _, g_q = vg(jnp.broadcast_to(theta0, (nE, P)), m_q, es_q, cs_q)
         g_q = np.asarray(g_q)
         _, g_auto = vg(jnp.broadcast_to(theta0, (nE, P)), m_c, es_c, cs_c)
@@ -408,7 +417,7 @@ def main(argv=None) -> int:
 
     mngr, theta, st, ls = resume_loop("gradient", iters)
     start = int(ls["iteration"])
-    print(f"tune: gradient tuning ({iters} iterations x {nE} envs x {H:g} s; the reverse-mode compile takes "
+    print(f"{_clock()}: gradient tuning ({iters} iterations x {nE} envs x {H:g} s; the reverse-mode compile takes "
           "several minutes on a 2-core CPU)" + (f", from iteration {start}" if start else "") + " ...",
           file=sys.stderr, flush=True)
     bar = Progress(iters, "gradient", unit="iter")
@@ -559,14 +568,14 @@ def main(argv=None) -> int:
 
     diagnostics = None
     if args.diagnose:
-        print("tune: line scans along the first step's directions (--diagnose) ...", file=sys.stderr, flush=True)
+        print(f"{_clock()}: line scans along the first step's directions (--diagnose) ...", file=sys.stderr, flush=True)
         steps = np.asarray([0.0, 0.01, 0.03, 0.1, 0.3])
         gn = g_first / (np.linalg.norm(g_first) + 1e-30)
         diagnostics = {"gradient_first": np.asarray(g_first).tolist(),
                        "along_minus_gradient": line_scan(-jnp.asarray(gn, fdt), steps),  # unit length
                        "along_minus_sign": line_scan(-jnp.asarray(np.sign(g_first), fdt), steps)}  # Adam's first step
 
-    print("tune: selecting among snapshots on tuning validation states ...", file=sys.stderr, flush=True)
+    print(f"{_clock()}: selecting among snapshots on tuning validation states ...", file=sys.stderr, flush=True)
     sels = store.load("selection") or {}
     for name, snaps in (("gradient", snaps_g), ("es", snaps_es), ("random_search", snaps_rs)):
         if name not in sels:
@@ -584,7 +593,7 @@ def main(argv=None) -> int:
     sets = {"nominal": theta0, "gradient": theta_g, "es": theta_es, "random_search": theta_rs}
     if theta_pop is not None:
         sets["population"] = theta_pop
-    print(f"tune: held-out rollouts ({nh} trials x {len(sets)} parameter sets x {cfg['heldout_s']:g} s) ...",
+    print(f"{_clock()}: held-out rollouts ({nh} trials x {len(sets)} parameter sets x {cfg['heldout_s']:g} s) ...",
           file=sys.stderr, flush=True)
     hts = sc.trial_set(scen, int(np.ceil(nh / len(scen))), held_ops, HELDOUT_SEED)
     hts = hts.take(np.arange(nh) % len(hts))
@@ -699,7 +708,7 @@ def main(argv=None) -> int:
     print(_summary(res))
     print(f"wrote {os.path.join(out_dir, 'tune.json')} ({res['meta']['wall_s']:.0f} s)", file=sys.stderr)
     if x64 is not None and "error" in x64:
-        print(f"tune: {x64['error']}", file=sys.stderr)
+        print(f"{_clock()}: {x64['error']}", file=sys.stderr)
         return 1
     return 0
 
@@ -724,7 +733,7 @@ def _compile_report(out_dir, argv, warm, n_envs, remat, t0, grad_path="scan", pi
     if pieces is not None:
         rep["pieces"] = {k: {"xla_s": v[1], "stablehlo_chars": chars.get(k)} for k, v in pieces.items()}
     write_json(os.path.join(out_dir, "compile.json"), rep)
-    print(f"tune: compile only: traced and lowered in {lower_s:.0f} s ({n_chars} characters of StableHLO), XLA "
+    print(f"{_clock()}: compile only: traced and lowered in {lower_s:.0f} s ({n_chars} characters of StableHLO), XLA "
           f"{total_s - lower_s:.0f} s; wrote {os.path.join(out_dir, 'compile.json')}", file=sys.stderr, flush=True)
     return 0
 
@@ -782,13 +791,15 @@ def _compile_in_thread(lower_all, piece_s=None):
             lowered = lower_all()
             box["lower_s"] = time.time() - t
             # told now: a call cut off in the XLA compile that follows still says how long the trace took
-            print(f"tune: the reverse-mode function traced and lowered in {box['lower_s']:.0f} s; XLA compiles it "
+            print(f"{_clock()}: the reverse-mode function traced and lowered in {box['lower_s']:.0f} s; XLA compiles it "
                   "...", file=sys.stderr, flush=True)
             for name, low in lowered.items():
                 t1 = time.time()
                 low.compile()
                 if piece_s is not None:
                     piece_s[name] = [round(box["lower_s"], 1), round(time.time() - t1, 1)]
+                if len(lowered) > 1:  # a call cut off in the compile still says which pieces are done
+                    print(f"{_clock()}: {name} compiled in {time.time() - t1:.0f} s", file=sys.stderr, flush=True)
             box["s"], box["lowered"] = time.time() - t, lowered
         except BaseException as e:  # re-raised by warm() in the caller's thread
             box["error"] = e
