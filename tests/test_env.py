@@ -266,3 +266,45 @@ def test_tickwise_reverse_mode_is_the_gradient_through_the_nested_scans():
     assert np.abs(np.asarray(g0)).min() > 1e-3
     np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-5, atol=1e-6)
     assert set(tw.lower(theta, m, es, cs)) == {"tick", "tick_vjp", "perceive", "perceive_vjp", "objective_grad"}
+
+
+def test_tickwise_pieces_are_lowered_as_the_call_runs_them():
+    """`TickwiseGrad.lower` (train.tune's compile beside the pool) lowers each piece to the very program the
+    call runs, for states that come committed to the device as train.tune's do (outputs of jitted functions): a
+    piece lowered from unplaced shapes lacked the call's sharding annotations, and the call compiled it again
+    (tick_vjp a second time at the gradient check, 2026-12-25). Every call of a piece in one gradient also has
+    one signature (a weakly typed record leaf, a Python float, included)."""
+    from uasc_jax.rollout import TickwiseGrad
+
+    env, ctrl = _toy_env_and_ctrl()
+
+    class WeakRecordCtrl(type(ctrl)):
+        def record(self, cs):
+            return cs, 0.5
+
+    dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    es = jax.device_put({"x": jnp.asarray([[0.3, -0.7, 1.1], [0.5, 0.1, -0.2]]),
+                         "y": jnp.asarray([[0.0, 0.2, -0.1], [0.1, 0.1, 0.3]]),
+                         "rng": jax.random.split(jax.random.PRNGKey(0), 2)}, dev)
+    cs, m, theta = jax.device_put((jnp.zeros((2, 3)), jnp.asarray([1.3, 0.7]), jnp.asarray([[0.8, -0.3], [0.6, 0.2]])),
+                                  dev)
+    tw = TickwiseGrad(env, WeakRecordCtrl(), lambda th: {"k": th[0], "b": th[1]},
+                      lambda rx, rc: jnp.sum(rx ** 2) + jnp.sum(jnp.cos(rc[0])) + jnp.sum(rc[1]), 3, m_axes=0)
+    warm = {k: low.as_text() for k, low in tw.lower(theta, m, es, cs).items()}
+    pieces = {k: getattr(tw, k) for k in warm}
+    calls = {k: [] for k in warm}
+
+    def spy(k):
+        def f(*a):
+            calls[k].append(a)
+            return pieces[k](*a)
+        return f
+
+    for k in warm:
+        setattr(tw, k, spy(k))
+    tw(theta, m, es, cs)
+    assert {k: len(v) for k, v in calls.items()} == {"perceive": 3, "tick": 15, "objective_grad": 1, "tick_vjp": 15,
+                                                      "perceive_vjp": 3}
+    for k, args in calls.items():
+        texts = {pieces[k].lower(*a).as_text() for a in args}
+        assert texts == {warm[k]}, k

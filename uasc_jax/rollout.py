@@ -145,6 +145,24 @@ def _float_merge(floats, others, spec):
     return jax.tree_util.tree_unflatten(tdef, [next(fi) if f else next(oi) for f in isf])
 
 
+def _strong(tree):
+    """tree with every leaf a strongly typed array: a weakly typed leaf (a Python scalar's) in one call and a
+    strong one in the next would give a jitted function two signatures, and a second compile."""
+    import jax.numpy as jnp
+
+    return jax.tree_util.tree_map(lambda x: jax.lax.convert_element_type(jnp.asarray(x), jnp.asarray(x).dtype), tree)
+
+
+def _device():
+    return jax.sharding.SingleDeviceSharding(jax.devices()[0])
+
+
+def _placed(tree):
+    """tree's arrays committed to the (one) device, so every piece's arguments and outputs carry the same sharding
+    annotation whether they come from the caller or from another piece."""
+    return jax.device_put(tree, _device())
+
+
 class TickwiseGrad:
     """`vg(theta [n, P], m, es, cs) -> (J [n], dJ/dtheta [n, P])`: the value and gradient of
     `objective(*records)` over `rollout(env, ctrl, params_of(theta), m, es, n_map_ticks, cs=cs)` for each of n
@@ -162,13 +180,14 @@ class TickwiseGrad:
 
         self.n_map_ticks, self.per_map = int(n_map_ticks), int(env.cfg.rates.control_per_map)
 
+        # every input and output of the five programs strongly typed: one signature each, one compile each
         def tick(theta, m, es, cs):
             es2, cs2 = control_tick(env, ctrl, params_of(theta), m, es, cs)
             es2, cs2 = _like((es2, cs2), (es, cs))
-            return es2, cs2, (env.record(es2), ctrl.record(cs2))
+            return _strong((es2, cs2, (env.record(es2), ctrl.record(cs2))))
 
         def perceive(m, es, cs):
-            return _like(env.perceive(m, es), es), cs
+            return _strong((_like(env.perceive(m, es), es), cs))
 
         def tick_vjp(theta, m, es, cs, g_state, g_rec):
             fl, others, spec = _float_split((es, cs))
@@ -178,17 +197,17 @@ class TickwiseGrad:
                 return _float_split((es2, cs2))[0], _float_split(rec)[0]
 
             _, pull = jax.vjp(f, theta, fl)
-            return pull((g_state, g_rec))
+            return _strong(pull((g_state, g_rec)))
 
         def perceive_vjp(m, es, cs, g_state):
             fl, others, spec = _float_split((es, cs))
             _, pull = jax.vjp(lambda fl: _float_split(perceive(m, *_float_merge(fl, others, spec)))[0], fl)
-            return pull(g_state)[0]
+            return _strong(pull(g_state)[0])
 
         def objective_grad(recs):  # recs: one (env record, controller record) a tick
             fl, others, spec = _float_split(recs)
             stack = lambda ticks: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ticks)  # noqa: E731
-            return jax.value_and_grad(lambda fl: objective(*stack(_float_merge(fl, others, spec))))(fl)
+            return _strong(jax.value_and_grad(lambda fl: objective(*stack(_float_merge(fl, others, spec))))(fl))
 
         v = functools.partial(jax.vmap, in_axes=(0, m_axes, 0, 0))
         self.tick = jax.jit(v(tick))
@@ -196,7 +215,7 @@ class TickwiseGrad:
         self.tick_vjp = jax.jit(jax.vmap(tick_vjp, in_axes=(0, m_axes, 0, 0, 0, 0)))
         self.perceive_vjp = jax.jit(jax.vmap(perceive_vjp, in_axes=(m_axes, 0, 0, 0)))
         self.objective_grad = jax.jit(jax.vmap(objective_grad))
-        self._zeros = lambda tree: [jnp.zeros_like(x) for x in _float_split(tree)[0]]
+        self._zeros = lambda tree: [jnp.zeros(x.shape, x.dtype) for x in _float_split(tree)[0]]
 
     def _forward(self, theta, m, es, cs):
         starts, recs = [], []
@@ -210,13 +229,15 @@ class TickwiseGrad:
         return es, cs, starts, recs
 
     def __call__(self, theta, m, es, cs):
+        theta, es, cs = _placed(_strong((theta, es, cs)))
         es_T, cs_T, starts, recs = self._forward(theta, m, es, cs)
         import jax.numpy as jnp
 
         j, g_recs = self.objective_grad(recs)
         k = len(_float_split(recs[0])[0])  # the records' floating leaves come tick after tick
         per_tick = [g_recs[t * k:(t + 1) * k] for t in range(len(recs))]
-        g_state, g_theta, t = self._zeros((es_T, cs_T)), jnp.zeros_like(theta), len(recs)
+        # the first cotangent placed like the later ones (outputs of tick_vjp): one lowering of tick_vjp (`lower`)
+        g_state, g_theta, t = _placed(self._zeros((es_T, cs_T))), jnp.zeros_like(theta), len(recs)
         for kind, es_k, cs_k in reversed(starts):
             if kind == "tick":
                 t -= 1
@@ -228,8 +249,14 @@ class TickwiseGrad:
 
     def lower(self, theta, m, es, cs) -> dict:
         """{piece: jax.stages.Lowered} at these arguments' shapes (the five programs `__call__` runs)."""
-        es1, cs1 = jax.eval_shape(self.perceive, m, es, cs)
-        es2, cs2, rec = jax.eval_shape(self.tick, theta, m, es1, cs1)
+        theta, es, cs = _placed(_strong((theta, es, cs)))  # as `__call__` passes them on
+        # the shapes of the arrays the pieces are called with, placed as those are: a program lowered from an
+        # unplaced shape carries no sharding annotation on that argument, unlike the call's placed array, so the
+        # call would not find it (nor the persistent cache its executable) and would compile it again
+        shapes = lambda tree: jax.tree_util.tree_map(  # noqa: E731
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=_device()), tree)
+        es1, cs1 = shapes(jax.eval_shape(self.perceive, m, es, cs))
+        es2, cs2, rec = shapes(jax.eval_shape(self.tick, theta, m, es1, cs1))
         g_state = _float_split((es2, cs2))[0]
         recs = [rec] * (self.n_map_ticks * self.per_map)
         return {"tick": self.tick.lower(theta, m, es1, cs1), "perceive": self.perceive.lower(m, es, cs),
