@@ -58,7 +58,9 @@
 #                                         and the 2 s / 38 N sustained pull (eval/push_recovery.py)
 #   bash scripts/gpu_suite.sh tune OUT    the tuning at GPU size: ${ENVS:-256} envs per gradient iteration, ES with
 #                                         ${PAIRS:-256} antithetic pairs at sigma ${SIGMA:-0.5}, random search at the same
-#                                         budget, the float64 check beside it (TUNE_ARGS: more train.tune flags, e.g.
+#                                         budget, the float64 check beside it, reverse mode a tick at a time
+#                                         (GRAD_PATH, default ticks: XLA:GPU compiles it within a call, the scan
+#                                         path's one program barely; TUNE_ARGS: more train.tune flags, e.g.
 #                                         --operator K --population DIR); cut at TUNE_S (540 s), resumed by the same
 #                                         part with RESUME=<previous OUT> (OUT/tune.tgz.NN, the compilation cache as
 #                                         OUT/jaxcache.tgz.NN; carry them back in); OUT/tune.json (commit it as
@@ -192,7 +194,8 @@ case "$part" in
       if ls "$RESUME"/jaxcache.tgz.* >/dev/null 2>&1; then cat "$RESUME"/jaxcache.tgz.* | tar xzf - -C "$cache"; fi
     fi
     rc=0; timeout "${TUNE_S:-540}" python -m train.tune --out "$out/tune" --envs "${ENVS:-256}" \
-      --es-pairs "${PAIRS:-256}" --sigma "${SIGMA:-0.5}" ${TUNE_ARGS:-} 2>&1 | grep -v Deprec || rc=$?
+      --es-pairs "${PAIRS:-256}" --sigma "${SIGMA:-0.5}" --grad-path "${GRAD_PATH:-ticks}" ${TUNE_ARGS:-} 2>&1 \
+      | grep -v Deprec || rc=$?
     # grad_states.npz (the float64 child's input, 17 MB packed at 256 envs) is written again by a resumed run that
     # starts the child; parts of 15 MiB, since a file over 16 MiB does not come back
     [ -d "$out/tune" ] && tar czf - -C "$out" --exclude=grad_states.npz tune | split -b 15m -d - "$out/tune.tgz."
