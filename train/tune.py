@@ -716,7 +716,7 @@ def main(argv=None) -> int:
 def _compile_report(out_dir, argv, warm, n_envs, remat, t0, grad_path="scan", pieces=None) -> int:
     """--compile-only: waits for the reverse-mode compile started by `reverse_mode_function` (or
     `tickwise_function`) and writes DIR/compile.json (its trace-and-lower and XLA seconds, the lowered programs'
-    size, the XLA flags; `pieces` {piece: [lower s, XLA s]} for --grad-path ticks)."""
+    size, the XLA flags; `pieces` {piece: XLA s} for --grad-path ticks)."""
     from uasc_jax.cli import meta, write_json
 
     w = warm()
@@ -731,7 +731,7 @@ def _compile_report(out_dir, argv, warm, n_envs, remat, t0, grad_path="scan", pi
            "xla_flags": os.environ.get("XLA_FLAGS", ""),
            "meta": meta(["train.tune"] + list(argv), wall_s=round(time.time() - t0, 1))}
     if pieces is not None:
-        rep["pieces"] = {k: {"xla_s": v[1], "stablehlo_chars": chars.get(k)} for k, v in pieces.items()}
+        rep["pieces"] = {k: {"xla_s": v, "stablehlo_chars": chars.get(k)} for k, v in pieces.items()}
     write_json(os.path.join(out_dir, "compile.json"), rep)
     print(f"{_clock()}: compile only: traced and lowered in {lower_s:.0f} s ({n_chars} characters of StableHLO), XLA "
           f"{total_s - lower_s:.0f} s; wrote {os.path.join(out_dir, 'compile.json')}", file=sys.stderr, flush=True)
@@ -757,15 +757,20 @@ def reverse_mode_function(objective, axes_m, example):
     vg = shd.sharded(f, (0, axes_m, 0, 0))
     if vg is not f or example is None:
         return vg, lambda: None
-    warm = _compile_in_thread(lambda: {"reverse_mode": f.lower(*example)})
-    return vg, lambda: (lambda w: (w[0], w[1], w[2]["reverse_mode"]))(warm())
+    warm_all = _compile_in_thread(lambda: {"reverse_mode": f.lower(*example)})
+
+    def warm():
+        lower_s, s, lowered = warm_all()
+        return lower_s, s, lowered["reverse_mode"]
+
+    return vg, warm
 
 
 def tickwise_function(tw, example):
     """(vg, warm) as `reverse_mode_function`'s, for `--grad-path ticks`: vg is `rollout.TickwiseGrad` `tw` (reverse
     mode a 50 Hz tick at a time) and warm() waits for its five programs, lowered and compiled in a thread on
     `example`'s shapes, and returns (seconds to the last lowered program, seconds to the last executable,
-    {piece: Lowered}) with each piece's seconds in `tw.compile_s` ({piece: [lower s, XLA s]}). One device only."""
+    {piece: Lowered}) with each piece's XLA seconds in `tw.compile_s` ({piece: s}). One device only."""
     import jax
 
     if len(jax.devices()) > 1:
@@ -779,8 +784,7 @@ def tickwise_function(tw, example):
 def _compile_in_thread(lower_all, piece_s=None):
     """Starts a thread that lowers the programs `lower_all()` returns ({name: Lowered}) and compiles each; returns
     warm(), which waits for it and gives (seconds to the lowered programs, seconds to the executables, {name:
-    Lowered}) or re-raises the thread's error. piece_s, a dict, gets {name: [lower s (the whole lowering's
-    share: all are lowered at once), XLA s]}."""
+    Lowered}) or re-raises the thread's error. piece_s, a dict, gets {name: XLA s}."""
     import threading
 
     box = {}
@@ -797,7 +801,7 @@ def _compile_in_thread(lower_all, piece_s=None):
                 t1 = time.time()
                 low.compile()
                 if piece_s is not None:
-                    piece_s[name] = [round(box["lower_s"], 1), round(time.time() - t1, 1)]
+                    piece_s[name] = round(time.time() - t1, 1)
                 if len(lowered) > 1:  # a call cut off in the compile still says which pieces are done
                     print(f"{_clock()}: {name} compiled in {time.time() - t1:.0f} s", file=sys.stderr, flush=True)
             box["s"], box["lowered"] = time.time() - t, lowered

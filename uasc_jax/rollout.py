@@ -95,41 +95,6 @@ def rollout(env: GuidanceEnv, ctrl, params, m, es, n_map_ticks: int, cs=None, re
     return es, cs, recs
 
 
-def value_and_grad_with_state_tangents(fun, state_argnums: tuple[int, ...]):
-    """`jax.value_and_grad(fun)` in its first argument, traced with tangents on every floating leaf of the
-    arguments at positions `state_argnums` too (as JAX's argnums count them: the initial env / controller
-    states, never 0); their gradients are computed and dropped.
-
-    Reverse mode finds which scan carries have tangents by a fixpoint at every `lax.scan`: a carry that starts
-    without tangents (a reset or pool state) and gains them in the body takes another pass over the body, at
-    each of `rollout`'s four nested levels. With tangents on the start state every level's first guess is
-    already its fixpoint. The same gradient, a shorter trace: tests/test_shared.py's closed-loop gradient
-    traced in 63 s instead of 121 s on the 2-core CPU (2026-12-24), its compile 280 s against 299 s."""
-    import jax.numpy as jnp
-
-    if 0 in state_argnums:
-        raise ValueError("value_and_grad_with_state_tangents: argument 0 is the differentiated one, not a state")
-
-    def wrapped(*args):
-        leaves, tdef = jax.tree_util.tree_flatten([args[i] for i in state_argnums])
-        floating = [jnp.issubdtype(jnp.result_type(leaf), jnp.floating) for leaf in leaves]
-
-        def inner(x, state_floats):
-            it = iter(state_floats)
-            states = jax.tree_util.tree_unflatten(tdef, [next(it) if f else leaf
-                                                         for leaf, f in zip(leaves, floating)])
-            full = [x, *args[1:]]
-            for i, st in zip(state_argnums, states):
-                full[i] = st
-            return fun(*full)
-
-        floats = [leaf for leaf, f in zip(leaves, floating) if f]
-        value, (grad, _) = jax.value_and_grad(inner, argnums=(0, 1))(args[0], floats)
-        return value, grad
-
-    return wrapped
-
-
 def _float_split(tree):
     """(floating leaves, other leaves, spec) of a pytree: reverse mode's cotangents live on the floating leaves."""
     import jax.numpy as jnp
@@ -145,12 +110,44 @@ def _float_merge(floats, others, spec):
     return jax.tree_util.tree_unflatten(tdef, [next(fi) if f else next(oi) for f in isf])
 
 
+def value_and_grad_with_state_tangents(fun, state_argnums: tuple[int, ...]):
+    """`jax.value_and_grad(fun)` in its first argument, traced with tangents on every floating leaf of the
+    arguments at positions `state_argnums` too (as JAX's argnums count them: the initial env / controller
+    states, never 0); their gradients are computed and dropped.
+
+    Reverse mode finds which scan carries have tangents by a fixpoint at every `lax.scan`: a carry that starts
+    without tangents (a reset or pool state) and gains them in the body takes another pass over the body, at
+    each of `rollout`'s four nested levels. With tangents on the start state every level's first guess is
+    already its fixpoint. The same gradient, a shorter trace: tests/test_shared.py's closed-loop gradient
+    traced in 63 s instead of 121 s on the 2-core CPU (2026-12-24), its compile 280 s against 299 s."""
+    if 0 in state_argnums:
+        raise ValueError("value_and_grad_with_state_tangents: argument 0 is the differentiated one, not a state")
+
+    def wrapped(*args):
+        floats, others, spec = _float_split([args[i] for i in state_argnums])
+
+        def inner(x, state_floats):
+            full = [x, *args[1:]]
+            for i, st in zip(state_argnums, _float_merge(state_floats, others, spec)):
+                full[i] = st
+            return fun(*full)
+
+        value, (grad, _) = jax.value_and_grad(inner, argnums=(0, 1))(args[0], floats)
+        return value, grad
+
+    return wrapped
+
+
 def _strong(tree):
     """tree with every leaf a strongly typed array: a weakly typed leaf (a Python scalar's) in one call and a
     strong one in the next would give a jitted function two signatures, and a second compile."""
     import jax.numpy as jnp
 
-    return jax.tree_util.tree_map(lambda x: jax.lax.convert_element_type(jnp.asarray(x), jnp.asarray(x).dtype), tree)
+    def strong(x):
+        x = jnp.asarray(x)
+        return jax.lax.convert_element_type(x, x.dtype)
+
+    return jax.tree_util.tree_map(strong, tree)
 
 
 def _device():
@@ -215,7 +212,6 @@ class TickwiseGrad:
         self.tick_vjp = jax.jit(jax.vmap(tick_vjp, in_axes=(0, m_axes, 0, 0, 0, 0)))
         self.perceive_vjp = jax.jit(jax.vmap(perceive_vjp, in_axes=(m_axes, 0, 0, 0)))
         self.objective_grad = jax.jit(jax.vmap(objective_grad))
-        self._zeros = lambda tree: [jnp.zeros(x.shape, x.dtype) for x in _float_split(tree)[0]]
 
     def _forward(self, theta, m, es, cs):
         starts, recs = [], []
@@ -229,15 +225,16 @@ class TickwiseGrad:
         return es, cs, starts, recs
 
     def __call__(self, theta, m, es, cs):
-        theta, es, cs = _placed(_strong((theta, es, cs)))
-        es_T, cs_T, starts, recs = self._forward(theta, m, es, cs)
         import jax.numpy as jnp
 
+        theta, es, cs = _placed(_strong((theta, es, cs)))
+        es_T, cs_T, starts, recs = self._forward(theta, m, es, cs)
         j, g_recs = self.objective_grad(recs)
         k = len(_float_split(recs[0])[0])  # the records' floating leaves come tick after tick
         per_tick = [g_recs[t * k:(t + 1) * k] for t in range(len(recs))]
         # the first cotangent placed like the later ones (outputs of tick_vjp): one lowering of tick_vjp (`lower`)
-        g_state, g_theta, t = _placed(self._zeros((es_T, cs_T))), jnp.zeros_like(theta), len(recs)
+        g_state = _placed([jnp.zeros(x.shape, x.dtype) for x in _float_split((es_T, cs_T))[0]])
+        g_theta, t = jnp.zeros_like(theta), len(recs)
         for kind, es_k, cs_k in reversed(starts):
             if kind == "tick":
                 t -= 1
