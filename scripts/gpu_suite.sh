@@ -64,7 +64,8 @@
 #                                         --operator K --population DIR); cut at TUNE_S (540 s), resumed by the same
 #                                         part with RESUME=<previous OUT> (OUT/tune.tgz.NN, the compilation cache as
 #                                         OUT/jaxcache.tgz.NN; carry them back in); OUT/tune.json (commit it as
-#                                         eval/results/tune_gpu/)
+#                                         eval/results/tune_gpu/); JUDGE=1 runs tune_judge in the same call when the
+#                                         tuning ends with 200 s of CALL_S (570) left (OUT/evaluation_tuned.tgz)
 #   bash scripts/gpu_suite.sh tune_compile OUT  the reverse-mode function's compile alone (`train.tune --compile-only`,
 #                                         ${ENVS:-256} envs) under several variants at once, one process each (XLA
 #                                         compiles on one host core a process): VARIANTS, ';'-separated
@@ -196,6 +197,18 @@ case "$part" in
     rc=0; timeout "${TUNE_S:-540}" python -m train.tune --out "$out/tune" --envs "${ENVS:-256}" \
       --es-pairs "${PAIRS:-256}" --sigma "${SIGMA:-0.5}" --grad-path "${GRAD_PATH:-ticks}" ${TUNE_ARGS:-} 2>&1 \
       | grep -v Deprec || rc=$?
+    # JUDGE=1: a tuning finished within the call is judged in it too (the tune_judge part, cut at CALL_S, 570 s,
+    # from the part's start; at least 200 s must be left), packed as OUT/evaluation_tuned.tgz
+    if [ "${JUDGE:-0}" = 1 ] && [ -f "$out/tune/tune.json" ]; then
+      left=$(( ${CALL_S:-570} - SECONDS ))
+      if [ "$left" -ge 200 ]; then
+        echo "judging the finished tuning in the same call ($left s left)"
+        timeout "$left" python -m eval.evaluate --out "$out/evaluation_tuned" --methods Ours --variants none \
+          --params "$out/tune" --trials-per-scenario "${TRIALS:-200}" --seed "${SEED:-0}" 2>&1 | grep -v Deprec || true
+        [ -d "$out/evaluation_tuned" ] && tar czf "$out/evaluation_tuned.tgz" -C "$out" evaluation_tuned \
+          && rm -rf "$out/evaluation_tuned"
+      else echo "tuning finished with $left s of the call left: too little to judge it here (tune_judge part)"; fi
+    fi
     # grad_states.npz (the float64 child's input, 17 MB packed at 256 envs) is written again by a resumed run that
     # starts the child; parts of 15 MiB, since a file over 16 MiB does not come back
     [ -d "$out/tune" ] && tar czf - -C "$out" --exclude=grad_states.npz tune | split -b 15m -d - "$out/tune.tgz."
