@@ -58,7 +58,8 @@
 #                                         and the 2 s / 38 N sustained pull (eval/push_recovery.py)
 #   bash scripts/gpu_suite.sh tune OUT    the tuning at GPU size: ${ENVS:-256} envs per gradient iteration, ES with
 #                                         ${PAIRS:-256} antithetic pairs at sigma ${SIGMA:-0.5}, random search at the same
-#                                         budget, the float64 check beside it, reverse mode a tick at a time
+#                                         budget, the float64 check beside it, snapshots selected on ${VAL:-128} pool
+#                                         states, ${HELDOUT:-128} held-out trials, reverse mode a tick at a time
 #                                         (GRAD_PATH, default ticks: XLA:GPU compiles it within a call, the scan
 #                                         path's one program barely; TUNE_ARGS: more train.tune flags, e.g.
 #                                         --operator K --population DIR); cut at TUNE_S (540 s), resumed by the same
@@ -191,11 +192,12 @@ case "$part" in
       rm -rf "$out/tune"
       if ls "$RESUME"/tune.tgz.* >/dev/null 2>&1; then cat "$RESUME"/tune.tgz.* | tar xzf - -C "$out"
       elif [ -f "$RESUME/tune.tgz" ]; then tar xzf "$RESUME/tune.tgz" -C "$out"
-      elif [ -d "$RESUME" ]; then cp -r "$RESUME" "$out/tune"; fi
+      elif [ -d "$RESUME/stages" ]; then cp -r "$RESUME" "$out/tune"; fi  # (a folder of cache parts alone: a fresh run)
       if ls "$RESUME"/jaxcache.tgz.* >/dev/null 2>&1; then cat "$RESUME"/jaxcache.tgz.* | tar xzf - -C "$cache"; fi
     fi
     rc=0; timeout "${TUNE_S:-540}" python -m train.tune --out "$out/tune" --envs "${ENVS:-256}" \
-      --es-pairs "${PAIRS:-256}" --sigma "${SIGMA:-0.5}" --grad-path "${GRAD_PATH:-ticks}" ${TUNE_ARGS:-} 2>&1 \
+      --es-pairs "${PAIRS:-256}" --sigma "${SIGMA:-0.5}" --grad-path "${GRAD_PATH:-ticks}" \
+      --val-states "${VAL:-128}" --heldout-trials "${HELDOUT:-128}" ${TUNE_ARGS:-} 2>&1 \
       | grep -v Deprec || rc=$?
     # JUDGE=1: a tuning finished within the call is judged in it too (the tune_judge part, cut at CALL_S, 570 s,
     # from the part's start; at least 200 s must be left), packed as OUT/evaluation_tuned.tgz

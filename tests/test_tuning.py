@@ -159,6 +159,7 @@ def test_tuned_values_file_is_checked(tmp_path, p0):
 
 
 @pytest.mark.parametrize("args, msg", [(["--iters", "0"], "--iters 0 must be >= 1"),
+                                       (["--val-states", "0"], "--val-states 0 must be >= 1"),
                                        (["--horizon-s", "0.25"], "multiple of the 0.1 s"),
                                        (["--rs-sigma", "0"], "--rs-sigma 0.0 must be a positive number"),
                                        (["--population", "x"], "--population DIR needs --operator K"),

@@ -85,11 +85,10 @@ import subprocess
 import sys
 import time
 
-QUICK = dict(iters=10, envs=3, es_pairs=4, heldout_trials=3, heldout_s=4.0, pool_s=4.0)
-FULL = dict(iters=30, envs=3, es_pairs=4, heldout_trials=6, heldout_s=8.0, pool_s=8.0)
+QUICK = dict(iters=10, envs=3, es_pairs=4, heldout_trials=3, heldout_s=4.0, pool_s=4.0, val_states=9)
+FULL = dict(iters=30, envs=3, es_pairs=4, heldout_trials=6, heldout_s=8.0, pool_s=8.0, val_states=9)
 TUNE_SEED = 777
 HELDOUT_SEED = 778
-VAL_STATES = 9  # pool states of the snapshot selection
 RS_KEEP = 4  # random search: its best candidates (by their own J) that go to the selection
 _T0 = time.time()  # the process's start, near enough: every progress line says how far into the run it is
 
@@ -124,6 +123,8 @@ def main(argv=None) -> int:
                     help="the float64 gradient check and the float32/float64 cosine, in a child process on the float32 "
                          "run's own check states (default on)")
     ap.add_argument("--heldout-trials", type=int, default=None, help="held-out trials (default 6; quick 3)")
+    ap.add_argument("--val-states", type=int, default=None,
+                    help="pool states every snapshot is judged on in the selection (default 9)")
     ap.add_argument("--heldout-s", type=float, default=None, help="held-out rollout length (s, default 8; quick 4)")
     ap.add_argument("--operator", type=int, default=None,
                     help="tune on operator K's own walk only (seed protocol.PERSONAL_SEEDS[K], never an evaluation "
@@ -157,7 +158,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     base = QUICK if args.quick else FULL
     cfg = {k: (getattr(args, k) if getattr(args, k, None) is not None else v) for k, v in base.items()}
-    for k in ("iters", "envs", "es_pairs", "heldout_trials"):
+    for k in ("iters", "envs", "es_pairs", "heldout_trials", "val_states"):
         if int(cfg[k]) < 1:
             raise ValueError(f"--{k.replace('_', '-')} {cfg[k]} must be >= 1")
     H = float(args.horizon_s)
@@ -519,11 +520,11 @@ def main(argv=None) -> int:
     order = np.argsort(np.asarray(rs["j"]))[:RS_KEEP]
     snaps_rs = {0: theta0, **{r + 1: jnp.asarray(cands[c], fdt) for r, c in enumerate(order)}}
 
-    # model selection on tuning data: every snapshot (the nominal start among them) on VAL_STATES fixed
+    # model selection on tuning data: every snapshot (the nominal start among them) on --val-states fixed
     # pool states with the evaluation settings; a snapshot must beat the nominal start by SELECT_Z paired
     # standard errors (so a run whose steps do not help returns the nominal values). Its simulation is
     # counted in each method's budget.
-    val = [int(v) for v in np.linspace(0, n_pool - 1, VAL_STATES)]
+    val = sorted({int(v) for v in np.linspace(0, n_pool - 1, cfg["val_states"])})
 
     def select(snaps):
         keys = list(snaps)
@@ -696,7 +697,7 @@ def main(argv=None) -> int:
                      "grad_sigma": args.grad_sigma, "operator": args.operator, "pool_operators": list(pool_ops),
                      "heldout_operators": list(held_ops),
                      "grad_solver_iterations": tn.GRAD_SOLVER_ITERATIONS, "eval_solver_iterations":
-                     int(env.cfg.terrain.solver_iterations), "heldout_trials": nh, "heldout_s": cfg["heldout_s"],
+                     int(env.cfg.terrain.solver_iterations), "heldout_trials": nh, "heldout_s": cfg["heldout_s"], "val_states": len(val),
                      "objective_weights": tn.OBJECTIVE_WEIGHTS, "tune_seed": pool_seed, "heldout_seed": HELDOUT_SEED},
         "units": {"objective": "1 (J, uasc_jax.tuning)", "k_a": "m/s per N", "lambda_sigma": "s^2/m^2",
                   "beta": "1 per 50 Hz tick", "sim_steps": "physics steps (500 Hz) simulated forward"},
