@@ -198,7 +198,10 @@ case "$part" in
     rc=0; timeout "${TUNE_S:-540}" python -m train.tune --out "$out/tune" --envs "${ENVS:-256}" \
       --es-pairs "${PAIRS:-256}" --sigma "${SIGMA:-0.5}" --grad-path "${GRAD_PATH:-ticks}" \
       --val-states "${VAL:-128}" --heldout-trials "${HELDOUT:-128}" ${TUNE_ARGS:-} 2>&1 \
-      | grep -v Deprec || rc=$?
+      | grep -v Deprec | tee "$out/call.log" || rc=$?
+    # every call's log is kept in the run's folder (DIR/calls.log, without the progress bars)
+    [ -d "$out/tune" ] && tr '\r' '\n' < "$out/call.log" | grep -v '^[a-zA-Z -]*: *[0-9]*%|' >> "$out/tune/calls.log" || true
+    rm -f "$out/call.log"
     # JUDGE=1: a tuning finished within the call is judged in it too (the tune_judge part, cut at CALL_S, 570 s,
     # from the part's start; at least 200 s must be left), packed as OUT/evaluation_tuned.tgz
     if [ "${JUDGE:-0}" = 1 ] && [ -f "$out/tune/tune.json" ]; then
