@@ -186,6 +186,13 @@ def test_gradient_cosines_by_hand():
     assert c["groups"]["k_a"] == pytest.approx(0.6) and c["groups"]["beta"] == pytest.approx(0.0, abs=1e-12)
     assert c["per_parameter"]["k_a"] == pytest.approx(0.6) and c["per_parameter"]["w_o"] is None
     assert c["passed"] == {"risk_weights": True, "lambda_gains": True, "beta": False, "k_a": False}
+    # the means over the two states: float64 (.5, .5, 0, 0, 0, 1, 1, 0, 0, 2), float32 the same but beta -1
+    m = c["mean_gradient"]
+    assert m["cosine"] == pytest.approx(6.5 / np.sqrt(7.5 * 6.5))
+    assert set(m["groups"]) == {"risk_weights", "lambda_gains"} and m["groups"]["risk_weights"] == pytest.approx(1.0)
+    beta = m["per_parameter"]["beta"]  # differences (-2, 0): mean -1, standard error 2 / sqrt(2) / sqrt(2) = 1
+    assert (beta["float32"], beta["float64"]) == (-1.0, 0.0) and beta["se_of_difference"] == pytest.approx(1.0)
+    assert beta["z"] == pytest.approx(-1.0) and m["per_parameter"]["w_o"]["z"] is None  # no difference at all
     with pytest.raises(ValueError, match=r"two \[S, 10\] arrays"):
         tn.gradient_cosines(g32[:, :9], g64[:, :9])
 
@@ -244,6 +251,16 @@ def test_tuning_run_store_resumes_and_refuses_other_settings(tmp_path):
     (tmp_path / "stages" / "heldout.json").write_text("{ half")
     with pytest.raises(ConfigError, match="heldout.json: corrupt"):
         s2.load("heldout")
+    # late settings (read by the last stages alone) may change on a resume, at the top level and in "cfg",
+    # also against a file written with them; the others may not
+    d = tmp_path / "late"
+    tn.RunStore(str(d), {"cfg": {"iters": 3, "val_states": 9}, "heldout_trials": 6, "lr": 0.05})
+    s3 = tn.RunStore(str(d), {"cfg": {"iters": 3, "val_states": 128}, "heldout_trials": 128, "lr": 0.05},
+                     late=("val_states", "heldout_trials"))
+    assert s3.resumed
+    with pytest.raises(ConfigError, match=r"other settings \(cfg\)"):
+        tn.RunStore(str(d), {"cfg": {"iters": 4, "val_states": 128}, "heldout_trials": 128, "lr": 0.05},
+                    late=("val_states", "heldout_trials"))
 
 
 def test_check_states_round_trip_onto_a_template_and_refuse_another_structure(tmp_path):

@@ -32,7 +32,8 @@ rules, over H-second closed-loop segments.
    `grad_check_x64`, the same check at `--x64-fd-step` (1e-6, where J is smooth) against 1e-3, and
    `grad_cosine_f32_f64`, the cosine between the float32 and float64 gradients over the check states per
    parameter group (risk weights, lambda gains, beta, k_a; >= 0.9 passes)
-   and per parameter.
+   and per parameter, and under `mean_gradient` the same for the gradients' mean over the states, which is
+   what the tuner descends.
 4. ES (antithetic, `tuning.es_step`) with Adam on its estimate, on the evaluation's own physics and
    foothold settings, at the same number of simulated physics steps as the gradient run.
    Random search, the floor any tuner must beat: `--rs-sigma` Gaussian candidates around theta0, each on
@@ -97,6 +98,9 @@ def _clock() -> str:
     return f"tune [{time.time() - _T0:.0f} s]"
 
 
+# settings only the selection and the held-out stages read: a resumed run may change them (those stages record
+# their own and run again), not the loops' settings
+LATE_SETTINGS = ("val_states", "heldout_trials", "heldout_s")
 SELECT_Z = 2.0  # a snapshot replaces the nominal start only if its paired gain exceeds SELECT_Z standard errors
 
 
@@ -235,7 +239,7 @@ def main(argv=None) -> int:
     if not (args.check_only or args.compile_only):
         store = tn.RunStore(out_dir, {"cfg": cfg, **{k: v for k, v in vars(args).items()
                                                       if k not in ("out", "states", "check_only", "diagnose",
-                                                                   "compile_only")}})
+                                                                   "compile_only")}}, late=LATE_SETTINGS)
         if store.resumed:
             print(f"{_clock()}: resuming the run in {out_dir} (stages done are read back, loops continue from their "
                   "checkpoints)", file=sys.stderr, flush=True)
@@ -578,6 +582,8 @@ def main(argv=None) -> int:
 
     print(f"{_clock()}: selecting among snapshots on tuning validation states ...", file=sys.stderr, flush=True)
     sels = store.load("selection") or {}
+    if sels.get("val_states") != len(val):  # (a resumed run selecting on other states selects again)
+        sels = {"val_states": len(val)}
     for name, snaps in (("gradient", snaps_g), ("es", snaps_es), ("random_search", snaps_rs)):
         if name not in sels:
             sels[name], sels[name + "_steps"] = select(snaps)
@@ -598,7 +604,12 @@ def main(argv=None) -> int:
           file=sys.stderr, flush=True)
     hts = sc.trial_set(scen, int(np.ceil(nh / len(scen))), held_ops, HELDOUT_SEED)
     hts = hts.take(np.arange(nh) % len(hts))
-    held = store.load("heldout") or {"trials_done": 0, "J": {k: [] for k in sets}}
+    # what the held-out stage was run with: a resumed run under other trials, length or chosen sets runs it again
+    held_key = json.loads(json.dumps({"trials": nh, "seconds": cfg["heldout_s"],
+                                      "sets": {k: np.asarray(v, np.float64).tolist() for k, v in sets.items()}}))
+    held = store.load("heldout")
+    if held is None or held.get("key") != held_key:
+        held = {"trials_done": 0, "J": {k: [] for k in sets}, "key": held_key}
     per_batch = max(1, n_es // len(sets))
     n_h_chunks = int(round(cfg["heldout_s"] / H))
     bar = Progress(int(np.ceil(nh / per_batch)), "held-out", unit="batch")
@@ -670,10 +681,13 @@ def main(argv=None) -> int:
                                      f"{tn.X64_REL_TOL:g}",
                    "grad_cosine_f32_f64": f"the cosine between this run's float32 gradients and the float64 ones on the "
                                           f"same {nE} check states, per parameter group (pass: >= {tn.COSINE_MIN:g}) "
-                                          "and per parameter"},
+                                          "and per parameter; mean_gradient: the cosine of the two means over the "
+                                          "states (the direction a tuner descends) and each parameter's two means "
+                                          "with the paired difference's standard error"},
         "grad_check": grad_check,
         "grad_check_detail": {"autodiff": g_auto.tolist(), "finite_difference": g_fd.tolist(), "fd_step": args.fd_step,
-                              "dtype": "float64" if args.x64 else "float32"},
+                              "dtype": "float64" if args.x64 else "float32",
+                              "autodiff_per_state": chk["autodiff_per_state"]},
         **({"grad_check_x64": x64} if x64 is not None else {}),
         **({"grad_cosine_f32_f64": cosine} if cosine is not None else {}),
         "finite_fraction": float(finite.mean()),
@@ -837,6 +851,10 @@ def _summary(r) -> str:
     groups = (r.get("grad_cosine_f32_f64") or {}).get("groups")
     if groups:
         lines.append("f32/f64 gradient cosine by group: " + ", ".join(f"{g} {fmt(c, '.3f')}" for g, c in groups.items()))
+    mg = (r.get("grad_cosine_f32_f64") or {}).get("mean_gradient")
+    if mg:
+        lines.append(f"f32/f64 cosine of the mean gradients: {fmt(mg['cosine'], '.4f')} ("
+                     + ", ".join(f"{g} {fmt(c, '.4f')}" for g, c in mg["groups"].items()) + ")")
     hs = r.get("heldout_summary", {})
     for k in ("gradient_minus_nominal", "es_minus_nominal", "random_search_minus_nominal", "gradient_minus_population"):
         if k in hs and hs[k]["ci"][0] is not None:

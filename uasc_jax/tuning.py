@@ -223,7 +223,11 @@ def gradient_cosines(g32, g64) -> dict:
     """The cosine between float32 and float64 gradients of J on the same states ([S, P] each, TUNED order):
     per parameter group (`GROUPS`: the [S, group] blocks flattened) and per parameter (the [S] columns), with
     the groups' pass mark COSINE_MIN. A parameter whose float64 gradient is 0 on every state has no direction
-    to agree with: its cosine is None."""
+    to agree with: its cosine is None.
+
+    `mean_gradient` compares what a tuner descends, the gradients' mean over the states: the cosine of the two
+    [P] means (all parameters, and per group of two or more), and per parameter both means with the paired
+    difference's standard error over the states and its z (difference / standard error; None for one state)."""
     a, b = np.asarray(g32, np.float64), np.asarray(g64, np.float64)
     if a.shape != b.shape or a.ndim != 2 or a.shape[1] != len(TUNED):
         raise ValueError(f"gradient_cosines: expected two [S, {len(TUNED)}] arrays; got {a.shape} and {b.shape}")
@@ -233,9 +237,20 @@ def gradient_cosines(g32, g64) -> dict:
         return None if ny == 0.0 or nx == 0.0 else float(np.dot(x, y) / (nx * ny))
 
     groups = {g: cos(a[:, s].ravel(), b[:, s].ravel()) for g, s in GROUPS.items()}
+    S = a.shape[0]
+    ma, mb = a.mean(0), b.mean(0)
+    se = (a - b).std(0, ddof=1) / np.sqrt(S) if S > 1 else np.full(a.shape[1], np.nan)
+    mean_gradient = {
+        "cosine": cos(ma, mb),
+        "groups": {g: cos(ma[s], mb[s]) for g, s in GROUPS.items() if len(ma[s]) > 1},
+        "per_parameter": {k: {"float32": float(ma[i]), "float64": float(mb[i]),
+                              "se_of_difference": None if not np.isfinite(se[i]) else float(se[i]),
+                              "z": None if not (np.isfinite(se[i]) and se[i] > 0) else float((ma[i] - mb[i]) / se[i])}
+                          for i, k in enumerate(TUNED)}}
     return {"groups": groups, "per_parameter": {k: cos(a[:, i], b[:, i]) for i, k in enumerate(TUNED)},
-            "states": int(a.shape[0]), "threshold": COSINE_MIN,
-            "passed": {g: (c is not None and c >= COSINE_MIN) for g, c in groups.items()}}
+            "states": int(S), "threshold": COSINE_MIN,
+            "passed": {g: (c is not None and c >= COSINE_MIN) for g, c in groups.items()},
+            "mean_gradient": mean_gradient}
 
 
 def relative_errors(g_auto, g_fd) -> np.ndarray:
@@ -282,17 +297,25 @@ class RunStore:
     """A tuning run's resumable state in DIR/stages/: each finished stage (or a loop's latest iteration) as a
     JSON file written atomically, so a call cut off loses at most the iteration in flight. DIR/stages/settings.json
     pins the settings a run was started with: resuming under other settings is refused (a mixed run would be
-    a silent wrong answer)."""
+    a silent wrong answer). `late` names settings that only the last stages read (the selection, the held-out
+    rollouts): they are left out of the comparison, at the top level and in a nested "cfg" (also in a file
+    written before they were left out), and those stages record and check their own."""
 
-    def __init__(self, out_dir: str, settings: dict):
+    def __init__(self, out_dir: str, settings: dict, late: tuple = ()):
         self.dir = os.path.join(out_dir, "stages")
         os.makedirs(self.dir, exist_ok=True)
         path = os.path.join(self.dir, "settings.json")
-        settings = json.loads(json.dumps(settings))
+
+        def strip(d):
+            d = {k: v for k, v in d.items() if k not in late}
+            if isinstance(d.get("cfg"), dict):
+                d["cfg"] = {k: v for k, v in d["cfg"].items() if k not in late}
+            return d
+        settings = strip(json.loads(json.dumps(settings)))
         if os.path.isfile(path):
             try:
                 with open(path) as f:
-                    old = json.load(f)
+                    old = strip(json.load(f))
             except json.JSONDecodeError as e:
                 raise ConfigError(f"{path}: corrupt ({e}); remove {self.dir} to start the run again") from None
             if old != settings:
