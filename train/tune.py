@@ -277,7 +277,12 @@ def main(argv=None) -> int:
     # from the parent's file, differ from the start states in some abstract value; which one is not identified),
     # and the two compiles exhausted the 2-core machine's memory maps
     first = [i % n_es for i in range(nE)]
-    example = None if args.states is not None else (
+    # a resumed run whose check and gradient loop are done (a new selection or held-out stage, say) does not
+    # differentiate again: nothing is compiled for it (vg would compile at a first call, which --diagnose makes)
+    grad_done = (store is not None and not args.diagnose and store.load("grad_check") is not None and
+                 (ocp.CheckpointManager(os.path.join(out_dir, "checkpoints", "gradient")).latest_step() or 0)
+                 >= cfg["iters"])
+    example = None if args.states is not None or grad_done else (
         jnp.broadcast_to(theta0, (nE, P)), tn.take_envs(m_g, first, axes_g), tn.take_envs(es_s, first),
         tn.take_envs(cs_s, first))
     if args.grad_path == "ticks":
