@@ -113,6 +113,15 @@ def test_objective_terms_by_hand():
     j = tn.segment_objective(*_records(f=(38.0, 0.0, 0.0), base=(0.3, 0.4), feet_v=0.05, d_stab=0.025))
     w = tn.OBJECTIVE_WEIGHTS
     assert float(j) == pytest.approx(w["force"] + w["track"] * 0.5 / 0.3 + w["slip"] * 0.5 + w["fail"], rel=1e-2)
+    # the batched (jitted) J is each environment's J
+    from collections import namedtuple
+
+    Rec = namedtuple("Rec", "ft base_pos ref feet")
+    pair = [_records(f=(38.0, 0.0, 0.0), base=(0.3, 0.4), feet_v=0.05, d_stab=0.025), _records(f=(10.0, 0.0, 0.0))]
+    recs = Rec(*[jnp.stack([getattr(r, k) for r, _ in pair]) for k in Rec._fields])
+    crecs = {"d_stab_contact": jnp.stack([c["d_stab_contact"] for _, c in pair])}
+    jb = np.asarray(tn.batch_objective(recs, crecs))
+    np.testing.assert_allclose(jb, [float(tn.segment_objective(*p)) for p in pair], rtol=1e-5)
 
 
 def test_es_and_central_differences_recover_a_known_gradient():
@@ -465,3 +474,16 @@ def test_compile_report_writes_the_trace_and_xla_seconds(tmp_path):
     assert r["meta"]["command"].endswith("--compile-only")
     with pytest.raises(ValueError, match="several devices"):
         _compile_report(str(tmp_path), [], lambda: None, 256, "none", time.time())
+
+
+def test_take_envs_gathers_batched_leaves_along_their_axes_and_leaves_the_rest():
+    tree = {"a": jnp.arange(12.0).reshape(4, 3), "b": jnp.arange(8).reshape(2, 4), "c": np.arange(4.0),
+            "d": jnp.ones(5)}
+    axes = {"a": 0, "b": 1, "c": 0, "d": None}
+    got = tn.take_envs(tree, [3, 0, 3], axes)
+    np.testing.assert_array_equal(np.asarray(got["a"]), np.arange(12.0).reshape(4, 3)[[3, 0, 3]])
+    np.testing.assert_array_equal(np.asarray(got["b"]), np.arange(8).reshape(2, 4)[:, [3, 0, 3]])
+    assert isinstance(got["c"], np.ndarray) and got["c"].tolist() == [3.0, 0.0, 3.0]
+    assert got["d"] is tree["d"] and got["b"].dtype == tree["b"].dtype
+    whole = tn.take_envs({"x": jnp.arange(4.0), "y": jnp.arange(8.0).reshape(4, 2)}, [1])  # every leaf on axis 0
+    assert whole["x"].tolist() == [1.0] and whole["y"].tolist() == [[2.0, 3.0]]

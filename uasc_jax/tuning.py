@@ -26,6 +26,7 @@ evaluations (the pool, ES, finite differences, held-out objectives) use the eval
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 
@@ -157,18 +158,39 @@ def segment_objective(rec, crec, control_hz: int = 50) -> jax.Array:
     return sum(OBJECTIVE_WEIGHTS[k] * t[k] for k in OBJECTIVE_WEIGHTS)
 
 
+@functools.partial(jax.jit, static_argnames=("control_hz",))
 def batch_objective(rec, crec, control_hz: int = 50) -> jax.Array:
-    """[B] J of batched records [B, T, ...]."""
+    """[B] J of batched records [B, T, ...] (jitted: an eager vmap compiles each batched operation again at
+    every call)."""
     return jax.vmap(lambda r, c: segment_objective(r, c, control_hz))(rec, crec)
 
 
+_TAKE = {}  # the jitted gathers of `take_envs`, one per tuple of batch axes
+
+
 def take_envs(tree, idx, axes=None):
-    """The environments idx of a batched pytree (axes: a pytree of in_axes, None leaves not batched)."""
-    idx = np.asarray(idx)
+    """The environments idx of a batched pytree (axes: a pytree of in_axes, None leaves not batched). The
+    batched JAX leaves are gathered by one jitted program (eager, each leaf's gather dispatched and compiled on
+    its own: minutes on a 2-core CPU for a state and model of some hundred leaves); NumPy leaves by NumPy."""
+    idx = np.asarray(idx, np.int32)
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
     if axes is None:
-        return jax.tree_util.tree_map(lambda x: x[idx], tree)
-    return jax.tree_util.tree_map(lambda x, a: x if a is None else jnp.take(x, idx, axis=a), tree, axes,
-                                  is_leaf=lambda x: x is None)
+        ax = [0] * len(leaves)
+    else:
+        ax = treedef.flatten_up_to(axes)
+    pick = [i for i, (x, a) in enumerate(zip(leaves, ax)) if a is not None and isinstance(x, jax.Array)]
+    out = list(leaves)
+    for i, (x, a) in enumerate(zip(leaves, ax)):
+        if a is not None and not isinstance(x, jax.Array):
+            out[i] = np.take(np.asarray(x), idx, axis=a)
+    if pick:
+        key = tuple(ax[i] for i in pick)
+        fn = _TAKE.get(key)
+        if fn is None:
+            fn = _TAKE[key] = jax.jit(lambda xs, i: [jnp.take(x, i, axis=a) for x, a in zip(xs, key)])
+        for i, y in zip(pick, fn([leaves[i] for i in pick], jnp.asarray(idx))):
+            out[i] = y
+    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 def es_step(key, theta, sigma: float, fitness_fn, pairs: int):
