@@ -3,7 +3,7 @@ evolution-strategies run at the same simulation budget as the gradient-free refe
 
     python -m train.tune --out DIR [--quick] [--iters N] [--envs N] [--horizon-s H] [--lr LR]
                          [--es-pairs K] [--sigma S] [--rs-sigma S] [--heldout-trials N] [--heldout-s T]
-                         [--operator K [--population DIR]] [--x64-check on|off] [--x64] [--diagnose]
+                         [--val-states N] [--operator K [--population DIR]] [--x64-check on|off] [--x64] [--diagnose]
                          [--remat none|tick] [--grad-path scan|ticks] [--compile-only]
 
 Tuned (`uasc_jax.tuning`): the five risk weights of eq. (21) (a softmax keeps them on the simplex),
