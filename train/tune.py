@@ -894,8 +894,16 @@ def _plot(path, r):
     if "random_search" in r:
         names.append("random search")
         vals.append(r["random_search"]["objective_tuned_heldout"])
-    ax[1].bar(names, vals, color=["gray", "tab:blue", "tab:orange", "tab:green"][:len(names)])
-    ax[1].set(ylabel="held-out J (walk, evaluation settings)", title="held-out operators and seeds")
+    hs = r.get("heldout_summary", {})
+    keys = ["nominal", "gradient", "es", "random_search"][:len(names)]
+    ci = [hs.get(k, {}).get("ci") or [None, None] for k in keys]
+    yerr = None
+    if all(c[0] is not None for c in ci):  # the bootstrap interval of each set's mean over the held-out trials
+        yerr = [[v - c[0] for v, c in zip(vals, ci)], [c[1] - v for v, c in zip(vals, ci)]]
+    ax[1].bar(names, vals, yerr=yerr, capsize=4, color=["gray", "tab:blue", "tab:orange", "tab:green"][:len(names)])
+    nh = hs.get("nominal", {}).get("n")
+    ax[1].set(ylabel="held-out J (walk, evaluation settings)",
+              title="held-out operators and seeds" + (f" ({nh} trials, 95 % interval)" if nh else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
