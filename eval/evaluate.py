@@ -2,7 +2,8 @@
 
     python -m eval.evaluate --out DIR [--trials-per-scenario N|auto] [--methods ...] [--variants ...]
                             [--scenarios ...] [--seed S] [--operators heldout|ood] [--params DIR]
-                            [--course KNOB=VALUE ...] [--baseline-params FILE]
+                            [--params-set gradient|es|random_search] [--course KNOB=VALUE ...]
+                            [--baseline-params FILE]
 
 The paper's protocol (Sec. VI-C): every method and variant runs the same trials (the chosen
 scenarios x N, paired by seed: the same operator, course, slick patches, obstacles and random
@@ -21,9 +22,9 @@ trial), fig6.png (ablation trend with intervals), fig7.png (box plots over trial
 table2.json's `by_course` has each Table II method's success and failures per scenario and course section.
 
 `--params DIR` (a train/tune.py output): Ours with DIR/tune.json's tuned values (risk weights, lambda
-gains, beta, k_a) runs as one more Table II row, "Ours (tuned)", on the same paired trials beside the
-nominal methods; table2.json's `tuned_vs_nominal` and the report say on which metrics it is better or
-worse than nominal Ours, by the paired interval. `--course` runs every configuration on another course
+gains, beta, k_a; the gradient run's, or `--params-set`'s tuner's) runs as one more Table II row,
+"Ours (tuned)", on the same paired trials beside the nominal methods; table2.json's `tuned_vs_nominal`
+and the report say on which metrics it is better or worse than nominal Ours, by the paired interval. `--course` runs every configuration on another course
 (`terrain.CourseConfig`), `--baseline-params` takes the baselines' gains from a file.
 """
 
@@ -101,6 +102,9 @@ def main(argv=None) -> int:
     ap.add_argument("--params", default=None, metavar="DIR",
                     help="train/tune.py output directory: Ours with its tune.json 'tuned' values (risk weights, "
                          "lambda gains, beta, k_a) runs as one more Table II row, 'Ours (tuned)', against nominal Ours")
+    ap.add_argument("--params-set", default="gradient", choices=("gradient", "es", "random_search"),
+                    help="which of --params DIR's tuned sets runs as 'Ours (tuned)': the gradient run's ('tuned', "
+                         "default), ES's or random search's")
     ap.add_argument("--course", action="append", default=[], metavar="KNOB=VALUE",
                     help="run every configuration on another course: a terrain.CourseConfig knob and one value "
                          "(repeatable; e.g. slick_frac=0.45, clearance_m=0.1:0.25; the world calibration's "
@@ -141,8 +145,8 @@ def main(argv=None) -> int:
 
         if "Ours" not in methods:
             raise ValueError("--params compares tuned Ours with nominal Ours: --methods must include Ours")
-        tuned = tuning.load_tuned(args.params)
-        configs = configs + [(TUNED, "Ours", None, lambda p: tuning.apply_tuned(p, args.params)[0])]
+        tuned = tuning.load_tuned(args.params, args.params_set)
+        configs = configs + [(TUNED, "Ours", None, lambda p: tuning.apply_tuned(p, args.params, args.params_set)[0])]
         methods = methods + [TUNED]
     import jax
 

@@ -77,6 +77,7 @@
 #                                         lacks ends only its own variant);
 #                                         cut at COMPILE_S (540 s); OUT/compile_<tag>.json for each that finished
 #   bash scripts/gpu_suite.sh tune_judge OUT  TUNED=DIR: Ours against Ours (tuned) on 1000 paired trials a method
+#                                         (TUNED_SET=es|random_search: that tuner's set instead of the gradient's)
 #                                         (OUT/evaluation_tuned/; commit as eval/results/evaluation_tuned_gpu/)
 #   bash scripts/gpu_suite.sh loco OUT    64 envs x 20 s on every terrain (both foothold modes), and
 #                                         the 25 N / 0.5 s lateral handle pull on asphalt (64 envs x 6 s:
@@ -209,7 +210,7 @@ case "$part" in
       if [ "$left" -ge 200 ]; then
         echo "judging the finished tuning in the same call ($left s left)"
         timeout "$left" python -m eval.evaluate --out "$out/evaluation_tuned" --methods Ours --variants none \
-          --params "$out/tune" --trials-per-scenario "${TRIALS:-200}" --seed "${SEED:-0}" 2>&1 | grep -v Deprec || true
+          --params "$out/tune" --params-set "${TUNED_SET:-gradient}" --trials-per-scenario "${TRIALS:-200}" --seed "${SEED:-0}" 2>&1 | grep -v Deprec || true
         [ -d "$out/evaluation_tuned" ] && tar czf "$out/evaluation_tuned.tgz" -C "$out" evaluation_tuned \
           && rm -rf "$out/evaluation_tuned"
       else echo "tuning finished with $left s of the call left: too little to judge it here (tune_judge part)"; fi
@@ -249,6 +250,7 @@ case "$part" in
     # ${TRIALS:-200} paired trials a scenario (1000 a method); OUT/evaluation_tuned (commit as
     # eval/results/evaluation_tuned_gpu/: table2.json's tuned_vs_nominal)
     python -m eval.evaluate --out "$out/evaluation_tuned" --methods Ours --variants none --params "${TUNED:?TUNED=DIR}" \
+      --params-set "${TUNED_SET:-gradient}" \
       --trials-per-scenario "${TRIALS:-200}" --seed "${SEED:-0}" 2>&1 | grep -v Deprec ;;
   push)
     python -m eval.push_recovery --out "$out/push" --envs 64 2>&1 | grep -v Deprec ;;

@@ -165,6 +165,15 @@ def test_tuned_values_file_is_checked(tmp_path, p0):
             tn.load_tuned(str(d))
     with pytest.raises(ConfigError, match="no tune.json"):
         tn.load_tuned(str(tmp_path / "missing"))
+    # another tuner's set, from its own key
+    es = dict(good, beta=0.5)
+    (d / "tune.json").write_text(json.dumps({"tuned": good, "es": {"tuned": es}}))
+    assert tn.load_tuned(str(d), "es")["beta"] == 0.5 and tn.load_tuned(str(d))["beta"] == good["beta"]
+    assert float(tn.apply_tuned(p0, str(d), "es")[0].auth.beta) == pytest.approx(0.5)
+    with pytest.raises(ConfigError, match="random_search.tuned"):
+        tn.load_tuned(str(d), "random_search")
+    with pytest.raises(ConfigError, match="expected one of gradient, es, random_search"):
+        tn.load_tuned(str(d), "adam")
 
 
 @pytest.mark.parametrize("args, msg", [(["--iters", "0"], "--iters 0 must be >= 1"),

@@ -89,17 +89,25 @@ TUNABLE = {
 }
 
 
-def load_tuned(tuned_dir: str) -> dict:
-    """tuned_dir/tune.json's "tuned" mapping, checked: known names, finite values, risk weights [5]
-    non-negative and summing to 1, beta in (0, 1), the gains positive."""
+TUNERS = ("gradient", "es", "random_search")  # the sets a tune.json holds: "tuned", "es.tuned", "random_search.tuned"
+
+
+def load_tuned(tuned_dir: str, tuner: str = "gradient") -> dict:
+    """tuned_dir/tune.json's "tuned" mapping (the gradient run's selection; tuner "es" or "random_search": that
+    tuner's, under its own key), checked: known names, finite values, risk weights [5] non-negative and summing
+    to 1, beta in (0, 1), the gains positive."""
+    if tuner not in TUNERS:
+        raise ConfigError(f"tuned set {tuner!r}: expected one of {', '.join(TUNERS)}")
     path = os.path.join(tuned_dir, "tune.json")
     if not os.path.isfile(path):
         raise ConfigError(f"{tuned_dir!r}: no tune.json there (the output directory of train/tune.py)")
     try:
         with open(path) as f:
-            items = dict(json.load(f)["tuned"])
+            r = json.load(f)
+        items = dict(r["tuned"] if tuner == "gradient" else r[tuner]["tuned"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise ConfigError(f"{path}: malformed (expected a 'tuned' mapping: {e})") from None
+        key = "tuned" if tuner == "gradient" else f"{tuner}.tuned"
+        raise ConfigError(f"{path}: malformed (expected a '{key}' mapping: {e})") from None
     unknown = sorted(set(items) - set(TUNABLE))
     if unknown:
         raise ConfigError(f"{path}: unknown tuned parameters {unknown}; known: {sorted(TUNABLE)}")
@@ -119,9 +127,9 @@ def load_tuned(tuned_dir: str) -> dict:
     return items
 
 
-def apply_tuned(params, tuned_dir: str):
-    """(SharedParams with tuned_dir/tune.json's "tuned" values, those values) (`load_tuned`)."""
-    items = load_tuned(tuned_dir)
+def apply_tuned(params, tuned_dir: str, tuner: str = "gradient"):
+    """(SharedParams with tuned_dir/tune.json's "tuned" values (or tuner's), those values) (`load_tuned`)."""
+    items = load_tuned(tuned_dir, tuner)
     for name, value in items.items():
         params = TUNABLE[name](params, value)
     return params, items
