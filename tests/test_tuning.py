@@ -183,7 +183,8 @@ def test_tuned_values_file_is_checked(tmp_path, p0):
                                        (["--population", "x"], "--population DIR needs --operator K"),
                                        (["--states", "x.npz"], "--states is the child's check input"),
                                        (["--grad-path", "ticks", "--remat", "tick"], "recomputes each tick"),
-                                       (["--operator", "20"], "--operator 20: expected an operator id in 0..19")])
+                                       (["--operator", "20"], "--operator 20: expected an operator id in 0..19"),
+                                       (["--es-iters", "0"], "--es-iters 0 must be >= 1")])
 def test_tune_cli_refuses_bad_settings(tmp_path, args, msg):
     from train import tune
 
@@ -238,6 +239,32 @@ def test_random_search_candidates_are_reproducible_and_have_the_stated_scale():
         tn.random_candidates(t0, 0, 3, 1)
 
 
+def test_whole_trial_es_plan_uses_fresh_tuning_trials_off_the_pool_and_pairs_share_a_trial():
+    """tuning.es_trial_plan by hand: 5 scenarios, the pool's first 3 trials a scenario left out, 2 validation
+    trials, 4 pairs x 3 iterations = 14 trials taken k by k (every scenario at each k): k_max = 3 + ceil(14 / 5)
+    = 6; rows s * 6 + k. Every row is distinct, none is a pool trial, and the trial set's seeds are the tuning
+    seed's. es_pair_lanes: the + and - member of pair i on trial i, the centre on trial 0."""
+    from uasc_jax.evaluation import scenarios as sc
+
+    k_max, val, its = tn.es_trial_plan(5, 3, 4, 3, 2)
+    assert k_max == 6
+    order = [s * 6 + k for k in (3, 4, 5) for s in range(5)]  # k = 3: rows 3, 9, 15, 21, 27; then k = 4 ...
+    assert val.tolist() == order[:2] and its.shape == (3, 4)
+    assert its.tolist() == [order[2:6], order[6:10], order[10:14]]
+    rows = np.concatenate([val, its.ravel()])
+    assert len(set(rows.tolist())) == 14 and all(r % 6 >= 3 for r in rows)
+    ts = sc.trial_set(list(sc.SCENARIOS), k_max, (0, 1), 777)
+    pool = sc.trial_set(list(sc.SCENARIOS), 3, (0, 1), 777)
+    assert not set(ts.seeds[rows].tolist()) & set(pool.seeds.tolist())
+    assert set(pool.seeds.tolist()) < set(ts.seeds.tolist())  # the same tuning seed's trials, the pool's first
+    assert [ts.scenarios[r] for r in its[0]] == [ts.scenarios[r] for r in order[2:6]]
+    np.testing.assert_array_equal(tn.es_pair_lanes([7, 8, 9]), [7, 8, 9, 7, 8, 9, 7])
+    with pytest.raises(ConfigError, match="more than the 1009 seeds a scenario has"):
+        tn.es_trial_plan(5, 103, 256, 40, 128)
+    with pytest.raises(ConfigError, match="pairs=0"):
+        tn.es_trial_plan(5, 3, 0, 3, 2)
+
+
 def test_a_persons_tuning_walk_is_never_an_evaluation_trial():
     """train.tune --operator K tunes on K alone at seed PERSONAL_SEEDS[K]; the evaluation refuses those seeds
     (and the population's 777), any id of the pool and the OOD people is accepted, others are refused."""
@@ -279,6 +306,23 @@ def test_tuning_run_store_resumes_and_refuses_other_settings(tmp_path):
     with pytest.raises(ConfigError, match=r"other settings \(cfg\)"):
         tn.RunStore(str(d), {"cfg": {"iters": 4, "val_states": 128}, "heldout_trials": 128, "lr": 0.05},
                     late=("val_states", "heldout_trials"))
+
+
+def test_a_run_begun_before_the_es_objective_flag_resumes_and_a_whole_trial_run_is_told_apart(tmp_path):
+    """The settings train.tune pins leave out --es-objective segment and --es-iters unset (ADDED_DEFAULTS): a run
+    whose settings file predates those flags resumes under the defaults; --es-objective trial is pinned, so
+    resuming that run without it (or an old run with it) is refused."""
+    from train import tune
+
+    cfg = dict(tune.FULL)
+    flags = {"out": "x", "lr": 0.05, "es_objective": "segment", "es_iters": None, "diagnose": False}
+    assert tune.stored_settings(cfg, flags) == {"cfg": cfg, "lr": 0.05}
+    tn.RunStore(str(tmp_path), {"cfg": cfg, "lr": 0.05})  # the file an older run wrote
+    assert tn.RunStore(str(tmp_path), tune.stored_settings(cfg, flags)).resumed
+    trial = tune.stored_settings(cfg, {**flags, "es_objective": "trial", "es_iters": 12})
+    assert trial["es_objective"] == "trial" and trial["es_iters"] == 12
+    with pytest.raises(ConfigError, match="es_iters, es_objective"):
+        tn.RunStore(str(tmp_path), trial)
 
 
 def test_check_states_round_trip_onto_a_template_and_refuse_another_structure(tmp_path):

@@ -2,7 +2,8 @@
 evolution-strategies run at the same simulation budget as the gradient-free reference.
 
     python -m train.tune --out DIR [--quick] [--iters N] [--envs N] [--horizon-s H] [--lr LR]
-                         [--es-pairs K] [--sigma S] [--rs-sigma S] [--heldout-trials N] [--heldout-s T]
+                         [--es-pairs K] [--sigma S] [--es-objective segment|trial] [--es-iters N] [--rs-sigma S]
+                         [--heldout-trials N] [--heldout-s T]
                          [--val-states N] [--operator K [--population DIR]] [--x64-check on|off] [--x64] [--diagnose]
                          [--remat none|tick] [--grad-path scan|ticks] [--compile-only]
 
@@ -35,7 +36,13 @@ rules, over H-second closed-loop segments.
    and per parameter, and under `mean_gradient` the same for the gradients' mean over the states, which is
    what the tuner descends.
 4. ES (antithetic, `tuning.es_step`) with Adam on its estimate, on the evaluation's own physics and
-   foothold settings, at the same number of simulated physics steps as the gradient run.
+   foothold settings, at the same number of simulated physics steps as the gradient run (`--es-iters N`: N
+   iterations, whatever they cost). `--es-objective segment` (the default): an iteration's 2K + 1 candidates
+   on one pool state, H seconds. `--es-objective trial`: on whole tuning trials from the course start (pool_s
+   seconds, 8; quick 4), pair i of an iteration on a trial of its own (its two members on the same trial), fresh
+   trials every iteration (`tuning.es_trial_plan`: the pool's operators and seed, trials the pool does not
+   use), J over the walk as step 6 computes it, so the objective is the held-out judgement's own on tuning
+   trials; its snapshots are selected on --val-states further such trials.
    Random search, the floor any tuner must beat: `--rs-sigma` Gaussian candidates around theta0, each on
    `--envs` pool states of its own, as many as the gradient loop's simulated steps allow; its best four (by
    their own J) go to the selection.
@@ -94,13 +101,26 @@ RS_KEEP = 4  # random search: its best candidates (by their own J) that go to th
 _T0 = time.time()  # the process's start, near enough: every progress line says how far into the run it is
 
 
+def stored_settings(cfg: dict, flags: dict) -> dict:
+    """The settings a run pins (DIR/stages/settings.json): the size and every flag but the output, the child's
+    and the diagnostic ones; a flag of ADDED_DEFAULTS at its default is left out (a run begun before it resumes)."""
+    return {"cfg": cfg, **{k: v for k, v in flags.items()
+                           if k not in ("out", "states", "check_only", "diagnose", "compile_only") and
+                           not (k in ADDED_DEFAULTS and v == ADDED_DEFAULTS[k])}}
+
+
 def _clock() -> str:
     return f"tune [{time.time() - _T0:.0f} s]"
 
 
 # settings only the selection and the held-out stages read: a resumed run may change them (those stages record
 # their own and run again), not the loops' settings
-LATE_SETTINGS = ("val_states", "heldout_trials", "heldout_s")
+# settings a resumed run may change: only the last stages read them (the selection, the held-out rollouts, the
+# float64 child, which is independent of the loops: off, tune.json has no grad_check_x64 or cosine)
+LATE_SETTINGS = ("val_states", "heldout_trials", "heldout_s", "x64_check")
+# settings added after runs were stored: at these values they are left out of the stored settings, so that a run
+# begun before them (whose file lacks them) resumes; any other value is stored and compared
+ADDED_DEFAULTS = {"es_objective": "segment", "es_iters": None}
 SELECT_Z = 2.0  # a snapshot replaces the nominal start only if its paired gain exceeds SELECT_Z standard errors
 
 
@@ -117,6 +137,13 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=0.05, help="Adam step size in theta (default 0.05)")
     ap.add_argument("--es-pairs", type=int, default=None, help="ES antithetic pairs per iteration (default 4)")
     ap.add_argument("--sigma", type=float, default=0.1, help="ES perturbation scale in theta (default 0.1)")
+    ap.add_argument("--es-objective", choices=("segment", "trial"), default="segment",
+                    help="ES on H-second pool segments, all of an iteration's pairs on one pool state (segment, the "
+                         "default), or on whole tuning trials from the course start, each pair on a trial of its "
+                         "own, --heldout-s seconds, J over the walk as the held-out stage computes it, its "
+                         "snapshots selected on --val-states such trials (trial)")
+    ap.add_argument("--es-iters", type=int, default=None,
+                    help="ES iterations (default: as many as the gradient loop's simulated physics steps allow)")
     ap.add_argument("--rs-sigma", type=float, default=0.5,
                     help="random search: candidates theta0 + rs_sigma N(0, I) (default 0.5: the scale at which the "
                          "objective's scan shows a slope)")
@@ -174,6 +201,8 @@ def main(argv=None) -> int:
         v = getattr(args, k)
         if not (v > 0 and math.isfinite(v)):
             raise ValueError(f"--{k.replace('_', '-')} {v} must be a positive number")
+    if args.es_iters is not None and args.es_iters < 1:
+        raise ValueError(f"--es-iters {args.es_iters} must be >= 1")
     if args.population is not None and args.operator is None:
         raise ValueError("--population DIR needs --operator K (it is the population set a person's tuning is judged "
                          "against)")
@@ -237,9 +266,7 @@ def main(argv=None) -> int:
     store = None
     # the settings a resumed run must share (a check or a compile alone keeps no stages)
     if not (args.check_only or args.compile_only):
-        store = tn.RunStore(out_dir, {"cfg": cfg, **{k: v for k, v in vars(args).items()
-                                                      if k not in ("out", "states", "check_only", "diagnose",
-                                                                   "compile_only")}}, late=LATE_SETTINGS)
+        store = tn.RunStore(out_dir, stored_settings(cfg, vars(args)), late=LATE_SETTINGS)
         if store.resumed:
             print(f"{_clock()}: resuming the run in {out_dir} (stages done are read back, loops continue from their "
                   "checkpoints)", file=sys.stderr, flush=True)
@@ -371,6 +398,14 @@ def main(argv=None) -> int:
                "fd_step": fd_step, "autodiff_per_state": g_q.tolist()}
         if store is not None:
             store.save("grad_check", chk)
+    elif child is not None:
+        # a resumed run starts the float64 child on its own pool's check states (re-simulated: on a GPU not bit for
+        # bit the earlier call's): the float32 per-state gradients of the cosine are taken again on those states
+        print(f"{_clock()}: the float32 gradients on the float64 child's check states (the stored check's states "
+              "were another call's) ...", file=sys.stderr, flush=True)
+        _, g_q = vg(jnp.broadcast_to(theta0, (nE, P)), m_q, es_q, cs_q)
+        chk = {**chk, "autodiff_per_state": np.asarray(g_q).tolist()}
+        store.save("grad_check", chk)
     g_auto, g_fd = np.asarray(chk["autodiff"]), np.asarray(chk["finite_difference"])
     rel = tn.relative_errors(g_auto, g_fd)
     grad_check = {name: float(rel[i]) for i, name in enumerate(tn.TUNED)}
@@ -488,19 +523,60 @@ def main(argv=None) -> int:
             diag_steps[0] += nE * physics_per_segment
         return np.asarray(js)
 
-    # 4. ES at the same number of simulated physics steps, evaluation settings (checkpointed like the gradient loop)
-    es_iters = max(1, int(round(grad_steps / (n_es * physics_per_segment))))
+    walk = int(round(sc.STAND_S * 50))  # the standing start's 50 Hz ticks: J is over the walk after it
+
+    def trial_js(thetas, tset, seconds):
+        """J over the walk of each (theta, trial) lane (tset: a TrialSet as long as thetas) run from the course
+        start for `seconds` with the evaluation's settings, n_es lanes a call (the last padded with repeats): the
+        held-out stage's rollouts and the whole-trial ES's."""
+        js = []
+        for s0 in range(0, len(thetas), n_es):
+            rows = list(range(s0, min(len(thetas), s0 + n_es)))
+            n = len(rows)
+            rows += [rows[-1]] * (n_es - n)
+            tsb = tset.take(rows)
+            mh = cast(sc.course_model(env, tsb)[0])
+            pb = jax.vmap(tn.to_params, in_axes=(0, None))(jnp.stack([thetas[r] for r in rows]).astype(fdt), p0)
+            e_h, c_h = cast(init(pb, mh, *sc.trial_inputs(tsb)))
+            recs = []
+            for _ in range(int(round(seconds / H))):
+                e_h, c_h, r = chunk(pb, mh, e_h, c_h)
+                recs.append(r)
+            rec, crec = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x, axis=1), *recs)
+            rec = jax.tree_util.tree_map(lambda x: x[:, walk:], rec)
+            crec = {k: v[:, walk:] for k, v in crec.items()}
+            js.extend(np.asarray(tn.batch_objective(rec, crec))[:n].tolist())
+        return np.asarray(js)
+
+    # 4. ES, evaluation settings (checkpointed like the gradient loop), at the gradient loop's simulated physics
+    # steps unless --es-iters says otherwise. segment: every iteration's 2K + 1 candidates on one pool state;
+    # trial: pair i on tuning trial i of the iteration (tuning.es_trial_plan), whole trials of pool_s seconds
+    trial_es = args.es_objective == "trial"
+    trial_s = float(cfg["pool_s"])
+    es_chunks = int(round(trial_s / H)) if trial_es else 1
+    es_iters = args.es_iters or max(1, int(round(grad_steps / (n_es * es_chunks * physics_per_segment))))
+    es_val = None
+    if trial_es:
+        k_es, val_rows, it_rows = tn.es_trial_plan(len(scen), k_per, cfg["es_pairs"], es_iters, cfg["val_states"])
+        ets = sc.trial_set(scen, k_es, pool_ops, pool_seed)
+        es_val = (ets, val_rows)
     mngr, theta, st, ls = resume_loop("es", es_iters)
-    bar = Progress(es_iters, "ES", unit="iter")
+    bar = Progress(es_iters, "ES" + (" (whole trials)" if trial_es else ""), unit="iter")
     bar.update(int(ls["iteration"]))
     for it in range(int(ls["iteration"]), es_iters):
-        i = int(np.random.default_rng([pool_seed, 3, it]).integers(n_pool))
-        gest, _, jv = tn.es_step(jax.random.fold_in(jax.random.PRNGKey(pool_seed), it), theta, args.sigma,
-                                 lambda c: j_eval(list(c), [i] * n_es)[0], cfg["es_pairs"])
-        ls["steps"] += n_es * physics_per_segment
+        if trial_es:
+            lanes = tn.es_pair_lanes(it_rows[it])
+            fit = lambda c: trial_js(list(c), ets.take(lanes), trial_s)  # noqa: E731
+        else:
+            i = int(np.random.default_rng([pool_seed, 3, it]).integers(n_pool))
+            fit = lambda c: j_eval(list(c), [i] * n_es)[0]  # noqa: E731
+        gest, _, jv = tn.es_step(jax.random.fold_in(jax.random.PRNGKey(pool_seed), it), theta, args.sigma, fit,
+                                 cfg["es_pairs"])
+        ls["steps"] += n_es * es_chunks * physics_per_segment
         upd, st = opt.update(gest.astype(fdt), st, theta)
         theta = optax.apply_updates(theta, upd)
-        ls["trace"][it] = float(np.asarray(jv)[-1])
+        # segment: the centre's J on the iteration's state; trial: the mean J of the 2K + 1 lanes over K trials
+        ls["trace"][it] = float(np.mean(np.asarray(jv)) if trial_es else np.asarray(jv)[-1])
         save_loop(mngr, it, theta, st, ls)
         bar.update(it + 1, f"J {ls['trace'][it]:.4f}")
     bar.close()
@@ -535,11 +611,20 @@ def main(argv=None) -> int:
     # counted in each method's budget.
     val = sorted({int(v) for v in np.linspace(0, n_pool - 1, cfg["val_states"])})
 
-    def select(snaps):
+    def select(snaps, trials=None):
+        """The selection on the validation pool states, or (trials: (TrialSet, rows), the whole-trial ES's) on
+        those tuning trials from the course start."""
         keys = list(snaps)
-        slots = [(k, v) for k in keys for v in val]
-        js, steps = j_eval([snaps[k] for k, _ in slots], [v for _, v in slots])
-        per_state = {k: js[i * len(val):(i + 1) * len(val)] for i, k in enumerate(keys)}
+        if trials is None:
+            nv, what = len(val), "states"
+            slots = [(k, v) for k in keys for v in val]
+            js, steps = j_eval([snaps[k] for k, _ in slots], [v for _, v in slots])
+        else:
+            (tset, rows), what = trials, "whole tuning trials"
+            nv = len(rows)
+            js = trial_js([snaps[k] for k in keys for _ in rows], tset.take([r for _ in keys for r in rows]), trial_s)
+            steps = int(np.ceil(len(keys) * nv / n_es)) * n_es * es_chunks * physics_per_segment
+        per_state = {k: js[i * nv:(i + 1) * nv] for i, k in enumerate(keys)}
         per = {k: float(v.mean()) for k, v in per_state.items()}
         # paired against the nominal start on the same states: mean change of J and its standard error
         d = {k: per_state[k] - per_state[0] for k in per_state if k != 0}
@@ -549,9 +634,9 @@ def main(argv=None) -> int:
         sel = {"validation_objective": {str(k): v for k, v in per.items()}, "chosen_iteration": best,
                "validation_se_vs_nominal": {str(k): v for k, v in se.items()},
                "rule": f"the lowest mean J among the snapshots whose mean paired change against the nominal start, "
-                       f"plus {SELECT_Z:g} standard errors over the {len(val)} states, is below 0; else the nominal start",
+                       f"plus {SELECT_Z:g} standard errors over the {nv} {what}, is below 0; else the nominal start",
                "snapshots": {str(k): tn.tuned_values(v) for k, v in snaps.items()}}
-        if args.diagnose:  # if J fell here but not above, the steps would be right and not transfer
+        if args.diagnose and trials is None:  # if J fell here but not above, the steps would be right and not transfer
             jr = j_reverse([snaps[k] for k, _ in slots], [v for _, v in slots])
             sel["validation_objective_reverse_mode"] = {
                 str(k): float(jr[i * len(val):(i + 1) * len(val)].mean()) for i, k in enumerate(keys)}
@@ -591,7 +676,7 @@ def main(argv=None) -> int:
         sels = {"val_states": len(val)}
     for name, snaps in (("gradient", snaps_g), ("es", snaps_es), ("random_search", snaps_rs)):
         if name not in sels:
-            sels[name], sels[name + "_steps"] = select(snaps)
+            sels[name], sels[name + "_steps"] = select(snaps, es_val if name == "es" else None)
             store.save("selection", sels)
     theta_g = snaps_g[sels["gradient"]["chosen_iteration"]]
     theta_es = snaps_es[sels["es"]["chosen_iteration"]]
@@ -616,27 +701,12 @@ def main(argv=None) -> int:
     if held is None or held.get("key") != held_key:
         held = {"trials_done": 0, "J": {k: [] for k in sets}, "key": held_key}
     per_batch = max(1, n_es // len(sets))
-    n_h_chunks = int(round(cfg["heldout_s"] / H))
     bar = Progress(int(np.ceil(nh / per_batch)), "held-out", unit="batch")
     bar.update(int(np.ceil(held["trials_done"] / per_batch)))
     for s in range(held["trials_done"], nh, per_batch):
         tr = list(range(s, min(nh, s + per_batch)))
-        # n_es slots: each parameter set on each trial of this batch, the rest padding (repeats)
-        slots = [(name, t) for name in sets for t in tr]
-        slots += [slots[-1]] * (n_es - len(slots))
-        tsb = hts.take([t for _, t in slots])
-        mh = cast(sc.course_model(env, tsb)[0])
-        pb = jax.vmap(tn.to_params, in_axes=(0, None))(jnp.stack([sets[n] for n, _ in slots]), p0)
-        e_h, c_h = cast(init(pb, mh, *sc.trial_inputs(tsb)))
-        recs = []
-        for _ in range(n_h_chunks):
-            e_h, c_h, r = chunk(pb, mh, e_h, c_h)
-            recs.append(r)
-        rec, crec = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x, axis=1), *recs)
-        walk = int(round(sc.STAND_S * 50))
-        rec = jax.tree_util.tree_map(lambda x: x[:, walk:], rec)
-        crec = {k: v[:, walk:] for k, v in crec.items()}
-        j = np.asarray(tn.batch_objective(rec, crec))
+        slots = [(name, t) for name in sets for t in tr]  # each parameter set on each trial of this batch
+        j = trial_js([sets[n] for n, _ in slots], hts.take([t for _, t in slots]), cfg["heldout_s"])
         seen = set()
         for q, (name, t) in enumerate(slots):
             if (name, t) not in seen:
@@ -702,7 +772,10 @@ def main(argv=None) -> int:
         "heldout_per_trial": obj_h,
         "heldout_summary": summ,
         "es": {"objective_trace": es_trace, "tuned": nat(theta_es), "iterations": es_iters, "pairs": cfg["es_pairs"],
-               "sigma": args.sigma, "objective_tuned_heldout": mean(obj_h["es"]), "selection": sels["es"],
+               "sigma": args.sigma, "objective": args.es_objective,
+               "objective_trace_is": ("the mean J of each iteration's 2K + 1 candidates, pair i on tuning trial i "
+                                      f"(whole trials of {trial_s:g} s from the course start)" if trial_es else
+                                      "the centre's J on the iteration's pool state (H-second segments)"), "objective_tuned_heldout": mean(obj_h["es"]), "selection": sels["es"],
                "objective_nominal_heldout": mean(obj_h["nominal"])},
         "random_search": {"tuned": nat(theta_rs), "candidates": n_rs, "states_per_candidate": nE,
                           "sigma": args.rs_sigma, "candidate_objective": rs["j"],
@@ -885,8 +958,10 @@ def _plot(path, r):
     n = len(r["objective_trace"])
     es = r["es"]["objective_trace"]
     if es:
-        ax[0].plot([n * (i + 1) / len(es) for i in range(len(es))], es, "s-", label="ES centre J (same sim budget)")
-    ax[0].set(xlabel="gradient iteration (ES scaled to equal simulation steps)", ylabel="J on the iteration's segments",
+        whole = r["es"].get("objective") == "trial"
+        ax[0].plot([n * (i + 1) / len(es) for i in range(len(es))], es, "s-",
+                   label="ES mean J, whole tuning trials" if whole else "ES centre J (same sim budget)")
+    ax[0].set(xlabel="gradient iteration (ES: its iterations over the same range)", ylabel="J on the iteration's segments",
               title="tuning objective")
     ax[0].legend(fontsize=8)
     names = ["nominal", "gradient", "es"]

@@ -308,6 +308,35 @@ def random_candidates(theta0, sigma: float, n: int, seed: int) -> np.ndarray:
     return t0[None] + sigma * np.random.default_rng([seed, 2]).standard_normal((n, t0.shape[0]))
 
 
+def es_trial_plan(n_scenarios: int, first_k: int, pairs: int, iters: int, n_val: int, max_k: int = 1009):
+    """Which tuning trials the whole-trial ES (`train.tune --es-objective trial`) runs: trial k of scenario s is
+    row s * k_max + k of `scenarios.trial_set(scenarios, k_max, ...)` (seed base + s * 1009 + k, so k < 1009);
+    the pool's own trials (k < first_k) are left out. The trials are taken k by k, every scenario at each k, so
+    each iteration's pairs cover the scenarios alike: the first n_val are the selection's validation trials,
+    then `pairs` for each iteration (pair i's two members and, for pair 0, the centre on trial i).
+    Returns (k_max, validation rows [n_val], per-iteration rows [iters, pairs]); a plan that needs k >= max_k
+    is refused (its seeds would run into the next scenario's)."""
+    for name, v in (("n_scenarios", n_scenarios), ("pairs", pairs), ("iters", iters), ("n_val", n_val)):
+        if not (isinstance(v, (int, np.integer)) and v >= 1):
+            raise ConfigError(f"es_trial_plan: {name}={v!r} must be a positive integer")
+    need = n_val + pairs * iters
+    k_max = int(first_k) + int(np.ceil(need / n_scenarios))
+    if k_max > max_k:
+        raise ConfigError(f"the whole-trial ES needs {need} tuning trials ({pairs} pairs x {iters} iterations + {n_val} "
+                          f"validation), {k_max} a scenario with the pool's {first_k}: more than the {max_k} seeds a "
+                          "scenario has; use fewer --es-pairs, --es-iters or --val-states")
+    rows = np.asarray([s * k_max + k for k in range(int(first_k), k_max) for s in range(n_scenarios)])[:need]
+    return k_max, rows[:n_val], rows[n_val:].reshape(iters, pairs)
+
+
+def es_pair_lanes(trials) -> np.ndarray:
+    """The trial of each of `tuning.es_step`'s 2 * pairs + 1 candidates (theta + sigma eps_i, theta - sigma eps_i,
+    then the centre): pair i's two members share trial i (the antithetic difference is then a paired one), the
+    centre runs on trial 0."""
+    t = np.asarray(trials)
+    return np.concatenate([t, t, t[:1]])
+
+
 def operator_trials(operator: int | None, n_operators: int):
     """(operators, seed) of the tuning pool: the population (TRAIN_OPERATORS, the tuning seed 777) or one
     person's calibration trials (operator K alone, seed `protocol.PERSONAL_SEEDS[K]`, which the evaluation
