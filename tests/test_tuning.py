@@ -239,6 +239,21 @@ def test_random_search_candidates_are_reproducible_and_have_the_stated_scale():
         tn.random_candidates(t0, 0, 3, 1)
 
 
+def test_a_stored_heldout_stage_is_reused_for_the_same_sets_up_to_an_ulp_and_not_for_others():
+    """tuning.same_heldout_key: theta0 one float32 ulp off (another backend's) is the same set; a set moved by
+    1e-4, another trial count or length, or a missing set is not."""
+    t0 = np.asarray([0.3, -1.2, 2.5], np.float32)
+    ulp = np.nextafter(t0, np.float32(10))
+    key = {"trials": 128, "seconds": 8.0, "sets": {"nominal": t0.astype(float).tolist(), "es": t0.astype(float).tolist()}}
+    same = {**key, "sets": {"nominal": ulp.astype(float).tolist(), "es": t0.astype(float).tolist()}}
+    assert tn.same_heldout_key(key, same) and tn.same_heldout_key(key, key)
+    assert not tn.same_heldout_key(key, {**key, "sets": {**key["sets"], "es": (t0 + 1e-4).astype(float).tolist()}})
+    assert not tn.same_heldout_key(key, {**key, "trials": 64})
+    assert not tn.same_heldout_key(key, {**key, "seconds": 4.0})
+    assert not tn.same_heldout_key(key, {**key, "sets": {"nominal": key["sets"]["nominal"]}})
+    assert not tn.same_heldout_key(None, key)
+
+
 def test_whole_trial_es_plan_uses_fresh_tuning_trials_off_the_pool_and_pairs_share_a_trial():
     """tuning.es_trial_plan by hand: 5 scenarios, the pool's first 3 trials a scenario left out, 2 validation
     trials, 4 pairs x 3 iterations = 14 trials taken k by k (every scenario at each k): k_max = 3 + ceil(14 / 5)

@@ -698,7 +698,7 @@ def main(argv=None) -> int:
     held_key = json.loads(json.dumps({"trials": nh, "seconds": cfg["heldout_s"],
                                       "sets": {k: np.asarray(v, np.float64).tolist() for k, v in sets.items()}}))
     held = store.load("heldout")
-    if held is None or held.get("key") != held_key:
+    if held is None or not tn.same_heldout_key(held.get("key"), held_key):
         held = {"trials_done": 0, "J": {k: [] for k in sets}, "key": held_key}
     per_batch = max(1, n_es // len(sets))
     bar = Progress(int(np.ceil(nh / per_batch)), "held-out", unit="batch")

@@ -308,6 +308,20 @@ def random_candidates(theta0, sigma: float, n: int, seed: int) -> np.ndarray:
     return t0[None] + sigma * np.random.default_rng([seed, 2]).standard_normal((n, t0.shape[0]))
 
 
+def same_heldout_key(a, b, tol: float = 1e-6) -> bool:
+    """Whether a stored held-out stage's key ({"trials", "seconds", "sets": {name: theta list}}) is this run's:
+    the same trials, length and set names, every theta within `tol` (absolute and relative). theta0 computed on
+    another backend (a GPU run resumed on the CPU) comes out an ulp or two off; a tuned set that moved is a
+    different set."""
+    if not (isinstance(a, dict) and isinstance(b, dict)) or {k: v for k, v in a.items() if k != "sets"} != \
+            {k: v for k, v in b.items() if k != "sets"}:
+        return False
+    sa, sb = a.get("sets"), b.get("sets")
+    if not (isinstance(sa, dict) and isinstance(sb, dict) and set(sa) == set(sb)):
+        return False
+    return all(np.shape(sa[k]) == np.shape(sb[k]) and np.allclose(sa[k], sb[k], rtol=tol, atol=tol) for k in sa)
+
+
 def es_trial_plan(n_scenarios: int, first_k: int, pairs: int, iters: int, n_val: int, max_k: int = 1009):
     """Which tuning trials the whole-trial ES (`train.tune --es-objective trial`) runs: trial k of scenario s is
     row s * k_max + k of `scenarios.trial_set(scenarios, k_max, ...)` (seed base + s * 1009 + k, so k < 1009);
