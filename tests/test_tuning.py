@@ -255,24 +255,28 @@ def test_a_stored_heldout_stage_is_reused_for_the_same_sets_up_to_an_ulp_and_not
 
 
 def test_whole_trial_es_plan_uses_fresh_tuning_trials_off_the_pool_and_pairs_share_a_trial():
-    """tuning.es_trial_plan by hand: 5 scenarios, the pool's first 3 trials a scenario left out, 2 validation
-    trials, 4 pairs x 3 iterations = 14 trials taken k by k (every scenario at each k): k_max = 3 + ceil(14 / 5)
-    = 6; rows s * 6 + k. Every row is distinct, none is a pool trial, and the trial set's seeds are the tuning
-    seed's. es_pair_lanes: the + and - member of pair i on trial i, the centre on trial 0."""
+    """tuning.es_trial_plan by hand: 5 scenarios, the pool's first 3 trials a scenario left out, 4 pairs x 3
+    iterations and then 2 validation trials = 14 trials taken k by k (every scenario at each k): k_max = 3 +
+    ceil(14 / 5) = 6; rows s * 6 + k. Every row is distinct, none is a pool trial, the trial set's seeds are the
+    tuning seed's, and another validation count (a resumed run's late setting) moves no iteration's trial.
+    es_pair_lanes: the + and - member of pair i on trial i, the centre on trial 0."""
     from uasc_jax.evaluation import scenarios as sc
 
     k_max, val, its = tn.es_trial_plan(5, 3, 4, 3, 2)
     assert k_max == 6
     order = [s * 6 + k for k in (3, 4, 5) for s in range(5)]  # k = 3: rows 3, 9, 15, 21, 27; then k = 4 ...
-    assert val.tolist() == order[:2] and its.shape == (3, 4)
-    assert its.tolist() == [order[2:6], order[6:10], order[10:14]]
+    assert its.shape == (3, 4) and its.tolist() == [order[0:4], order[4:8], order[8:12]]
+    assert val.tolist() == order[12:14]
+    k9, val9, its9 = tn.es_trial_plan(5, 3, 4, 3, 9)
+    assert k9 == 8 and val9.size == 9
+    assert [[(r // k9, r % k9) for r in row] for row in its9] == [[(r // 6, r % 6) for r in row] for row in its]
     rows = np.concatenate([val, its.ravel()])
     assert len(set(rows.tolist())) == 14 and all(r % 6 >= 3 for r in rows)
     ts = sc.trial_set(list(sc.SCENARIOS), k_max, (0, 1), 777)
     pool = sc.trial_set(list(sc.SCENARIOS), 3, (0, 1), 777)
     assert not set(ts.seeds[rows].tolist()) & set(pool.seeds.tolist())
     assert set(pool.seeds.tolist()) < set(ts.seeds.tolist())  # the same tuning seed's trials, the pool's first
-    assert [ts.scenarios[r] for r in its[0]] == [ts.scenarios[r] for r in order[2:6]]
+    assert [ts.scenarios[r] for r in its[0]] == ["forward", "backward", "rightward", "leftward"]
     np.testing.assert_array_equal(tn.es_pair_lanes([7, 8, 9]), [7, 8, 9, 7, 8, 9, 7])
     with pytest.raises(ConfigError, match="more than the 1009 seeds a scenario has"):
         tn.es_trial_plan(5, 103, 256, 40, 128)

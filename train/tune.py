@@ -113,8 +113,6 @@ def _clock() -> str:
     return f"tune [{time.time() - _T0:.0f} s]"
 
 
-# settings only the selection and the held-out stages read: a resumed run may change them (those stages record
-# their own and run again), not the loops' settings
 # settings a resumed run may change: only the last stages read them (the selection, the held-out rollouts, the
 # float64 child, which is independent of the loops: off, tune.json has no grad_check_x64 or cosine)
 LATE_SETTINGS = ("val_states", "heldout_trials", "heldout_s", "x64_check")
@@ -140,8 +138,8 @@ def main(argv=None) -> int:
     ap.add_argument("--es-objective", choices=("segment", "trial"), default="segment",
                     help="ES on H-second pool segments, all of an iteration's pairs on one pool state (segment, the "
                          "default), or on whole tuning trials from the course start, each pair on a trial of its "
-                         "own, --heldout-s seconds, J over the walk as the held-out stage computes it, its "
-                         "snapshots selected on --val-states such trials (trial)")
+                         "own, as long as the pool's (8 s; quick 4), J over the walk as the held-out stage computes "
+                         "it, its snapshots selected on --val-states such trials (trial)")
     ap.add_argument("--es-iters", type=int, default=None,
                     help="ES iterations (default: as many as the gradient loop's simulated physics steps allow)")
     ap.add_argument("--rs-sigma", type=float, default=0.5,

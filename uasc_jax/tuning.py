@@ -326,8 +326,9 @@ def es_trial_plan(n_scenarios: int, first_k: int, pairs: int, iters: int, n_val:
     """Which tuning trials the whole-trial ES (`train.tune --es-objective trial`) runs: trial k of scenario s is
     row s * k_max + k of `scenarios.trial_set(scenarios, k_max, ...)` (seed base + s * 1009 + k, so k < 1009);
     the pool's own trials (k < first_k) are left out. The trials are taken k by k, every scenario at each k, so
-    each iteration's pairs cover the scenarios alike: the first n_val are the selection's validation trials,
-    then `pairs` for each iteration (pair i's two members and, for pair 0, the centre on trial i).
+    each iteration's pairs cover the scenarios alike: `pairs` for each iteration first (pair i's two members and,
+    for pair 0, the centre on trial i), then the n_val validation trials of the selection, so that another n_val
+    (a late setting of a resumed run) leaves every iteration's trials as they were.
     Returns (k_max, validation rows [n_val], per-iteration rows [iters, pairs]); a plan that needs k >= max_k
     is refused (its seeds would run into the next scenario's)."""
     for name, v in (("n_scenarios", n_scenarios), ("pairs", pairs), ("iters", iters), ("n_val", n_val)):
@@ -340,7 +341,7 @@ def es_trial_plan(n_scenarios: int, first_k: int, pairs: int, iters: int, n_val:
                           f"validation), {k_max} a scenario with the pool's {first_k}: more than the {max_k} seeds a "
                           "scenario has; use fewer --es-pairs, --es-iters or --val-states")
     rows = np.asarray([s * k_max + k for k in range(int(first_k), k_max) for s in range(n_scenarios)])[:need]
-    return k_max, rows[:n_val], rows[n_val:].reshape(iters, pairs)
+    return k_max, rows[pairs * iters:], rows[:pairs * iters].reshape(iters, pairs)
 
 
 def es_pair_lanes(trials) -> np.ndarray:
