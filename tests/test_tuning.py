@@ -328,20 +328,28 @@ def test_tuning_run_store_resumes_and_refuses_other_settings(tmp_path):
 
 
 def test_a_run_begun_before_the_es_objective_flag_resumes_and_a_whole_trial_run_is_told_apart(tmp_path):
-    """The settings train.tune pins leave out --es-objective segment and --es-iters unset (ADDED_DEFAULTS): a run
-    whose settings file predates those flags resumes under the defaults; --es-objective trial is pinned, so
-    resuming that run without it (or an old run with it) is refused."""
+    """train.tune pins every flag but the output and the diagnostic ones; a settings file that predates
+    --es-objective and --es-iters compares as holding their defaults (ADDED_DEFAULTS, `RunStore(defaults=)`): that
+    run resumes under the defaults, and --es-objective trial on it is refused; a run begun with trial records it
+    and is refused under the defaults."""
     from train import tune
 
     cfg = dict(tune.FULL)
     flags = {"out": "x", "lr": 0.05, "es_objective": "segment", "es_iters": None, "diagnose": False}
-    assert tune.stored_settings(cfg, flags) == {"cfg": cfg, "lr": 0.05}
-    tn.RunStore(str(tmp_path), {"cfg": cfg, "lr": 0.05})  # the file an older run wrote
-    assert tn.RunStore(str(tmp_path), tune.stored_settings(cfg, flags)).resumed
+    seg = tune.stored_settings(cfg, flags)
+    assert seg == {"cfg": cfg, "lr": 0.05, "es_objective": "segment", "es_iters": None}
     trial = tune.stored_settings(cfg, {**flags, "es_objective": "trial", "es_iters": 12})
     assert trial["es_objective"] == "trial" and trial["es_iters"] == 12
+    old = tmp_path / "old"
+    tn.RunStore(str(old), {"cfg": cfg, "lr": 0.05})  # the file an older run wrote
+    assert tn.RunStore(str(old), seg, defaults=tune.ADDED_DEFAULTS).resumed
     with pytest.raises(ConfigError, match="es_iters, es_objective"):
-        tn.RunStore(str(tmp_path), trial)
+        tn.RunStore(str(old), trial, defaults=tune.ADDED_DEFAULTS)
+    new = tmp_path / "new"
+    tn.RunStore(str(new), trial, defaults=tune.ADDED_DEFAULTS)
+    with pytest.raises(ConfigError, match="es_iters, es_objective"):
+        tn.RunStore(str(new), seg, defaults=tune.ADDED_DEFAULTS)
+    assert tn.RunStore(str(new), trial, defaults=tune.ADDED_DEFAULTS).resumed
 
 
 def test_check_states_round_trip_onto_a_template_and_refuse_another_structure(tmp_path):

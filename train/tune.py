@@ -103,10 +103,9 @@ _T0 = time.time()  # the process's start, near enough: every progress line says 
 
 def stored_settings(cfg: dict, flags: dict) -> dict:
     """The settings a run pins (DIR/stages/settings.json): the size and every flag but the output, the child's
-    and the diagnostic ones; a flag of ADDED_DEFAULTS at its default is left out (a run begun before it resumes)."""
+    and the diagnostic ones."""
     return {"cfg": cfg, **{k: v for k, v in flags.items()
-                           if k not in ("out", "states", "check_only", "diagnose", "compile_only") and
-                           not (k in ADDED_DEFAULTS and v == ADDED_DEFAULTS[k])}}
+                           if k not in ("out", "states", "check_only", "diagnose", "compile_only")}}
 
 
 def _clock() -> str:
@@ -116,8 +115,8 @@ def _clock() -> str:
 # settings a resumed run may change: only the last stages read them (the selection, the held-out rollouts, the
 # float64 child, which is independent of the loops: off, tune.json has no grad_check_x64 or cosine)
 LATE_SETTINGS = ("val_states", "heldout_trials", "heldout_s", "x64_check")
-# settings added after runs were stored: at these values they are left out of the stored settings, so that a run
-# begun before them (whose file lacks them) resumes; any other value is stored and compared
+# settings added after runs were stored, at their defaults: a stored file without them compares as if it held these
+# (`RunStore(defaults=)`), so a run begun before them resumes under the defaults and under nothing else
 ADDED_DEFAULTS = {"es_objective": "segment", "es_iters": None}
 SELECT_Z = 2.0  # a snapshot replaces the nominal start only if its paired gain exceeds SELECT_Z standard errors
 
@@ -264,7 +263,7 @@ def main(argv=None) -> int:
     store = None
     # the settings a resumed run must share (a check or a compile alone keeps no stages)
     if not (args.check_only or args.compile_only):
-        store = tn.RunStore(out_dir, stored_settings(cfg, vars(args)), late=LATE_SETTINGS)
+        store = tn.RunStore(out_dir, stored_settings(cfg, vars(args)), late=LATE_SETTINGS, defaults=ADDED_DEFAULTS)
         if store.resumed:
             print(f"{_clock()}: resuming the run in {out_dir} (stages done are read back, loops continue from their "
                   "checkpoints)", file=sys.stderr, flush=True)
@@ -773,7 +772,8 @@ def main(argv=None) -> int:
                "sigma": args.sigma, "objective": args.es_objective,
                "objective_trace_is": ("the mean J of each iteration's 2K + 1 candidates, pair i on tuning trial i "
                                       f"(whole trials of {trial_s:g} s from the course start)" if trial_es else
-                                      "the centre's J on the iteration's pool state (H-second segments)"), "objective_tuned_heldout": mean(obj_h["es"]), "selection": sels["es"],
+                                      "the centre's J on the iteration's pool state (H-second segments)"),
+               "objective_tuned_heldout": mean(obj_h["es"]), "selection": sels["es"],
                "objective_nominal_heldout": mean(obj_h["nominal"])},
         "random_search": {"tuned": nat(theta_rs), "candidates": n_rs, "states_per_candidate": nE,
                           "sigma": args.rs_sigma, "candidate_objective": rs["j"],

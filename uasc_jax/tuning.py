@@ -373,9 +373,11 @@ class RunStore:
     pins the settings a run was started with: resuming under other settings is refused (a mixed run would be
     a silent wrong answer). `late` names settings that only the last stages read (the selection, the held-out
     rollouts): they are left out of the comparison, at the top level and in a nested "cfg" (also in a file
-    written before they were left out), and those stages record and check their own."""
+    written before they were left out), and those stages record and check their own. `defaults` {name: value}:
+    top-level settings added after runs were stored; a stored file that lacks one compares as if it held that
+    value (a run begun before the setting existed resumes at its default, not under another value)."""
 
-    def __init__(self, out_dir: str, settings: dict, late: tuple = ()):
+    def __init__(self, out_dir: str, settings: dict, late: tuple = (), defaults: dict | None = None):
         self.dir = os.path.join(out_dir, "stages")
         os.makedirs(self.dir, exist_ok=True)
         path = os.path.join(self.dir, "settings.json")
@@ -389,7 +391,7 @@ class RunStore:
         if os.path.isfile(path):
             try:
                 with open(path) as f:
-                    old = strip(json.load(f))
+                    old = strip({**(defaults or {}), **json.load(f)})
             except json.JSONDecodeError as e:
                 raise ConfigError(f"{path}: corrupt ({e}); remove {self.dir} to start the run again") from None
             if old != settings:
