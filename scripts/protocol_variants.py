@@ -153,8 +153,8 @@ def main(argv=None) -> int:
     p = mt.p_values(per, reference=first)
     trials = next(iter(res.values())).trials
     names = np.asarray(trials.scenarios)
-    out = {"meta": meta(["scripts/protocol_variants.py"] + (argv if argv is not None else sys.argv[1:]),
-                        seed=args.seed, wall_s=wall, tuning=args.tuning, emulate_tf32=args.emulate_tf32,
+    command = " ".join(["python scripts/protocol_variants.py"] + list(argv if argv is not None else sys.argv[1:]))
+    out = {"meta": meta([], command=command, seed=args.seed, wall_s=wall, tuning=args.tuning, emulate_tf32=args.emulate_tf32,
                         tf32_only=args.tf32_only, tf32_dots=tf32_emulation.COUNTS if args.emulate_tf32 else None),
            "configs": {}}
     for k, r in res.items():

@@ -137,6 +137,40 @@ def test_es_and_central_differences_recover_a_known_gradient():
     assert float(jnp.dot(g, g_true) / (jnp.linalg.norm(g) * jnp.linalg.norm(g_true))) > 0.95
 
 
+def test_protocol_variants_steps_along_theta_change_only_what_they_name(p0):
+    """scripts/protocol_variants.py's overrides, the whole-trial scan's configurations: `theta.k_a=2` is k_a
+    times e^2 and leaves every other parameter bit for bit; `theta.w_f=1` moves w_f's logit (the five weights
+    renormalised, still on the simplex, the others' ratios kept); `auth.`/`conf.` set a value; a locomotion
+    item still works beside them; each bad item is named before anything runs."""
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "scripts"))
+    import protocol_variants as pv
+
+    leaves = lambda p: jax.tree_util.tree_leaves(p)  # noqa: E731
+    q = pv._override("theta.k_a=2")(p0)
+    assert float(q.loco.k_a) == pytest.approx(float(p0.loco.k_a) * np.exp(2.0), rel=1e-5)
+    changed = [i for i, (a, b) in enumerate(zip(leaves(p0), leaves(q))) if not np.array_equal(np.asarray(a), np.asarray(b))]
+    assert len(changed) == 1
+    w0 = np.asarray(p0.auth.risk_weights, np.float64)
+    w = np.asarray(pv._override("theta.w_f=1")(p0).auth.risk_weights, np.float64)
+    f = au.RISK_WEIGHT_NAMES.index("w_f")
+    assert w.sum() == pytest.approx(1.0, abs=1e-6) and w[f] / w0[f] > 1.0
+    expect = w0 * np.where(np.arange(5) == f, np.e, 1.0)
+    np.testing.assert_allclose(w, expect / expect.sum(), rtol=1e-5)
+    q = pv._override("auth.alpha_min=0,conf.lambda_h=3,foothold.supp_margin_m=0.06,theta.lambda_delta=-1")(p0)
+    assert float(q.auth.alpha_min) == 0.0 and float(q.conf.lambda_h) == 3.0
+    assert float(q.loco.foothold.supp_margin_m) == pytest.approx(0.06)
+    assert float(q.auth.lambda_delta) == pytest.approx(float(p0.auth.lambda_delta) / np.e, rel=1e-5)
+    for bad, msg in [("theta.gain=1", "theta has the coordinates"), ("auth.nope=1", "no such parameter"),
+                     ("conf.lambda_h=x", "not a number"), ("gait.nope=1", "no such locomotion parameter"),
+                     ("k_a", "expected group.field=value")]:
+        with pytest.raises(ValueError, match=msg):
+            pv._override(bad)
+    with pytest.raises(ValueError, match="not a scalar"):
+        pv._override("auth.w_u=1")(p0)
+
+
 def test_nominal_values_written_exactly_apply_bit_for_bit(tmp_path, p0):
     """tn.params_values(p0) written as tune.json's `tuned` gives back p0 itself through apply_tuned (the
     theta mapping does not: softmax(log w) and exp(log k_a) are one float32 ulp off)."""
