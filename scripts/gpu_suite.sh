@@ -66,7 +66,13 @@
 #                                         part with RESUME=<previous OUT> (OUT/tune.tgz.NN, the compilation cache as
 #                                         OUT/jaxcache.tgz.NN; carry them back in); OUT/tune.json (commit it as
 #                                         eval/results/tune_gpu/); JUDGE=1 runs tune_judge in the same call when the
-#                                         tuning ends with 200 s of CALL_S (570) left (OUT/evaluation_tuned.tgz)
+#                                         tuning ends with 200 s of CALL_S (570) left (OUT/evaluation_tuned.tgz).
+#                                         The whole-trial run that found k_a (eval/results/tune_gpu_trial_es/):
+#                                         TUNE_ARGS="--iters 2 --lr 0.2 --es-objective trial --es-iters 8
+#                                         --heldout-trials 256 --x64-check off" (275 s); the three tuners at equal
+#                                         steps on whole trials: TUNE_ARGS="--iters 80 --es-objective trial --es-lr
+#                                         0.2 --rs-objective trial --heldout-trials 256 --x64-check off" (not run
+#                                         yet; estimated from the runs above at 500-700 s: expect one resume)
 #   bash scripts/gpu_suite.sh tune_compile OUT  the reverse-mode function's compile alone (`train.tune --compile-only`,
 #                                         ${ENVS:-256} envs) under several variants at once, one process each (XLA
 #                                         compiles on one host core a process): VARIANTS, ';'-separated

@@ -218,7 +218,9 @@ def test_tuned_values_file_is_checked(tmp_path, p0):
                                        (["--states", "x.npz"], "--states is the child's check input"),
                                        (["--grad-path", "ticks", "--remat", "tick"], "recomputes each tick"),
                                        (["--operator", "20"], "--operator 20: expected an operator id in 0..19"),
-                                       (["--es-iters", "0"], "--es-iters 0 must be >= 1")])
+                                       (["--es-iters", "0"], "--es-iters 0 must be >= 1"),
+                                       (["--es-lr", "0"], "--es-lr 0.0 must be a positive number"),
+                                       (["--rs-trials", "0"], "--rs-trials 0 must be >= 1")])
 def test_tune_cli_refuses_bad_settings(tmp_path, args, msg):
     from train import tune
 
@@ -384,6 +386,11 @@ def test_a_run_begun_before_the_es_objective_flag_resumes_and_a_whole_trial_run_
     with pytest.raises(ConfigError, match="es_iters, es_objective"):
         tn.RunStore(str(new), seg, defaults=tune.ADDED_DEFAULTS)
     assert tn.RunStore(str(new), trial, defaults=tune.ADDED_DEFAULTS).resumed
+    # a whole-trial ES run stored before --es-lr, --rs-objective, --rs-trials resumes under their defaults only
+    rs_defaults = {"es_lr": None, "rs_objective": "segment", "rs_trials": 128}
+    assert tn.RunStore(str(new), {**trial, **rs_defaults}, defaults=tune.ADDED_DEFAULTS).resumed
+    with pytest.raises(ConfigError, match="rs_objective"):
+        tn.RunStore(str(new), {**trial, **rs_defaults, "rs_objective": "trial"}, defaults=tune.ADDED_DEFAULTS)
 
 
 def test_check_states_round_trip_onto_a_template_and_refuse_another_structure(tmp_path):

@@ -2,8 +2,8 @@
 evolution-strategies run at the same simulation budget as the gradient-free reference.
 
     python -m train.tune --out DIR [--quick] [--iters N] [--envs N] [--horizon-s H] [--lr LR]
-                         [--es-pairs K] [--sigma S] [--es-objective segment|trial] [--es-iters N] [--rs-sigma S]
-                         [--heldout-trials N] [--heldout-s T]
+                         [--es-pairs K] [--sigma S] [--es-objective segment|trial] [--es-iters N] [--es-lr LR]
+                         [--rs-sigma S] [--rs-objective segment|trial] [--rs-trials N] [--heldout-trials N] [--heldout-s T]
                          [--val-states N] [--operator K [--population DIR]] [--x64-check on|off] [--x64] [--diagnose]
                          [--remat none|tick] [--grad-path scan|ticks] [--compile-only]
 
@@ -43,9 +43,12 @@ rules, over H-second closed-loop segments.
    trials every iteration (`tuning.es_trial_plan`: the pool's operators and seed, trials the pool does not
    use), J over the walk as step 6 computes it, so the objective is the held-out judgement's own on tuning
    trials; its snapshots are selected on --val-states further such trials.
+   `--es-lr`: ES's Adam step (default `--lr`).
    Random search, the floor any tuner must beat: `--rs-sigma` Gaussian candidates around theta0, each on
-   `--envs` pool states of its own, as many as the gradient loop's simulated steps allow; its best four (by
-   their own J) go to the selection.
+   `--envs` pool states of its own (`--rs-objective segment`, the default) or on the same `--rs-trials` whole
+   tuning trials (`--rs-objective trial`: the whole-trial ES's iteration trials, J as step 6 computes it, its
+   four selected on the ES's validation trials), as many as the gradient loop's simulated steps allow; its best
+   four (by their own J) go to the selection.
 5. Selection on tuning data: the snapshots of each run (nominal start, 1/4, 1/2, 3/4, end) on nine fixed
    pool states with the evaluation's settings; a snapshot can replace the nominal start only if its mean
    paired change of J is below zero by more than SELECT_Z = 2 standard errors (the closed loop is chaotic:
@@ -117,7 +120,8 @@ def _clock() -> str:
 LATE_SETTINGS = ("val_states", "heldout_trials", "heldout_s", "x64_check")
 # settings added after runs were stored, at their defaults: a stored file without them compares as if it held these
 # (`RunStore(defaults=)`), so a run begun before them resumes under the defaults and under nothing else
-ADDED_DEFAULTS = {"es_objective": "segment", "es_iters": None}
+ADDED_DEFAULTS = {"es_objective": "segment", "es_iters": None, "es_lr": None, "rs_objective": "segment",
+                  "rs_trials": 128}
 SELECT_Z = 2.0  # a snapshot replaces the nominal start only if its paired gain exceeds SELECT_Z standard errors
 
 
@@ -141,6 +145,15 @@ def main(argv=None) -> int:
                          "it, its snapshots selected on --val-states such trials (trial)")
     ap.add_argument("--es-iters", type=int, default=None,
                     help="ES iterations (default: as many as the gradient loop's simulated physics steps allow)")
+    ap.add_argument("--es-lr", type=float, default=None, help="ES's Adam step size in theta (default: --lr)")
+    ap.add_argument("--rs-objective", choices=("segment", "trial"), default="segment",
+                    help="random search's candidates each on --envs pool segments of their own (segment, the default) "
+                         "or all on the same --rs-trials whole tuning trials (trial: the whole-trial ES's iteration "
+                         "trials, J as the held-out stage computes it; its best four selected on --val-states "
+                         "whole tuning trials)")
+    ap.add_argument("--rs-trials", type=int, default=128,
+                    help="with --rs-objective trial: the whole tuning trials each candidate runs (default 128; at most "
+                         "the whole-trial ES's iteration trials)")
     ap.add_argument("--rs-sigma", type=float, default=0.5,
                     help="random search: candidates theta0 + rs_sigma N(0, I) (default 0.5: the scale at which the "
                          "objective's scan shows a slope)")
@@ -200,6 +213,10 @@ def main(argv=None) -> int:
             raise ValueError(f"--{k.replace('_', '-')} {v} must be a positive number")
     if args.es_iters is not None and args.es_iters < 1:
         raise ValueError(f"--es-iters {args.es_iters} must be >= 1")
+    if args.es_lr is not None and not (args.es_lr > 0 and math.isfinite(args.es_lr)):
+        raise ValueError(f"--es-lr {args.es_lr} must be a positive number")
+    if args.rs_trials < 1:
+        raise ValueError(f"--rs-trials {args.rs_trials} must be >= 1")
     if args.population is not None and args.operator is None:
         raise ValueError("--population DIR needs --operator K (it is the population set a person's tuning is judged "
                          "against)")
@@ -550,13 +567,16 @@ def main(argv=None) -> int:
     # trial: pair i on tuning trial i of the iteration (tuning.es_trial_plan), whole trials of pool_s seconds
     trial_es = args.es_objective == "trial"
     trial_s = float(cfg["pool_s"])
-    es_chunks = int(round(trial_s / H)) if trial_es else 1
+    es_chunks_trial = int(round(trial_s / H))  # a whole tuning trial's segments
+    es_chunks = es_chunks_trial if trial_es else 1
     es_iters = args.es_iters or max(1, int(round(grad_steps / (n_es * es_chunks * physics_per_segment))))
     es_val = None
-    if trial_es:
+    trial_rs = args.rs_objective == "trial"
+    if trial_es or trial_rs:  # the whole-trial plan: the ES's iteration trials (random search's too), validation
         k_es, val_rows, it_rows = tn.es_trial_plan(len(scen), k_per, cfg["es_pairs"], es_iters, cfg["val_states"])
         ets = sc.trial_set(scen, k_es, pool_ops, pool_seed)
         es_val = (ets, val_rows)
+    es_opt = opt if args.es_lr is None else optax.adam(args.es_lr)
     mngr, theta, st, ls = resume_loop("es", es_iters)
     bar = Progress(es_iters, "ES" + (" (whole trials)" if trial_es else ""), unit="iter")
     bar.update(int(ls["iteration"]))
@@ -570,7 +590,7 @@ def main(argv=None) -> int:
         gest, _, jv = tn.es_step(jax.random.fold_in(jax.random.PRNGKey(pool_seed), it), theta, args.sigma, fit,
                                  cfg["es_pairs"])
         ls["steps"] += n_es * es_chunks * physics_per_segment
-        upd, st = opt.update(gest.astype(fdt), st, theta)
+        upd, st = es_opt.update(gest.astype(fdt), st, theta)
         theta = optax.apply_updates(theta, upd)
         # segment: the centre's J on the iteration's state; trial: the mean J of the 2K + 1 lanes over K trials
         ls["trace"][it] = float(np.mean(np.asarray(jv)) if trial_es else np.asarray(jv)[-1])
@@ -583,22 +603,31 @@ def main(argv=None) -> int:
 
     # 5. random search at the gradient loop's budget: candidates theta0 + rs_sigma N(0, I), each on nE pool states
     # drawn for it (the gradient iteration's share); its best RS_KEEP by their own J go to the same selection
-    n_rs = max(1, int(round(grad_steps / (nE * physics_per_segment))))
+    # (--rs-objective trial: all candidates on the same rs_trials whole tuning trials, the ES's iteration trials)
+    rs_rows = np.asarray(it_rows).reshape(-1)[:args.rs_trials] if trial_rs else None
+    rs_lanes = len(rs_rows) if trial_rs else nE
+    rs_cost = es_chunks_trial * physics_per_segment if trial_rs else physics_per_segment  # one lane's steps
+    n_rs = max(1, int(round(grad_steps / (rs_lanes * rs_cost))))
     cands = tn.random_candidates(np.asarray(theta0), args.rs_sigma, n_rs, pool_seed)
     rs_idx = np.random.default_rng([pool_seed, 4]).choice(n_pool, (n_rs, nE))
     rs = store.load("random_search") or {"j": []}
-    per_call = max(1, n_es // nE)
-    bar = Progress(n_rs, "random search", unit="candidate")
+    per_call = max(1, n_es // rs_lanes)
+    bar = Progress(n_rs, "random search" + (" (whole trials)" if trial_rs else ""), unit="candidate")
     bar.update(len(rs["j"]))
     for c0 in range(len(rs["j"]), n_rs, per_call):
         cs_ = list(range(c0, min(n_rs, c0 + per_call)))
-        js, _ = j_eval([jnp.asarray(cands[c], fdt) for c in cs_ for _ in range(nE)],
-                       [int(v) for c in cs_ for v in rs_idx[c]])
-        rs["j"] += js.reshape(len(cs_), nE).mean(1).tolist()
+        if trial_rs:
+            js = trial_js([jnp.asarray(cands[c], fdt) for c in cs_ for _ in rs_rows],
+                          ets.take(np.tile(rs_rows, len(cs_))), trial_s)
+        else:
+            js, _ = j_eval([jnp.asarray(cands[c], fdt) for c in cs_ for _ in range(nE)],
+                           [int(v) for c in cs_ for v in rs_idx[c]])
+        rs["j"] += np.asarray(js).reshape(len(cs_), rs_lanes).mean(1).tolist()
         store.save("random_search", rs)
         bar.update(len(rs["j"]))
     bar.close()
-    rs_steps = n_rs * nE * physics_per_segment
+    # the lanes simulated (trial_js runs n_es lanes a call, the last padded)
+    rs_steps = (int(np.ceil(n_rs * rs_lanes / n_es)) * n_es if trial_rs else n_rs * nE) * rs_cost
     order = np.argsort(np.asarray(rs["j"]))[:RS_KEEP]
     snaps_rs = {0: theta0, **{r + 1: jnp.asarray(cands[c], fdt) for r, c in enumerate(order)}}
 
@@ -620,7 +649,7 @@ def main(argv=None) -> int:
             (tset, rows), what = trials, "whole tuning trials"
             nv = len(rows)
             js = trial_js([snaps[k] for k in keys for _ in rows], tset.take([r for _ in keys for r in rows]), trial_s)
-            steps = int(np.ceil(len(keys) * nv / n_es)) * n_es * es_chunks * physics_per_segment
+            steps = int(np.ceil(len(keys) * nv / n_es)) * n_es * es_chunks_trial * physics_per_segment
         per_state = {k: js[i * nv:(i + 1) * nv] for i, k in enumerate(keys)}
         per = {k: float(v.mean()) for k, v in per_state.items()}
         # paired against the nominal start on the same states: mean change of J and its standard error
@@ -673,7 +702,8 @@ def main(argv=None) -> int:
         sels = {"val_states": len(val)}
     for name, snaps in (("gradient", snaps_g), ("es", snaps_es), ("random_search", snaps_rs)):
         if name not in sels:
-            sels[name], sels[name + "_steps"] = select(snaps, es_val if name == "es" else None)
+            whole = (name == "es" and trial_es) or (name == "random_search" and trial_rs)
+            sels[name], sels[name + "_steps"] = select(snaps, es_val if whole else None)
             store.save("selection", sels)
     theta_g = snaps_g[sels["gradient"]["chosen_iteration"]]
     theta_es = snaps_es[sels["es"]["chosen_iteration"]]
@@ -769,13 +799,14 @@ def main(argv=None) -> int:
         "heldout_per_trial": obj_h,
         "heldout_summary": summ,
         "es": {"objective_trace": es_trace, "tuned": nat(theta_es), "iterations": es_iters, "pairs": cfg["es_pairs"],
-               "sigma": args.sigma, "objective": args.es_objective,
+               "sigma": args.sigma, "objective": args.es_objective, "lr": args.es_lr or args.lr,
                "objective_trace_is": ("the mean J of each iteration's 2K + 1 candidates, pair i on tuning trial i "
                                       f"(whole trials of {trial_s:g} s from the course start)" if trial_es else
                                       "the centre's J on the iteration's pool state (H-second segments)"),
                "objective_tuned_heldout": mean(obj_h["es"]), "selection": sels["es"],
                "objective_nominal_heldout": mean(obj_h["nominal"])},
-        "random_search": {"tuned": nat(theta_rs), "candidates": n_rs, "states_per_candidate": nE,
+        "random_search": {"tuned": nat(theta_rs), "candidates": n_rs, "objective": args.rs_objective,
+                          **({"trials_per_candidate": rs_lanes} if trial_rs else {"states_per_candidate": nE}),
                           "sigma": args.rs_sigma, "candidate_objective": rs["j"],
                           "objective_tuned_heldout": mean(obj_h["random_search"]), "selection": sels["random_search"]},
         **({"population": {"from": recorded_path(args.population), "tuned": nat(theta_pop),
