@@ -371,9 +371,10 @@ def test_a_run_begun_before_the_es_objective_flag_resumes_and_a_whole_trial_run_
     from train import tune
 
     cfg = dict(tune.FULL)
-    flags = {"out": "x", "lr": 0.05, "es_objective": "segment", "es_iters": None, "diagnose": False}
+    rs_defaults = {"es_lr": None, "rs_objective": "segment", "rs_trials": 128}  # flags added after --es-objective
+    flags = {"out": "x", "lr": 0.05, "es_objective": "segment", "es_iters": None, "diagnose": False, **rs_defaults}
     seg = tune.stored_settings(cfg, flags)
-    assert seg == {"cfg": cfg, "lr": 0.05, "es_objective": "segment", "es_iters": None}
+    assert seg == {"cfg": cfg, "lr": 0.05, "es_objective": "segment", "es_iters": None, **rs_defaults}
     trial = tune.stored_settings(cfg, {**flags, "es_objective": "trial", "es_iters": 12})
     assert trial["es_objective"] == "trial" and trial["es_iters"] == 12
     old = tmp_path / "old"
@@ -387,10 +388,11 @@ def test_a_run_begun_before_the_es_objective_flag_resumes_and_a_whole_trial_run_
         tn.RunStore(str(new), seg, defaults=tune.ADDED_DEFAULTS)
     assert tn.RunStore(str(new), trial, defaults=tune.ADDED_DEFAULTS).resumed
     # a whole-trial ES run stored before --es-lr, --rs-objective, --rs-trials resumes under their defaults only
-    rs_defaults = {"es_lr": None, "rs_objective": "segment", "rs_trials": 128}
-    assert tn.RunStore(str(new), {**trial, **rs_defaults}, defaults=tune.ADDED_DEFAULTS).resumed
+    before = tmp_path / "before_rs"
+    tn.RunStore(str(before), {k: v for k, v in trial.items() if k not in rs_defaults})
+    assert tn.RunStore(str(before), trial, defaults=tune.ADDED_DEFAULTS).resumed
     with pytest.raises(ConfigError, match="rs_objective"):
-        tn.RunStore(str(new), {**trial, **rs_defaults, "rs_objective": "trial"}, defaults=tune.ADDED_DEFAULTS)
+        tn.RunStore(str(before), {**trial, "rs_objective": "trial"}, defaults=tune.ADDED_DEFAULTS)
 
 
 def test_check_states_round_trip_onto_a_template_and_refuse_another_structure(tmp_path):
