@@ -1,6 +1,7 @@
 """Exports the shared controller to a versioned deployment artifact.
 
-    python -m eval.export --out ARTIFACT [--checkpoint DIR] [--tuned DIR] [--method Ours]
+    python -m eval.export --out ARTIFACT [--checkpoint DIR] [--tuned DIR [--tuned-set gradient|es|random_search]]
+                          [--method Ours]
 
 ARTIFACT/ holds
   manifest.json  schema version, creation time, git commit, every controller parameter, the
@@ -118,8 +119,9 @@ OUTPUTS = {
 
 
 def export(out: str, checkpoint: str | None = None, tuned: str | None = None, method: str = "Ours",
-           argv=None) -> dict:
-    """Writes the artifact directory `out`; returns its manifest."""
+           argv=None, tuned_set: str = "gradient") -> dict:
+    """Writes the artifact directory `out`; returns its manifest. `tuned`: a train.tune directory whose
+    selection of `tuned_set` (the gradient run's, "es" or "random_search": `tuning.load_tuned`) applies."""
     from uasc_jax.config import TerrainConfig
 
     variant = sh.configuration(method)[0]
@@ -127,7 +129,7 @@ def export(out: str, checkpoint: str | None = None, tuned: str | None = None, me
     params = sh.shared_params(method, model)
     tuned_values = {}
     if tuned:
-        params, tuned_values = apply_tuned(params, tuned)
+        params, tuned_values = apply_tuned(params, tuned, tuned_set)
     modalities = variant_modalities(model.variant)
     branches = [(n, BRANCHES[n]) for n in modalities]
     tmp = out.rstrip("/") + ".partial"
@@ -163,6 +165,7 @@ def export(out: str, checkpoint: str | None = None, tuned: str | None = None, me
         "monitor_flags": list(mon.FLAGS),
         "robot_only_flags": list(mon.ROBOT_ONLY_FLAGS),
         "tuned": tuned_values,
+        "tuned_set": tuned_set if tuned else None,
         "map": {"cells": TerrainConfig().map_cells, "res_m": TerrainConfig().map_res_m,
                 "ahead_m": TerrainConfig().map_ahead_m},
         "inputs": input_spec(mean, std, TerrainConfig()),
@@ -191,9 +194,14 @@ def main(argv=None):
     ap.add_argument("--checkpoint", default=None,
                     help="intent model directory (train/train_intent.py output; default: the shipped model)")
     ap.add_argument("--tuned", default=None, help="train/tune.py output directory whose tune.json 'tuned' values apply")
+    ap.add_argument("--tuned-set", default="gradient", choices=("gradient", "es", "random_search"),
+                    help="with --tuned: which tuner's selection (default: the gradient run's, tune.json 'tuned')")
     ap.add_argument("--method", default="Ours", help="method or Table III variant to export (default: %(default)s)")
     args = ap.parse_args(argv)
-    man = export(args.out, args.checkpoint, args.tuned, args.method, ["eval.export"] + list(sys.argv[1:] if argv is None else argv))
+    if args.tuned_set != "gradient" and not args.tuned:
+        ap.error("--tuned-set needs --tuned DIR")
+    man = export(args.out, args.checkpoint, args.tuned, args.method,
+                 ["eval.export"] + list(sys.argv[1:] if argv is None else argv), args.tuned_set)
     print(f"wrote {args.out}: {man['method']} ({man['intent']['variant']} intent, {man['intent']['members']} members), "
           f"files {', '.join(man['files'])}")
     return 0
