@@ -38,7 +38,7 @@ from uasc_jax.envs.terrain import OBS_CLEAR_MAX_M
 from uasc_jax.models import checkpoint as ck
 from uasc_jax.models.intent import ENCODER_UNITS, GRU_UNITS, WINDOW, variant_modalities
 from uasc_jax.models.onnx_export import flat_member_params, intent_onnx
-from uasc_jax.tuning import apply_tuned
+from uasc_jax.tuning import TUNERS, apply_tuned
 
 CONTROL_HZ = 50
 SENSOR_HZ = 100  # the F/T's sample rate (EnvConfig.rates.sensor_hz): the ft_dynamics EMA's sample period
@@ -194,7 +194,7 @@ def main(argv=None):
     ap.add_argument("--checkpoint", default=None,
                     help="intent model directory (train/train_intent.py output; default: the shipped model)")
     ap.add_argument("--tuned", default=None, help="train/tune.py output directory whose tune.json 'tuned' values apply")
-    ap.add_argument("--tuned-set", default="gradient", choices=("gradient", "es", "random_search"),
+    ap.add_argument("--tuned-set", default="gradient", choices=TUNERS,
                     help="with --tuned: which tuner's selection (default: the gradient run's, tune.json 'tuned')")
     ap.add_argument("--method", default="Ours", help="method or Table III variant to export (default: %(default)s)")
     args = ap.parse_args(argv)
