@@ -220,7 +220,8 @@ def test_tuned_values_file_is_checked(tmp_path, p0):
                                        (["--operator", "20"], "--operator 20: expected an operator id in 0..19"),
                                        (["--es-iters", "0"], "--es-iters 0 must be >= 1"),
                                        (["--es-lr", "0"], "--es-lr 0.0 must be a positive number"),
-                                       (["--rs-trials", "0"], "--rs-trials 0 must be >= 1")])
+                                       (["--rs-trials", "0"], "--rs-trials 0 must be >= 1"),
+                                       (["--population-set", "es"], "--population-set needs --population DIR")])
 def test_tune_cli_refuses_bad_settings(tmp_path, args, msg):
     from train import tune
 
@@ -371,7 +372,8 @@ def test_a_run_begun_before_the_es_objective_flag_resumes_and_a_whole_trial_run_
     from train import tune
 
     cfg = dict(tune.FULL)
-    rs_defaults = {"es_lr": None, "rs_objective": "segment", "rs_trials": 128}  # flags added after --es-objective
+    # flags added after --es-objective
+    rs_defaults = {"es_lr": None, "rs_objective": "segment", "rs_trials": 128, "population_set": "gradient"}
     flags = {"out": "x", "lr": 0.05, "es_objective": "segment", "es_iters": None, "diagnose": False, **rs_defaults}
     seg = tune.stored_settings(cfg, flags)
     assert seg == {"cfg": cfg, "lr": 0.05, "es_objective": "segment", "es_iters": None, **rs_defaults}

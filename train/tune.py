@@ -4,7 +4,8 @@ evolution-strategies run at the same simulation budget as the gradient-free refe
     python -m train.tune --out DIR [--quick] [--iters N] [--envs N] [--horizon-s H] [--lr LR]
                          [--es-pairs K] [--sigma S] [--es-objective segment|trial] [--es-iters N] [--es-lr LR]
                          [--rs-sigma S] [--rs-objective segment|trial] [--rs-trials N] [--heldout-trials N] [--heldout-s T]
-                         [--val-states N] [--operator K [--population DIR]] [--x64-check on|off] [--x64] [--diagnose]
+                         [--val-states N] [--operator K [--population DIR [--population-set gradient|es|random_search]]]
+                         [--x64-check on|off] [--x64] [--diagnose]
                          [--remat none|tick] [--grad-path scan|ticks] [--compile-only]
 
 Tuned (`uasc_jax.tuning`): the five risk weights of eq. (21) (a softmax keeps them on the simplex),
@@ -17,7 +18,8 @@ rules, over H-second closed-loop segments.
    operators (0-7) and the tuning seed (777, never an evaluation seed), cut every H seconds after the
    standing start. `--operator K`: operator K alone on seed `protocol.PERSONAL_SEEDS[K]` (a few minutes of
    that person's own walking, which the evaluation refuses as a seed), judged in step 6 on K's held-out
-   trials; `--population DIR` adds that population run's tuned set to the judgement.
+   trials; `--population DIR` adds that population run's tuned set to the judgement (`--population-set`: that
+   run's tuner whose selection it is; default the gradient run's).
 2. Gradient tuning (optax Adam): each iteration differentiates J over H seconds from `--envs` pool
    states (its function compiled first, in a thread beside the pool: `reverse_mode_function`;
    MJX reverse mode with one solver iteration and the smooth foothold choice; per-environment
@@ -121,7 +123,7 @@ LATE_SETTINGS = ("val_states", "heldout_trials", "heldout_s", "x64_check")
 # settings added after runs were stored, at their defaults: a stored file without them compares as if it held these
 # (`RunStore(defaults=)`), so a run begun before them resumes under the defaults and under nothing else
 ADDED_DEFAULTS = {"es_objective": "segment", "es_iters": None, "es_lr": None, "rs_objective": "segment",
-                  "rs_trials": 128}
+                  "rs_trials": 128, "population_set": "gradient"}
 SELECT_Z = 2.0  # a snapshot replaces the nominal start only if its paired gain exceeds SELECT_Z standard errors
 
 
@@ -172,7 +174,10 @@ def main(argv=None) -> int:
                          "seed) and judge on K's held-out trials; any id 0-19")
     ap.add_argument("--population", default=None,
                     help="with --operator: a population run's DIR, whose tuned set joins the held-out judgement as "
-                         "`population` (personal_minus_population in heldout_summary)")
+                         "`population` (gradient_minus_population, es_minus_population, random_search_minus_population "
+                         "in heldout_summary)")
+    ap.add_argument("--population-set", default="gradient", choices=("gradient", "es", "random_search"),
+                    help="with --population: which tuner's selection of that run joins (default: the gradient's)")
     ap.add_argument("--x64", action="store_true", help="float64 throughout (the gradient check's precision)")
     ap.add_argument("--check-only", action="store_true",
                     help="only the gradient check (DIR/grad_check.json): with --x64, the float64 check")
@@ -217,6 +222,8 @@ def main(argv=None) -> int:
         raise ValueError(f"--es-lr {args.es_lr} must be a positive number")
     if args.rs_trials < 1:
         raise ValueError(f"--rs-trials {args.rs_trials} must be >= 1")
+    if args.population_set != "gradient" and args.population is None:
+        raise ValueError("--population-set needs --population DIR")
     if args.population is not None and args.operator is None:
         raise ValueError("--population DIR needs --operator K (it is the population set a person's tuning is judged "
                          "against)")
@@ -268,7 +275,8 @@ def main(argv=None) -> int:
     theta0 = tn.nominal_theta(p0).astype(fdt)
     theta_pop = None
     if args.population is not None:
-        theta_pop = tn.nominal_theta(tn.apply_tuned(sh.shared_params("Ours", model), args.population)[0]).astype(fdt)
+        theta_pop = tn.nominal_theta(tn.apply_tuned(sh.shared_params("Ours", model), args.population,
+                                                    args.population_set)[0]).astype(fdt)
     P = theta0.shape[0]
     n_es = 2 * cfg["es_pairs"] + 1  # the forward batch: ES members, FD points, held-out configurations
     ticks = int(round(H * 10))
@@ -772,7 +780,8 @@ def main(argv=None) -> int:
         return tn.params_values(p_nom) if th is theta0 else tn.tuned_values(th)
     summ = tn.heldout_summary(obj_h)
     if theta_pop is not None:
-        summ["gradient_minus_population"] = tn.paired_j_diff(obj_h["gradient"], obj_h["population"])
+        for k in ("gradient", "es", "random_search"):  # each personal set against the population's, paired
+            summ[f"{k}_minus_population"] = tn.paired_j_diff(obj_h[k], obj_h["population"])
     res = {
         "objective_trace": trace,
         "tuned": nat(theta_g), "nominal": nat(theta0),
@@ -809,7 +818,7 @@ def main(argv=None) -> int:
                           **({"trials_per_candidate": rs_lanes} if trial_rs else {"states_per_candidate": nE}),
                           "sigma": args.rs_sigma, "candidate_objective": rs["j"],
                           "objective_tuned_heldout": mean(obj_h["random_search"]), "selection": sels["random_search"]},
-        **({"population": {"from": recorded_path(args.population), "tuned": nat(theta_pop),
+        **({"population": {"from": recorded_path(args.population), "set": args.population_set, "tuned": nat(theta_pop),
                            "objective_heldout": mean(obj_h["population"])}} if theta_pop is not None else {}),
         "sim_steps": {"gradient": int(grad_steps), "es": int(es_steps), "random_search": int(rs_steps),
                       "diagnostic": int(diag_steps[0])},
@@ -963,7 +972,8 @@ def _summary(r) -> str:
         lines.append(f"f32/f64 cosine of the mean gradients: {fmt(mg['cosine'], '.4f')} ("
                      + ", ".join(f"{g} {fmt(c, '.4f')}" for g, c in mg["groups"].items()) + ")")
     hs = r.get("heldout_summary", {})
-    for k in ("gradient_minus_nominal", "es_minus_nominal", "random_search_minus_nominal", "gradient_minus_population"):
+    for k in ("gradient_minus_nominal", "es_minus_nominal", "random_search_minus_nominal", "gradient_minus_population",
+              "es_minus_population", "random_search_minus_population"):
         if k in hs and hs[k]["ci"][0] is not None:
             lines.append(f"held-out J {k.replace('_', ' ')}: {hs[k]['diff']:+.4f} [{hs[k]['ci'][0]:+.4f}, "
                          f"{hs[k]['ci'][1]:+.4f}] ({hs['nominal']['n']} trials)")
