@@ -251,24 +251,21 @@ def test_export_applies_tuned_values_and_refuses_unknown_ones(tmp_path):
     assert not (tmp_path / "b").exists()
 
 
-def test_export_takes_another_tuners_selection():
+def test_export_takes_another_tuners_selection(tmp_path):
     """`eval.export --tuned DIR --tuned-set es`: the whole-trial ES's set of the committed GPU run goes into the
     manifest's parameters (k_a, lambda_H, the risk weights) and names its tuner; the gradient's is the default."""
-    import tempfile
-
     from eval.export import export, main
 
     d = os.path.join(ROOT, "eval", "results", "tune_gpu_trial_es")
     es = json.load(open(os.path.join(d, "tune.json")))["es"]["tuned"]
-    with tempfile.TemporaryDirectory() as tmp:
-        man = export(os.path.join(tmp, "a"), tuned=d, tuned_set="es")
-        assert man["tuned_set"] == "es" and man["tuned"] == es
-        assert man["parameters"]["locomotion"]["k_a"] == pytest.approx(es["k_a"], rel=1e-6)
-        assert man["parameters"]["confidence"]["lambda_h"] == pytest.approx(es["lambda_h"], rel=1e-6)
-        np.testing.assert_allclose(man["parameters"]["authority"]["risk_weights"], es["risk_weights"], rtol=1e-6)
-        assert export(os.path.join(tmp, "b"), tuned=d)["tuned_set"] == "gradient"
-        with pytest.raises(SystemExit):
-            main(["--out", os.path.join(tmp, "c"), "--tuned-set", "es"])  # without --tuned
+    man = export(str(tmp_path / "a"), tuned=d, tuned_set="es")
+    assert man["tuned_set"] == "es" and man["tuned"] == es
+    assert man["parameters"]["locomotion"]["k_a"] == pytest.approx(es["k_a"], rel=1e-6)
+    assert man["parameters"]["confidence"]["lambda_h"] == pytest.approx(es["lambda_h"], rel=1e-6)
+    np.testing.assert_allclose(man["parameters"]["authority"]["risk_weights"], es["risk_weights"], rtol=1e-6)
+    assert export(str(tmp_path / "b"), tuned=d)["tuned_set"] == "gradient"
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "c"), "--tuned-set", "es"])  # without --tuned
 
 
 def test_runtime_monitor_stops_on_a_frozen_tracker_and_survives_map_holes(artifact, ours):

@@ -617,7 +617,7 @@ def main(argv=None) -> int:
     rs_cost = es_chunks_trial * physics_per_segment if trial_rs else physics_per_segment  # one lane's steps
     n_rs = max(1, int(round(grad_steps / (rs_lanes * rs_cost))))
     cands = tn.random_candidates(np.asarray(theta0), args.rs_sigma, n_rs, pool_seed)
-    rs_idx = np.random.default_rng([pool_seed, 4]).choice(n_pool, (n_rs, nE))
+    rs_idx = None if trial_rs else np.random.default_rng([pool_seed, 4]).choice(n_pool, (n_rs, nE))  # their states
     rs = store.load("random_search") or {"j": []}
     per_call = max(1, n_es // rs_lanes)
     bar = Progress(n_rs, "random search" + (" (whole trials)" if trial_rs else ""), unit="candidate")
